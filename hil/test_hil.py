@@ -48,5 +48,5 @@ def test_short_run_ends_at_0v_with_few_late_samples():
 
 
 def test_zero_program_writes_0v():
-    r = subprocess.run([sys.executable, "-m", "piezo_rt.zero", CONFIG], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([sys.executable, "-m", "piezo_rt.daemon.zero", CONFIG], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

@@ -20,9 +20,11 @@ from pathlib import Path
 
 import yaml
 
+from .errors import ConfigError  # noqa: F401 (re-exported: config errors are raised from here)
 
-class ConfigError(ValueError):
-    """A configuration value is invalid; the message names key path, value and rule."""
+#: the presets (``configs/``) and the default one
+PRESETS_DIR = Path(__file__).resolve().parent.parent / "configs"
+DEFAULT_CONFIG = PRESETS_DIR / "sim.yaml"
 
 
 def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False, choices=None):
@@ -428,6 +430,14 @@ _Loader.add_implicit_resolver(
     list("-+0123456789."))
 
 
+def parse_value(text):
+    """A value given on the command line (``KEY=VALUE``), read as YAML like the config file; else the text."""
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError:
+        return text
+
+
 def from_dict(data):
     """Validate a mapping (as parsed from YAML) into a frozen :class:`Config`."""
     cfg = _load_section(Config, data, "")
@@ -483,14 +493,3 @@ def to_dict(cfg):
         else:
             out[f.name] = v
     return out
-
-
-def describe(cls=Config, prefix=""):
-    """Yield ``(key path, default, unit, doc)`` for every parameter (for docs and ``--help``)."""
-    for f in dataclasses.fields(cls):
-        key = f"{prefix}{f.name}"
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-        if dataclasses.is_dataclass(default):
-            yield from describe(type(default), key + ".")
-        else:
-            yield key, default, f.metadata.get("unit", ""), f.metadata.get("doc", "")

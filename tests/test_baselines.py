@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.baselines: the PI baseline and the low-pass + backward-difference
+"""Tests of piezo_rt.control.baselines: the PI baseline and the low-pass + backward-difference
 differentiator (eq. 26), against scipy.signal and analytic answers."""
 
 import math
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from piezo_rt import baselines as bl
+from piezo_rt.control import baselines as bl
 
 T = 1 / 20000.0
 Q = 20 * math.pi   # eq. 26

@@ -52,7 +52,8 @@ def test_experiment_json(name, keys):
 def test_help_names_the_exit_codes():
     r = _cli("--help")
     assert r.returncode == 0
-    assert "0 ok, 2 bad config or usage, 3 DAQ or driver error, 4 safety trip" in r.stdout
+    text = " ".join(r.stdout.split())
+    assert "0 ok, 1 internal error" in text and "2 bad config or usage, 3 DAQ or driver error, 4 safety trip" in text
 
 
 def test_usage_errors_exit_2_without_traceback(tmp_path):

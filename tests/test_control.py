@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.control: line-based JSON over a Unix socket."""
+"""Tests of piezo_rt.daemon.ipc: line-based JSON over a Unix socket."""
 
 import json
 import os
@@ -9,9 +9,9 @@ import tempfile
 
 import pytest
 
-from piezo_rt import control
-from piezo_rt.control import (
-    MAX_LINE, ControlError, ControlServer, DaemonNotRunning, PeerCred,
+from piezo_rt.daemon import ipc as control
+from piezo_rt.daemon.ipc import (
+    MAX_LINE, RequestError, ControlServer, DaemonNotRunning, PeerCred,
     peer_allowed, request,
 )
 
@@ -35,7 +35,7 @@ class Recorder:
         if cmd == "echo":
             return {"echo": req.get("arg")}
         if cmd == "refuse":
-            raise ControlError("stage not armed")
+            raise RequestError("stage not armed")
         if cmd == "crash":
             raise RuntimeError("boom")
         if cmd == "explicit":

@@ -41,15 +41,15 @@ import pytest
 import yaml
 
 from piezo_rt import config as C
-from piezo_rt import telemetry as tl
-from piezo_rt.control import DaemonNotRunning, request
+from piezo_rt.runtime import telemetry as tl
+from piezo_rt.daemon.ipc import DaemonNotRunning, request
 
 REPO = Path(__file__).resolve().parent.parent
 SIM_YAML = REPO / "configs" / "sim.yaml"
 _EXE = Path(sys.executable).with_name("piezo-rt")
 PIEZO_RT = [str(_EXE)] if _EXE.exists() else [sys.executable, "-m", "piezo_rt.cli"]
 
-FLAG_LATE, FLAG_SLEW, FLAG_RAMP, FLAG_TRIP = tl.FLAG_LATE, tl.FLAG_SLEW, tl.FLAG_RAMP, tl.FLAG_TRIP
+from piezo_rt.control.layout import FLAG_LATE, FLAG_RAMP, FLAG_SLEW, FLAG_TRIP  # noqa: E402
 RT_RATE_HZ = 5000
 CLI_TIMEOUT_S = 120          # generous: a subprocess never legitimately takes this long
 POLL_TIMEOUT_S = 60
@@ -328,7 +328,7 @@ def test_run_virtual_one_second(make_cfg, base_cfg):
     assert e is not None and math.isfinite(e) and e < 200.0
 
     # the offline simulation of the same config (same kernels, same seed) over the same window
-    from piezo_rt.sim import Simulation
+    from piezo_rt.runtime.offline import Simulation
     r = Simulation(C.load(cfg)).run(1.0)
     assert r.trip == 0
     e_off = r.e_rms_nm(0.5, 1.0)

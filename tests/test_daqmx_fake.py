@@ -16,8 +16,9 @@ import pytest
 from numba import cfunc, njit, types
 
 
-from piezo_rt import daqmx
-from piezo_rt.daqmx import IO_LATE, IO_STATUS, DaqmxBackend, describe_status, ping_loop
+from piezo_rt.runtime import daqmx
+from piezo_rt.runtime.daqmx import DaqmxBackend, describe_status
+from piezo_rt.runtime.layout import BACKEND_DAQMX, IO_LATE, IO_STATUS
 from piezo_rt.fakedaq.build import ao_history, read_ao_log
 
 
@@ -29,6 +30,46 @@ def make_cfg(**kw):
         warmup_iterations=0, timeout_s=1.0)
     base.update(kw)
     return SimpleNamespace(**base)
+
+
+def open_io(be):
+    """Open the backend; returns its compiled I/O functions and state, ``(wait, read, write, bi, bf)``."""
+    kind, bi, bf = be.open()
+    assert kind == BACKEND_DAQMX
+    return daqmx.daqmx_wait, daqmx.daqmx_read, daqmx.daqmx_write, bi, bf
+
+
+@njit(cache=True, nogil=True)
+def ping_loop(wait, read, write, bi, bf, n):
+    """n times wait, read, write the value read back; stops at the first error.
+
+    Returns ``[iterations, late, warnings, errors, first_bad_status, where]`` (where: 1 wait, 2 read, 3 write).
+    """
+    out = np.zeros(6, dtype=np.int64)
+    for i in range(n):
+        st = wait(bi, bf)
+        out[1] += bi[IO_LATE]
+        where = 1
+        if st == 0:
+            v = read(bi, bf)
+            st = bi[IO_STATUS]
+            where = 2
+            if st >= 0:
+                st2 = write(bi, bf, v)
+                if st2 != 0:
+                    st = st2
+                    where = 3
+        out[0] = i + 1
+        if st != 0:
+            if out[4] == 0:
+                out[4] = st
+                out[5] = where
+            if st > 0:
+                out[2] += 1
+            else:
+                out[3] += 1
+                break
+    return out
 
 
 @njit(nogil=True)
@@ -77,7 +118,7 @@ def test_subprocess_sees_fake_driver(fake_daqmx_env):
 # ------------------------------------------------------------------ loop through numba
 def test_open_sequence_round_trip_one_sample_delay(fake_daqmx):
     be = DaqmxBackend(make_cfg())
-    wait, read, write, bi, bf = be.open()
+    wait, read, write, bi, bf = open_io(be)
     try:
         u = np.arange(1, 21, dtype=np.float64) * 0.25
         y, st = sequence_loop(wait, read, write, bi, bf, u)
@@ -94,7 +135,7 @@ def test_open_sequence_round_trip_one_sample_delay(fake_daqmx):
 
 def test_ping_loop_counts_and_history(fake_daqmx):
     be = DaqmxBackend(make_cfg())
-    wait, read, write, bi, bf = be.open()
+    wait, read, write, bi, bf = open_io(be)
     try:
         out = ping_loop(wait, read, write, bi, bf, 1000)
     finally:
@@ -113,7 +154,7 @@ def test_plant_timing(fake_daqmx, plant):
             else ctypes.cast(fake_daqmx.FakeDAQmx_LowPassPlant, ctypes.c_void_p).value)
     fake_daqmx.FakeDAQmx_SetPlant(addr, p.ctypes.data, s.ctypes.data)
     be = DaqmxBackend(make_cfg())
-    wait, read, write, bi, bf = be.open()
+    wait, read, write, bi, bf = open_io(be)
     try:
         u = np.linspace(1.0, 5.0, 30)
         y, st = sequence_loop(wait, read, write, bi, bf, u)
@@ -135,7 +176,7 @@ def test_plant_timing(fake_daqmx, plant):
 def test_realtime_properties_are_set(fake_daqmx):
     be = DaqmxBackend(make_cfg(convert_late_errors_to_warnings=True, warmup_iterations=7,
                                wait_mode="wait_for_interrupt"))
-    _, _, _, bi, _ = be.open()
+    _, _, _, bi, _ = open_io(be)
     try:
         h = ctypes.c_void_p(int(bi[4]))
         b, i, m = ctypes.c_uint32(), ctypes.c_uint32(), ctypes.c_int32()
@@ -149,13 +190,14 @@ def test_realtime_properties_are_set(fake_daqmx):
         be.close()  # idempotent
 
 
-def test_undocumented_wait_mode_is_a_clear_driver_error(fake_daqmx):
-    be = DaqmxBackend(make_cfg(wait_mode="yield"))
-    with pytest.raises(daqmx.DaqmxError) as ei:
-        be.open()
-    assert ei.value.code == -200077
-    assert "WaitForNextSampClkWaitMode" in str(ei.value)
-    assert be._ai is None and be._ao is None  # cleaned up
+def test_wait_modes_are_the_configs_choices():
+    """Every daq.wait_mode the config accepts has its DAQmx value, and nothing else is kept."""
+    import dataclasses
+    from piezo_rt.config import DaqConfig
+    choices = {f.name: f for f in dataclasses.fields(DaqConfig)}["wait_mode"].metadata["choices"]
+    assert set(daqmx.WAIT_MODES) == set(choices)
+    from nidaqmx.constants import WaitMode
+    assert daqmx.WAIT_MODES == {"wait_for_interrupt": WaitMode.WAIT_FOR_INTERRUPT.value, "poll": WaitMode.POLL.value}
 
 
 def test_open_error_carries_code_and_message(fake_daqmx):
@@ -184,7 +226,7 @@ FAULTS = [
 def test_fault_surfaces_with_code(fake_daqmx, monkeypatch, spec, code, where, stops, late):
     monkeypatch.setenv("FAKE_DAQMX_FAULTS", spec)
     be = DaqmxBackend(make_cfg())
-    wait, read, write, bi, bf = be.open()
+    wait, read, write, bi, bf = open_io(be)
     try:
         out = ping_loop(wait, read, write, bi, bf, 10)
         assert out[4] == code and out[5] == where
@@ -212,7 +254,7 @@ def test_describe_status_texts(fake_daqmx):
     assert "removed" in describe_status(-200045)
     assert "timeout" in describe_status(-200474)
     assert describe_status(0) == "DAQmx status 0: ok"
-    assert "unknown" in daqmx.error_message(-1234567).lower()
+    assert "unknown" in describe_status(-1234567).lower()
 
 
 def test_nidaqmx_python_layer_raises_with_fake_message(fake_daqmx, monkeypatch):
@@ -238,7 +280,7 @@ def test_nidaqmx_python_layer_raises_with_fake_message(fake_daqmx, monkeypatch):
 
 def test_close_and_write_zero_on_demand(fake_daqmx):
     be = DaqmxBackend(make_cfg())
-    wait, read, write, bi, bf = be.open()
+    wait, read, write, bi, bf = open_io(be)
     sequence_loop(wait, read, write, bi, bf, np.array([1.0, 2.0, 3.0]))
     be.write_zero_on_demand()
     assert be._ai is None and be._ao is None
@@ -288,7 +330,7 @@ def test_device_check_without_driver():
     code = textwrap.dedent("""
         import json
         from types import SimpleNamespace
-        from piezo_rt.daqmx import device_check
+        from piezo_rt.runtime.daqmx import device_check
         cfg = SimpleNamespace(device="Dev1", product_type="PCIe-6346", ai_channel="Dev1/ai0",
                               ao_channel="Dev1/ao0", sample_rate_hz=20000.0)
         print(json.dumps([[r.name, r.ok, r.message] for r in device_check(cfg)]))
@@ -314,7 +356,7 @@ def _write_cfg(tmp_path, backend="daqmx", **daq):
 
 
 def _run_zero(cfg, env):
-    return subprocess.run([sys.executable, "-m", "piezo_rt.zero", str(cfg)], env=env,
+    return subprocess.run([sys.executable, "-m", "piezo_rt.daemon.zero", str(cfg)], env=env,
                           capture_output=True, text=True, timeout=120)
 
 
@@ -345,12 +387,12 @@ def test_zero_after_daemon_killed(tmp_path, fake_daqmx_env):
     daemon = textwrap.dedent("""
         import os, signal, numpy as np
         from types import SimpleNamespace
-        from piezo_rt.daqmx import DaqmxBackend
+        from piezo_rt.runtime.daqmx import DaqmxBackend, daqmx_read as read, daqmx_wait as wait, daqmx_write as write
         cfg = SimpleNamespace(device="Dev1", product_type="PCIe-6346", ai_channel="Dev1/ai0",
             ai_terminal="RSE", ai_min_v=-10.0, ai_max_v=10.0, ao_channel="Dev1/ao0", ao_min_v=-2.0,
             ao_max_v=10.0, sample_rate_hz=10000.0, convert_late_errors_to_warnings=True,
             wait_mode="poll", warmup_iterations=0, timeout_s=1.0)
-        wait, read, write, bi, bf = DaqmxBackend(cfg).open()
+        kind, bi, bf = DaqmxBackend(cfg).open()
         for v in (1.0, 4.0, 5.5):
             wait(bi, bf); read(bi, bf); write(bi, bf, v)
         os.kill(os.getpid(), signal.SIGKILL)
@@ -402,7 +444,7 @@ def test_realtime_clock_reports_lateness(fake_daqmx, monkeypatch, conv):
 
     monkeypatch.setenv("FAKE_DAQMX_CLOCK", "realtime")
     be = DaqmxBackend(make_cfg(sample_rate_hz=1000.0, convert_late_errors_to_warnings=conv))
-    wait, read, write, bi, bf = be.open()
+    wait, read, write, bi, bf = open_io(be)
     try:
         wait(bi, bf)
         time.sleep(0.05)  # >= 50 periods
@@ -418,7 +460,7 @@ def test_realtime_clock_reports_lateness(fake_daqmx, monkeypatch, conv):
 def test_realtime_clock_runs_ping_loop(fake_daqmx, monkeypatch):
     monkeypatch.setenv("FAKE_DAQMX_CLOCK", "realtime")
     be = DaqmxBackend(make_cfg(sample_rate_hz=2000.0, convert_late_errors_to_warnings=True))
-    wait, read, write, bi, bf = be.open()
+    wait, read, write, bi, bf = open_io(be)
     try:
         out = ping_loop(wait, read, write, bi, bf, 50)
     finally:

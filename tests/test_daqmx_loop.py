@@ -3,7 +3,7 @@
 `piezo-rt run` on a config with ``daq.backend: daqmx`` drives the same compiled
 loop as the simulator, through DAQmxWaitForNextSampleClock / ReadAnalogScalarF64 /
 WriteAnalogScalarF64 called from numba; the fake driver's AI answers from the
-simulated stage (piezo_rt.stage.stage_callback).
+simulated stage (piezo_rt.plant.stage.stage_callback).
 """
 
 import json
@@ -94,7 +94,7 @@ def test_zero_program_after_sigkill_writes_0v(tmp_path, fake_daqmx_env):
         p.kill()
         p.wait(30)
         before = read_ao_log(log)
-        z = subprocess.run([sys.executable, "-m", "piezo_rt.zero", cfg], env=env, capture_output=True, text=True,
+        z = subprocess.run([sys.executable, "-m", "piezo_rt.daemon.zero", cfg], env=env, capture_output=True, text=True,
                            timeout=120)
         assert z.returncode == 0, z.stderr
         after = read_ao_log(log)

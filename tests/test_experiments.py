@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from piezo_rt import config as C
-from piezo_rt import experiments as E
-from piezo_rt import tuning
+from piezo_rt.tools import experiments as E
+from piezo_rt.tools import tuning
 
 SIM = C.load("configs/sim.yaml")
 PAPER = C.load("configs/paper.yaml")
@@ -31,8 +31,8 @@ def test_table2_smc_beats_tuned_pi_by_the_papers_margin(table2):
 
 def test_pi_gains_are_a_local_optimum_on_this_stage():
     """The stored PI gains: no ±25 % change of K_P or K_I lowers the multi-sine e_rms by more than 1 %."""
-    cfg = E._sine_cfg(C.replace(SIM, **{"controller.law": "pi"}), E.MULTISINE_HZ)
-    t0, t1 = tuning._window(cfg)
+    cfg = E.sine_config(C.replace(SIM, **{"controller.law": "pi"}), E.MULTISINE_HZ)
+    t0, t1 = E.steady_window(cfg)
     kp, ki = SIM.controller.pi.kp_v_per_nm, SIM.controller.pi.ki_v_per_nm_s
     base = tuning.score(cfg, {}, t1, t0)
     for dkp, dki in ((1.25, 1), (0.75, 1), (1, 1.25), (1, 0.75)):
@@ -92,8 +92,8 @@ def test_band_limited_derivatives_are_exact_for_a_sine():
 @pytest.mark.parametrize("preset", ["configs/sim.yaml", "configs/sim_integral.yaml"])
 def test_presets_keep_a_6db_gain_margin(law, preset):
     """Both laws were tuned under the same rule: with the loop gain doubled the loop still tracks."""
-    cfg = E._sine_cfg(C.replace(C.load(preset), **{"controller.law": law}), E.MULTISINE_HZ)
-    t0, t1 = tuning._window(cfg)
+    cfg = E.sine_config(C.replace(C.load(preset), **{"controller.law": law}), E.MULTISINE_HZ)
+    t0, t1 = E.steady_window(cfg)
     nominal = tuning._e_rms(cfg, t1, t0)
     doubled = tuning._e_rms(C.replace(cfg, **tuning.gain_scaled(cfg, tuning.GAIN_MARGIN)), t1, t0)
     assert math.isfinite(nominal) and doubled <= tuning.MARGIN_E_RMS_FACTOR * nominal
@@ -102,8 +102,8 @@ def test_presets_keep_a_6db_gain_margin(law, preset):
 @pytest.mark.parametrize("preset", ["configs/sim.yaml", "configs/sim_integral.yaml"])
 def test_presets_command_is_quiet_and_never_slew_limited(preset):
     """The tuning rule's effort condition: at most U_HF_MAX_V rms above 1 kHz, no slew limiting."""
-    cfg = E._sine_cfg(C.load(preset), E.MULTISINE_HZ)
-    t0, t1 = tuning._window(cfg)
+    cfg = E.sine_config(C.load(preset), E.MULTISINE_HZ)
+    t0, t1 = E.steady_window(cfg)
     r = tuning.Simulation(cfg).run(t1)
     u = r.u_v[r.window(t0)]
     assert tuning.command_noise_v(u, cfg.period_s) <= tuning.U_HF_MAX_V * 1.0001

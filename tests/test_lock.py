@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.lock: one daemon per device."""
+"""Tests of piezo_rt.daemon.lock: one daemon per device."""
 
 import os
 import signal
@@ -8,11 +8,11 @@ import textwrap
 
 import pytest
 
-from piezo_rt.lock import DeviceBusy, DeviceLock
+from piezo_rt.daemon.lock import DeviceBusy, DeviceLock
 
 _HOLDER = textwrap.dedent("""
     import sys, time
-    from piezo_rt.lock import DeviceLock
+    from piezo_rt.daemon.lock import DeviceLock
     lock = DeviceLock(sys.argv[1], device="Dev1").acquire()
     sys.stdout.write("locked\\n")
     sys.stdout.flush()

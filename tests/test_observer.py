@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.observer: the LTR design (eq. 17), the closed form, the
+"""Tests of piezo_rt.control.observer: the LTR design (eq. 17), the closed form, the
 paper's numbers (NOTES §2), the discretisation chosen by measurement, and the
 per-sample kernel against a plain numpy state-space update."""
 
@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from piezo_rt import observer as obs
+from piezo_rt.control import observer as obs
 
 PAPER = dict(r=4, delta=1.0, mu=1.0, xi=1e7)
 TAU_S = 1e-3          # time unit: 1 ms (NOTES §2)

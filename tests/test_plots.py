@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.plots: the experiment figures are written as PNG files."""
+"""Tests of piezo_rt.tools.plots: the experiment figures are written as PNG files."""
 
 from pathlib import Path
 
@@ -8,8 +8,8 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from piezo_rt import config as C  # noqa: E402
-from piezo_rt import experiments as E  # noqa: E402
-from piezo_rt import plots  # noqa: E402
+from piezo_rt.tools import experiments as E  # noqa: E402
+from piezo_rt.tools import plots  # noqa: E402
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "sim.yaml"

@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.reference: eq. (25) sine, multi-sine, continuity of frequency
+"""Tests of piezo_rt.control.reference: eq. (25) sine, multi-sine, continuity of frequency
 changes, slewed amplitude changes, triangle, step, file samples, analytic derivatives."""
 
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from piezo_rt import reference as ref
+from piezo_rt.control import reference as ref
 
 T = 1 / 20000.0
 NOSAMP = np.zeros(1)

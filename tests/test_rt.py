@@ -1,4 +1,4 @@
-"""Tests for piezo_rt.rt (real-time setup of the calling thread)."""
+"""Tests for piezo_rt.daemon.sched (real-time setup of the calling thread)."""
 
 import errno
 import gc
@@ -10,7 +10,7 @@ import threading
 
 import pytest
 
-from piezo_rt import rt
+from piezo_rt.daemon import sched as rt
 
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"),
                                 reason="needs Linux scheduling calls")
@@ -38,7 +38,7 @@ def test_refused_scheduler_returns_warning(monkeypatch, caplog):
         raise PermissionError(errno.EPERM, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    with caplog.at_level(logging.WARNING, logger="piezo_rt.rt"):
+    with caplog.at_level(logging.WARNING, logger="piezo_rt.daemon.sched"):
         warnings = rt.setup_realtime(priority=20)
     assert len(warnings) == 1
     assert "SCHED_FIFO" in warnings[0] and "EPERM" in warnings[0]
@@ -93,7 +93,7 @@ def test_freeze_gc():
 def test_lock_memory_in_subprocess():
     # mlockall is process-wide: check it in a child, not in the test runner.
     code = (
-        "from piezo_rt import rt\n"
+        "from piezo_rt.daemon import sched as rt\n"
         "w = rt.setup_realtime(lock_memory=True)\n"
         "lck = [l for l in open('/proc/self/status') if l.startswith('VmLck')]\n"
         "print(repr(w)); print(lck[0].split()[1] if lck else 'none')\n")

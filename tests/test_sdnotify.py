@@ -1,4 +1,4 @@
-"""Tests for piezo_rt.sdnotify against real AF_UNIX datagram sockets."""
+"""Tests for piezo_rt.daemon.sdnotify against real AF_UNIX datagram sockets."""
 
 import logging
 import os
@@ -7,7 +7,7 @@ import uuid
 
 import pytest
 
-from piezo_rt import sdnotify
+from piezo_rt.daemon import sdnotify
 
 
 @pytest.fixture(autouse=True)
@@ -87,20 +87,16 @@ def test_helpers(receiver):
     assert receiver.recv() == "STATUS=warming up"
     assert sdnotify.stopping()
     assert receiver.recv() == "STOPPING=1"
-    assert sdnotify.reloading()
-    assert receiver.recv() == "RELOADING=1"
-    assert sdnotify.extend_timeout(1.5)
-    assert receiver.recv() == "EXTEND_TIMEOUT_USEC=1500000"
-    assert sdnotify.watchdog_ping()
+    assert sdnotify.notify(WATCHDOG=1)
     assert receiver.recv() == "WATCHDOG=1"
 
 
 def test_send_failure_warns_once_and_never_raises(tmp_path, monkeypatch, caplog):
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "nobody-listens.sock"))
-    with caplog.at_level(logging.WARNING, logger="piezo_rt.sdnotify"):
+    with caplog.at_level(logging.WARNING, logger="piezo_rt.daemon.sdnotify"):
         assert sdnotify.notify(READY=1) is False
         assert sdnotify.notify(STATUS="again") is False
-        assert sdnotify.watchdog_ping() is False
+        assert sdnotify.notify(WATCHDOG=1) is False
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1
     assert "nobody-listens.sock" in warnings[0].getMessage()
@@ -152,7 +148,7 @@ def test_watchdog_feeds_while_advancing_and_stops_when_stalled(receiver, caplog)
         assert wd.stalled is False
     assert receiver.pending() == ["WATCHDOG=1"] * 3
 
-    with caplog.at_level(logging.ERROR, logger="piezo_rt.sdnotify"):
+    with caplog.at_level(logging.ERROR, logger="piezo_rt.daemon.sdnotify"):
         for _ in range(3):                   # loop stalled: no feed, one error
             assert wd.check_once() is False
             assert wd.stalled is True

@@ -1,10 +1,10 @@
-"""Tests of piezo_rt.smc: σ̂ (eq. 19), the surface helpers, and the laws (eqs. 20, 27)."""
+"""Tests of piezo_rt.control.smc: σ̂ (eq. 19), the surface helpers, and the laws (eqs. 20, 27)."""
 
 import numpy as np
 import pytest
 
-from piezo_rt import observer as obs
-from piezo_rt import smc
+from piezo_rt.control import observer as obs
+from piezo_rt.control import smc
 
 
 def _od(r, lam):

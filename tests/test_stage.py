@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.stage: play operator, Prandtl-Ishlinskii loop, quantisation,
+"""Tests of piezo_rt.plant.stage: play operator, Prandtl-Ishlinskii loop, quantisation,
 HWTSP timing, DC gain, mechanics' resonance, sensor noise, and the issue's
 hysteresis figures for configs/sim.yaml."""
 
@@ -9,8 +9,8 @@ import pytest
 from scipy import stats
 
 from piezo_rt import config as C
-from piezo_rt import experiments
-from piezo_rt import stage as stg
+from piezo_rt.tools import experiments
+from piezo_rt.plant import stage as stg
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_YAML = ROOT / "configs" / "sim.yaml"

@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.telemetry: ring buffer, crash-safe .npy writer, metrics."""
+"""Tests of piezo_rt.runtime.telemetry: ring buffer, crash-safe .npy writer, metrics."""
 
 import json
 import os
@@ -14,11 +14,19 @@ import numpy as np
 import pytest
 from numba import njit
 
-from piezo_rt import telemetry as T
-from piezo_rt.telemetry import (
-    FIELDS, N_FIELDS, RECORD_DTYPE, Ring, TelemetryWriter, ring_copy, ring_free,
-    ring_push, ring_release,
+from piezo_rt.control import layout as FL
+from piezo_rt.runtime import telemetry as T
+from piezo_rt.runtime.atomic import load_acquire
+from piezo_rt.runtime.telemetry import (
+    FIELDS, I_CONSUMED, I_HIGH_WATER, I_WRITTEN, N_FIELDS, RECORD_DTYPE, Ring, TelemetryWriter,
+    ring_copy, ring_push, ring_release,
 )
+
+
+@njit(nogil=True)
+def ring_free(data, idx):
+    """Free rows of the ring (test producers spin on it)."""
+    return data.shape[0] - (load_acquire(idx, 0) - load_acquire(idx, 1))
 
 
 def _push_k(ring, k, **kw):
@@ -26,7 +34,7 @@ def _push_k(ring, k, **kw):
     vals[T.F_K] = k
     for name, v in kw.items():
         vals[FIELDS.index(name)] = v
-    return ring.push(*vals)
+    return bool(ring_push(ring.data, ring.idx, *vals))
 
 
 @njit(nogil=True)
@@ -52,7 +60,7 @@ def test_layout_constants():
     assert all(RECORD_DTYPE[n] == np.dtype("<f8") for n in FIELDS)
     for i, name in enumerate(FIELDS):
         assert getattr(T, "F_" + name.upper()) == i
-    assert (T.FLAG_LATE, T.FLAG_CLAMPED, T.FLAG_SLEW, T.FLAG_RAMP, T.FLAG_TRIP) == \
+    assert (FL.FLAG_LATE, FL.FLAG_CLAMPED, FL.FLAG_SLEW, FL.FLAG_RAMP, FL.FLAG_TRIP) == \
         (1, 2, 4, 8, 16)
     assert set(T.UNITS) == set(FIELDS)
 
@@ -71,8 +79,8 @@ def test_ring_wraparound_in_order():
         got.extend(out[:n, T.F_K])
         ring_release(ring.idx, n)
     assert got == list(range(60))
-    assert ring.written == 60 and ring.consumed == 60 and ring.overruns == 0
-    assert ring.high_water == 3
+    assert int(ring.idx[I_WRITTEN]) == 60 and int(ring.idx[I_CONSUMED]) == 60 and ring.overruns == 0
+    assert int(ring.idx[I_HIGH_WATER]) == 3
 
 
 def test_ring_copy_partial_and_wrap():
@@ -93,8 +101,8 @@ def test_overrun_accounting_drops_newest():
     ring = Ring(4)
     results = [_push_k(ring, k) for k in range(10)]
     assert results == [True] * 4 + [False] * 6
-    assert ring.written == 4 and ring.overruns == 6 and ring.pending() == 4
-    assert ring.high_water == 4
+    assert int(ring.idx[I_WRITTEN]) == 4 and ring.overruns == 6 and int(ring.idx[I_WRITTEN] - ring.idx[I_CONSUMED]) == 4
+    assert int(ring.idx[I_HIGH_WATER]) == 4
     out = np.empty((2, N_FIELDS))
     assert ring_copy(ring.data, ring.idx, out) == 2
     ring_release(ring.idx, 2)
@@ -185,7 +193,7 @@ def test_flush_and_stop_drain_everything(tmp_path):
         _push_k(ring, k)
     w.stop()                                            # drains the rest
     assert list(np.load(path)["k"]) == list(range(16))
-    assert ring.consumed == 16
+    assert int(ring.idx[I_CONSUMED]) == 16
     w.stop()                                            # idempotent
 
 
@@ -288,7 +296,12 @@ def test_fsync_interval_path(tmp_path):
 _CHILD = textwrap.dedent("""
     import sys, time
     from numba import njit
-    from piezo_rt.telemetry import Ring, TelemetryWriter, ring_free, ring_push
+    from piezo_rt.runtime.atomic import load_acquire
+    from piezo_rt.runtime.telemetry import Ring, TelemetryWriter, ring_push
+
+    @njit(nogil=True, cache=True)
+    def ring_free(data, idx):
+        return data.shape[0] - (load_acquire(idx, 0) - load_acquire(idx, 1))
 
     @njit(nogil=True, cache=True)
     def produce(data, idx, k0, n):
@@ -359,7 +372,7 @@ def test_sigkill_mid_run_leaves_loadable_file(tmp_path, kill_after):
 def test_window_metrics_values():
     rows = np.zeros((4, N_FIELDS))
     rows[:, T.F_E_NM] = [3.0, -3.0, 3.0, -3.0]
-    rows[:, T.F_FLAGS] = [0, T.FLAG_LATE, T.FLAG_LATE | T.FLAG_CLAMPED, T.FLAG_TRIP]
+    rows[:, T.F_FLAGS] = [0, FL.FLAG_LATE, FL.FLAG_LATE | FL.FLAG_CLAMPED, FL.FLAG_TRIP]
     rows[:, T.F_LATENCY_US] = [10.0, 20.0, 30.0, 100.0]
     m = T.window_metrics(rows, span_nm=600.0)
     assert m.n == 4
@@ -383,10 +396,10 @@ def test_window_metrics_from_ring_tail_and_empty():
     ring = Ring(32)
     for k in range(10):
         _push_k(ring, k, e_nm=2.0, latency_us=5.0,
-                flags=T.FLAG_LATE if k % 5 == 0 else 0)
+                flags=FL.FLAG_LATE if k % 5 == 0 else 0)
     m = T.window_metrics(ring.tail(10))
     assert m.n == 10 and m.late == 2 and m.e_rms_nm == pytest.approx(2.0)
-    assert ring.consumed == 0                          # tail does not consume
+    assert int(ring.idx[I_CONSUMED]) == 0                          # tail does not consume
     e = T.window_metrics(ring.tail(0))
     assert e.n == 0 and np.isnan(e.e_rms_nm) and e.late == 0
     with pytest.raises(ValueError):

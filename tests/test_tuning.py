@@ -5,19 +5,19 @@ import math
 import numpy as np
 
 from piezo_rt import config as C
-from piezo_rt import experiments as E
-from piezo_rt import tuning
+from piezo_rt.tools import experiments as E
+from piezo_rt.tools import tuning
 
 
 def _cfg():
     cfg = C.replace(C.load("configs/sim.yaml"), **{"controller.law": "pi", "experiment.settle_s": 0.5,
                                                    "experiment.window_s": 1.0})
-    return E._sine_cfg(cfg, E.MULTISINE_HZ)
+    return E.sine_config(cfg, E.MULTISINE_HZ)
 
 
 def test_tune_returns_no_worse_than_the_best_grid_point():
     cfg = _cfg()
-    t0, t1 = tuning._window(cfg)
+    t0, t1 = E.steady_window(cfg)
     grid = ([1e-7, 3e-7], [0.02, 0.04])
     scores = {(kp, ki): tuning.score(cfg, {tuning.PI_KEYS[0]: kp, tuning.PI_KEYS[1]: ki}, t1, t0)
               for kp in grid[0] for ki in grid[1]}
@@ -28,7 +28,7 @@ def test_tune_returns_no_worse_than_the_best_grid_point():
 
 def test_unstable_gains_score_infinity():
     cfg = _cfg()
-    t0, t1 = tuning._window(cfg)
+    t0, t1 = E.steady_window(cfg)
     assert tuning.score(cfg, {"controller.pi.ki_v_per_nm_s": 1.0}, t1, t0) == math.inf
 
 

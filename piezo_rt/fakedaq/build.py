@@ -2,7 +2,7 @@
 
 The fake is a small C library (``fake_nidaqmx.c`` next to this file) exporting the
 subset of the NI-DAQmx C API that the unmodified ``nidaqmx`` package (1.7.0) and
-:mod:`piezo_rt.daqmx` call, plus a few ``FakeDAQmx_*`` functions to attach a
+:mod:`piezo_rt.runtime.daqmx` call, plus a few ``FakeDAQmx_*`` functions to attach a
 simulated plant and inspect the AO history.
 
 How ``nidaqmx`` finds it (verified against nidaqmx 1.7.0 ``nidaqmx/_lib.py`` and

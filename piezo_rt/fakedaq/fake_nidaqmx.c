@@ -2,7 +2,7 @@
  * fake_nidaqmx.c - a stand-in for NI-DAQmx (libnidaqmx.so.1) for CI.
  *
  * Implements the subset of the NI-DAQmx C API that the unmodified nidaqmx
- * Python package (1.7.0) and piezo_rt.daqmx call for a hardware-timed
+ * Python package (1.7.0) and piezo_rt.runtime.daqmx call for a hardware-timed
  * single point (HWTSP) AI/AO session, device checks and an on-demand 0 V write.
  *
  * One simulated device (default "Dev1", product "PCIe-6346", ai0..ai7,

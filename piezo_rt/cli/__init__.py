@@ -1,0 +1,3 @@
+"""The ``piezo-rt`` command line (:func:`main`)."""
+
+from .main import main  # noqa: F401

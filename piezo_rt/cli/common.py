@@ -1,0 +1,38 @@
+"""What every ``piezo-rt`` command shares: the default config, loading it, printing JSON."""
+
+from __future__ import annotations
+
+import json
+import math
+import numpy as np
+
+
+def json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def clean(obj):
+    """JSON-safe copy: inf/nan become None, private keys (leading _) are dropped."""
+    if isinstance(obj, dict):
+        return {k: clean(v) for k, v in obj.items() if not str(k).startswith("_")}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def print_json(obj):
+    print(json.dumps(clean(obj), indent=2, default=json_default))
+
+
+def load_config(path):
+    """The validated config at ``path`` (default :data:`piezo_rt.config.DEFAULT_CONFIG`)."""
+    from .. import config as C
+    return C.load(path or C.DEFAULT_CONFIG)

@@ -1,0 +1,204 @@
+"""The daemon commands of ``piezo-rt``: run, start, stop, status, set, record."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ..errors import EXIT_DAQ, EXIT_OK, UsageError
+from .common import load_config, print_json
+
+
+def _socket_path(args):
+    if getattr(args, "socket", None):
+        return args.socket
+    cfg = load_config(getattr(args, "config", None))
+    return cfg.daemon.socket_path
+
+
+def _request(args, obj, timeout_s=10.0):
+    from ..daemon.ipc import DaemonNotRunning, request
+    path = _socket_path(args)
+    try:
+        reply = request(path, obj, timeout_s=timeout_s)
+    except DaemonNotRunning as exc:
+        raise UsageError(f"{exc} (start one with: piezo-rt start CONFIG)") from None
+    if not reply.get("ok", False):
+        raise UsageError(reply.get("error", "request failed"))
+    return reply
+
+
+def _print_summary(s, as_json, title="summary"):
+    if as_json:
+        print_json(s)
+        return
+    lat = s.get("latency_us") or {}
+    e = s.get("e_rms_nm")
+    print(f"{title}: state {s.get('state')}, {s.get('samples')} samples, {s.get('late')} late "
+          f"({s.get('missed')} missed), e_rms {e:.2f} nm" if e is not None else
+          f"{title}: state {s.get('state')}, {s.get('samples')} samples, {s.get('late')} late")
+    out = s.get("final_output_v", s.get("output_v"))
+    print(f"  output {out:.4f} V, trip: {s.get('trip') or 'none'}")
+    print(f"  latency µs: p50 {lat.get('p50')}, p99 {lat.get('p99')}, max {lat.get('max')}")
+    if s.get("telemetry"):
+        print(f"  telemetry: {s['telemetry']}")
+
+
+def cmd_run(args):
+    import errno
+    from ..daemon import process
+    cfg = load_config(args.config)
+    try:
+        summary, code = process.run_foreground(cfg, args.config, args.duration)
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            raise UsageError(f"the control socket {cfg.daemon.socket_path} is in use by another daemon "
+                             "(daemon.socket_path)") from None
+        raise
+    _print_summary(summary, args.json)
+    return code
+
+
+def cmd_start(args):
+    """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error."""
+    cfg = load_config(args.config)      # a bad config fails here, before anything starts
+    from ..daemon.ipc import DaemonNotRunning, request
+    try:
+        request(cfg.daemon.socket_path, {"cmd": "status"}, timeout_s=2.0)
+        raise UsageError(f"a piezo-rt daemon is already listening on {cfg.daemon.socket_path}")
+    except DaemonNotRunning:
+        pass
+    log_dir = Path(cfg.daemon.telemetry_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    log_path = log_dir / "daemon.log"
+    cmd = [sys.executable, "-m", "piezo_rt.cli", "run", args.config]
+    if args.duration:
+        cmd += ["--duration", str(args.duration)]
+    with open(log_path, "ab") as logf:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=logf, stderr=logf, start_new_session=True)
+    deadline = time.monotonic() + args.timeout
+    while time.monotonic() < deadline:
+        rc = proc.poll()
+        if rc is not None:
+            tail = log_path.read_text(errors="replace").strip().splitlines()[-5:]
+            print(f"piezo-rt: error: the daemon exited with {rc} before it was ready:", file=sys.stderr)
+            for line in tail:
+                print(f"  {line}", file=sys.stderr)
+            return rc or EXIT_DAQ
+        try:
+            s = request(cfg.daemon.socket_path, {"cmd": "status"}, timeout_s=1.0)
+            if s.get("state") in ("running", "ramping to 0 V", "stopped"):
+                if args.json:
+                    print_json(s)
+                else:
+                    print(f"piezo-rt started: pid {s['pid']}, {s['backend']} backend, socket "
+                          f"{cfg.daemon.socket_path}, telemetry {s['telemetry']}, log {log_path}")
+                return EXIT_OK
+        except (DaemonNotRunning, OSError):
+            pass
+        time.sleep(0.05)
+    proc.terminate()
+    print(f"piezo-rt: error: the daemon was not ready within {args.timeout:g} s (log {log_path})", file=sys.stderr)
+    return EXIT_DAQ
+
+
+def cmd_stop(args):
+    reply = _request(args, {"cmd": "stop"}, timeout_s=60.0)
+    _print_summary(reply, args.json, title="stopped")
+    return EXIT_OK
+
+
+def cmd_status(args):
+    reply = _request(args, {"cmd": "status"})
+    _print_summary(reply, args.json, title="status")
+    return EXIT_OK
+
+
+def cmd_set(args):
+    from ..config import parse_value
+    values = {}
+    for item in args.assignments:
+        if "=" not in item:
+            raise UsageError(f"{item!r}: expected KEY=VALUE, e.g. reference.freqs_hz=10")
+        k, v = item.split("=", 1)
+        values[k.strip()] = parse_value(v.strip())
+    reply = _request(args, {"cmd": "set", "values": values})
+    if args.json:
+        print_json(reply)
+    else:
+        print(f"applied at sample {reply['sample']}: " + ", ".join(f"{k}={v}" for k, v in values.items()))
+    return EXIT_OK
+
+
+def cmd_record(args):
+    """Copy the next ``--seconds`` of telemetry into ``--out`` (a .npy that numpy loads in one line)."""
+    import numpy as np
+    from ..runtime import telemetry as tl
+    first = _request(args, {"cmd": "record"})
+    path = first.get("telemetry")
+    if not path:
+        raise UsageError("the daemon records no telemetry (daemon.telemetry: false)")
+    if not args.out:
+        print(path)
+        return EXIT_OK
+    k0 = first["sample"]
+    k1 = k0 + int(args.seconds * first["sample_rate_hz"])
+    deadline = time.monotonic() + args.seconds + 10.0
+    while True:
+        data = tl.read(path)
+        if len(data) and data["k"][-1] >= k1 - 1:
+            break
+        try:
+            s = _request(args, {"cmd": "status"})
+            if s["state"] != "running":
+                break
+        except UsageError:
+            break
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    sel = data[(data["k"] >= k0) & (data["k"] < k1)]
+    np.save(args.out, sel)
+    print(f"wrote {len(sel)} samples to {args.out} (np.load it)")
+    return EXIT_OK
+
+
+def add_commands(sub, epilog):
+    """Register the daemon commands on the ``piezo-rt`` sub-parser."""
+    s = sub.add_parser("run", help="run the daemon in the foreground (what systemd runs)", epilog=epilog)
+    s.add_argument("config")
+    s.add_argument("--duration", type=float, metavar="S", help="stop (ramp to 0 V) after S seconds")
+    s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.set_defaults(fn=cmd_run)
+
+    s = sub.add_parser("start", help="start the daemon in the background; returns once it is ready", epilog=epilog)
+    s.add_argument("config")
+    s.add_argument("--duration", type=float, metavar="S")
+    s.add_argument("--timeout", type=float, default=60.0, metavar="S", help="how long to wait for ready")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_start)
+
+    for name, fn, hlp in (("stop", cmd_stop, "ramp to 0 V, flush telemetry, print the final summary"),
+                          ("status", cmd_status, "state, counters, e_rms, latency")):
+        s = sub.add_parser(name, help=hlp, epilog=epilog)
+        s.add_argument("--config", help="config whose daemon.socket_path to use (default configs/sim.yaml)")
+        s.add_argument("--socket", help="control socket path")
+        s.add_argument("--json", action="store_true")
+        s.set_defaults(fn=fn)
+
+    s = sub.add_parser("set", help="change parameters while running (validated, bumpless)", epilog=epilog)
+    s.add_argument("assignments", nargs="+", metavar="KEY=VALUE",
+                   help="e.g. reference.freqs_hz=10 reference.amplitude_nm=200 controller.rho2=0.8")
+    s.add_argument("--config")
+    s.add_argument("--socket")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_set)
+
+    s = sub.add_parser("record", help="print the telemetry file, or copy the next --seconds into --out", epilog=epilog)
+    s.add_argument("--seconds", type=float, default=1.0)
+    s.add_argument("--out", help="output .npy")
+    s.add_argument("--config")
+    s.add_argument("--socket")
+    s.set_defaults(fn=cmd_record)

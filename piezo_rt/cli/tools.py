@@ -1,0 +1,173 @@
+"""The tool commands of ``piezo-rt``: design, experiment, check, tune, bench."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import EXIT_DAQ, EXIT_OK, UsageError
+from .common import load_config, print_json
+
+
+# ------------------------------------------------------------------ design
+def cmd_design(args):
+    from ..control import controller as ctl
+    from ..control import observer as obs
+    from ..control import smc
+    cfg = load_config(args.config)
+    d = ctl.design_observer(cfg)
+    tau = cfg.controller.time_unit_s
+    lam = ctl.surface_lambdas(cfg)
+    sp = smc.surface_poles(lam)
+    res = {
+        "time_unit_s": tau,
+        "sample_period_s": cfg.period_s,
+        "observer": {
+            "r": d.r, "delta": cfg.observer.delta, "mu": cfg.observer.mu, "xi": cfg.observer.xi,
+            "alpha": d.alpha, "method": d.method,
+            "L": d.L.tolist(),
+            "L_closed_form": obs.closed_form_gain(d.r, cfg.observer.delta, cfg.observer.mu, cfg.observer.xi).tolist(),
+            "riccati_residual_max": float(np.max(np.abs(obs.riccati_residual(
+                obs.riccati_q(d.r, cfg.observer.delta, cfg.observer.mu, cfg.observer.xi), d.r,
+                cfg.observer.delta, cfg.observer.mu, cfg.observer.xi)))),
+            "poles_per_time_unit": [[p.real, p.imag] for p in d.poles],
+            "poles_hz": d.poles_hz.tolist(),
+            "discrete_poles_abs": np.abs(d.discrete_poles).tolist(),
+            "Ad": d.Ad.tolist(), "Bd": d.Bd.tolist(), "Cd": d.Cd.tolist(), "Dd": d.Dd.tolist(),
+            "warnings": list(d.warnings),
+        },
+        "surface": {"lambdas": list(cfg.controller.lambdas),
+                    "poles_per_time_unit": [[p.real, p.imag] for p in sp],
+                    "poles_hz": (np.abs(sp) / (2 * np.pi * tau)).tolist()},
+    }
+    if args.json:
+        print_json(res)
+        return EXIT_OK
+    o = res["observer"]
+    print(f"time unit τ = {tau:g} s, sample period T = {cfg.period_s:g} s ({cfg.daq.sample_rate_hz:g} Hz)")
+    print(f"observer (eq. 16-17): r = {d.r}, δ = {o['delta']:g}, μ = {o['mu']:g}, ξ = {o['xi']:g}, α = {d.alpha:g}")
+    print(f"  L (1/τ^k)          = {np.array2string(d.L, precision=6)}")
+    print(f"  L closed form      = {np.array2string(np.array(o['L_closed_form']), precision=6)}")
+    print(f"  Riccati residual   = {o['riccati_residual_max']:.3g}")
+    print(f"  poles (1/τ)        = {np.array2string(d.poles, precision=4)}")
+    print(f"  poles (Hz)         = {np.array2string(d.poles_hz, precision=2)}")
+    print(f"  discretised ({d.method}): |z| = {np.array2string(np.abs(d.discrete_poles), precision=5)}")
+    for name in ("Ad", "Bd", "Cd", "Dd"):
+        print(f"  {name} =\n{np.array2string(getattr(d, name), precision=6, max_line_width=120)}")
+    print(f"surface (eq. 19): λ = {list(cfg.controller.lambdas)}, poles (Hz) = "
+          f"{np.array2string(np.array(res['surface']['poles_hz']), precision=2)}")
+    for w in d.warnings:
+        print(f"warning: {w}")
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------ experiment
+def _print_table1(res):
+    print(f"Table 1 on the simulated stage (law {res['law']}, e_rms over t in "
+          f"[{res['window_s'][0]:g}, {res['window_s'][1]:g}) s)")
+    print(f"{'f (Hz)':>8} {'e_rms (nm)':>11} {'e_% ':>7} | {'paper e_rms':>11} {'paper e_%':>9}")
+    for r in res["rows"]:
+        print(f"{r['f_hz']:8g} {r['e_rms_nm']:11.2f} {r['e_percent']:7.2f} | {r['paper_e_rms_nm']:11.1f} "
+              f"{r['paper_e_percent']:9.2f}")
+    print(f"grows with frequency: {res['grows_with_frequency']}; at or below the paper: {res['at_or_below_paper']}")
+
+
+def _print_table2(res):
+    print(f"Table 2 on the simulated stage (multi-sine 1+10+50+100 Hz, e_rms over t in "
+          f"[{res['window_s'][0]:g}, {res['window_s'][1]:g}) s)")
+    p = res["paper"]
+    print(f"  LTR+SMC e_rms = {res['smc_e_rms_nm']:.2f} nm ({res['smc_e_percent']:.2f} %)   paper {p['smc_e_rms_nm']} nm")
+    print(f"  PI      e_rms = {res['pi_e_rms_nm']:.2f} nm ({res['pi_e_percent']:.2f} %)   paper {p['pi_e_rms_nm']} nm")
+    print(f"  SMC/PI        = {res['ratio']:.4f}                 paper {p['ratio']}")
+    g = res["pi_gains"]
+    print(f"  PI gains K_P = {g['kp_v_per_nm']:.4g} V/nm, K_I = {g['ki_v_per_nm_s']:.4g} V/(nm s); {res['pi_tuning']}")
+
+
+def _print_derivatives(res):
+    print(f"Derivatives of the noisy 1 Hz tracking error (rms {res['error_rms_nm']:.2f} nm), rms estimation error "
+          f"in nm/s^k; LTR time unit {res['observer_time_unit_s']:g} s (poles {res['observer_poles_hz']} Hz), "
+          f"low-pass q = 20π")
+    print(f"{'order':>6} {'true rms':>12} {'LTR':>12} {'LPF+diff':>12} {'LPF/LTR':>9}")
+    for r in res["rows"]:
+        print(f"{r['order']:6d} {r['true_rms']:12.4g} {r['ltr_rms']:12.4g} {r['lpf_rms']:12.4g} {r['lpf_over_ltr']:9.3g}")
+
+
+def _print_stage(st):
+    print(f"stage: hysteresis {st['hysteresis_percent']:.2f} % at 625 nm, {st['hysteresis_full_stroke_percent']:.2f} % "
+          f"over the full stroke; noise {st['noise_nm_rms']:g} nm rms; AI LSB {st['ai_lsb_nm']:.3g} nm; stroke "
+          f"{st['stroke_um']:g} µm; resonance {st['resonance_hz']:g} Hz, ζ = {st['damping_ratio']:g}; "
+          f"{st['sample_rate_hz']:g} Hz")
+
+
+def cmd_experiment(args):
+    from ..tools import experiments as E
+    cfg = load_config(args.config)
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401  (only to fail early with a clear message)
+        except ImportError:
+            raise UsageError("--plot needs matplotlib: pip install 'piezo_rt[plot]'") from None
+    fn = {"table1": E.table1, "table2": E.table2, "derivatives": E.derivatives}[args.name]
+    res = fn(cfg)
+    if args.name == "derivatives":
+        res["stage"] = E.stage_figures(cfg)
+    if args.plot:
+        from ..tools import plots
+        res["plots"] = plots.plot(args.name, cfg, res, Path(args.plot))
+    if args.json:
+        print_json(res)
+    else:
+        {"table1": _print_table1, "table2": _print_table2, "derivatives": _print_derivatives}[args.name](res)
+        _print_stage(res["stage"])
+        for p in res.get("plots", []):
+            print(f"wrote {p}")
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------ check, tune
+def cmd_check(args):
+    cfg = load_config(args.config)
+    from ..control import controller as ctl
+    d = ctl.design_observer(cfg)
+    for w in d.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if args.hardware:
+        from ..runtime import daqmx
+        results = daqmx.device_check(cfg.daq)
+        for r in results:
+            print(f"{'ok  ' if r.ok else 'FAIL'} {r.name}: {r.message}")
+        if not all(r.ok for r in results):
+            return EXIT_DAQ
+    print(f"{args.config}: ok")
+    return EXIT_OK
+
+
+def cmd_tune(args):
+    from ..tools import experiments as E
+    from ..tools import tuning
+    cfg = E.sine_config(load_config(args.config), E.MULTISINE_HZ)
+    log = (lambda s: print(s, file=sys.stderr, flush=True))
+    if args.law == "pi":
+        best, v = tuning.tune_pi(cfg, log=log)
+    else:
+        best, v = tuning.tune_smc(cfg, log=log, integral=args.law == "smc-integral")
+    res = {"law": args.law, "e_rms_nm": v, "reference": "multisine 1+10+50+100 Hz", "best": best}
+    if args.json:
+        print_json(res)
+    else:
+        print(f"least multi-sine e_rms {v:.3f} nm with:")
+        for k, val in best.items():
+            print(f"  {k}: {val:.6g}")
+    return EXIT_OK
+
+
+def cmd_bench(args):
+    from ..tools import bench
+    res = bench.run(quick=args.quick, soak_s=args.soak)
+    if args.json:
+        print_json(res)
+    else:
+        bench.print_table(res)
+    return EXIT_OK

@@ -1,0 +1,623 @@
+"""NI-DAQmx backend of the hard loop: HWTSP AI + AO through the ``nidaqmx`` package.
+
+The backend configures the tasks with the Python API (``nidaqmx`` 1.7.0, pinned:
+the task handle is the private ``Task._handle``), sets the real-time properties
+that the Python API lacks through the C functions, and hands the compiled loop
+its state: the addresses of ``DAQmxWaitForNextSampleClock``,
+``DAQmxReadAnalogScalarF64`` and ``DAQmxWriteAnalogScalarF64`` and the task
+handles are data in ``bi``, called through :mod:`piezo_rt.runtime.ccall`, so
+the machine code is cached on disk like every other kernel.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import DriverError
+from ..jit import kernel
+from .backend import Backend
+from .ccall import c_function
+from .layout import BACKEND_DAQMX, IO_LATE, IO_RESERVED, IO_STATUS
+
+_log = logging.getLogger(__name__)
+
+# ---------------------------------------------------------------- layout / constants
+# bi after the I/O protocol's slots
+BI_AI_TASK, BI_AO_TASK, BI_FN_WAIT, BI_FN_READ, BI_FN_WRITE, BI_ISLATE = range(IO_RESERVED, IO_RESERVED + 6)
+BI_SIZE = 16
+BF_TIMEOUT, BF_READ_VALUE = range(IO_RESERVED, IO_RESERVED + 2)
+BF_SIZE = 8
+
+NO_DRIVER_MESSAGE = "no NI-DAQmx driver on this machine"
+
+#: config ``daq.wait_mode`` -> DAQmx_Val_* (nidaqmx.constants.WaitMode): the two values NI documents for
+#: DAQmx_RealTime_WaitForNextSampClkWaitMode (value set WaitMode3)
+WAIT_MODES = {"wait_for_interrupt": 12523, "poll": 12524}
+
+
+class DaqmxError(DriverError):
+    """A DAQmx driver error or warning turned into an exception or trip reason.
+
+    Parameters
+    ----------
+    code : int
+        DAQmx status code (negative: error, positive: warning).
+    message : str
+        Driver text for the code.
+    """
+
+    def __init__(self, code: int, message: str):
+        self.code = int(code)
+        self.message = message
+        super().__init__(f"{_kind(code)} {code}: {message}")
+
+
+class DaqmxDriverNotFound(DaqmxError):
+    """``nidaqmx`` could not find ``libnidaqmx`` (or the package is missing)."""
+
+    def __init__(self, detail: str = ""):
+        DriverError.__init__(self, NO_DRIVER_MESSAGE + (f" ({detail})" if detail else ""))
+        self.code = 0
+        self.message = NO_DRIVER_MESSAGE
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """Outcome of one hardware check.
+
+    Attributes
+    ----------
+    name : str
+        Short identifier, e.g. ``"driver"``, ``"device"``, ``"product_type"``.
+    ok : bool
+        Whether the check passed.
+    message : str
+        Human-readable detail.
+    """
+
+    name: str
+    ok: bool
+    message: str
+
+
+def _kind(code: int) -> str:
+    return "DAQmx error" if code < 0 else ("DAQmx warning" if code > 0 else "DAQmx status")
+
+
+# ---------------------------------------------------------------- library access
+def _nidaqmx():
+    """Import ``nidaqmx`` lazily; raise :class:`DaqmxDriverNotFound` if absent."""
+    try:
+        import nidaqmx  # noqa: F401
+        import nidaqmx.errors  # noqa: F401
+        import nidaqmx.system  # noqa: F401
+    except ImportError as exc:  # pragma: no cover - dependency is pinned
+        raise DaqmxDriverNotFound(f"the nidaqmx package is not installed: {exc}") from exc
+    return nidaqmx
+
+
+def _lib_functions():
+    """Return nidaqmx's ``DaqFunctionImporter`` for the loaded C library.
+
+    Triggers the library load. nidaqmx 1.7.0 raises
+    ``nidaqmx.errors.DaqNotFoundError`` when ``find_library("nidaqmx")`` finds
+    nothing and ``DaqNotSupportedError`` on unsupported platforms; both become
+    :class:`DaqmxDriverNotFound`.
+    """
+    _nidaqmx()
+    from nidaqmx._lib import lib_importer  # private, pinned nidaqmx==1.7.0
+    from nidaqmx.errors import DaqNotFoundError, DaqNotSupportedError
+
+    try:
+        return lib_importer.windll
+    except (DaqNotFoundError, DaqNotSupportedError, OSError) as exc:
+        raise DaqmxDriverNotFound(str(exc)) from exc
+
+
+def _address(name: str) -> int:
+    """Address of a C entry point of the loaded driver (0 if it does not exist)."""
+    from nidaqmx.errors import DaqFunctionNotSupportedError
+
+    fns = _lib_functions()
+    try:
+        f = getattr(fns, name)
+    except DaqFunctionNotSupportedError:
+        return 0
+    return ctypes.cast(f, ctypes.c_void_p).value or 0
+
+
+def _cfunc(name: str, restype, *argtypes):
+    """A private ctypes prototype for ``name`` (does not touch nidaqmx's argtypes)."""
+    addr = _address(name)
+    if not addr:
+        return None
+    return ctypes.CFUNCTYPE(restype, *argtypes)(addr)
+
+
+def driver_version() -> str:
+    """Return the NI-DAQmx driver version as ``"major.minor.update"``.
+
+    Raises
+    ------
+    DaqmxDriverNotFound
+        If no driver is installed.
+    """
+    _lib_functions()
+    import nidaqmx.system
+
+    v = nidaqmx.system.System.local().driver_version
+    return f"{v.major_version}.{v.minor_version}.{v.update_version}"
+
+
+def error_message(code: int, extended: bool = False) -> str:
+    """Return the driver's text for a status code.
+
+    Parameters
+    ----------
+    code : int
+        DAQmx status code.
+    extended : bool, optional
+        Return ``DAQmxGetExtendedErrorInfo`` (the last error of the *calling
+        thread*, with channel/task details) instead of ``DAQmxGetErrorString``.
+        Only meaningful in the thread that got the error.
+
+    Returns
+    -------
+    str
+        The message; a built-in description if the driver cannot be asked.
+    """
+    try:
+        if extended:
+            f = _cfunc("DAQmxGetExtendedErrorInfo", ctypes.c_int32, ctypes.c_char_p, ctypes.c_uint32)
+            if f is not None:
+                buf = ctypes.create_string_buffer(4096)
+                if f(buf, len(buf)) >= 0 and buf.value:
+                    return buf.value.decode("utf-8", "replace")
+        f = _cfunc("DAQmxGetErrorString", ctypes.c_int32, ctypes.c_int32, ctypes.c_char_p, ctypes.c_uint32)
+        if f is not None:
+            buf = ctypes.create_string_buffer(4096)
+            if f(int(code), buf, len(buf)) >= 0 and buf.value:
+                return buf.value.decode("utf-8", "replace")
+    except DaqmxDriverNotFound:
+        pass
+    return status_name(code)
+
+
+def status_name(code: int) -> str:
+    """The name of a DAQmx status in ``nidaqmx.error_codes`` (e.g. ``DEVICE_REMOVED``), or ``unknown status``."""
+    try:
+        from nidaqmx.error_codes import DAQmxErrors, DAQmxWarnings
+        return (DAQmxErrors if code < 0 else DAQmxWarnings)(int(code)).name
+    except (ImportError, ValueError):
+        return "unknown status"
+
+
+def describe_status(code: int) -> str:
+    """Trip reason text for a status code returned by wait/read/write.
+
+    Parameters
+    ----------
+    code : int
+        DAQmx status code.
+
+    Returns
+    -------
+    str
+        E.g. ``"DAQmx error -209802: WaitForNextSampleClock detected one or more
+        missed sample clocks ..."``; ``"DAQmx status 0: ok"`` for 0.
+    """
+    code = int(code)
+    if code == 0:
+        return "DAQmx status 0: ok"
+    msg = " ".join(error_message(code).split())
+    return f"{_kind(code)} {code}: {msg}"
+
+
+def _task_handle(task) -> int:
+    """Integer value of ``nidaqmx.Task._handle`` (a ``ctypes.c_void_p`` in 1.7.0)."""
+    h = getattr(task, "_handle", None)
+    if not isinstance(h, ctypes.c_void_p) or not h.value:
+        raise RuntimeError(
+            "nidaqmx.Task._handle is not a non-null ctypes.c_void_p: this backend is pinned "
+            "to nidaqmx 1.7.0 (library interpreter); check the installed version"
+        )
+    return int(h.value)
+
+
+def _from_daq_error(exc) -> DaqmxError:
+    code = int(getattr(exc, "error_code", 0) or 0)
+    text = " ".join(str(getattr(exc, "args", [str(exc)])[0]).split()) if exc.args else str(exc)
+    return DaqmxError(code, text)
+
+
+# ---------------------------------------------------------------- compiled I/O
+_c_wait = c_function(("ptr", "f64", "ptr"), "int32 DAQmxWaitForNextSampleClock(TaskHandle, float64 timeout, bool32 *isLate)")
+_c_read = c_function(("ptr", "f64", "ptr", "ptr"),
+                     "int32 DAQmxReadAnalogScalarF64(TaskHandle, float64 timeout, float64 *value, bool32 *reserved)")
+_c_write = c_function(("ptr", "i32", "f64", "f64", "ptr"),
+                      "int32 DAQmxWriteAnalogScalarF64(TaskHandle, bool32 autoStart, float64 timeout, float64 value, "
+                      "bool32 *reserved)")
+
+
+@kernel
+def daqmx_wait(bi, bf):
+    """Block until the next AI sample clock (``DAQmxWaitForNextSampleClock``).
+
+    Parameters
+    ----------
+    bi : int64[:]
+        Backend state (see module docstring); ``bi[IO_LATE]`` is set to 1 if the
+        driver reported isLate, else 0.
+    bf : float64[:]
+        Backend state; ``bf[4]`` is the timeout in seconds.
+
+    Returns
+    -------
+    int64
+        DAQmx status (0 ok, >0 warning, <0 error).
+    """
+    bi[BI_ISLATE] = 0
+    st = _c_wait(bi[BI_FN_WAIT], bi[BI_AI_TASK], bf[BF_TIMEOUT], bi.ctypes.data + 8 * BI_ISLATE)
+    bi[IO_LATE] = 1 if (bi[BI_ISLATE] & 0xFFFFFFFF) != 0 else 0
+    return np.int64(st)
+
+
+@kernel
+def daqmx_read(bi, bf):
+    """Read the AI sample of this clock (``DAQmxReadAnalogScalarF64``).
+
+    Parameters
+    ----------
+    bi : int64[:]
+        Backend state; ``bi[IO_STATUS]`` receives the DAQmx status.
+    bf : float64[:]
+        Backend state.
+
+    Returns
+    -------
+    float64
+        Volts, NaN on error.
+    """
+    st = _c_read(bi[BI_FN_READ], bi[BI_AI_TASK], bf[BF_TIMEOUT], bf.ctypes.data + 8 * BF_READ_VALUE, 0)
+    bi[IO_STATUS] = st
+    if st < 0:
+        return np.nan
+    return bf[BF_READ_VALUE]
+
+
+@kernel
+def daqmx_write(bi, bf, v):
+    """Write the AO value (``DAQmxWriteAnalogScalarF64``, autoStart off).
+
+    The value appears at the next clock edge (one sample of delay).
+
+    Parameters
+    ----------
+    bi, bf : arrays
+        Backend state.
+    v : float64
+        Volts.
+
+    Returns
+    -------
+    int64
+        DAQmx status.
+    """
+    return np.int64(_c_write(bi[BI_FN_WRITE], bi[BI_AO_TASK], 0, bf[BF_TIMEOUT], np.float64(v), 0))
+
+
+# ---------------------------------------------------------------- backend
+class DaqmxBackend(Backend):
+    """HWTSP AI+AO backend on NI-DAQmx.
+
+    Parameters
+    ----------
+    cfg : object
+        Any object with the attributes ``device``, ``product_type``,
+        ``ai_channel``, ``ai_terminal``, ``ai_min_v``, ``ai_max_v``,
+        ``ao_channel``, ``ao_min_v``, ``ao_max_v``, ``sample_rate_hz``,
+        ``convert_late_errors_to_warnings``, ``wait_mode``,
+        ``warmup_iterations``, ``timeout_s``.
+
+    Notes
+    -----
+    Use from one thread. Keep the backend object alive while the loop runs (it
+    owns the tasks).
+    """
+
+    kind = BACKEND_DAQMX
+    BI_SIZE = BI_SIZE
+    BF_SIZE = BF_SIZE
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self._ai = None
+        self._ao = None
+        self.bi = None
+        self.bf = None
+        self.realtime_properties: dict = {}
+
+    # -- helpers
+    def _set_rt(self, task_handle: int, fn_name: str, ctype, value, required: bool = True):
+        f = _cfunc(fn_name, ctypes.c_int32, ctypes.c_void_p, ctype)
+        if f is None:
+            if required:
+                raise DaqmxError(-200452, f"the driver has no {fn_name}")
+            _log.info("driver has no %s; skipped", fn_name)
+            return None
+        st = int(f(ctypes.c_void_p(task_handle), ctype(value)))
+        if st < 0:
+            raise DaqmxError(st, error_message(st, extended=True))
+        if st > 0:
+            _log.warning("%s: %s", fn_name, describe_status(st))
+        return value
+
+    def open(self):
+        """Create, configure and start the AI and AO tasks.
+
+        Returns
+        -------
+        tuple
+            ``(kind, bi, bf)`` for the hard loop.
+
+        Raises
+        ------
+        DaqmxDriverNotFound
+            No NI-DAQmx driver on this machine.
+        DaqmxError
+            Any driver error while configuring (the tasks are cleared again).
+        """
+        cfg = self.cfg
+        if self._ai is not None:
+            raise RuntimeError("DaqmxBackend is already open")
+        mode = WAIT_MODES[cfg.wait_mode]
+        nidaqmx = _nidaqmx()
+        _lib_functions()  # DaqmxDriverNotFound before anything else
+        from nidaqmx.constants import AcquisitionType, TerminalConfiguration
+        from nidaqmx.errors import DaqError, DaqWarning
+        from nidaqmx.stream_writers import AnalogSingleChannelWriter
+
+        try:
+            term = TerminalConfiguration[str(cfg.ai_terminal).upper()]
+        except KeyError:
+            raise ValueError(f"ai_terminal must be DIFF, RSE, NRSE or PSEUDO_DIFF, not {cfg.ai_terminal!r}")
+        rate = float(cfg.sample_rate_hz)
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", DaqWarning)
+                self._ai = nidaqmx.Task()
+                self._ai.ai_channels.add_ai_voltage_chan(
+                    cfg.ai_channel, terminal_config=term,
+                    min_val=float(cfg.ai_min_v), max_val=float(cfg.ai_max_v))
+                self._ai.timing.cfg_samp_clk_timing(
+                    rate, sample_mode=AcquisitionType.HW_TIMED_SINGLE_POINT, samps_per_chan=1)
+                self._ao = nidaqmx.Task()
+                self._ao.ao_channels.add_ao_voltage_chan(
+                    cfg.ao_channel, min_val=float(cfg.ao_min_v), max_val=float(cfg.ao_max_v))
+                self._ao.timing.cfg_samp_clk_timing(
+                    rate, source=f"/{cfg.device}/ai/SampleClock",
+                    sample_mode=AcquisitionType.HW_TIMED_SINGLE_POINT, samps_per_chan=1)
+                ai_h = _task_handle(self._ai)
+                ao_h = _task_handle(self._ao)
+                conv = bool(cfg.convert_late_errors_to_warnings)
+                warm = int(cfg.warmup_iterations)
+                for h in (ai_h, ao_h):
+                    self._set_rt(h, "DAQmxSetRealTimeConvLateErrorsToWarnings", ctypes.c_uint32, int(conv))
+                    self._set_rt(h, "DAQmxSetRealTimeNumOfWarmupIters", ctypes.c_uint32, warm)
+                self._set_rt(ai_h, "DAQmxSetRealTimeWaitForNextSampClkWaitMode", ctypes.c_int32, mode)
+                rep = self._set_rt(ai_h, "DAQmxSetRealTimeReportMissedSamp", ctypes.c_uint32, 1,
+                                   required=False)
+                self.realtime_properties = dict(
+                    conv_late_errors_to_warnings=conv, num_of_warmup_iters=warm,
+                    wait_for_next_samp_clk_wait_mode=mode, report_missed_samp=rep is not None)
+                AnalogSingleChannelWriter(self._ao.out_stream, auto_start=False).write_one_sample(
+                    0.0, timeout=float(cfg.timeout_s))
+                self._ao.start()
+                self._ai.start()
+            for w in caught:
+                _log.warning("driver warning during open: %s", w.message)
+        except DaqError as exc:
+            self.close()
+            raise _from_daq_error(exc) from exc
+        except BaseException:
+            self.close()
+            raise
+        bi = np.zeros(BI_SIZE, dtype=np.int64)
+        bf = np.zeros(BF_SIZE, dtype=np.float64)
+        bi[BI_AI_TASK] = ai_h
+        bi[BI_AO_TASK] = ao_h
+        bi[BI_FN_WAIT] = _address("DAQmxWaitForNextSampleClock")
+        bi[BI_FN_READ] = _address("DAQmxReadAnalogScalarF64")
+        bi[BI_FN_WRITE] = _address("DAQmxWriteAnalogScalarF64")
+        if not (bi[BI_FN_WAIT] and bi[BI_FN_READ] and bi[BI_FN_WRITE]):
+            self.close()
+            raise DaqmxError(-200452, "the driver lacks WaitForNextSampleClock/ReadAnalogScalarF64/"
+                                      "WriteAnalogScalarF64")
+        bf[BF_TIMEOUT] = float(cfg.timeout_s)
+        self.bi, self.bf = bi, bf
+        _log.info("DAQmx HWTSP started: %s -> %s at %g Hz (%s, wait mode %s, warm-up %d)",
+                  cfg.ai_channel, cfg.ao_channel, rate, cfg.ai_terminal, cfg.wait_mode, warm)
+        return self.checked(bi, bf)
+
+    def close(self) -> None:
+        """Stop and clear both tasks. Idempotent; errors are logged, not raised."""
+        for attr in ("_ai", "_ao"):
+            task = getattr(self, attr)
+            if task is None:
+                continue
+            setattr(self, attr, None)
+            try:
+                task.stop()
+            except Exception as exc:  # noqa: BLE001 - best effort on the way out
+                _log.warning("stopping %s task: %s", attr[1:].upper(), exc)
+            try:
+                task.close()
+            except Exception as exc:  # noqa: BLE001
+                _log.warning("clearing %s task: %s", attr[1:].upper(), exc)
+        if self.bi is not None:
+            self.bi[BI_AI_TASK] = 0  # the loop must not call into cleared tasks
+            self.bi[BI_AO_TASK] = 0
+            self.bi = None
+            self.bf = None
+
+    def write_zero_on_demand(self) -> None:
+        """Close the HWTSP tasks, then write 0 V through a fresh on-demand AO task.
+
+        For use after the loop has died. Raises :class:`DaqmxError` on failure.
+        """
+        self.close()
+        write_ao_on_demand(self.cfg.ao_channel, 0.0, self.cfg.ao_min_v, self.cfg.ao_max_v,
+                           float(getattr(self.cfg, "timeout_s", 1.0)))
+
+    @property
+    def ai_task(self):
+        """The AI ``nidaqmx.Task`` (None when closed)."""
+        return self._ai
+
+    @property
+    def ao_task(self):
+        """The AO ``nidaqmx.Task`` (None when closed)."""
+        return self._ao
+
+    def attach_fake_plant(self, cfg):
+        """When the loaded libnidaqmx is the fake driver of CI, put the simulated stage behind its AI.
+
+        Only the fake exports ``FakeDAQmx_SetPlant``; against NI's driver this does nothing.
+        Returns whether a plant was attached.
+        """
+        try:
+            addr = _address("FakeDAQmx_SetPlant")
+        except DaqmxDriverNotFound:
+            return False
+        if not addr:
+            return False
+        from ..plant import stage as stg
+        model = stg.build(cfg.stage, cfg.daq, cfg.period_s)
+        self._fake_plant = (model.params.copy(), model.new_state(cfg.stage.seed))   # kept alive with the backend
+        fn = ctypes.CFUNCTYPE(ctypes.c_int32, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)(addr)
+        p, s = self._fake_plant
+        fn(stg.stage_callback_address(), p.ctypes.data, s.ctypes.data)
+        _log.warning("libnidaqmx is the fake driver of CI: the simulated stage answers the AI channel")
+        return True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def write_ao_on_demand(channel: str, volts: float, min_v: float, max_v: float,
+                       timeout_s: float = 1.0) -> None:
+    """Write one value to an AO channel with an on-demand (untimed) task.
+
+    Parameters
+    ----------
+    channel : str
+        Physical channel, e.g. ``"Dev1/ao0"``.
+    volts : float
+        Value to write.
+    min_v, max_v : float
+        Channel range.
+    timeout_s : float
+        Write timeout.
+
+    Raises
+    ------
+    DaqmxDriverNotFound, DaqmxError
+    """
+    nidaqmx = _nidaqmx()
+    _lib_functions()
+    from nidaqmx.errors import DaqError
+    from nidaqmx.stream_writers import AnalogSingleChannelWriter
+
+    try:
+        with nidaqmx.Task() as t:
+            t.ao_channels.add_ao_voltage_chan(channel, min_val=float(min_v), max_val=float(max_v))
+            AnalogSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample(
+                float(volts), timeout=timeout_s)
+            t.stop()
+    except DaqError as exc:
+        raise _from_daq_error(exc) from exc
+
+
+# ---------------------------------------------------------------- device check
+def device_check(cfg) -> list:
+    """Check the machine against the config (``piezo-rt check CONFIG --hardware``).
+
+    Parameters
+    ----------
+    cfg : object
+        As for :class:`DaqmxBackend` (``device``, ``product_type``,
+        ``ai_channel``, ``ao_channel``, ``sample_rate_hz`` are used).
+
+    Returns
+    -------
+    list of CheckResult
+        ``driver``, then (if a driver exists) ``device``, ``product_type``,
+        ``ai_channel``, ``ao_channel``, ``sample_rate``. Checks that cannot run
+        because an earlier one failed are reported as failed with the reason.
+    """
+    out = []
+    try:
+        ver = driver_version()
+    except DaqmxDriverNotFound as exc:
+        return [CheckResult("driver", False, str(exc))]
+    except Exception as exc:  # noqa: BLE001
+        return [CheckResult("driver", False, f"{NO_DRIVER_MESSAGE}: {exc}")]
+    out.append(CheckResult("driver", True, f"NI-DAQmx {ver}"))
+    import nidaqmx.system
+    from nidaqmx.errors import DaqError
+
+    try:
+        names = list(nidaqmx.system.System.local().devices.device_names)
+    except DaqError as exc:
+        out.append(CheckResult("device", False, f"listing devices failed: {_from_daq_error(exc)}"))
+        return out
+    if cfg.device not in names:
+        out.append(CheckResult("device", False, f"device {cfg.device!r} not found; present: "
+                               f"{', '.join(names) or 'none'}"))
+        for n in ("product_type", "ai_channel", "ao_channel", "sample_rate"):
+            out.append(CheckResult(n, False, f"not checked: device {cfg.device!r} missing"))
+        return out
+    out.append(CheckResult("device", True, f"device {cfg.device!r} present"))
+    dev = nidaqmx.system.Device(cfg.device)
+
+    def attempt(name, fn):
+        try:
+            out.append(fn())
+        except DaqError as exc:
+            out.append(CheckResult(name, False, str(_from_daq_error(exc))))
+
+    def product():
+        pt = dev.product_type
+        ok = pt == cfg.product_type
+        return CheckResult("product_type", ok, f"product type {pt!r}" + (
+            "" if ok else f", config expects {cfg.product_type!r}"))
+
+    def chan(name, listing, wanted):
+        def f():
+            have = list(listing().channel_names)
+            w = str(wanted).lstrip("/")
+            ok = w in have
+            return CheckResult(name, ok, f"{w} present" if ok else
+                               f"{w} not found on {cfg.device}; has: {', '.join(have) or 'none'}")
+        return f
+
+    def rate():
+        mx = float(dev.ai_max_single_chan_rate)
+        want = float(cfg.sample_rate_hz)
+        ok = 0 < want <= mx
+        return CheckResult("sample_rate", ok, f"{want:g} Hz requested, AI max single-channel "
+                           f"rate {mx:g} Hz" + ("" if ok else ": not supported"))
+
+    attempt("product_type", product)
+    attempt("ai_channel", chan("ai_channel", lambda: dev.ai_physical_chans, cfg.ai_channel))
+    attempt("ao_channel", chan("ao_channel", lambda: dev.ao_physical_chans, cfg.ao_channel))
+    attempt("sample_rate", rate)
+    return out

@@ -1,0 +1,42 @@
+"""Layouts of the arrays between the hard loop, its backends and Python: one home for each index.
+
+``ctl`` (int64, ``C_*``)
+    stop request, state, counters, trip reason, heartbeat, and the sequence
+    numbers of the parameter double buffer.
+``st`` (float64, ``T_*``)
+    the last sample's values for ``status``.
+``bi``/``bf`` (int64/float64)
+    a backend's state; the first ``IO_RESERVED`` slots of ``bi`` are the I/O
+    protocol's (``IO_*``), the rest belong to the backend.
+``tbuf`` (int64, ``TB_*``)
+    clock scratch of the loop.
+"""
+
+#: backend kinds: the loop dispatches its I/O on this integer
+BACKEND_SIM, BACKEND_DAQMX = 0, 1
+BACKEND_NAMES = {"sim": BACKEND_SIM, "daqmx": BACKEND_DAQMX}
+
+#: bi slots of the I/O protocol: late/missed clock edges of this cycle, status of the read,
+#: CLOCK_MONOTONIC time of the clock edge where the backend knows it (0: it does not)
+IO_LATE, IO_STATUS, IO_EDGE_NS = 0, 1, 2
+IO_RESERVED = 4
+
+# ---- ctl: int64 control and counters
+(C_STOP, C_STATE, C_SAMPLES, C_LATE, C_MISSED, C_TRIP, C_TRIP_STATUS, C_HEARTBEAT, C_PARAM_SEQ,
+ C_PARAM_APPLIED, C_MAX_SAMPLES, C_WARNINGS, C_LAST_WARNING, C_TELEMETRY, C_DAQ_ERRORS, C_RAMP_START,
+ C_BACKPRESSURE, C_EDGES, C_LAST_WRITE_OK) = range(19)
+C_SIZE = 24
+STATE_INIT, STATE_RUNNING, STATE_RAMPING, STATE_STOPPED = range(4)
+STATE_NAMES = {STATE_INIT: "starting", STATE_RUNNING: "running", STATE_RAMPING: "ramping to 0 V",
+               STATE_STOPPED: "stopped"}
+
+# ---- st: float64 last values
+T_U_V, T_Y_NM, T_YR_NM, T_E_NM, T_SIGMA, T_T_S, T_LAT_MAX_US = range(7)
+T_SIZE = 8
+
+# ---- tbuf: int64 clock scratch
+TB_FN, TB_SEC, TB_NSEC = range(3)
+TB_SIZE = 4
+
+HIST_BINS = 20001      #: latency histogram: 0 .. 20 ms in 1 µs bins, plus overflow
+MAX_DAQ_ERRORS = 3     #: consecutive I/O errors before the loop gives up on the clocked ramp

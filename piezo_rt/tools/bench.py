@@ -1,0 +1,502 @@
+"""``piezo-rt bench``: the project's figures, each next to the baseline a user would otherwise write.
+
+Every entry of ``results`` is ``{name, value, unit, baseline, baseline_value,
+ratio}`` with ``ratio > 1`` meaning we are faster (or smaller). Timed figures
+are the median of several repeats, measured in one run so that a ratio holds
+on a noisy machine. The machine, CPU, kernel and versions are in ``machine``.
+This is not a test: tests run it once with ``--quick`` to check it works.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import config as C
+from ..control import controller as ctl
+from ..control import layout as cl
+from ..control import observer as obs
+from ..control import reference as ref
+from ..control import safety
+from ..control.sensor import volts_to_nm
+from ..daemon import sched
+from ..jit import kernel
+from ..plant import stage as stg
+from ..runtime import layout as rl
+from ..runtime import loop as L
+from ..runtime import telemetry as tl
+from ..runtime.offline import Simulation
+from .experiments import sine_config
+
+
+def _median_time(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _entry(name, value, unit, baseline=None, baseline_value=None, ratio=None, **extra):
+    e = {"name": name, "value": value, "unit": unit, "baseline": baseline, "baseline_value": baseline_value,
+         "ratio": ratio}
+    e.update(extra)
+    return e
+
+
+def machine_info():
+    import numba
+    import scipy
+    k = sched.kernel_info()
+    try:
+        import nidaqmx
+        nv = nidaqmx.__version__ if hasattr(nidaqmx, "__version__") else "1.7.0"
+    except Exception:  # noqa: BLE001
+        nv = None
+    return {"cpu": k.get("cpu_model"), "cores": os.cpu_count(), "kernel": k.get("release"),
+            "preempt_rt": k.get("preempt_rt"), "python": platform.python_version(), "numpy": np.__version__,
+            "numba": numba.__version__, "scipy": scipy.__version__, "nidaqmx": nv,
+            "machine": platform.machine(), "hostname": platform.node()}
+
+
+# ------------------------------------------------------------------ step
+@kernel
+def _step_kernel(lp, od, cs, e, out):
+    u_prev = 0.0
+    for k in range(e.shape[0]):
+        y, ee, u = ctl.control_step(lp, od, cs, e[k], 0.0, u_prev)
+        out[k] = u
+
+
+def step_numpy(cfg, design, e_v):
+    """The observer (eq. 16) + σ̂ (eq. 19) + law (eq. 27) step written per sample with NumPy."""
+    Ad, Bd, Cd, Dd = design.Ad, design.Bd, design.Cd, design.Dd
+    lam = np.asarray(cfg.controller.lambdas[::-1])
+    c = cfg.controller
+    x = np.zeros(design.r)
+    out = np.empty(len(e_v))
+    nm_per_v, off = cfg.sensor.nm_per_v, cfg.sensor.offset_nm
+    for k, v in enumerate(e_v):
+        e = volts_to_nm(v, nm_per_v, off)
+        w = np.array([e, 0.0])
+        ehat = Cd @ x + Dd @ w
+        x = Ad @ x + Bd @ w
+        sigma = ehat[-1] + lam[0] * e + np.dot(lam[1:], ehat[1:-1])
+        out[k] = -c.rho1 * sigma - c.rho2 * sigma / (abs(sigma) + c.eps)
+    return out
+
+
+def bench_step(cfg, n, repeats):
+    d = ctl.design_observer(cfg)
+    od = obs.pack(d, ctl.surface_lambdas(cfg))
+    lp = ctl.loop_params(cfg)
+    rng = np.random.default_rng(0)
+    e_v = 0.01 * np.sin(np.arange(n) * 1e-3) + 1e-4 * rng.standard_normal(n)
+    out = np.zeros(n)
+    _step_kernel(lp, od, ctl.new_state(), e_v[:10], out[:10])
+    t_fast = _median_time(lambda: _step_kernel(lp, od, ctl.new_state(), e_v, out), repeats)
+    n_np = min(n, 20000)
+    ref = step_numpy(cfg, d, e_v[:n_np])
+    t_np = _median_time(lambda: step_numpy(cfg, d, e_v[:n_np]), max(1, repeats // 2))
+    _step_kernel(lp, od, ctl.new_state(), e_v, out)
+    err = float(np.max(np.abs(out[:n_np] - ref)))
+    if err > 1e-12:
+        raise AssertionError(f"step: numba and NumPy outputs differ by {err:g} V")
+    fast_ns, np_ns = t_fast / n * 1e9, t_np / n_np * 1e9
+    return _entry("step", round(fast_ns, 2), "ns/sample", "NumPy per-sample step", round(np_ns, 1),
+                  round(np_ns / fast_ns, 1), max_abs_diff_v=err)
+
+
+# ------------------------------------------------------------------ sim_closed_loop
+def closed_loop_numpy(cfg, n):
+    """The closed loop as a user would first write it: a Python loop of small NumPy operations."""
+    from scipy import linalg
+    d = ctl.design_observer(cfg)
+    st = cfg.stage
+    T = cfg.period_s
+    wn = 2 * np.pi * st.mechanics.resonance_hz
+    A = np.array([[0.0, 1.0], [-wn**2, -2 * st.mechanics.damping_ratio * wn]])
+    B = np.array([[0.0], [wn**2]])
+    M = linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * T)
+    Phi, Gam = M[:2, :2], M[:2, 2]
+    hy = st.piezo.hysteresis
+    r_v = np.asarray(hy.thresholds_v)
+    w = np.asarray(hy.weights)
+    play = np.zeros_like(r_v)
+    a_amp = np.exp(-2 * np.pi * st.amplifier.bandwidth_hz * T)
+    a_s = np.exp(-2 * np.pi * st.sensor.bandwidth_hz * T)
+    lam = np.asarray(cfg.controller.lambdas[::-1])
+    c = cfg.controller
+    rng = np.random.default_rng(1)
+    x = np.zeros(2)
+    xo = np.zeros(d.r)
+    v_amp = ps = u = 0.0
+    y = np.empty(n)
+    for k in range(n):
+        t = k * T
+        yr = 312.5 + 312.5 * np.sin(2 * np.pi * t + 1.5 * np.pi)
+        ai = ps / st.sensor.nm_per_v + rng.standard_normal() * st.sensor.noise_nm_rms / st.sensor.nm_per_v
+        e = volts_to_nm(ai, cfg.sensor.nm_per_v, cfg.sensor.offset_nm) - yr
+        wv = np.array([e, u])
+        ehat = d.Cd @ xo + d.Dd @ wv
+        xo = d.Ad @ xo + d.Bd @ wv
+        sigma = ehat[-1] + lam[0] * e + np.dot(lam[1:], ehat[1:-1])
+        u = float(np.clip(-c.rho2 * sigma / (abs(sigma) + c.eps), cfg.safety.u_min_v, cfg.safety.u_max_v))
+        v_amp = a_amp * v_amp + (1 - a_amp) * st.amplifier.gain * u
+        play = np.maximum(v_amp - r_v, np.minimum(v_amp + r_v, play))
+        yh = (hy.linear_weight * v_amp + w @ play) * st.piezo.nm_per_v
+        x = Phi @ x + Gam * yh
+        ps = a_s * ps + (1 - a_s) * x[0]
+        y[k] = ps
+    return y
+
+
+def bench_sim(cfg, seconds, repeats):
+    c = sine_config(cfg, [1.0])
+    S = Simulation(c)
+    S.run(0.01, record_every=10**9)
+    t = _median_time(lambda: S.run(seconds, record_every=10**9), repeats)
+    rate = seconds * c.daq.sample_rate_hz / t
+    n_np = 4000
+    t_np = _median_time(lambda: closed_loop_numpy(c, n_np), max(1, repeats // 2))
+    rate_np = n_np / t_np
+    return _entry("sim_closed_loop", round(rate), "samples/s",
+                  "Python loop of NumPy operations", round(rate_np), round(rate / rate_np, 1))
+
+
+# ------------------------------------------------------------------ loop_step
+def bench_loop_step(cfg, n, repeats):
+    """The hard loop's own cost per sample, telemetry on, on the virtual simulated backend minus the stage."""
+    from ..runtime.simdaq import SimBackend
+    c = C.replace(cfg, **{"daq.backend": "sim", "daq.clock": "virtual"})
+    d = ctl.design_observer(c)
+    od = obs.pack(d, ctl.surface_lambdas(c))
+
+    # a ring of the daemon's size (2 s at 20 kHz = 40000 rows), touched as mlockall leaves it, and runs
+    # short enough that it never fills (no consumer here)
+    n = min(n, 60000)
+    ring = tl.Ring(65536)
+    ring.data[:] = 1.0
+
+    def one():
+        run = L.SimulatedRun(c, n, ring=ring, od=od)
+        ring.idx[:] = 0
+        t = time.perf_counter()
+        run()
+        return time.perf_counter() - t
+
+    one()
+    t_loop = statistics.median(one() for _ in range(max(repeats, 15)))
+    # the stage's own cost (the "hardware"), measured alone and subtracted
+    model = stg.build(c.stage, c.daq, c.period_s)
+    p, s = model.params, model.new_state()
+    _ticks(p, s, 10)
+    t_stage = _median_time(lambda: _ticks(p, s, n), repeats)
+    per = (t_loop - t_stage) / n * 1e9
+    # baseline: the same sample written as a Python loop calling the same compiled kernels
+    n_py = 5000
+    b = SimBackend(c, faults="")
+    kind, bi, bf = b.open()
+    lp = ctl.loop_params(c)
+    rp, rs, smp = ref.arrays(c.reference, c.period_s)
+    cs, ss = ctl.new_state(), safety.new_state(lp)
+    from ..runtime.simdaq import sim_read, sim_wait, sim_write
+
+    def py_loop():
+        u = 0.0
+        for k in range(n_py):
+            sim_wait(bi, bf)
+            v = sim_read(bi, bf)
+            yr = ref.reference_value(rp, rs, smp)
+            safety.check_input(lp, ss, v, 0)
+            y, e, u_raw = ctl.control_step(lp, od, cs, v, yr, u)
+            u = safety.limit_output(lp, ss, u_raw, u)
+            sim_write(bi, bf, u)
+            tl.ring_push(ring.data, ring.idx, k, k * c.period_s, y, yr, e, u, cs[cl.CS_SIGMA], 0.0, 0.0, 0.0,
+                         0.0, 0.0, 0.0)
+            ref.reference_advance(rp, rs)
+
+    ring.idx[:] = 0
+    py_loop()
+    ring.idx[:] = 0
+    t_py = _median_time(py_loop, 3)
+    per_py = t_py / n_py * 1e9 - t_stage / n * 1e9
+    return _entry("loop_step", round(per, 1), "ns/sample", "Python loop calling the same compiled kernels",
+                  round(per_py, 1), round(per_py / per, 1),
+                  note="hard loop incl. telemetry and two clock reads, without the wait and the simulated stage",
+                  limit=200.0, total_ns=round(t_loop / n * 1e9, 1), stage_ns=round(t_stage / n * 1e9, 1))
+
+
+@kernel
+def _ticks(p, s, n):
+    acc = 0.0
+    for _ in range(n):
+        stg.stage_write(p, s, 0.01)
+        acc += stg.stage_tick(p, s)
+    return acc
+
+
+# ------------------------------------------------------------------ daqmx_loop
+@kernel
+def _io_loop(kind, bi, bf, n):
+    """n times the loop's wait, read and write (the value read back); returns the first bad status."""
+    for _ in range(n):
+        st = L.io_wait(kind, bi, bf)
+        v = L.io_read(kind, bi, bf)
+        if st < 0 or bi[rl.IO_STATUS] < 0:
+            return min(st, bi[rl.IO_STATUS])
+        st = L.io_write(kind, bi, bf, v)
+        if st < 0:
+            return st
+    return 0
+
+
+def _daqmx_in_process(n, n_python):
+    """The daqmx_loop figures in this process (the fake driver must be the library nidaqmx loads)."""
+    import ctypes
+    from types import SimpleNamespace
+
+    from nidaqmx.stream_readers import AnalogSingleChannelReader
+    from nidaqmx.stream_writers import AnalogSingleChannelWriter
+
+    from ..runtime import daqmx
+    cfg = SimpleNamespace(device="Dev1", product_type="PCIe-6346", ai_channel="Dev1/ai0", ai_terminal="DIFF",
+                          ai_min_v=-10.0, ai_max_v=10.0, ao_channel="Dev1/ao0", ao_min_v=-10.0, ao_max_v=10.0,
+                          sample_rate_hz=20000.0, convert_late_errors_to_warnings=True, wait_mode="poll",
+                          warmup_iterations=0, timeout_s=1.0)
+    be = daqmx.DaqmxBackend(cfg)
+    kind, bi, bf = be.open()
+    try:
+        _io_loop(kind, bi, bf, 1)
+        t0 = time.perf_counter_ns()
+        st = _io_loop(kind, bi, bf, n)
+        numba_ns = (time.perf_counter_ns() - t0) / n
+        if st < 0:
+            raise daqmx.DaqmxError(int(st), daqmx.describe_status(int(st)))
+        # the same with nidaqmx's stream reader/writer and a ctypes wait, from Python
+        reader = AnalogSingleChannelReader(be.ai_task.in_stream)
+        writer = AnalogSingleChannelWriter(be.ao_task.out_stream, auto_start=False)
+        wait_py = ctypes.CFUNCTYPE(ctypes.c_int32, ctypes.c_void_p, ctypes.c_double,
+                                   ctypes.POINTER(ctypes.c_uint32))(int(bi[daqmx.BI_FN_WAIT]))
+        ai_h = ctypes.c_void_p(int(bi[daqmx.BI_AI_TASK]))
+        late = ctypes.c_uint32(0)
+        t0 = time.perf_counter_ns()
+        for _ in range(n_python):
+            wait_py(ai_h, 1.0, ctypes.byref(late))
+            writer.write_one_sample(reader.read_one_sample(timeout=1.0), timeout=1.0)
+        python_ns = (time.perf_counter_ns() - t0) / n_python
+    finally:
+        be.close()
+    return {"numba_ns": numba_ns, "python_ns": python_ns, "ratio": python_ns / numba_ns, "n": n,
+            "n_python": n_python, "driver": daqmx.driver_version()}
+
+
+def bench_daqmx(n):
+    """numba calling the (fake) NI-DAQmx C functions against nidaqmx's stream reader/writer.
+
+    Runs in a subprocess, so that the fake driver is the library ``nidaqmx`` loads whatever this
+    process has loaded (also on the rig). Virtual clock: the figures are the loop's own cost.
+    """
+    from ..fakedaq.build import build, fake_env
+    if shutil.which("gcc") is None:
+        return _entry("daqmx_loop", None, "ns/sample", skipped="gcc not found: the fake driver cannot be built")
+    with tempfile.TemporaryDirectory() as d:
+        env = fake_env(build(d), FAKE_DAQMX_CLOCK="virtual")
+        for var in ("FAKE_DAQMX_FAULTS", "FAKE_DAQMX_AO_LOG"):
+            env.pop(var, None)
+        proc = subprocess.run([sys.executable, "-m", "piezo_rt.tools.bench", "_daqmx", str(n), str(min(n, 50000))],
+                              env=env, capture_output=True, text=True, timeout=600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"daqmx_loop benchmark failed ({proc.returncode}):\n{proc.stderr}")
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    return _entry("daqmx_loop", round(r["numba_ns"], 1), "ns/sample",
+                  "Python loop over nidaqmx stream reader/writer", round(r["python_ns"], 1),
+                  round(r["ratio"], 1), driver="fake libnidaqmx.so.1 (piezo_rt/fakedaq)")
+
+
+# ------------------------------------------------------------------ startup, memory, pacing
+def _daemon_cfg(cfg, tmp, **over):
+    data = C.to_dict(cfg)
+    data["daemon"].update(socket_path=str(Path(tmp) / "control.sock"), lock_dir=str(tmp),
+                          telemetry_dir=str(Path(tmp) / "telemetry"))
+    for k, v in over.items():
+        sec, key = k.split(".", 1)
+        data[sec][key] = v
+    path = Path(tmp) / "bench.yaml"
+    import yaml
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _cli(*args, env=None, timeout=120):
+    return subprocess.run([sys.executable, "-m", "piezo_rt.cli", *args], capture_output=True, text=True,
+                          env=env, timeout=timeout)
+
+
+def bench_startup(cfg):
+    """``piezo-rt start`` until ready, with an empty numba cache (cold) and again (warm)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = _daemon_cfg(cfg, tmp, **{"daq.clock": "virtual"})
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
+        times = []
+        for _ in range(5):                      # one cold start, then four warm ones (median)
+            t = time.perf_counter()
+            r = _cli("start", str(path), "--duration", "600", env=env)
+            times.append(time.perf_counter() - t)
+            _cli("stop", "--socket", str(Path(tmp) / "control.sock"), env=env)
+            if r.returncode != 0:
+                raise RuntimeError(f"startup bench: start failed: {r.stderr[-500:]}")
+    cold, warm = times[0], statistics.median(times[1:])
+    return _entry("startup", round(warm, 3), "s", "cold numba cache", round(cold, 3), round(cold / warm, 2),
+                  cold_s=round(cold, 3), warm_s=round(warm, 3), limit=3.0)
+
+
+def _rss_kb(pid):
+    out = {}
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith(("VmRSS:", "VmHWM:")):
+                out[line.split(":")[0]] = int(line.split()[1])
+    return out
+
+
+WARMUP_S = 5.0
+
+
+def bench_memory(cfg, soak_s):
+    """Peak RSS of the daemon and its growth over a soak on the simulated backend (realtime clock)."""
+    from ..daemon.ipc import request
+    with tempfile.TemporaryDirectory() as tmp:
+        # the robust PI law and no late-sample trip: the soak measures memory, not this VM's scheduling
+        path = _daemon_cfg(cfg, tmp, **{"daq.clock": "realtime", "controller.law": "pi",
+                                         "safety.max_late_in_row": 10**9, "safety.max_late_per_s": 10**9})
+        sock = str(Path(tmp) / "control.sock")
+        r = _cli("start", str(path), "--duration", str(soak_s + 60), "--json")
+        if r.returncode != 0:
+            raise RuntimeError(f"memory bench: start failed: {r.stderr[-500:]}")
+        pid = json.loads(r.stdout)["pid"]
+        time.sleep(WARMUP_S)            # the first seconds fill the telemetry ring and the writer's buffers
+        samples0 = request(sock, {"cmd": "status"})["samples"]   # status allocates its metrics window once
+        first = _rss_kb(pid)
+        time.sleep(soak_s)
+        samples1 = request(sock, {"cmd": "status"})["samples"]
+        last = _rss_kb(pid)
+        _cli("stop", "--socket", sock)
+    growth = last["VmRSS"] - first["VmRSS"]
+    return _entry("memory", round(last["VmHWM"] / 1024, 1), "MiB peak RSS", None, None, None,
+                  rss_growth_kib=growth, soak_s=soak_s, warmup_s=WARMUP_S, samples_during_soak=samples1 - samples0,
+                  note="RSS includes everything mlockall locked (numba/LLVM)")
+
+
+def bench_pacing(cfg, seconds):
+    """Realtime pacing of the simulated backend at 10 and 20 kHz: reported, not judged."""
+    from ..daemon.process import latency_percentiles
+    from ..runtime.simdaq import BI_MISSED
+    rows = []
+    for rate in (10000.0, 20000.0):
+        c = C.replace(cfg, **{"daq.backend": "sim", "daq.clock": "realtime", "daq.sample_rate_hz": rate,
+                              "safety.max_late_in_row": 10**9, "safety.max_late_per_s": 10**9,
+                              "controller.law": "pi"})
+        run = L.SimulatedRun(c, int(seconds * rate))
+        run()
+        cc, hist, bi = run.ctl, run.hist, run.bi
+        p = latency_percentiles(hist)
+        rows.append(_entry(f"pacing_{int(rate / 1000)}khz", p["p99"], "µs p99 latency", None, None, None,
+                           p50_us=p["p50"], p99_us=p["p99"], p99_9_us=p["p99_9"], max_us=p["max"],
+                           samples=int(cc[rl.C_SAMPLES]), late=int(cc[rl.C_LATE]), missed=int(bi[BI_MISSED]),
+                           wait_mode=c.daq.wait_mode))
+    return rows
+
+
+# ------------------------------------------------------------------ driver
+def run(quick=False, soak_s=5.0, config=None, only=None):
+    """Run every benchmark; returns ``{"machine": ..., "results": [...]}``."""
+    cfg = C.load(config or C.DEFAULT_CONFIG)
+    reps = 3 if quick else 7
+    res = []
+    todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing")
+    if "step" in todo:
+        res.append(bench_step(cfg, 20000 if quick else 2_000_000, reps))
+    if "sim_closed_loop" in todo:
+        res.append(bench_sim(cfg, 0.5 if quick else 20.0, reps))
+    if "loop_step" in todo:
+        res.append(bench_loop_step(cfg, 20000 if quick else 2_000_000, reps))
+    if "daqmx_loop" in todo:
+        res.append(bench_daqmx(20000 if quick else 200_000))
+    if "startup" in todo:
+        res.append(bench_startup(cfg))
+    if "memory" in todo:
+        res.append(bench_memory(cfg, 1.0 if quick else soak_s))
+    if "pacing" in todo:
+        res.extend(bench_pacing(cfg, 0.2 if quick else 3.0))
+    return {"machine": machine_info(), "quick": quick, "repeats": reps,
+            "command": "piezo-rt bench --json" + (" --quick" if quick else f" --soak {soak_s:g}"), "results": res}
+
+
+def _fmt(v):
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    if isinstance(v, int) and abs(v) >= 10000:
+        return f"{v:,}".replace(",", " ")
+    return str(v)
+
+
+def markdown(res):
+    """The README's performance table from a ``bench --json`` result."""
+    m = res["machine"]
+    lines = [f"Measured with `{res['command']}` on {m['cpu']} ({m['cores']} cores), Linux {m['kernel']}"
+             f"{' PREEMPT_RT' if m.get('preempt_rt') else ''}, Python {m['python']}, numba {m['numba']}, "
+             f"numpy {m['numpy']}; median of {res['repeats']} repeats.", "",
+             "| figure | value | unit | baseline | baseline value | ratio |", "|---|---|---|---|---|---|"]
+    for r in res["results"]:
+        extra = ""
+        if r["name"] == "startup":
+            extra = f" (cold {r['cold_s']} s)"
+        if r["name"] == "memory":
+            extra = f" (growth {r['rss_growth_kib']} KiB over {r['soak_s']} s)"
+        if r["name"].startswith("pacing"):
+            mx = r["max_us"]
+            mx = f"≥ {mx:g}" if mx is not None and mx >= rl.HIST_BINS - 1 else f"{mx}"   # the overflow bin
+            extra = (f" (p50 {r['p50_us']}, p99.9 {r['p99_9_us']}, max {mx} µs; "
+                     f"{r['late']} late / {r['samples']}, {r['missed']} missed)")
+        lines.append(f"| {r['name']} | {_fmt(r['value'])}{extra} | {r['unit']} | {r.get('baseline') or '—'} | "
+                     f"{_fmt(r.get('baseline_value'))} | {_fmt(r.get('ratio'))} |")
+    return "\n".join(lines)
+
+
+def print_table(res):
+    m = res["machine"]
+    print(f"machine: {m['cpu']}, {m['cores']} cores, kernel {m['kernel']}, python {m['python']}, "
+          f"numba {m['numba']}, numpy {m['numpy']}, nidaqmx {m['nidaqmx']}")
+    for r in res["results"]:
+        base = ""
+        if r.get("baseline"):
+            base = f"   vs {r['baseline']}: {_fmt(r['baseline_value'])}  (ratio {_fmt(r['ratio'])})"
+        print(f"{r['name']:>16}: {_fmt(r['value'])} {r['unit']}{base}")
+        for k in ("cold_s", "rss_growth_kib", "p50_us", "p99_9_us", "max_us", "late", "missed", "skipped"):
+            if k in r:
+                print(f"{'':>18}{k} = {r[k]}")
+
+
+if __name__ == "__main__":  # python -m piezo_rt.tools.bench --markdown bench.json
+    if len(sys.argv) == 3 and sys.argv[1] == "--markdown":
+        print(markdown(json.loads(Path(sys.argv[2]).read_text())))
+    elif len(sys.argv) == 4 and sys.argv[1] == "_daqmx":      # bench_daqmx's subprocess
+        import piezo_rt.tools.bench as canonical                # not __main__: share the numba cache
+        print(json.dumps(canonical._daqmx_in_process(int(sys.argv[2]), int(sys.argv[3]))))
+    else:
+        print("usage: python -m piezo_rt.tools.bench --markdown BENCH.json", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,261 @@
+"""The paper's experiments on the simulated stage: Table 1, Table 2 and the
+derivative estimates of Figs. 7-8, with the figures of the stage they ran on.
+
+Every e_rms is taken in steady state: over ``[settle_s, settle_s + window_s)``
+of the run (``experiment:`` section; 1 s to 3 s by default, two whole periods
+of 1 Hz and whole periods of 10, 50 and 100 Hz).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .. import config as C
+from .. import metrics
+from ..control import observer as obs
+from ..control.baselines import lowpass_difference_step, lowpass_differentiator_design
+from ..jit import kernel
+from ..plant import stage as stg
+from ..runtime.offline import Simulation
+
+PAPER_TABLE1 = {1.0: 14.7, 10.0: 25.7, 50.0: 56.8, 100.0: 92.8}   # e_rms, nm (Table 1)
+PAPER_TABLE2 = {"smc_e_rms_nm": 97.8, "pi_e_rms_nm": 149.3, "ratio": 0.6579}  # Table 2
+SPAN_NM = metrics.SPAN_NM
+MULTISINE_HZ = (1.0, 10.0, 50.0, 100.0)
+LPF_Q_RAD_S = 20 * math.pi  # eq. 26: q = 20π
+
+
+def steady_window(cfg):
+    """``(t0, t1)``: the steady-state window of every e_rms, ``[settle_s, settle_s + window_s)`` (s)."""
+    t0 = cfg.experiment.settle_s
+    return t0, t0 + cfg.experiment.window_s
+
+
+def run_duration(cfg):
+    """Length of an experiment's run: the settling time and the window (s)."""
+    return cfg.experiment.settle_s + cfg.experiment.window_s
+
+
+# ----------------------------------------------------------------- stage figures
+def _open_loop_response(cfg, u_v, noise=False):
+    """AI volts of the simulated stage driven open loop by the command samples ``u_v``."""
+    c = cfg if noise else C.replace(cfg, **{"stage.sensor.noise_nm_rms": 0.0})
+    model = stg.build(c.stage, c.daq, c.period_s)
+    p, s = model.params, model.new_state(c.stage.seed)
+    out = np.zeros(len(u_v))
+    _drive(p, s, np.ascontiguousarray(u_v, dtype=float), out)
+    return out
+
+
+@kernel
+def _drive(p, s, u, out):
+    for k in range(u.shape[0]):
+        out[k] = stg.stage_clock_edge(p, s)
+        stg.stage_write(p, s, u[k])
+        stg.stage_advance(p, s)
+
+
+def hysteresis_percent(cfg, span_nm, freq_hz=1.0):
+    """Open-loop hysteresis of the simulated stage, % of the output span.
+
+    Drives the amplifier input with a sine from 0 to the nominal input for
+    ``span_nm`` (at ``freq_hz``, noise off), and returns the largest vertical width
+    of the last cycle's loop over its output span.
+    """
+    a = cfg.stage
+    nm_per_input_v = a.piezo.nm_per_v * a.amplifier.gain
+    u_span = span_nm / nm_per_input_v
+    T = cfg.period_s
+    n_per = int(round(1.0 / (freq_hz * T)))
+    t = np.arange(3 * n_per) * T
+    u = 0.5 * u_span * (1 - np.cos(2 * np.pi * freq_hz * t))
+    y = _open_loop_response(cfg, u) * a.sensor.nm_per_v
+    # the response appears two samples later (AO delay + AI edge): align
+    u_l, y_l = u[-n_per - 2:-2], y[-n_per:]
+    half = n_per // 2
+    up_u, up_y = u_l[:half], y_l[:half]
+    dn_u, dn_y = u_l[half:][::-1], y_l[half:][::-1]
+    grid = np.linspace(u_span * 0.02, u_span * 0.98, 200)
+    width = np.max(np.abs(np.interp(grid, up_u, up_y) - np.interp(grid, dn_u, dn_y)))
+    return float(100.0 * width / (y_l.max() - y_l.min()))
+
+
+def stage_figures(cfg):
+    """The figures of the simulated stage an experiment ran on (JSON ``stage``)."""
+    a = cfg.stage
+    d = cfg.daq
+    stroke_um = a.piezo.nm_per_v * a.amplifier.gain * cfg.safety.u_max_v / 1000.0
+    ai_lsb_nm = (d.ai_max_v - d.ai_min_v) / 2**d.ai_bits * a.sensor.nm_per_v if d.ai_bits else 0.0
+    return {
+        "hysteresis_percent": round(hysteresis_percent(cfg, SPAN_NM), 3),
+        "hysteresis_full_stroke_percent": round(hysteresis_percent(cfg, stroke_um * 1000.0), 3),
+        "noise_nm_rms": a.sensor.noise_nm_rms,
+        "ai_lsb_nm": round(ai_lsb_nm, 4),
+        "stroke_um": round(stroke_um, 3),
+        "resonance_hz": a.mechanics.resonance_hz,
+        "damping_ratio": a.mechanics.damping_ratio,
+        "amplifier_bandwidth_hz": a.amplifier.bandwidth_hz,
+        "sensor_bandwidth_hz": a.sensor.bandwidth_hz,
+        "hysteresis_model": a.piezo.hysteresis.model,
+        "creep_gamma": a.piezo.creep.gamma,
+        "sample_rate_hz": d.sample_rate_hz,
+    }
+
+
+def sine_config(cfg, freqs, **extra):
+    """``cfg`` with the eq. (25) reference at ``freqs`` (one: sine, several: the multi-sine y_m)."""
+    kind = "sine" if len(freqs) == 1 else "multisine"
+    return C.replace(cfg, **{"reference.kind": kind, "reference.freqs_hz": list(freqs),
+                             "reference.offset_nm": 312.5, "reference.amplitude_nm": 312.5,
+                             "reference.phase_rad": 1.5 * math.pi}, **extra)
+
+
+def _run(cfg):
+    r = Simulation(cfg).run(run_duration(cfg))
+    t0, t1 = steady_window(cfg)
+    e = r.e_rms_nm(t0, t1) if r.trip == 0 else math.inf
+    return r, e
+
+
+def _e_mean(cfg, r):
+    t0, t1 = steady_window(cfg)
+    return float(np.mean(r.e_nm[r.window(t0, t1)]))
+
+
+def _layer_fraction(cfg, r):
+    """Fraction of the window's samples with |σ̂| > ε (outside the boundary layer)."""
+    t0, t1 = steady_window(cfg)
+    m = r.window(t0, t1)
+    return float(np.mean(np.abs(r.sigma[m]) > cfg.controller.eps))
+
+
+# ----------------------------------------------------------------- Table 1
+def table1(cfg):
+    """e_rms and e_percent of the eq. (25) sine at 1, 10, 50, 100 Hz (Table 1)."""
+    rows = []
+    for f, paper in PAPER_TABLE1.items():
+        c = sine_config(cfg, [f])
+        r, e = _run(c)
+        rows.append({"f_hz": f, "e_rms_nm": round(e, 3), "e_percent": round(100 * e / SPAN_NM, 3),
+                     "paper_e_rms_nm": paper, "paper_e_percent": round(100 * paper / SPAN_NM, 2),
+                     "e_mean_nm": round(_e_mean(c, r), 3), "trip": r.trip,
+                     "outside_layer_fraction": round(_layer_fraction(c, r), 4)})
+    t0, t1 = steady_window(cfg)
+    return {"experiment": "table1", "law": cfg.controller.law, "window_s": [t0, t1], "rows": rows,
+            "grows_with_frequency": bool(all(a["e_rms_nm"] < b["e_rms_nm"] for a, b in zip(rows, rows[1:]))),
+            "at_or_below_paper": bool(all(x["e_rms_nm"] <= x["paper_e_rms_nm"] for x in rows)),
+            "stage": stage_figures(cfg)}
+
+
+# ----------------------------------------------------------------- Table 2
+def table2(cfg):
+    """LTR+SMC against PI on the multi-sine y_m (Table 2)."""
+    c = sine_config(cfg, MULTISINE_HZ)
+    r_smc, e_smc = _run(C.replace(c, **{"controller.law": cfg.controller.law if cfg.controller.law != "pi"
+                                        else "boundary_layer"}))
+    r_pi, e_pi = _run(C.replace(c, **{"controller.law": "pi"}))
+    t0, t1 = steady_window(cfg)
+    return {"experiment": "table2", "window_s": [t0, t1],
+            "smc_e_rms_nm": round(e_smc, 3), "pi_e_rms_nm": round(e_pi, 3),
+            "smc_e_percent": round(100 * e_smc / SPAN_NM, 3), "pi_e_percent": round(100 * e_pi / SPAN_NM, 3),
+            "ratio": round(e_smc / e_pi, 4) if e_pi > 0 else math.inf,
+            "pi_gains": {"kp_v_per_nm": cfg.controller.pi.kp_v_per_nm,
+                         "ki_v_per_nm_s": cfg.controller.pi.ki_v_per_nm_s},
+            "pi_tuning": "least e_rms on this stage and reference: `piezo-rt tune pi CONFIG` "
+                         "(log grid, then Nelder-Mead), gains stored in the config",
+            "paper": PAPER_TABLE2, "smc_trip": r_smc.trip, "pi_trip": r_pi.trip,
+            "stage": stage_figures(cfg)}
+
+
+# ----------------------------------------------------------------- Figs. 7-8
+def estimate_derivatives(cfg, e_nm, time_unit_s, xi=None):
+    """Estimates of e, ė, ë, e⃛ (nm/s^k) from the sampled error ``e_nm``.
+
+    Returns
+    -------
+    ltr, lpf : ndarray, shape (n, 4)
+        LTR observer (eqs. 16-17, α = 0, ξ = ``xi`` (default the experiment's
+        ``derivatives_xi``), in time unit ``time_unit_s``) and the paper's low-pass
+        (q = 20π) + backward differences (eq. 26).
+    """
+    o = cfg.observer
+    T = cfg.period_s
+    xi = cfg.experiment.derivatives_xi if xi is None else xi
+    d = obs.design(4, o.delta, o.mu, xi, time_unit_s, T, alpha=0.0, method=o.method)
+    od = obs.pack(d, np.zeros(3))
+    b, a = lowpass_differentiator_design(LPF_Q_RAD_S, T, 3)
+    ltr = np.zeros((len(e_nm), 4))
+    lpf = np.zeros((len(e_nm), 4))
+    _estimate(od, np.zeros(obs.ST_SIZE), b, a, np.zeros(len(a) - 1), np.zeros(4), np.zeros(4),
+              np.ascontiguousarray(e_nm, dtype=float), T, ltr, lpf)
+    ltr /= time_unit_s ** np.arange(4)   # nm/τ^k -> nm/s^k
+    return ltr, lpf
+
+
+@kernel
+def _estimate(od, st, b, a, zi, prev, out, e, T, ltr, lpf):
+    for k in range(e.shape[0]):
+        obs.observer_step(od, st, 0, e[k], 0.0)
+        for i in range(4):
+            ltr[k, i] = st[obs.ST_EHAT + i]
+        lowpass_difference_step(b, a, zi, prev, e[k], T, out)
+        for i in range(4):
+            lpf[k, i] = out[i]
+
+
+def band_limited_derivatives(x, period_s, band_hz, orders=4):
+    """Derivatives of the periodic signal ``x`` (whole periods) below ``band_hz``.
+
+    Spectral differentiation: FFT, keep the bins below the band, multiply by
+    ``(jω)^k``, inverse FFT. Exact for a band-limited periodic signal.
+
+    Returns
+    -------
+    ndarray, shape (len(x), orders)
+    """
+    n = len(x)
+    X = np.fft.rfft(x)
+    f = np.fft.rfftfreq(n, period_s)
+    X[f > band_hz] = 0.0
+    w = 2j * np.pi * f
+    return np.stack([np.fft.irfft(X * w**k, n) for k in range(orders)], axis=1)
+
+
+def derivatives(cfg):
+    """Fig. 7 against Fig. 8: derivative estimates of the noisy 1 Hz tracking error.
+
+    The error is that of the 1 Hz tracking run (noise on). The truth is what
+    the simulator knows: the noise-free error (before sensor noise and AI
+    quantisation), and its derivatives of its deterministic, periodic part below
+    ``experiment.derivatives_band_hz``, by spectral differentiation over the
+    window's whole periods. Above that band the noise-free error holds the
+    stage's noise-driven jitter and the ringing of each 3 nm AO step, whose
+    third derivative (~1e12 nm/s³) no estimator of a 20 kHz sampled signal
+    recovers and the control does not need; both estimators are scored against
+    the same truth.
+    """
+    c = sine_config(cfg, [1.0])
+    r = Simulation(c).run(run_duration(c))
+    tau = cfg.experiment.derivatives_time_unit_s
+    ltr, lpf = estimate_derivatives(cfg, r.e_nm, tau)
+    t0, t1 = steady_window(c)
+    m = r.window(t0, t1)
+    truth = band_limited_derivatives(r.e_true[m, 0], cfg.period_s, cfg.experiment.derivatives_band_hz)
+    rows = []
+    for k in range(4):
+        true = truth[:, k]
+        rows.append({"order": k, "true_rms": float(np.sqrt(np.mean(true**2))),
+                     "ltr_rms": float(np.sqrt(np.mean((ltr[m, k] - true) ** 2))),
+                     "lpf_rms": float(np.sqrt(np.mean((lpf[m, k] - true) ** 2)))})
+    for row in rows:
+        row["lpf_over_ltr"] = row["lpf_rms"] / row["ltr_rms"] if row["ltr_rms"] > 0 else math.inf
+    xi = cfg.experiment.derivatives_xi
+    d = obs.design(4, cfg.observer.delta, cfg.observer.mu, xi, tau, cfg.period_s)
+    return {"experiment": "derivatives", "units": "nm/s^k", "window_s": [t0, t1],
+            "observer_time_unit_s": tau, "observer_xi": xi, "observer_poles_hz": sorted(set(np.round(d.poles_hz, 3).tolist())),
+            "tracking_time_unit_s": cfg.controller.time_unit_s, "lpf_q_rad_s": LPF_Q_RAD_S,
+            "error_rms_nm": float(np.sqrt(np.mean(r.e_nm[m] ** 2))), "truth_band_hz": cfg.experiment.derivatives_band_hz,
+            "rows": rows,
+            "_series": {"t_s": r.t_s, "e_nm": r.e_nm, "true": r.e_true, "ltr": ltr, "lpf": lpf}}
