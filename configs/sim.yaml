@@ -106,9 +106,9 @@ stage:                          # the simulated rig (sim backend and the fake NI
     noise_nm_rms: 2.0           # nm rms at the sample rate (issue: >= 2 nm)
 
 daemon:
-  socket_path: /tmp/piezo-rt/control.sock   # control socket (systemd: /run/piezo-rt/control.sock)
-  lock_dir: /tmp/piezo-rt                   # per-device lock (systemd: /run/piezo-rt)
-  telemetry_dir: /tmp/piezo-rt/telemetry    # telemetry files (systemd: /var/lib/piezo-rt)
+  socket_path: ""               # control socket; "": $XDG_RUNTIME_DIR/piezo-rt/control.sock (root: /run/piezo-rt)
+  lock_dir: ""                  # per-device lock; "": the runtime dir above
+  telemetry_dir: ""             # telemetry; "": $XDG_STATE_HOME/piezo-rt/telemetry (root: /var/lib/piezo-rt/telemetry)
   telemetry: true               # record every sample
   flush_interval_s: 0.2         # s; a SIGKILL loses at most this much telemetry
   ring_seconds: 2.0             # s of samples the telemetry ring holds

@@ -224,9 +224,11 @@ class StageConfig:
 class DaemonConfig:
     """The daemon process: socket, lock, telemetry, real-time setup."""
 
-    socket_path: str = _f("/tmp/piezo-rt/control.sock", doc="control socket (systemd: /run/piezo-rt/control.sock)")
-    lock_dir: str = _f("/tmp/piezo-rt", doc="directory of the per-device lock file")
-    telemetry_dir: str = _f("/tmp/piezo-rt/telemetry", doc="where telemetry files go (systemd: /var/lib/piezo-rt)")
+    socket_path: str = _f("", doc="control socket; empty: <runtime dir>/control.sock ($XDG_RUNTIME_DIR/piezo-rt, "
+                          "root: /run/piezo-rt; piezo_rt.paths)")
+    lock_dir: str = _f("", doc="directory of the per-device lock file; empty: the runtime dir")
+    telemetry_dir: str = _f("", doc="where telemetry files go; empty: <state dir>/telemetry ($XDG_STATE_HOME/piezo-rt, "
+                            "root: /var/lib/piezo-rt)")
     telemetry: bool = _f(True, doc="record every sample")
     flush_interval_s: float = _f(0.2, "s", "telemetry flush interval (a SIGKILL loses at most this)",
                                  lo=0.001, hi=60.0)

@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from .. import paths
 from ..errors import EXIT_DAQ, EXIT_OK, UsageError
 from .common import load_config, print_json
 
@@ -15,7 +16,7 @@ def _socket_path(args):
     if getattr(args, "socket", None):
         return args.socket
     cfg = load_config(getattr(args, "config", None))
-    return cfg.daemon.socket_path
+    return str(paths.socket_path(cfg.daemon))
 
 
 def _request(args, obj, timeout_s=10.0):
@@ -54,7 +55,7 @@ def cmd_run(args):
         summary, code = process.run_foreground(cfg, args.config, args.duration)
     except OSError as exc:
         if exc.errno == errno.EADDRINUSE:
-            raise UsageError(f"the control socket {cfg.daemon.socket_path} is in use by another daemon "
+            raise UsageError(f"the control socket {paths.socket_path(cfg.daemon)} is in use by another daemon "
                              "(daemon.socket_path)") from None
         raise
     _print_summary(summary, args.json)
@@ -65,13 +66,13 @@ def cmd_start(args):
     """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error."""
     cfg = load_config(args.config)      # a bad config fails here, before anything starts
     from ..daemon.ipc import DaemonNotRunning, request
+    sock = str(paths.socket_path(cfg.daemon))
     try:
-        request(cfg.daemon.socket_path, {"cmd": "status"}, timeout_s=2.0)
-        raise UsageError(f"a piezo-rt daemon is already listening on {cfg.daemon.socket_path}")
+        request(sock, {"cmd": "status"}, timeout_s=2.0)
+        raise UsageError(f"a piezo-rt daemon is already listening on {sock}")
     except DaemonNotRunning:
         pass
-    log_dir = Path(cfg.daemon.telemetry_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
+    log_dir = paths.secure_dir(paths.telemetry_dir(cfg.daemon))
     log_path = log_dir / "daemon.log"
     cmd = [sys.executable, "-m", "piezo_rt.cli", "run", args.config]
     if args.duration:
@@ -88,13 +89,13 @@ def cmd_start(args):
                 print(f"  {line}", file=sys.stderr)
             return rc or EXIT_DAQ
         try:
-            s = request(cfg.daemon.socket_path, {"cmd": "status"}, timeout_s=1.0)
+            s = request(sock, {"cmd": "status"}, timeout_s=1.0)
             if s.get("state") in ("running", "ramping to 0 V", "stopped"):
                 if args.json:
                     print_json(s)
                 else:
                     print(f"piezo-rt started: pid {s['pid']}, {s['backend']} backend, socket "
-                          f"{cfg.daemon.socket_path}, telemetry {s['telemetry']}, log {log_path}")
+                          f"{sock}, telemetry {s['telemetry']}, log {log_path}")
                 return EXIT_OK
         except (DaemonNotRunning, OSError):
             pass

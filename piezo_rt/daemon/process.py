@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import config as C
+from .. import paths
 from ..control import controller as ctl
 from ..control import layout as cl
 from ..control import observer as obs
@@ -115,21 +116,22 @@ class Daemon:
         # a virtual clock has no deadline to miss: it waits for the telemetry writer instead of dropping
         self.ctl[rl.C_BACKPRESSURE] = 1 if (cfg.daq.backend == "sim" and cfg.daq.clock == "virtual") else 0
         self.lock = DeviceLock.for_device(cfg.daq.device if cfg.daq.backend == "daqmx" else f"sim-{cfg.daq.device}",
-                                          cfg.daemon.lock_dir)
+                                          str(paths.secure_dir(paths.lock_dir(cfg.daemon))))
         self.lock.acquire()
         self._warm_up()
         self.backend = L.make_backend(cfg)
         self.kind, self.bi, self.bf = self.backend.open()
         if cfg.daemon.telemetry:
-            tdir = Path(cfg.daemon.telemetry_dir)
-            tdir.mkdir(parents=True, exist_ok=True)
+            tdir = paths.secure_dir(paths.telemetry_dir(cfg.daemon))
             stamp = time.strftime("%Y%m%dT%H%M%S")
             self.telemetry_path = str(tdir / f"{stamp}-{os.getpid()}.npy")
             self.writer = tl.TelemetryWriter(self.ring, self.telemetry_path,
                                              flush_interval_s=cfg.daemon.flush_interval_s,
                                              sample_rate_hz=cfg.daq.sample_rate_hz,
                                              metadata={"config": C.to_dict(cfg), "config_path": self.config_path})
-        self.server = ControlServer(cfg.daemon.socket_path, self.handle, allowed_uids=cfg.daemon.allowed_uids,
+        sock = paths.socket_path(cfg.daemon)
+        paths.secure_dir(sock.parent)
+        self.server = ControlServer(str(sock), self.handle, allowed_uids=cfg.daemon.allowed_uids,
                                     allowed_gids=cfg.daemon.allowed_gids)
 
     def _warm_up(self):
@@ -153,7 +155,7 @@ class Daemon:
         sdnotify.ready(f"tracking on {self.cfg.daq.backend} backend")
         self.watchdog.start()
         log.info("ready: %s backend, %g Hz, socket %s, telemetry %s", self.cfg.daq.backend,
-                 self.cfg.daq.sample_rate_hz, self.cfg.daemon.socket_path, self.telemetry_path)
+                 self.cfg.daq.sample_rate_hz, paths.socket_path(self.cfg.daemon), self.telemetry_path)
 
     def _loop_thread(self):
         d = self.cfg.daemon

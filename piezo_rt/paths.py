@@ -1,0 +1,156 @@
+"""Where the daemon keeps its files, and how it opens them as if someone hostile had prepared the directory.
+
+Defaults, for a config's empty ``daemon.socket_path``, ``lock_dir``, ``telemetry_dir``:
+
+- runtime dir (socket ``control.sock``, locks): ``$RUNTIME_DIRECTORY`` (systemd's
+  ``RuntimeDirectory=``); root: ``/run/piezo-rt``; a user: ``$XDG_RUNTIME_DIR/piezo-rt``.
+- state dir (``telemetry/``): ``$STATE_DIRECTORY`` (systemd's ``StateDirectory=``);
+  root: ``/var/lib/piezo-rt``; a user: ``$XDG_STATE_HOME/piezo-rt`` (``~/.local/state``).
+
+Every directory is checked before use (:func:`secure_dir`): it must be a real
+directory (not a symlink), owned by us or root, and not writable by others
+unless it is sticky. Every file is opened with ``O_NOFOLLOW | O_CLOEXEC``
+(:func:`open_file`) and checked after opening: a regular file, owned by us,
+one link. Files are created 0640, directories 0750.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+
+from .errors import UsageError
+
+FILE_MODE = 0o640
+DIR_MODE = 0o750
+
+
+def _is_root():
+    return os.geteuid() == 0
+
+
+def runtime_dir():
+    """The default directory of the control socket and the locks."""
+    if os.environ.get("RUNTIME_DIRECTORY"):                 # systemd's RuntimeDirectory=
+        return Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0])
+    if _is_root():
+        return Path("/run/piezo-rt")
+    if os.environ.get("XDG_RUNTIME_DIR"):
+        return Path(os.environ["XDG_RUNTIME_DIR"]) / "piezo-rt"
+    return Path(f"/tmp/piezo-rt-{os.geteuid()}")             # no session: checked like any other (secure_dir)
+
+
+def state_dir():
+    """The default directory of the telemetry."""
+    if os.environ.get("STATE_DIRECTORY"):                   # systemd's StateDirectory=
+        return Path(os.environ["STATE_DIRECTORY"].split(":")[0])
+    if _is_root():
+        return Path("/var/lib/piezo-rt")
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+    return Path(base) / "piezo-rt"
+
+
+def socket_path(daemon_cfg):
+    """The control socket of a config's ``daemon:`` section (its own, or the default)."""
+    return Path(daemon_cfg.socket_path) if daemon_cfg.socket_path else runtime_dir() / "control.sock"
+
+
+def lock_dir(daemon_cfg):
+    """The lock directory of a config's ``daemon:`` section."""
+    return Path(daemon_cfg.lock_dir) if daemon_cfg.lock_dir else runtime_dir()
+
+
+def telemetry_dir(daemon_cfg):
+    """The telemetry directory of a config's ``daemon:`` section."""
+    return Path(daemon_cfg.telemetry_dir) if daemon_cfg.telemetry_dir else state_dir() / "telemetry"
+
+
+def _trusted_owner(uid):
+    return uid in (0, os.geteuid())
+
+
+def check_dir(path):
+    """Raise :class:`~piezo_rt.errors.UsageError` unless ``path`` is a directory we may trust.
+
+    Trusted: not a symlink, a directory, owned by us or root, and not writable by
+    group or others unless sticky (as ``/tmp``: others cannot replace our files).
+    """
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        raise UsageError(f"{path}: no such directory") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise UsageError(f"{path}: refusing a symbolic link as a directory")
+    if not stat.S_ISDIR(st.st_mode):
+        raise UsageError(f"{path}: not a directory")
+    if not _trusted_owner(st.st_uid):
+        raise UsageError(f"{path}: owned by uid {st.st_uid}, not by us ({os.geteuid()}) or root: refusing it")
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not st.st_mode & stat.S_ISVTX:
+        raise UsageError(f"{path}: writable by others (mode {stat.S_IMODE(st.st_mode):04o}) and not sticky: "
+                         "refusing it")
+    return st
+
+
+def secure_dir(path, mode=DIR_MODE):
+    """Create ``path`` (and missing parents, ``mode``) and check every component from the root down.
+
+    Returns
+    -------
+    pathlib.Path
+        The path, checked with :func:`check_dir`.
+    """
+    path = Path(os.path.abspath(path))
+    parts = path.parts
+    cur = Path(parts[0])
+    for part in parts[1:]:
+        cur = cur / part
+        try:
+            os.mkdir(cur, mode)
+            os.chmod(cur, mode)          # not narrowed by the umask's defaults, nor widened
+        except FileExistsError:
+            pass
+        except PermissionError as exc:
+            raise UsageError(f"{cur}: cannot create the directory: {exc.strerror}") from None
+        check_dir(cur)
+    return path
+
+
+def open_file(path, flags, mode=FILE_MODE):
+    """``os.open`` with ``O_NOFOLLOW | O_CLOEXEC`` in a checked directory, the opened file checked too.
+
+    Parameters
+    ----------
+    path : path-like
+    flags : int
+        ``os.O_*`` flags (e.g. ``O_WRONLY | O_CREAT | O_EXCL``).
+    mode : int
+        Permission bits of a new file (default 0640).
+
+    Returns
+    -------
+    int
+        The file descriptor: a regular file, owned by us, with one link.
+    """
+    path = Path(path)
+    check_dir(path.parent)
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC, mode)
+    except OSError as exc:
+        if exc.errno == 40:   # ELOOP: the name is a symbolic link
+            raise UsageError(f"{path}: refusing to open a symbolic link") from None
+        raise
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise UsageError(f"{path}: not a regular file")
+        if st.st_uid != os.geteuid():
+            raise UsageError(f"{path}: owned by uid {st.st_uid}, not by us ({os.geteuid()}): refusing it")
+        if st.st_nlink != 1:
+            raise UsageError(f"{path}: has {st.st_nlink} hard links: refusing it")
+        if stat.S_IMODE(st.st_mode) & ~mode:
+            os.fchmod(fd, stat.S_IMODE(st.st_mode) & mode)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
