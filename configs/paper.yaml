@@ -36,7 +36,7 @@ controller:
   time_unit_s: 1.0e-3           # s, time unit τ of λ, δ, μ, ξ, ε (assumed: 1 ms; paper: not stated)
   r: 4                          # relative degree (paper)
   lambdas: [12.0, 48.0, 64.0]   # λ2, λ1, λ0 in 1/τ^k: (s+4)^3 (paper)
-  lambda_i: 0.0                 # 1/τ^4, integral sliding surface σ̂ + λ_I ∫e dt (an extension; paper: none)
+
   rho1: 0.0                     # V per nm/τ^3 (paper: 0)
   rho2: 0.7                     # V (paper)
   eps: 10.0                     # nm/τ^3, boundary layer ε (paper)

@@ -36,7 +36,7 @@ controller:
   time_unit_s: 0.00019255984956668626 # s, time unit τ of λ, δ, μ, ξ, α, ε (tuned; paper: not stated, NOTES §2)
   r: 4                          # relative degree (paper)
   lambdas: [12.0, 48.0, 64.0]   # λ2, λ1, λ0 in 1/τ^k: (s+4)^3 (paper)
-  lambda_i: 0.0                 # 1/τ^4, integral sliding surface σ̂ + λ_I ∫e dt (an extension; paper: none)
+
   rho1: 0.0                     # V per nm/τ^3 (paper: 0)
   rho2: 1.0                     # V (tuned; paper 0.7): bounds |u| from the law
   eps: 176664.5995449269        # nm/τ^3, boundary layer ε (tuned; paper 10): |σ̂| stays inside, the law is linear

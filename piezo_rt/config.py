@@ -22,6 +22,13 @@ import yaml
 
 from .errors import ConfigError  # noqa: F401 (re-exported: config errors are raised from here)
 
+#: names the config accepts, each defined here once (the compiled code's integer codes derive from these)
+LAW_NAMES = ("tracking_smc", "boundary_layer", "sgn", "pi", "open_loop")
+REFERENCE_KINDS = ("sine", "multisine", "step", "triangle", "file")
+HYSTERESIS_MODELS = ("none", "prandtl_ishlinskii", "bouc_wen")
+OBSERVER_METHODS = ("bilinear", "foh", "zoh", "euler")
+MAX_NOTCHES = 2
+
 #: the presets (``configs/``) and the default one
 PRESETS_DIR = Path(__file__).resolve().parent.parent / "configs"
 DEFAULT_CONFIG = PRESETS_DIR / "sim.yaml"
@@ -83,23 +90,52 @@ class PIGains:
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
-    """Sliding surface (eq. 19) and law (eq. 20 / 27), or the PI baseline."""
+class FeedforwardConfig:
+    """Equivalent control from the reference: the command that would put the stage on y_r (an extension)."""
 
-    law: str = _f("boundary_layer", doc="boundary_layer (eq. 27), sgn (eq. 20) or pi",
-                  choices=("boundary_layer", "sgn", "pi"))
+    enabled: bool = _f(False, doc="add the feedforward command (paper: none)")
+    gain_nm_per_v: float = _f(10000.0, "nm/V", "static gain of the stage, sensor nm per AO volt (identified: "
+                              "piezo-rt identify, dc_gain_nm_per_v)", lo=0.0, lo_open=True, hi=1e7)
+    hysteresis_inverse: bool = _f(False, doc="invert the stage: section's Prandtl-Ishlinskii hysteresis (an identified "
+                                             "one) instead of dividing by the static gain")
+    preview_s: float = _f(0.0, "s", "the reference this far ahead drives the feedforward (the stage's and filters' "
+                                    "delay; set by piezo-rt tune)", lo=0.0, hi=0.01)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Sliding surface (eq. 19) and law (eq. 20 / 27), the product's tracking law on it, or the PI baseline."""
+
+    law: str = _f("tracking_smc", doc="tracking_smc (eq. 27 + feedforward + integral action: the product), "
+                                      "boundary_layer (eq. 27 exactly), sgn (eq. 20), pi (baseline), "
+                                      "open_loop (the reference is the command in V: identification)",
+                  choices=LAW_NAMES)
     time_unit_s: float = _f(1e-3, "s", "time unit τ of λ, δ, μ, ξ, ρ, ε (paper: not stated; NOTES §2)",
                             lo=1e-7, hi=10.0)
     r: int = _f(4, "", "relative degree (paper: 4)", lo=1, hi=8)
     lambdas: tuple = _f((12.0, 48.0, 64.0), "1/τ^k", "λ_(r-2) ... λ_0 (paper: 12, 48, 64 = (s+4)^3)")
-    lambda_i: float = _f(0.0, "1/τ^r", "integral sliding surface σ̂ + λ_I ∫e dt (an extension; paper: 0, none)",
-                         lo=0.0, hi=1e12)
     rho1: float = _f(0.0, "V/(nm/τ^(r-1))", "linear gain ρ1 (paper: 0)", lo=0.0, hi=1e6)
     rho2: float = _f(0.7, "V", "switching gain ρ2 (paper: 0.7)", lo=0.0, hi=20.0)
     eps: float = _f(10.0, "nm/τ^(r-1)", "boundary layer ε (paper: 10)", lo=0.0, lo_open=True, hi=1e15)
+    ki_v_per_nm_s: float = _f(0.0, "V/(nm·s)", "integral action of tracking_smc, outside the saturating law "
+                                               "(anti-windup on the output limits)", lo=0.0, hi=1e4)
+    feedforward: FeedforwardConfig = _f(FeedforwardConfig(), doc="feedforward (tracking_smc and pi)")
     pi: PIGains = _f(PIGains(), doc="PI baseline gains")
     bump_time_s: float = _f(0.01, "s", "time constant over which an output step from a parameter change fades",
                             lo=0.0, hi=10.0)
+    resume_time_s: float = _f(0.003, "s", "after missed samples, the command blends from the held value to the "
+                                           "law's over this time constant", lo=0.0, hi=1.0)
+
+
+@dataclass(frozen=True)
+class FiltersConfig:
+    """Notch filters on the command (up to two), for the stage's resonance (an extension, as PI's E-727)."""
+
+    notch_hz: tuple = _f((), "Hz", "centre frequencies (empty: no notch; set by piezo-rt tune from the identified "
+                                   "resonance)", lo=1.0, hi=1e6)
+    notch_depth_db: tuple = _f((), "dB", "attenuation at each centre", lo=0.0, lo_open=True, hi=80.0)
+    notch_width_hz: tuple = _f((), "Hz", "width of each notch (between the -3 dB points of a deep one)",
+                               lo=0.0, lo_open=True, hi=1e6)
 
 
 @dataclass(frozen=True)
@@ -111,15 +147,14 @@ class ObserverConfig:
     xi: float = _f(1e7, "", "ξ of eq. 17 (paper: 1e7)", lo=0.0, lo_open=True, hi=1e20)
     alpha: float = _f(0.0, "(nm/τ^r)/V", "α = C A^(r-1) B of eq. 16; 0 drops the input term", lo=-1e15, hi=1e15)
     method: str = _f("bilinear", doc="discretisation (bilinear chosen by measurement, NOTES §2)",
-                     choices=("bilinear", "foh", "zoh", "euler"))
+                     choices=OBSERVER_METHODS)
 
 
 @dataclass(frozen=True)
 class ReferenceConfig:
     """Reference trajectory (eq. 25 by default)."""
 
-    kind: str = _f("sine", doc="sine, multisine, step, triangle or file",
-                   choices=("sine", "multisine", "step", "triangle", "file"))
+    kind: str = _f("sine", doc="sine, multisine, step, triangle or file", choices=REFERENCE_KINDS)
     offset_nm: float = _f(312.5, "nm", "offset (eq. 25: 312.5)", lo=-1e6, hi=1e6)
     amplitude_nm: float = _f(312.5, "nm", "amplitude of each component (eq. 25: 312.5)", lo=-1e6, hi=1e6)
     freqs_hz: tuple = _f((1.0,), "Hz", "frequency; several for a multi-sine (paper: 1, 10, 50, 100)",
@@ -130,6 +165,7 @@ class ReferenceConfig:
     file_rate_hz: float = _f(0.0, "Hz", "rate of the file's samples", lo=0.0, hi=1e7)
     slew_nm_s: float = _f(1e6, "nm/s", "rate at which amplitude/offset changes are applied (bumpless)",
                           lo=0.0, lo_open=True, hi=1e12)
+    step_slewed: bool = _f(False, doc="kind step: move at slew_nm_s instead of jumping")
 
 
 @dataclass(frozen=True)
@@ -145,6 +181,12 @@ class SafetyConfig:
     max_late_per_s: int = _f(2000, "samples", "trip after this many late/missed samples in one second",
                              lo=1, hi=10**9)
     ramp_down_s: float = _f(0.05, "s", "time to ramp the output to 0 V on every exit", lo=0.0, hi=10.0)
+    max_error_nm: float = _f(10000.0, "nm", "following-error trip: |e| above this for max_error_s (servo off on "
+                                            "motion error; 10 % of a 100 µm stroke)", lo=0.0, lo_open=True, hi=1e7)
+    max_error_s: float = _f(0.005, "s", "how long the error may stay above max_error_nm", lo=0.0, hi=10.0)
+    max_u_hf_rms_v: float = _f(0.1, "V", "oscillation trip: rms of the command above 1 kHz over u_hf_window_s "
+                                         "(10 x the tuning's quiet-command bound)", lo=0.0, lo_open=True, hi=20.0)
+    u_hf_window_s: float = _f(0.02, "s", "window of the command's high-frequency rms", lo=0.001, hi=10.0)
 
 
 @dataclass(frozen=True)
@@ -162,8 +204,7 @@ class AmplifierConfig:
 class HysteresisConfig:
     """Piezo hysteresis: Prandtl-Ishlinskii play operators or Bouc-Wen."""
 
-    model: str = _f("prandtl_ishlinskii", doc="prandtl_ishlinskii, bouc_wen or none",
-                    choices=("prandtl_ishlinskii", "bouc_wen", "none"))
+    model: str = _f("prandtl_ishlinskii", doc="prandtl_ishlinskii, bouc_wen or none", choices=HYSTERESIS_MODELS)
     linear_weight: float = _f(0.5, "", "weight of the threshold-0 (linear) operator", lo=0.0, hi=10.0)
     thresholds_v: tuple = _f((0.1, 0.5, 2.0, 6.0, 15.0, 30.0), "V", "play thresholds at the piezo (assumed)")
     weights: tuple = _f((0.06, 0.06, 0.08, 0.1, 0.1, 0.1), "", "play weights (assumed)")
@@ -214,6 +255,8 @@ class StageConfig:
 
     substeps: int = _f(2, "", "integration steps per sample", lo=1, hi=64)
     seed: int = _f(1, "", "noise seed", lo=0, hi=2**31 - 1)
+    extra_delay_samples: int = _f(0, "samples", "delay of the AO path beyond HWTSP's one sample (computation, "
+                                                "filters)", lo=0, hi=8)
     amplifier: AmplifierConfig = _f(AmplifierConfig())
     piezo: PiezoConfig = _f(PiezoConfig())
     mechanics: MechanicsConfig = _f(MechanicsConfig())
@@ -242,6 +285,40 @@ class DaemonConfig:
 
 
 @dataclass(frozen=True)
+class IdentifyConfig:
+    """``piezo-rt identify``: open-loop excitation of the stage around an operating point (safe defaults)."""
+
+    operating_point_v: float = _f(2.0, "V", "amplifier input around which the stage is measured", lo=-2.0, hi=12.0)
+    amplitude_v: float = _f(0.05, "V", "rms of the multi-sine at the amplifier input", lo=0.0, lo_open=True, hi=2.0)
+    f_min_hz: float = _f(5.0, "Hz", "lowest line (and line spacing) of the multi-sine", lo=0.5, hi=1000.0)
+    f_max_fraction: float = _f(0.45, "", "highest line as a fraction of the sample rate", lo=0.01, hi=0.5, hi_open=True)
+    lines: int = _f(100, "", "lines of the multi-sine (log-spaced)", lo=10, hi=2000)
+    periods: int = _f(8, "", "measured periods of the multi-sine (one more is discarded)", lo=2, hi=1000)
+    triangle_hz: float = _f(1.0, "Hz", "rate of the hysteresis triangles (paper: 1 Hz)", lo=0.01, hi=100.0)
+    minor_span_nm: float = _f(625.0, "nm", "output span of the minor hysteresis loop (paper: 625 nm)",
+                              lo=1.0, hi=1e6)
+    large_min_v: float = _f(0.5, "V", "bottom of the large hysteresis loop", lo=-2.0, hi=12.0)
+    large_max_v: float = _f(8.0, "V", "top of the large hysteresis loop (80 % of the stroke)", lo=-2.0, hi=12.0)
+    creep_s: float = _f(2.0, "s", "hold at the operating point, for the creep", lo=0.2, hi=600.0)
+
+
+@dataclass(frozen=True)
+class IdentifiedConfig:
+    """What ``piezo-rt identify`` measured, beside the stage model it fitted (data: the controller ignores it)."""
+
+    freqs_hz: tuple = _f((), "Hz", "lines of the measured frequency response")
+    magnitude_nm_per_v: tuple = _f((), "nm/V", "its magnitude, sensor nm per AO volt")
+    phase_deg: tuple = _f((), "deg", "its phase", lo=-1e6, hi=1e6)
+    coherence: tuple = _f((), "", "its coherence", lo=0.0, hi=1.0)
+    operating_point_v: float = _f(0.0, "V", "where it was measured", lo=-20.0, hi=20.0)
+    amplitude_v: float = _f(0.0, "V", "rms of the excitation", lo=0.0, hi=20.0)
+    small_signal_gain_nm_per_v: float = _f(0.0, "nm/V", "the response's low-frequency gain at that amplitude",
+                                           lo=0.0, hi=1e9)
+    fit_error_db: float = _f(0.0, "dB", "rms of model against measurement where coherence >= 0.9", lo=0.0, hi=1e3)
+    hysteresis_percent: float = _f(0.0, "%", "measured minor-loop width / span", lo=0.0, hi=100.0)
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """Offline experiments (``piezo-rt experiment``)."""
 
@@ -265,10 +342,13 @@ class Config:
     controller: ControllerConfig = _f(ControllerConfig())
     observer: ObserverConfig = _f(ObserverConfig())
     reference: ReferenceConfig = _f(ReferenceConfig())
+    filters: FiltersConfig = _f(FiltersConfig())
     safety: SafetyConfig = _f(SafetyConfig())
     stage: StageConfig = _f(StageConfig())
     daemon: DaemonConfig = _f(DaemonConfig())
     experiment: ExperimentConfig = _f(ExperimentConfig())
+    identify: IdentifyConfig = _f(IdentifyConfig())
+    identified: IdentifiedConfig = _f(IdentifiedConfig())
 
     @property
     def period_s(self):
@@ -393,6 +473,22 @@ def _cross_checks(cfg):
             raise ConfigError("reference.file: '' is not allowed: kind file needs a samples file")
         if r.file_rate_hz <= 0:
             raise ConfigError(f"reference.file_rate_hz: {r.file_rate_hz} is not allowed: must be > 0 Hz for kind file")
+    fl = cfg.filters
+    if not (len(fl.notch_hz) == len(fl.notch_depth_db) == len(fl.notch_width_hz)) or len(fl.notch_hz) > MAX_NOTCHES:
+        raise ConfigError(f"filters.notch_hz/notch_depth_db/notch_width_hz: {len(fl.notch_hz)}, {len(fl.notch_depth_db)}, "
+                          f"{len(fl.notch_width_hz)} entries is not allowed: must have the same length, at most "
+                          f"{MAX_NOTCHES}")
+    for i, f in enumerate(fl.notch_hz):
+        if not f < 0.5 * d.sample_rate_hz:
+            raise ConfigError(f"filters.notch_hz[{i}]: {f} is not allowed: must be below Nyquist "
+                              f"({0.5 * d.sample_rate_hz:g} Hz)")
+    idf = cfg.identified
+    n = len(idf.freqs_hz)
+    if not (len(idf.magnitude_nm_per_v) == len(idf.phase_deg) == len(idf.coherence) == n):
+        raise ConfigError("identified.freqs_hz/magnitude_nm_per_v/phase_deg/coherence: must have the same length")
+    if cfg.identify.large_min_v >= cfg.identify.large_max_v:
+        raise ConfigError(f"identify.large_min_v: {cfg.identify.large_min_v} is not allowed: must be < "
+                          f"identify.large_max_v ({cfg.identify.large_max_v})")
     h = cfg.stage.piezo.hysteresis
     if len(h.thresholds_v) != len(h.weights):
         raise ConfigError(f"stage.piezo.hysteresis.weights: {len(h.weights)} entries is not allowed: must match "

@@ -10,6 +10,8 @@ import numpy as np
 
 #: the paper's span: e_percent = e_rms / 625 nm (eq. 25: 312.5 ± 312.5 nm)
 SPAN_NM = 625.0
+#: above this the command is noise to the stage: the quiet-command rule and the oscillation trip watch it (Hz)
+U_HF_HZ = 1000.0
 
 
 def e_rms(e):
@@ -27,3 +29,94 @@ def window(t_s, t0_s, t1_s=np.inf):
     """Boolean mask of the samples with ``t0_s <= t_s < t1_s``."""
     t_s = np.asarray(t_s)
     return (t_s >= t0_s) & (t_s < t1_s)
+
+
+# ---- what e_rms hides: slew limiting, the command's high-frequency content, the error's spectrum, limit cycles
+#: the limit-cycle rule (README, "What e_rms hides"): a line of the error that the reference does not explain,
+#: this large (amplitude, nm) ...
+LC_LINE_NM = 5.0
+#: ... above this frequency (Hz; below it creep and drift) ...
+LC_MIN_HZ = 10.0
+#: ... or this fraction of the samples slew-limited
+LC_SLEW_FRACTION = 0.01
+
+
+def amplitude_spectrum(x, period_s):
+    """``(f_hz, amplitude)`` of ``x`` with its mean removed: Hann window, scaled so a sine's line is its amplitude."""
+    x = np.asarray(x, dtype=float)
+    if x.size < 4:
+        return np.zeros(0), np.zeros(0)
+    w = np.hanning(x.size)
+    X = np.fft.rfft((x - x.mean()) * w)
+    return np.fft.rfftfreq(x.size, period_s), 2.0 * np.abs(X) / w.sum()
+
+
+def slew_limited_fraction(slewed):
+    """Fraction of the samples whose command was slew-limited (``slewed``: one bool per sample)."""
+    slewed = np.asarray(slewed, dtype=bool)
+    return float(np.mean(slewed)) if slewed.size else 0.0
+
+
+def u_hf_rms(u, period_s, f_hz=U_HF_HZ):
+    """rms (V) of the command's content above ``f_hz`` (default :data:`U_HF_HZ`)."""
+    u = np.asarray(u, dtype=float)
+    if u.size < 4:
+        return 0.0
+    U = np.fft.rfft(u - u.mean())
+    f = np.fft.rfftfreq(u.size, period_s)
+    return float(np.sqrt(2.0 * np.sum(np.abs(U[f > f_hz]) ** 2)) / u.size)
+
+
+def peak_line(x, period_s, f_min_hz=0.0):
+    """``(f_hz, amplitude)`` of the largest line of ``x`` above ``f_min_hz``."""
+    f, a = amplitude_spectrum(x, period_s)
+    m = f > f_min_hz
+    if not np.any(m):
+        return 0.0, 0.0
+    i = int(np.argmax(np.where(m, a, -1.0)))
+    return float(f[i]), float(a[i])
+
+
+def non_synchronous(e, period_s, reference_period_s):
+    """The part of the error that does not repeat with the reference.
+
+    The error minus its average over the window's whole reference periods (the
+    tracking error, hysteresis harmonics included), linear trend removed; for
+    a reference without a period or fewer than two periods in the window, the
+    error minus its mean and trend.
+    """
+    e = np.asarray(e, dtype=float)
+    seg = e
+    if reference_period_s:
+        n_per = int(round(reference_period_s / period_s))
+        m = e.size // n_per if n_per > 0 else 0
+        if m >= 2:
+            seg = e[e.size - m * n_per:].reshape(m, n_per)
+            seg = (seg - seg.mean(axis=0)).ravel()
+    t = np.arange(seg.size)
+    if seg.size >= 2:
+        seg = seg - np.polyval(np.polyfit(t, seg, 1), t)
+    return seg
+
+
+def judge(e_nm, u_v, slewed, period_s, reference_period_s=None):
+    """The figures a loop is judged by over a steady-state window (every experiment row and run summary).
+
+    Returns
+    -------
+    dict
+        ``e_rms_nm``, ``e_mean_nm``, ``slew_limited_fraction``, ``u_hf_rms_v``,
+        ``error_peak_hz``/``error_peak_nm`` (the error's dominant line),
+        ``oscillation_hz``/``oscillation_nm`` (the dominant line of its
+        non-synchronous part, :func:`non_synchronous`), and ``limit_cycle``:
+        true when more than :data:`LC_SLEW_FRACTION` of the samples are
+        slew-limited or the oscillation line exceeds :data:`LC_LINE_NM`.
+    """
+    e = np.asarray(e_nm, dtype=float)
+    slew = slew_limited_fraction(slewed)
+    f_pk, a_pk = peak_line(e, period_s)
+    f_os, a_os = peak_line(non_synchronous(e, period_s, reference_period_s), period_s, LC_MIN_HZ)
+    return {"e_rms_nm": e_rms(e), "e_mean_nm": float(np.mean(e)) if e.size else float("nan"),
+            "slew_limited_fraction": slew, "u_hf_rms_v": u_hf_rms(u_v, period_s),
+            "error_peak_hz": f_pk, "error_peak_nm": a_pk, "oscillation_hz": f_os, "oscillation_nm": a_os,
+            "limit_cycle": bool(slew > LC_SLEW_FRACTION or a_os > LC_LINE_NM)}

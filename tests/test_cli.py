@@ -29,7 +29,7 @@ def test_design_json():
 
 @pytest.mark.parametrize("name, keys", [
     ("table1", {"rows", "stage", "window_s"}),
-    ("table2", {"smc_e_rms_nm", "pi_e_rms_nm", "ratio", "stage", "pi_tuning"}),
+    ("table2", {"smc", "pi", "smc_e_rms_nm", "pi_e_rms_nm", "ratio", "stage"}),
     ("derivatives", {"rows", "stage", "observer_time_unit_s"}),
 ])
 def test_experiment_json(name, keys):

@@ -449,7 +449,8 @@ def test_realtime_clock_reports_lateness(fake_daqmx, monkeypatch, conv):
         wait(bi, bf)
         time.sleep(0.05)  # >= 50 periods
         st = wait(bi, bf)
-        assert bi[IO_LATE] == 1
+        # late, and the edges missed counted from the clock: a sleep of 50 ms is at least 49 missed periods
+        assert bi[IO_LATE] >= 1 + 49
         assert st == (209802 if conv else -209803)
         v = read(bi, bf)
         assert bi[IO_STATUS] == 0 and v == 0.0

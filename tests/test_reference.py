@@ -130,38 +130,6 @@ def test_file_samples_held_exactly():
     np.testing.assert_array_equal(y, (np.arange(2000) // 20) % 7)
 
 
-@pytest.mark.parametrize("freqs", [[10.0], [10.0, 25.0]])
-def test_reference_derivative_matches_finite_differences(freqs):
-    Th = 1e-4
-    rp = ref.make_params("sine" if len(freqs) == 1 else "multisine", 312.5, 312.5, freqs,
-                         1.5 * math.pi, Th)
-    rs = ref.make_state(rp)
-    n = 1200
-    y = np.zeros(n)
-    d = np.zeros((n, 4))
-    for k in range(n):
-        y[k] = ref.reference_value(rp, rs, NOSAMP)
-        for o in range(4):
-            d[k, o] = ref.reference_derivative(rp, rs, NOSAMP, o)
-        ref.reference_advance(rp, rs)
-    np.testing.assert_allclose(d[:, 0], y, atol=1e-9)
-    k = np.arange(2, n - 2)
-    fd1 = (y[k + 1] - y[k - 1]) / (2 * Th)
-    fd2 = (y[k + 1] - 2 * y[k] + y[k - 1]) / Th**2
-    fd3 = (y[k + 2] - 2 * y[k + 1] + 2 * y[k - 1] - y[k - 2]) / (2 * Th**3)
-    wmax = 2 * np.pi * max(freqs)
-    for o, fd in ((1, fd1), (2, fd2), (3, fd3)):
-        scale = 312.5 * len(freqs) * wmax**o
-        # central differences err by O((ωT)^2) = 4e-5 at 10 Hz... 2.5e-4 at 25 Hz
-        np.testing.assert_allclose(d[k, o], fd, rtol=0, atol=2e-3 * scale)
-
-
-def test_reference_derivative_other_kinds():
-    rp = ref.make_params("triangle", 1.0, 2.0, [5.0], 1.5 * math.pi, T)
-    rs = ref.make_state(rp)
-    assert ref.reference_derivative(rp, rs, NOSAMP, 0) == ref.reference_value(rp, rs, NOSAMP)
-    assert ref.reference_derivative(rp, rs, NOSAMP, 1) == 0.0
-
 
 def test_step_fires_at_its_sample():
     rp = ref.make_params("step", 100.0, 50.0, [], 0.0, T, step_time_s=0.01)

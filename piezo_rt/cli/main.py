@@ -37,6 +37,8 @@ def build_parser():
     s.add_argument("--config", help="YAML config (default configs/sim.yaml)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="DIR", help="write PNG figures (needs matplotlib)")
+    s.add_argument("--amplitude-nm", type=float, metavar="A",
+                   help="table1: eq. (25) scaled to A (offset = amplitude = A; default 312.5)")
     s.set_defaults(fn=cmd_experiment)
 
     s = sub.add_parser("check", help="validate a config (exit 0 or 2)", epilog=EPILOG)

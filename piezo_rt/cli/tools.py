@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import metrics
 from ..errors import EXIT_DAQ, EXIT_OK, UsageError
 from .common import load_config, print_json
 
@@ -29,9 +30,7 @@ def cmd_design(args):
             "alpha": d.alpha, "method": d.method,
             "L": d.L.tolist(),
             "L_closed_form": obs.closed_form_gain(d.r, cfg.observer.delta, cfg.observer.mu, cfg.observer.xi).tolist(),
-            "riccati_residual_max": float(np.max(np.abs(obs.riccati_residual(
-                obs.riccati_q(d.r, cfg.observer.delta, cfg.observer.mu, cfg.observer.xi), d.r,
-                cfg.observer.delta, cfg.observer.mu, cfg.observer.xi)))),
+            "riccati_residual_max": d.riccati_residual,
             "poles_per_time_unit": [[p.real, p.imag] for p in d.poles],
             "poles_hz": d.poles_hz.tolist(),
             "discrete_poles_abs": np.abs(d.discrete_poles).tolist(),
@@ -64,25 +63,40 @@ def cmd_design(args):
 
 
 # ------------------------------------------------------------------ experiment
+#: the figures beside every e_rms (README, "What e_rms hides")
+_JUDGE_HEAD = f"{'slew %':>7} {'u_hf mV':>8} {'peak Hz':>8} {'peak nm':>8} {'LC':>4}  trip"
+
+
+def _judge_cells(r):
+    return (f"{100 * r['slew_limited_fraction']:7.2f} {1000 * r['u_hf_rms_v']:8.2f} {r['error_peak_hz']:8.1f} "
+            f"{r['error_peak_nm']:8.2f} {'yes' if r['limit_cycle'] else 'no':>4}  {r['trip'] or 'none'}")
+
+
 def _print_table1(res):
-    print(f"Table 1 on the simulated stage (law {res['law']}, e_rms over t in "
+    print(f"Table 1 on the simulated stage (law {res['law']}, y_r = A + A sin(2π f t + 1.5π), A = "
+          f"{res['amplitude_nm']:g} nm, e_% = e_rms / {res['span_nm']:g} nm; window "
           f"[{res['window_s'][0]:g}, {res['window_s'][1]:g}) s)")
-    print(f"{'f (Hz)':>8} {'e_rms (nm)':>11} {'e_% ':>7} | {'paper e_rms':>11} {'paper e_%':>9}")
+    print(f"{'f (Hz)':>7} {'e_rms nm':>10} {'e_%':>7} {'paper e_%':>9} " + _JUDGE_HEAD)
     for r in res["rows"]:
-        print(f"{r['f_hz']:8g} {r['e_rms_nm']:11.2f} {r['e_percent']:7.2f} | {r['paper_e_rms_nm']:11.1f} "
-              f"{r['paper_e_percent']:9.2f}")
-    print(f"grows with frequency: {res['grows_with_frequency']}; at or below the paper: {res['at_or_below_paper']}")
+        print(f"{r['f_hz']:7g} {r['e_rms_nm']:10.2f} {r['e_percent']:7.3f} {r['paper_e_percent']:9.2f} "
+              + _judge_cells(r))
+    print(f"at or below the paper: {res['at_or_below_paper']}; a limit cycle in any row: {res['limit_cycle']}")
 
 
 def _print_table2(res):
-    print(f"Table 2 on the simulated stage (multi-sine 1+10+50+100 Hz, e_rms over t in "
+    print(f"Table 2 on the simulated stage (multi-sine 1+10+50+100 Hz, window "
           f"[{res['window_s'][0]:g}, {res['window_s'][1]:g}) s)")
     p = res["paper"]
-    print(f"  LTR+SMC e_rms = {res['smc_e_rms_nm']:.2f} nm ({res['smc_e_percent']:.2f} %)   paper {p['smc_e_rms_nm']} nm")
-    print(f"  PI      e_rms = {res['pi_e_rms_nm']:.2f} nm ({res['pi_e_percent']:.2f} %)   paper {p['pi_e_rms_nm']} nm")
-    print(f"  SMC/PI        = {res['ratio']:.4f}                 paper {p['ratio']}")
+    print(f"{'':>22} {'e_rms nm':>10} {'e_%':>7} " + _JUDGE_HEAD)
+    rows = [(res["law"], res["smc"]), ("pi (paper's baseline)", res["pi"])]
+    if res.get("pi_feedforward"):
+        rows.append(("pi + feedforward", res["pi_feedforward"]))
+    for name, r in rows:
+        print(f"{name:>22} {r['e_rms_nm']:10.2f} {r['e_percent']:7.2f} " + _judge_cells(r))
+    extra = f", against pi + feedforward {res['ratio_pi_feedforward']:.4f}" if res.get("ratio_pi_feedforward") else ""
+    print(f"  ratio {res['ratio']:.4f} (paper {p['ratio']}: {p['smc_e_rms_nm']} / {p['pi_e_rms_nm']} nm){extra}")
     g = res["pi_gains"]
-    print(f"  PI gains K_P = {g['kp_v_per_nm']:.4g} V/nm, K_I = {g['ki_v_per_nm_s']:.4g} V/(nm s); {res['pi_tuning']}")
+    print(f"  PI gains K_P = {g['kp_v_per_nm']:.4g} V/nm, K_I = {g['ki_v_per_nm_s']:.4g} V/(nm s)")
 
 
 def _print_derivatives(res):
@@ -95,7 +109,7 @@ def _print_derivatives(res):
 
 
 def _print_stage(st):
-    print(f"stage: hysteresis {st['hysteresis_percent']:.2f} % at 625 nm, {st['hysteresis_full_stroke_percent']:.2f} % "
+    print(f"stage: hysteresis {st['hysteresis_percent']:.2f} % at {metrics.SPAN_NM:g} nm, {st['hysteresis_full_stroke_percent']:.2f} % "
           f"over the full stroke; noise {st['noise_nm_rms']:g} nm rms; AI LSB {st['ai_lsb_nm']:.3g} nm; stroke "
           f"{st['stroke_um']:g} µm; resonance {st['resonance_hz']:g} Hz, ζ = {st['damping_ratio']:g}; "
           f"{st['sample_rate_hz']:g} Hz")
@@ -109,8 +123,12 @@ def cmd_experiment(args):
             import matplotlib  # noqa: F401  (only to fail early with a clear message)
         except ImportError:
             raise UsageError("--plot needs matplotlib: pip install 'piezo_rt[plot]'") from None
-    fn = {"table1": E.table1, "table2": E.table2, "derivatives": E.derivatives}[args.name]
-    res = fn(cfg)
+    if args.amplitude_nm is not None and args.name != "table1":
+        raise UsageError("--amplitude-nm goes with table1")
+    if args.name == "table1":
+        res = E.table1(cfg, args.amplitude_nm if args.amplitude_nm is not None else 312.5)
+    else:
+        res = {"table2": E.table2, "derivatives": E.derivatives}[args.name](cfg)
     if args.name == "derivatives":
         res["stage"] = E.stage_figures(cfg)
     if args.plot:

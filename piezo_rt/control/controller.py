@@ -1,25 +1,42 @@
-"""The controller of one sample: error → observer → σ̂ → law (eqs. 16, 19, 20, 27) or PI.
+"""The controller of one sample: error → observer → σ̂ → law (eqs. 16, 19, 20, 27), PI, or open loop.
 
-The parameters that may change at run time live in one float64 vector ``lp``
-(:mod:`piezo_rt.control.layout`), so the hard loop can swap them between two
-samples; the observer's discrete matrices are fixed at design time
-(:mod:`piezo_rt.control.observer`).
+The laws (``controller.law``), each producing the command before the notch filters:
+
+``boundary_layer``  eq. (27): ``u = -ρ1 σ̂ - ρ2 σ̂/(|σ̂| + ε)`` (exactly the paper's, with feedforward off)
+``sgn``             eq. (20): ``u = -ρ1 σ̂ - ρ2 sgn(σ̂)``
+``tracking_smc``    eq. (27) + feedforward + integral action: ``u = u_ff - I - ρ1 σ̂ - ρ2 σ̂/(|σ̂| + ε)``,
+                    ``I += k_I e T`` unless the output limits hold it (the product's law)
+``pi``              the baseline: ``u = u_ff - K_P e - I``, ``I += K_I e T``
+``open_loop``       the reference is the command, in V (identification)
+
+The run-time parameters live in ``lp``, the design-time ones (observer, notch
+filters, the feedforward's inverse model) in ``od``
+(:mod:`piezo_rt.control.layout`). Missed samples (HWTSP's missed clock edges):
+the observer is rebased on the new error (no derivative spike from the jump)
+and the command blends from its held value over ``controller.resume_time_s``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .. import hysteresis
 from ..jit import kernel
+from . import filters
 from . import observer as obs
-from .baselines import pi_step
-from .layout import (CS_BUMP_V, CS_EHAT, CS_INT_E, CS_OBS, CS_PI_I, CS_SIGMA, CS_SIZE, LAW_BOUNDARY_LAYER,
-                     LAW_PI, LAW_SGN, LAWS, LP_BUMP_DECAY, LP_EPS, LP_KI, LP_KP, LP_LAMBDA_I, LP_LAW,
-                     LP_MAX_LATE_PER_S, LP_MAX_LATE_ROW, LP_NM_PER_V, LP_OFFSET_NM, LP_RAMP_SAMPLES, LP_RHO1,
-                     LP_RHO2, LP_SENSOR_MAX_V, LP_SENSOR_MIN_V, LP_SIZE, LP_SLEW_V, LP_T_S, LP_T_TAU,
-                     LP_U_MAX_V, LP_U_MIN_V)
+from .layout import (CS_BUMP_V, CS_E_LAST, CS_EHAT, CS_FF_PLAY, CS_INT_V, CS_NOTCH, CS_OBS, CS_RESUME_V,
+                     CS_SIGMA, CS_SIZE, CS_U_FF, CS_U_PRE, LAW_OPEN_LOOP, LAW_PI, LAW_SGN, LAW_TRACKING_SMC, LAWS,
+                     LP_BUMP_DECAY, LP_EPS, LP_FF_ON, LP_KI, LP_KI_SMC, LP_KP, LP_LAW, LP_MAX_ERROR_NM,
+                     LP_MAX_ERROR_SAMPLES, LP_MAX_LATE_PER_S, LP_MAX_LATE_ROW, LP_NM_PER_V, LP_OFFSET_NM,
+                     LP_RAMP_SAMPLES, LP_RESUME_DECAY, LP_RHO1, LP_RHO2, LP_SENSOR_MAX_V, LP_SENSOR_MIN_V, LP_SIZE,
+                     LP_SLEW_V, LP_T_S, LP_U_MAX_V, LP_U_MIN_V, LP_UHF_DECAY, LP_UHF_MAX_MS, MAX_FF_PLAY,
+                     OD_FF_AO_PER_V, OD_FF_GAIN, OD_FF_NM_PER_V, OD_FF_NPLAY, OD_FF_PREVIEW_S, OD_FF_R,
+                     OD_FF_W, OD_FF_W0, OD_HP, OD_NNOTCH, OD_NOTCH, OD_R, OD_XDC, ST_X, SS_SAT_DIR, BQ_SIZE)
 from .sensor import volts_to_nm
 from .smc import boundary_layer_law, sgn_law, sliding_variable
+
+def _decay(time_s, period_s):
+    return float(np.exp(-period_s / time_s)) if time_s > 0 else 0.0
 
 
 def loop_params(cfg):
@@ -30,16 +47,21 @@ def loop_params(cfg):
     lp[LP_LAW] = LAWS[c.law]
     lp[LP_RHO1], lp[LP_RHO2], lp[LP_EPS] = c.rho1, c.rho2, c.eps
     lp[LP_KP], lp[LP_KI] = c.pi.kp_v_per_nm, c.pi.ki_v_per_nm_s
+    lp[LP_KI_SMC] = c.ki_v_per_nm_s
     lp[LP_T_S] = T
-    lp[LP_BUMP_DECAY] = np.exp(-T / c.bump_time_s) if c.bump_time_s > 0 else 0.0
+    lp[LP_BUMP_DECAY] = _decay(c.bump_time_s, T)
+    lp[LP_RESUME_DECAY] = _decay(c.resume_time_s, T)
     lp[LP_U_MIN_V], lp[LP_U_MAX_V] = s.u_min_v, s.u_max_v
     lp[LP_SLEW_V] = s.slew_v_per_s * T
     lp[LP_SENSOR_MIN_V], lp[LP_SENSOR_MAX_V] = s.sensor_min_v, s.sensor_max_v
     lp[LP_NM_PER_V], lp[LP_OFFSET_NM] = cfg.sensor.nm_per_v, cfg.sensor.offset_nm
     lp[LP_MAX_LATE_ROW], lp[LP_MAX_LATE_PER_S] = s.max_late_in_row, s.max_late_per_s
     lp[LP_RAMP_SAMPLES] = s.ramp_down_s / T   # every exit ramps to 0 V over ramp_down_s
-    lp[LP_LAMBDA_I] = c.lambda_i
-    lp[LP_T_TAU] = T / c.time_unit_s
+    lp[LP_FF_ON] = 1.0 if c.feedforward.enabled else 0.0
+    lp[LP_MAX_ERROR_NM] = s.max_error_nm
+    lp[LP_MAX_ERROR_SAMPLES] = max(1.0, round(s.max_error_s / T))
+    lp[LP_UHF_MAX_MS] = s.max_u_hf_rms_v ** 2
+    lp[LP_UHF_DECAY] = _decay(s.u_hf_window_s, T)
     return lp
 
 
@@ -55,82 +77,183 @@ def design_observer(cfg, time_unit_s=None):
                       alpha=o.alpha, method=o.method)
 
 
+def design_vector(cfg, observer_design=None):
+    """``od``: the discrete observer and surface, notch filters, oscillation high-pass and feedforward of ``cfg``.
+
+    Parameters
+    ----------
+    cfg : Config
+    observer_design : ObserverDesign, optional
+        Default :func:`design_observer` of ``cfg``.
+    """
+    d = observer_design or design_observer(cfg)
+    od = obs.pack(d, surface_lambdas(cfg))
+    r = d.r
+    # a unit step of e, held, leaves the observer's state at (I - Ad)^-1 Bd[:, e]: the rebase after missed samples
+    od[OD_XDC:OD_XDC + r] = np.linalg.solve(np.eye(r) - d.Ad, d.Bd[:, 0])
+    T = cfg.period_s
+    fl = cfg.filters
+    od[OD_NNOTCH] = len(fl.notch_hz)
+    for i, (f, depth, width) in enumerate(zip(fl.notch_hz, fl.notch_depth_db, fl.notch_width_hz)):
+        od[OD_NOTCH + BQ_SIZE * i:OD_NOTCH + BQ_SIZE * (i + 1)] = filters.notch(f, depth, width, T)
+    od[OD_HP:OD_HP + BQ_SIZE] = filters.highpass(filters.U_HF_HZ, T)
+    ff = cfg.controller.feedforward
+    od[OD_FF_GAIN] = 1.0 / ff.gain_nm_per_v
+    od[OD_FF_PREVIEW_S] = ff.preview_s
+    if ff.hysteresis_inverse:
+        st = cfg.stage
+        w0, r_inv, w_inv = hysteresis.inverse_prandtl_ishlinskii(st.piezo.hysteresis)
+        if len(r_inv) > MAX_FF_PLAY:
+            raise ValueError(f"the inverse hysteresis has {len(r_inv)} operators, at most {MAX_FF_PLAY}")
+        od[OD_FF_NPLAY] = len(r_inv)
+        od[OD_FF_W0] = w0
+        od[OD_FF_AO_PER_V] = 1.0 / st.amplifier.gain
+        od[OD_FF_NM_PER_V] = st.piezo.nm_per_v
+        od[OD_FF_R:OD_FF_R + len(r_inv)] = r_inv
+        od[OD_FF_W:OD_FF_W + len(w_inv)] = w_inv
+    return od
+
+
 def new_state():
-    """A fresh controller state (observer at rest, no integral, no bump)."""
+    """A fresh controller state (observer at rest, no integral, no bump, filters at rest)."""
     return np.zeros(CS_SIZE)
 
 
 @kernel
-def law_value(lp, cs, sigma, e):
-    """Output of the law for σ̂ and e without the bump and without updating state, V."""
-    law = int(lp[LP_LAW])
-    if law == LAW_BOUNDARY_LAYER:
-        return boundary_layer_law(sigma, lp[LP_RHO1], lp[LP_RHO2], lp[LP_EPS])
-    if law == LAW_SGN:
-        return sgn_law(sigma, lp[LP_RHO1], lp[LP_RHO2])
-    return -(lp[LP_KP] * e + cs[CS_PI_I])
+def feedforward(lp, od, cs, yr_ahead_nm):
+    """Equivalent control (V): the command that puts the model stage on ``yr_ahead_nm`` (0 when off).
+
+    Linear: ``y_r / static gain``; with an identified Prandtl-Ishlinskii
+    hysteresis, its inverse (again play operators, ``OD_FF_*``) on the piezo
+    voltage the model needs. Its states advance every sample, also when off.
+    """
+    n = int(od[OD_FF_NPLAY])
+    if n == 0:
+        u = yr_ahead_nm * od[OD_FF_GAIN]
+    else:
+        yh = yr_ahead_nm / od[OD_FF_NM_PER_V]          # piezo-volt equivalent the model's hysteresis must output
+        v = od[OD_FF_W0] * yh
+        for i in range(n):
+            p = hysteresis.play(yh, cs[CS_FF_PLAY + i], od[OD_FF_R + i])
+            cs[CS_FF_PLAY + i] = p
+            v += od[OD_FF_W + i] * p
+        u = v * od[OD_FF_AO_PER_V]
+    cs[CS_U_FF] = u
+    return u * lp[LP_FF_ON]
 
 
 @kernel
-def control_step(lp, od, cs, ai_v, yr_nm, u_prev):
-    """One sample of the data path from sensor volts to the raw command.
+def law_term(lp, sigma, e):
+    """The law's feedback term, without feedforward and integral (V)."""
+    law = int(lp[LP_LAW])
+    if law == LAW_PI:
+        return -lp[LP_KP] * e
+    if law == LAW_SGN:
+        return sgn_law(sigma, lp[LP_RHO1], lp[LP_RHO2])
+    return boundary_layer_law(sigma, lp[LP_RHO1], lp[LP_RHO2], lp[LP_EPS])
+
+
+@kernel
+def command(lp, cs, sigma, e, u_ff):
+    """The command before the bump terms and the notch filters, from the law, the feedforward and the integral (V)."""
+    law = int(lp[LP_LAW])
+    u = u_ff + law_term(lp, sigma, e)
+    if law == LAW_TRACKING_SMC or law == LAW_PI:
+        u -= cs[CS_INT_V]
+    return u
+
+
+@kernel
+def integrate(lp, cs, ss, e):
+    """Advance the integral term ``I += k_I e T``, unless the output limits held the command that way last sample."""
+    law = int(lp[LP_LAW])
+    if law == LAW_PI:
+        ki = lp[LP_KI]
+    elif law == LAW_TRACKING_SMC:
+        ki = lp[LP_KI_SMC]
+    else:
+        return
+    di = ki * e * lp[LP_T_S]
+    if ss[SS_SAT_DIR] * (-di) > 0.0:       # the command moves by -dI: not further into a limit
+        return
+    cs[CS_INT_V] += di
+
+
+@kernel
+def notch_chain(od, cs, u):
+    """The notch filters on the command."""
+    for i in range(int(od[OD_NNOTCH])):
+        u = filters.biquad(od, OD_NOTCH + BQ_SIZE * i, cs, CS_NOTCH + 2 * i, u)
+    return u
+
+
+@kernel
+def control_step(lp, od, cs, ss, ai_v, yr_nm, yr_ahead_nm, u_prev, gap):
+    """One sample of the data path from sensor volts to the raw command (before the safety chain).
 
     sensor volts → nm (:func:`~piezo_rt.control.sensor.volts_to_nm`) → e = y - y_r →
-    observer (eq. 16) → σ̂ (eq. 19) → law (eq. 27, 20, or PI) + fading bump.
+    observer (eq. 16) → σ̂ (eq. 19) → law + feedforward - integral → bumps → notches.
 
     Parameters
     ----------
-    lp : ndarray
-        Loop parameters (``LP_*``).
-    od : ndarray
-        Packed observer design and surface (:func:`piezo_rt.control.observer.pack`).
-    cs : ndarray
-        Controller state (``CS_*``; the estimates Ê at ``CS_EHAT``, nm/τ^k).
+    lp, od, cs, ss : ndarray
+        Loop parameters, design vector, controller and safety state.
     ai_v : float
         Sensor sample, V.
-    yr_nm : float
-        Reference, nm.
+    yr_nm, yr_ahead_nm : float
+        Reference now, and ``feedforward.preview_s`` ahead, nm.
     u_prev : float
         Command applied over this sample (the observer's α·u term), V.
+    gap : int
+        Clock edges missed since the last sample (0 normally).
 
     Returns
     -------
     y_nm, e_nm, u_v : float
-        Position, error and raw command (before the safety chain).
+        Position, error and raw command.
     """
     y = volts_to_nm(ai_v, lp[LP_NM_PER_V], lp[LP_OFFSET_NM])
     e = y - yr_nm
+    if int(lp[LP_LAW]) == LAW_OPEN_LOOP:       # identification: the reference is the command
+        cs[CS_E_LAST] = e
+        cs[CS_U_PRE] = yr_nm
+        return y, e, yr_nm
+    if gap > 0:      # rebase: the observer takes the error's jump across the gap as if it had always been there
+        r = int(od[OD_R])
+        de = e - cs[CS_E_LAST]
+        for i in range(r):
+            cs[CS_OBS + ST_X + i] += od[OD_XDC + i] * de
     obs.observer_step(od, cs, CS_OBS, e, u_prev)
     sigma = sliding_variable(od, cs, CS_EHAT, e)
-    if lp[LP_LAMBDA_I] != 0.0:
-        # integral sliding surface (an extension, not in the paper): σ_I = σ̂ + λ_I ∫e dt, integrating
-        # only inside the boundary layer (no wind-up while the law is saturated)
-        if abs(sigma + lp[LP_LAMBDA_I] * cs[CS_INT_E]) < lp[LP_EPS]:
-            cs[CS_INT_E] += e * lp[LP_T_TAU]
-        sigma += lp[LP_LAMBDA_I] * cs[CS_INT_E]
     cs[CS_SIGMA] = sigma
-    if int(lp[LP_LAW]) == LAW_PI:
-        u, cs[CS_PI_I] = pi_step(cs[CS_PI_I], e, lp[LP_KP], lp[LP_KI], lp[LP_T_S], lp[LP_U_MIN_V], lp[LP_U_MAX_V])
-    else:
-        u = law_value(lp, cs, sigma, e)
-    u += cs[CS_BUMP_V]
+    integrate(lp, cs, ss, e)
+    u = command(lp, cs, sigma, e, feedforward(lp, od, cs, yr_ahead_nm))
+    if gap > 0:      # blend from the held command instead of stepping (the resonance would ring)
+        cs[CS_RESUME_V] += cs[CS_U_PRE] - (u + cs[CS_BUMP_V] + cs[CS_RESUME_V])
+    u += cs[CS_BUMP_V] + cs[CS_RESUME_V]
     cs[CS_BUMP_V] *= lp[LP_BUMP_DECAY]
-    return y, e, u
+    cs[CS_RESUME_V] *= lp[LP_RESUME_DECAY]
+    cs[CS_U_PRE] = u
+    cs[CS_E_LAST] = e
+    return y, e, notch_chain(od, cs, u)
 
 
 @kernel
-def bumpless_apply(lp, new_lp, cs, e_last, n):
-    """Switch to the parameters ``new_lp`` (first ``n`` entries) without an output step.
+def bumpless_apply(lp, new_lp, cs, n):
+    """Switch to the parameters ``new_lp`` (first ``n`` entries) without a step in the command.
 
-    Bumpless transfer: the law's output at the last σ̂ and e is computed with
-    the old and the new parameters; for PI the integral absorbs the difference,
-    for the SMC laws it goes into a bump term that fades with ``bump_time_s``.
+    The command at the last σ̂ and e is computed with the old and the new
+    parameters; a law with an integral absorbs the difference in it, the others
+    carry it in a bump term that fades with ``controller.bump_time_s``.
     """
     sigma = cs[CS_SIGMA]
-    u_old = law_value(lp, cs, sigma, e_last)
+    e = cs[CS_E_LAST]
+    u_old = command(lp, cs, sigma, e, cs[CS_U_FF] * lp[LP_FF_ON])
     for i in range(n):
         lp[i] = new_lp[i]
-    if int(lp[LP_LAW]) == LAW_PI:
-        cs[CS_PI_I] = -u_old - lp[LP_KP] * e_last
+    du = u_old - command(lp, cs, sigma, e, cs[CS_U_FF] * lp[LP_FF_ON])
+    law = int(lp[LP_LAW])
+    if law == LAW_TRACKING_SMC or law == LAW_PI:
+        cs[CS_INT_V] -= du
     else:
-        cs[CS_BUMP_V] += u_old - law_value(lp, cs, sigma, e_last)
+        cs[CS_BUMP_V] += du

@@ -151,6 +151,8 @@ class ObserverDesign:
         Discretisation method (one of :data:`METHODS`).
     L : ndarray, shape (r,)
         Continuous gain in 1/τ^k (eq. 17).
+    riccati_residual : float
+        Largest entry of the residual of eq. (17) for the ``Q`` behind ``L``.
     alpha : float
         α of eq. (16), in (nm/τ^r)/V; 0 drops the input term.
     poles : ndarray
@@ -166,6 +168,7 @@ class ObserverDesign:
     sample_period_s: float
     method: str
     L: np.ndarray
+    riccati_residual: float
     alpha: float
     poles: np.ndarray
     Ad: np.ndarray
@@ -258,7 +261,9 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
     ObserverDesignError
         When the discrete observer is not stable at this sample period.
     """
-    L = ltr_gain(r, delta, mu, xi)
+    Q = riccati_q(r, delta, mu, xi)
+    L = (Q[:, 0] / mu).copy()                      # L_r = Q C_r^T / μ
+    residual = float(np.max(np.abs(riccati_residual(Q, r, delta, mu, xi))))
     A, _, _, _ = continuous_observer(L, alpha, r)
     poles = np.sort_complex(np.linalg.eigvals(A))
     period = sample_period_s / time_unit_s
@@ -279,7 +284,7 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
             f"{fast_hz:.4g} Hz gives |pole|·T = {fastest * period:.3g} > {WARN_POLE_PERIOD}; "
             "the estimates of the higher derivatives lose accuracy")
     return ObserverDesign(r=int(r), time_unit_s=float(time_unit_s),
-                          sample_period_s=float(sample_period_s), method=method, L=L,
+                          sample_period_s=float(sample_period_s), method=method, L=L, riccati_residual=residual,
                           alpha=float(alpha), poles=poles, Ad=Ad, Bd=Bd, Cd=Cd, Dd=Dd,
                           warnings=tuple(warns))
 

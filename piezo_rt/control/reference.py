@@ -11,26 +11,29 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..config import REFERENCE_KINDS
 from ..jit import kernel
 
 SINE, STEP, TRIANGLE, SAMPLES = 0, 1, 2, 3
+#: the config's reference kinds (piezo_rt.config.REFERENCE_KINDS) and the shape each one is
 KINDS = {"sine": SINE, "multisine": SINE, "step": STEP, "triangle": TRIANGLE, "file": SAMPLES}
+assert set(KINDS) == set(REFERENCE_KINDS)
 MAX_FREQS = 8
 
 # rp layout
 RP_KIND, RP_OFFSET_NM, RP_AMPLITUDE_NM, RP_PHASE_RAD, RP_PERIOD_S, RP_SLEW_NM_S, \
-    RP_STEP_TIME_S, RP_SAMPLE_RATE_HZ, RP_NFREQ = range(9)
-RP_FREQ0 = 9
+    RP_STEP_TIME_S, RP_SAMPLE_RATE_HZ, RP_NFREQ, RP_STEP_SLEWED = range(10)
+RP_FREQ0 = 10
 RP_SIZE = RP_FREQ0 + MAX_FREQS
 # rs layout
-RS_T_S, RS_AMPLITUDE_NM, RS_OFFSET_NM, RS_INDEX = range(4)
-RS_PHASE0 = 4
+RS_T_S, RS_AMPLITUDE_NM, RS_OFFSET_NM, RS_INDEX, RS_STEP_NM = range(5)
+RS_PHASE0 = 5
 RS_K = RS_PHASE0 + MAX_FREQS     # sample counter: t = k T, not a sum of T (no drift)
 RS_SIZE = RS_K + 1
 
 
 def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
-                slew_nm_s=np.inf, step_time_s=0.0, sample_rate_hz=0.0):
+                slew_nm_s=np.inf, step_time_s=0.0, sample_rate_hz=0.0, step_slewed=False):
     """Pack a reference into its parameter vector ``rp``.
 
     Parameters
@@ -50,6 +53,8 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
         Time of the step (kind 'step').
     sample_rate_hz : float
         Rate of the samples (kind 'file').
+    step_slewed : bool
+        Kind 'step': move at ``slew_nm_s`` instead of jumping.
     """
     rp = np.zeros(RP_SIZE)
     rp[RP_KIND] = KINDS[kind]
@@ -60,6 +65,7 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     rp[RP_SLEW_NM_S] = slew_nm_s
     rp[RP_STEP_TIME_S] = step_time_s
     rp[RP_SAMPLE_RATE_HZ] = sample_rate_hz
+    rp[RP_STEP_SLEWED] = 1.0 if step_slewed else 0.0
     freqs = list(freqs_hz)
     if len(freqs) > MAX_FREQS:
         raise ValueError(f"at most {MAX_FREQS} frequencies, got {len(freqs)}")
@@ -68,13 +74,38 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     return rp
 
 
-def arrays(rcfg, period_s):
-    """``(rp, rs, samples)`` for a :class:`~piezo_rt.config.ReferenceConfig` at the sample period."""
+def arrays(rcfg, period_s, samples=None):
+    """``(rp, rs, samples)`` for a :class:`~piezo_rt.config.ReferenceConfig` at the sample period.
+
+    ``samples`` (kind ``file``) replaces reading ``reference.file``.
+    """
     rp = make_params(rcfg.kind, rcfg.offset_nm, rcfg.amplitude_nm, rcfg.freqs_hz, rcfg.phase_rad,
                      period_s, slew_nm_s=rcfg.slew_nm_s, step_time_s=rcfg.step_time_s,
-                     sample_rate_hz=rcfg.file_rate_hz)
-    samples = np.loadtxt(rcfg.file, dtype=float, ndmin=1) if rcfg.kind == "file" else np.zeros(1)
-    return rp, make_state(rp), samples
+                     sample_rate_hz=rcfg.file_rate_hz, step_slewed=rcfg.step_slewed)
+    if samples is None:
+        samples = np.loadtxt(rcfg.file, dtype=float, ndmin=1) if rcfg.kind == "file" else np.zeros(1)
+    return rp, make_state(rp), np.ascontiguousarray(samples, dtype=float)
+
+
+def period_s(rcfg):
+    """The reference's period (s), or None for a step: 1 / gcd of its frequencies, a file's length / rate."""
+    from fractions import Fraction
+    from math import gcd
+    if rcfg.kind == "step":
+        return None
+    if rcfg.kind == "file":
+        n = len(np.loadtxt(rcfg.file, dtype=float, ndmin=1))
+        return n / rcfg.file_rate_hz
+    fr = [Fraction(f).limit_denominator(1000) for f in rcfg.freqs_hz if f > 0]
+    if not fr:
+        return None
+    num = 0
+    den = 1
+    for f in fr:
+        den = den * f.denominator // gcd(den, f.denominator)
+    for f in fr:
+        num = gcd(num, f.numerator * (den // f.denominator))
+    return float(den / num)
 
 
 def make_state(rp):
@@ -97,28 +128,37 @@ def _slew(now, target, step):
 
 
 @kernel
-def reference_value(rp, rs, samples):
-    """``y_r`` at the current state, nm (does not advance)."""
+def reference_ahead(rp, rs, samples, ahead_s):
+    """``y_r`` at ``ahead_s`` after the current state, nm (does not advance; the feedforward's preview)."""
     kind = int(rp[RP_KIND])
     amp = rs[RS_AMPLITUDE_NM]
     off = rs[RS_OFFSET_NM]
     if kind == SINE:
         acc = 0.0
         for i in range(int(rp[RP_NFREQ])):
-            acc += np.sin(rs[RS_PHASE0 + i])
+            acc += np.sin(rs[RS_PHASE0 + i] + 2.0 * np.pi * rp[RP_FREQ0 + i] * ahead_s)
         return off + amp * acc
-    if kind == STEP:  # half a sample of tolerance: the step lands on the sample nearest step_time_s
-        return off + (amp if rs[RS_T_S] >= rp[RP_STEP_TIME_S] - 0.5 * rp[RP_PERIOD_S] else 0.0)
+    if kind == STEP:
+        if rp[RP_STEP_SLEWED] != 0.0:
+            return off + rs[RS_STEP_NM]
+        # half a sample of tolerance: the step lands on the sample nearest step_time_s
+        return off + (amp if rs[RS_T_S] + ahead_s >= rp[RP_STEP_TIME_S] - 0.5 * rp[RP_PERIOD_S] else 0.0)
     if kind == TRIANGLE:
         # phase measured like the sine: 1.5π is the bottom, 0.5π the top
-        ph = (rs[RS_PHASE0] - 1.5 * np.pi) / (2 * np.pi)
+        ph = (rs[RS_PHASE0] + 2.0 * np.pi * rp[RP_FREQ0] * ahead_s - 1.5 * np.pi) / (2 * np.pi)
         ph = ph - np.floor(ph)
         tri = 4.0 * ph - 1.0 if ph < 0.5 else 3.0 - 4.0 * ph
         return off + amp * tri
     # SAMPLES, played at their own rate, held between samples, repeated
     n = samples.shape[0]
-    i = int(rs[RS_INDEX]) % n
-    return off + amp * samples[i]
+    i = int(rs[RS_INDEX]) if ahead_s == 0.0 else int(np.floor((rs[RS_T_S] + ahead_s) * rp[RP_SAMPLE_RATE_HZ] + 1e-9))
+    return off + amp * samples[i % n]
+
+
+@kernel
+def reference_value(rp, rs, samples):
+    """``y_r`` at the current state, nm (does not advance)."""
+    return reference_ahead(rp, rs, samples, 0.0)
 
 
 @kernel
@@ -137,6 +177,9 @@ def reference_advance(rp, rs):
     k = rs[RS_K] + 1.0
     rs[RS_K] = k
     rs[RS_T_S] = k * T
+    if rp[RP_STEP_SLEWED] != 0.0:
+        target = rs[RS_AMPLITUDE_NM] if k * T >= rp[RP_STEP_TIME_S] - 0.5 * T else 0.0
+        rs[RS_STEP_NM] = _slew(rs[RS_STEP_NM], target, step)
     if rp[RP_SAMPLE_RATE_HZ] > 0.0:
         rs[RS_INDEX] = np.floor(k * T * rp[RP_SAMPLE_RATE_HZ] + 1e-9)
 
@@ -147,21 +190,3 @@ def reference_step(rp, rs, samples):
     y = reference_value(rp, rs, samples)
     reference_advance(rp, rs)
     return y
-
-
-@kernel
-def reference_derivative(rp, rs, samples, order):
-    """Analytic ``d^k y_r/dt^k`` (nm/s^k) of a sine/multi-sine at the current state.
-
-    Returns 0 for the other kinds when ``order >= 1`` (piecewise constant or
-    piecewise linear references are not differentiable everywhere).
-    """
-    if int(rp[RP_KIND]) != SINE:
-        return reference_value(rp, rs, samples) if order == 0 else 0.0
-    acc = 0.0
-    for i in range(int(rp[RP_NFREQ])):
-        w = 2.0 * np.pi * rp[RP_FREQ0 + i]
-        acc += w**order * np.sin(rs[RS_PHASE0 + i] + order * 0.5 * np.pi)
-    if order == 0:
-        return rs[RS_OFFSET_NM] + rs[RS_AMPLITUDE_NM] * acc
-    return rs[RS_AMPLITUDE_NM] * acc

@@ -102,7 +102,7 @@ class Daemon:
         self.design = ctl.design_observer(cfg)           # raises on an unusable design, before any I/O
         for w in self.design.warnings:
             log.warning("observer: %s", w)
-        self.od = obs.pack(self.design, ctl.surface_lambdas(cfg))
+        self.od = ctl.design_vector(cfg, self.design)
         self.lp = ctl.loop_params(cfg)
         self.rp, self.rs, self.samples = ref.arrays(cfg.reference, cfg.period_s)
         self.cs = ctl.new_state()

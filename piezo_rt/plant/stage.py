@@ -27,18 +27,22 @@ import numpy as np
 from numba import carray
 from scipy import linalg
 
+from ..config import HYSTERESIS_MODELS
+from ..hysteresis import play
 from ..jit import kernel
 
 MAX_PLAY = 16
 MAX_CREEP = 4
-HYST_NONE, HYST_PI, HYST_BOUC_WEN = 0, 1, 2
+MAX_DELAY = 8
+HYST_MODELS = {name: code for code, name in enumerate(HYSTERESIS_MODELS)}
+HYST_NONE, HYST_PI, HYST_BOUC_WEN = HYST_MODELS["none"], HYST_MODELS["prandtl_ishlinskii"], HYST_MODELS["bouc_wen"]
 
 # ---- parameter vector layout ------------------------------------------------
 (P_T_S, P_SUBSTEPS, P_AO_LSB_V, P_AO_MIN_V, P_AO_MAX_V, P_AMP_GAIN, P_AMP_MIN_V, P_AMP_MAX_V,
  P_AMP_DECAY, P_NM_PER_V, P_HYST_MODEL, P_RATE_S_PER_V, P_NPLAY, P_BW_A, P_BW_B, P_BW_G, P_BW_DP,
  P_NCREEP, P_PHI00, P_PHI01, P_PHI10, P_PHI11, P_GAM0, P_GAM1, P_SENS_DECAY, P_SENS_NM_PER_V,
  P_SENS_OFFSET_V, P_NOISE_NM, P_AI_LSB_V, P_AI_MIN_V, P_AI_MAX_V, P_OMEGA_N, P_ZETA, P_OMEGA_S,
- P_H_S) = range(35)
+ P_H_S, P_DELAY) = range(36)
 P_PLAY_R = 40
 P_PLAY_W = P_PLAY_R + MAX_PLAY
 P_PLAY_W0 = P_PLAY_W + MAX_PLAY
@@ -53,9 +57,11 @@ P_SIZE = P_NOISE_TABLE + NOISE_TABLE_SIZE
 # ---- state vector layout ------------------------------------------------------
 (S_AO_ACTIVE_V, S_AO_PENDING_V, S_AMP_V, S_HYST_IN_V, S_BW_H, S_YH_NM, S_X_NM, S_XDOT_NM_S,
  S_PS_NM, S_AI_V, S_T_S, S_RNG) = range(12)
+S_FIFO_POS = 12
 S_PLAY = 16
 S_CREEP = S_PLAY + MAX_PLAY
-S_SIZE = S_CREEP + MAX_CREEP
+S_FIFO = S_CREEP + MAX_CREEP      # the AO path's extra delay
+S_SIZE = S_FIFO + MAX_DELAY
 
 
 def quantise_lsb(range_min_v, range_max_v, bits):
@@ -103,6 +109,7 @@ def build(cfg, daq, period_s):
     p[P_H_S] = h
     p[P_INV_H] = 1.0 / h
     p[P_SUBSTEPS] = sub
+    p[P_DELAY] = cfg.extra_delay_samples
     p[P_AO_LSB_V] = quantise_lsb(daq.ao_min_v, daq.ao_max_v, daq.ao_bits) if daq.ao_bits else 0.0
     p[P_AO_MIN_V], p[P_AO_MAX_V] = daq.ao_min_v, daq.ao_max_v
     a = cfg.amplifier
@@ -112,7 +119,7 @@ def build(cfg, daq, period_s):
     pz = cfg.piezo
     p[P_NM_PER_V] = pz.nm_per_v
     hy = pz.hysteresis
-    p[P_HYST_MODEL] = {"none": HYST_NONE, "prandtl_ishlinskii": HYST_PI, "bouc_wen": HYST_BOUC_WEN}[hy.model]
+    p[P_HYST_MODEL] = HYST_MODELS[hy.model]
     p[P_RATE_S_PER_V] = hy.rate_s_per_v
     r = np.asarray(hy.thresholds_v, dtype=float)
     w = np.asarray(hy.weights, dtype=float)
@@ -178,18 +185,6 @@ def quantise(v, lsb, vmin, vmax):
 
 
 @kernel
-def play(v, y_prev, r):
-    """Play (backlash) operator of threshold ``r``: ``max(v - r, min(v + r, y_prev))``."""
-    lo = v - r
-    hi = v + r
-    if y_prev < lo:
-        return lo
-    if y_prev > hi:
-        return hi
-    return y_prev
-
-
-@kernel
 def hysteresis(p, s, v, dv):
     """Hysteresis of the piezo on the amplifier output ``v`` (V), output in V-equivalent.
 
@@ -247,14 +242,34 @@ def stage_advance(p, s):
 
 
 @kernel
-def stage_clock_edge(p, s):
-    """Clock edge: sample the AI (returned, V) and make the pending AO active."""
+def _delayed(p, s, v):
+    """The AO value that becomes active now, when ``v`` is the one written last cycle (extra delay FIFO)."""
+    d = int(p[P_DELAY])
+    if d == 0:
+        return v
+    pos = int(s[S_FIFO_POS])
+    out = s[S_FIFO + pos]
+    s[S_FIFO + pos] = v
+    s[S_FIFO_POS] = (pos + 1) % d
+    return out
+
+
+@kernel
+def sample_ai(p, s):
+    """The AI sample of the sensor now (V): E-509 output, noise, quantisation."""
     v = s[S_PS_NM] / p[P_SENS_NM_PER_V] + p[P_SENS_OFFSET_V]
     if p[P_NOISE_NM] > 0.0:
         v += noise_sample(p, s) * p[P_NOISE_NM] / p[P_SENS_NM_PER_V]
     v = quantise(v, p[P_AI_LSB_V], p[P_AI_MIN_V], p[P_AI_MAX_V])
     s[S_AI_V] = v
-    s[S_AO_ACTIVE_V] = s[S_AO_PENDING_V]
+    return v
+
+
+@kernel
+def stage_clock_edge(p, s):
+    """Clock edge: sample the AI (returned, V) and make the pending AO active (after the extra delay)."""
+    v = sample_ai(p, s)
+    s[S_AO_ACTIVE_V] = _delayed(p, s, s[S_AO_PENDING_V])
     return v
 
 
@@ -300,10 +315,10 @@ def _stage_callback(p_ptr, s_ptr, ao_v):
     p = carray(p_ptr, (P_SIZE,))
     s = carray(s_ptr, (S_SIZE,))
     q = quantise(ao_v, p[P_AO_LSB_V], p[P_AO_MIN_V], p[P_AO_MAX_V])
-    s[S_AO_ACTIVE_V] = q
+    s[S_AO_ACTIVE_V] = _delayed(p, s, q)
     s[S_AO_PENDING_V] = q
     stage_advance(p, s)
-    return stage_clock_edge(p, s)
+    return sample_ai(p, s)
 
 
 _callback = None

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import DriverError
 from ..jit import kernel
+from . import clock
 from .backend import Backend
 from .ccall import c_function
 from .layout import BACKEND_DAQMX, IO_LATE, IO_RESERVED, IO_STATUS
@@ -28,7 +29,8 @@ _log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------- layout / constants
 # bi after the I/O protocol's slots
-BI_AI_TASK, BI_AO_TASK, BI_FN_WAIT, BI_FN_READ, BI_FN_WRITE, BI_ISLATE = range(IO_RESERVED, IO_RESERVED + 6)
+(BI_AI_TASK, BI_AO_TASK, BI_FN_WAIT, BI_FN_READ, BI_FN_WRITE, BI_ISLATE, BI_FN_GETTIME, BI_PERIOD_NS, BI_LAST_NS,
+ BI_TS_SEC, BI_TS_NSEC) = range(IO_RESERVED, IO_RESERVED + 11)
 BI_SIZE = 16
 BF_TIMEOUT, BF_READ_VALUE = range(IO_RESERVED, IO_RESERVED + 2)
 BF_SIZE = 8
@@ -251,10 +253,11 @@ def daqmx_wait(bi, bf):
     Parameters
     ----------
     bi : int64[:]
-        Backend state (see module docstring); ``bi[IO_LATE]`` is set to 1 if the
-        driver reported isLate, else 0.
+        Backend state; ``bi[IO_LATE]`` is 0 on time, else 1 plus the clock edges
+        missed since the last wait (DAQmx says only isLate: the edges are counted
+        from CLOCK_MONOTONIC between the two returns).
     bf : float64[:]
-        Backend state; ``bf[4]`` is the timeout in seconds.
+        Backend state; ``bf[BF_TIMEOUT]`` is the timeout in seconds.
 
     Returns
     -------
@@ -263,7 +266,17 @@ def daqmx_wait(bi, bf):
     """
     bi[BI_ISLATE] = 0
     st = _c_wait(bi[BI_FN_WAIT], bi[BI_AI_TASK], bf[BF_TIMEOUT], bi.ctypes.data + 8 * BI_ISLATE)
-    bi[IO_LATE] = 1 if (bi[BI_ISLATE] & 0xFFFFFFFF) != 0 else 0
+    clock.c_clock_gettime(bi[BI_FN_GETTIME], clock.CLOCK_MONOTONIC, bi.ctypes.data + 8 * BI_TS_SEC)
+    now = bi[BI_TS_SEC] * 1000000000 + bi[BI_TS_NSEC]
+    late = 0
+    if (bi[BI_ISLATE] & 0xFFFFFFFF) != 0:
+        late = 1
+        if bi[BI_LAST_NS] > 0:
+            missed = (now - bi[BI_LAST_NS] + bi[BI_PERIOD_NS] // 2) // bi[BI_PERIOD_NS] - 1
+            if missed > 0:
+                late += missed
+    bi[BI_LAST_NS] = now
+    bi[IO_LATE] = late
     return np.int64(st)
 
 
@@ -434,6 +447,8 @@ class DaqmxBackend(Backend):
         bi[BI_FN_WAIT] = _address("DAQmxWaitForNextSampleClock")
         bi[BI_FN_READ] = _address("DAQmxReadAnalogScalarF64")
         bi[BI_FN_WRITE] = _address("DAQmxWriteAnalogScalarF64")
+        bi[BI_FN_GETTIME] = clock.addresses()[0]
+        bi[BI_PERIOD_NS] = int(round(1e9 / rate))
         if not (bi[BI_FN_WAIT] and bi[BI_FN_READ] and bi[BI_FN_WRITE]):
             self.close()
             raise DaqmxError(-200452, "the driver lacks WaitForNextSampleClock/ReadAnalogScalarF64/"

@@ -24,15 +24,16 @@ IO_RESERVED = 4
 # ---- ctl: int64 control and counters
 (C_STOP, C_STATE, C_SAMPLES, C_LATE, C_MISSED, C_TRIP, C_TRIP_STATUS, C_HEARTBEAT, C_PARAM_SEQ,
  C_PARAM_APPLIED, C_MAX_SAMPLES, C_WARNINGS, C_LAST_WARNING, C_TELEMETRY, C_DAQ_ERRORS, C_RAMP_START,
- C_BACKPRESSURE, C_EDGES, C_LAST_WRITE_OK) = range(19)
+ C_BACKPRESSURE, C_EDGES, C_LAST_WRITE_OK, C_SETTLE_EDGES, C_TRACK_N, C_SLEW_N, C_RESUMES) = range(23)
 C_SIZE = 24
 STATE_INIT, STATE_RUNNING, STATE_RAMPING, STATE_STOPPED = range(4)
 STATE_NAMES = {STATE_INIT: "starting", STATE_RUNNING: "running", STATE_RAMPING: "ramping to 0 V",
                STATE_STOPPED: "stopped"}
 
-# ---- st: float64 last values
-T_U_V, T_Y_NM, T_YR_NM, T_E_NM, T_SIGMA, T_T_S, T_LAT_MAX_US = range(7)
-T_SIZE = 8
+# ---- st: float64 last values, and the run's sums: e² and e over the tracking samples after C_SETTLE_EDGES
+# (C_TRACK_N of them), the command's rms above 1 kHz now and its largest
+T_U_V, T_Y_NM, T_YR_NM, T_E_NM, T_SIGMA, T_T_S, T_LAT_MAX_US, T_E2_SUM, T_E_SUM, T_UHF_RMS_V, T_UHF_MAX_V = range(11)
+T_SIZE = 16
 
 # ---- tbuf: int64 clock scratch
 TB_FN, TB_SEC, TB_NSEC = range(3)

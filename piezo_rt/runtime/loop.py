@@ -35,10 +35,11 @@ from . import telemetry as tl
 from .daqmx import DaqmxBackend, daqmx_read, daqmx_wait, daqmx_write
 from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_DAQ_ERRORS, C_EDGES, C_HEARTBEAT, C_LAST_WARNING,
                      C_LAST_WRITE_OK, C_LATE, C_MAX_SAMPLES, C_MISSED, C_PARAM_APPLIED, C_PARAM_SEQ,
-                     C_RAMP_START, C_SAMPLES, C_SIZE, C_STATE, C_STOP, C_TELEMETRY, C_TRIP, C_TRIP_STATUS,
-                     C_WARNINGS, HIST_BINS, IO_EDGE_NS, IO_LATE, IO_STATUS, MAX_DAQ_ERRORS, STATE_RAMPING,
-                     STATE_RUNNING, STATE_STOPPED, T_E_NM, T_LAT_MAX_US, T_SIGMA, T_SIZE, T_T_S, T_U_V,
-                     T_Y_NM, T_YR_NM, TB_FN, TB_NSEC, TB_SEC, TB_SIZE)
+                     C_RAMP_START, C_RESUMES, C_SAMPLES, C_SETTLE_EDGES, C_SIZE, C_SLEW_N, C_STATE, C_STOP,
+                     C_TELEMETRY, C_TRACK_N, C_TRIP, C_TRIP_STATUS, C_WARNINGS, HIST_BINS, IO_EDGE_NS, IO_LATE,
+                     IO_STATUS, MAX_DAQ_ERRORS, STATE_RAMPING, STATE_RUNNING, STATE_STOPPED, T_E2_SUM, T_E_NM,
+                     T_E_SUM, T_LAT_MAX_US, T_SIGMA, T_SIZE, T_T_S, T_U_V, T_UHF_MAX_V, T_UHF_RMS_V, T_Y_NM,
+                     T_YR_NM, TB_FN, TB_NSEC, TB_SEC, TB_SIZE)
 from .simdaq import SimBackend, sim_read, sim_wait, sim_write
 
 
@@ -113,7 +114,6 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
     calls Python.
     """
     u_prev = 0.0
-    e_last = 0.0
     ramping = False
     zero_held = 0
     io_errors = 0
@@ -145,7 +145,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         # ---- parameters, between two samples (bumpless)
         seq = atomic.load_acquire(ctl, C_PARAM_SEQ)
         if seq != ctl[C_PARAM_APPLIED] and not ramping:
-            ctl_.bumpless_apply(lp, pend_lp, cs, e_last, nlp)
+            ctl_.bumpless_apply(lp, pend_lp, cs, nlp)
             for i in range(nrp):
                 rp[i] = pend_rp[i]
             atomic.store_release(ctl, C_PARAM_APPLIED, seq)
@@ -159,33 +159,43 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
                 ramping = True
         # ---- data path: reference, trips, controller, safety
         yr = ref.reference_value(rp, rs, samples)
+        yr_ahead = yr
+        if lp[cl.LP_FF_ON] != 0.0 and od[cl.OD_FF_PREVIEW_S] > 0.0:
+            yr_ahead = ref.reference_ahead(rp, rs, samples, od[cl.OD_FF_PREVIEW_S])
         flags = 0
         if late > 0:
             flags |= cl.FLAG_LATE
+        if skipped > 0:
+            flags |= cl.FLAG_RESUME
+            ctl[C_RESUMES] += 1
         if not ramping:
             trip = safety.check_input(lp, ss, ai_v, late)
             if trip != 0:
                 ctl[C_TRIP] = trip
                 ramping = True
         if ai_v == ai_v:
-            y, e, u = ctl_.control_step(lp, od, cs, ai_v, yr, u_prev)
+            y, e, u = ctl_.control_step(lp, od, cs, ss, ai_v, yr, yr_ahead, u_prev, skipped)
         else:
             y, e, u = np.nan, np.nan, np.nan
         if not ramping and u != u:
             ctl[C_TRIP] = cl.TRIP_NAN
             ramping = True
+        if not ramping:
+            u = safety.limit_output(lp, ss, u, u_prev)
+            flags |= int(ss[cl.SS_FLAGS])
+            trip = safety.check_motion(lp, od, ss, e, u)
+            if trip != 0:
+                ctl[C_TRIP] = trip
+                ramping = True
         if ramping:
             if ctl[C_STATE] != STATE_RAMPING:
                 ctl[C_STATE] = STATE_RAMPING
                 ctl[C_RAMP_START] = k
                 step = safety.ramp_step(lp, u_prev)
             u = safety.ramp_toward_zero(u_prev, step)
-            flags |= cl.FLAG_RAMP
+            flags = (flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) | cl.FLAG_RAMP
             if ctl[C_TRIP] != 0 and ctl[C_TRIP] != cl.TRIP_STOP:
                 flags |= cl.FLAG_TRIP
-        else:
-            u = safety.limit_output(lp, ss, u, u_prev)
-            flags |= int(ss[cl.SS_FLAGS])
         # ---- actuator
         wst = io_write(kind, bi, bf, u)
         ctl[C_LAST_WRITE_OK] = 1 if wst >= 0 else 0
@@ -218,6 +228,16 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         if late > 0:
             ctl[C_LATE] += 1
             ctl[C_MISSED] += late
+        if not ramping and e == e and edge >= ctl[C_SETTLE_EDGES]:     # the run's e_rms, from sums kept here
+            ctl[C_TRACK_N] += 1
+            st[T_E2_SUM] += e * e
+            st[T_E_SUM] += e
+            if flags & cl.FLAG_SLEW:
+                ctl[C_SLEW_N] += 1
+        uhf = np.sqrt(ss[cl.SS_UHF_MS])
+        st[T_UHF_RMS_V] = uhf
+        if not ramping and uhf > st[T_UHF_MAX_V]:
+            st[T_UHF_MAX_V] = uhf
         st[T_U_V] = u
         st[T_Y_NM] = y
         st[T_YR_NM] = yr
@@ -225,8 +245,6 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         st[T_SIGMA] = cs[cl.CS_SIGMA]
         st[T_T_S] = t_s
         u_prev = u
-        if e == e:
-            e_last = e
         ref.reference_advance(rp, rs)
         k += 1
         ctl[C_SAMPLES] = k
@@ -279,8 +297,9 @@ def run(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, pend_rp
 class SimulatedRun:
     """The hard loop on a fresh simulated stage, set up once and run by calling it.
 
-    For the daemon's JIT warm-up and the benchmarks: everything is built in the
-    constructor, so that ``run()`` is only the compiled loop.
+    For the offline simulation (:mod:`piezo_rt.runtime.offline`), the daemon's
+    JIT warm-up and the benchmarks: everything is built in the constructor, so
+    that calling it is only the compiled loop.
 
     Parameters
     ----------
@@ -291,20 +310,28 @@ class SimulatedRun:
     ring : telemetry.Ring, optional
         Telemetry ring; default a small one, with telemetry off.
     od : ndarray, optional
-        Packed observer design (default: designed from ``cfg``).
+        Design vector (default: :func:`~piezo_rt.control.controller.design_vector` of ``cfg``).
+    faults : str, optional
+        Fault drills of the simulated backend (``PIEZO_RT_SIM_FAULTS`` syntax); default none.
+    samples : ndarray, optional
+        The reference's samples (kind ``file``), instead of reading ``reference.file``.
+    settle_s : float, optional
+        The run's e_rms sums start after this much time (s).
     """
 
-    def __init__(self, cfg, n_edges, ring=None, od=None):
+    def __init__(self, cfg, n_edges, ring=None, od=None, faults="", samples=None, settle_s=0.0):
         from .. import config as C
-        from ..control import observer as obs
         self.cfg = C.replace(cfg, **{"daq.backend": "sim"})
-        self.backend = SimBackend(self.cfg, faults="")
+        self.backend = SimBackend(self.cfg, faults=faults)
         self.kind, self.bi, self.bf = self.backend.open()
-        self.od = obs.pack(ctl_.design_observer(self.cfg), ctl_.surface_lambdas(self.cfg)) if od is None else od
+        self.od = ctl_.design_vector(self.cfg) if od is None else od
         self.lp = ctl_.loop_params(self.cfg)
-        self.rp, self.rs, self.samples = ref.arrays(self.cfg.reference, self.cfg.period_s)
+        self.rp, self.rs, smp = ref.arrays(self.cfg.reference, self.cfg.period_s, samples=samples)
+        self.samples = smp
+        self.cs, self.ss = ctl_.new_state(), safety.new_state(self.lp)
         self.ctl, self.st, self.hist, self.tbuf = new_control()
         self.ctl[C_MAX_SAMPLES] = n_edges
+        self.ctl[C_SETTLE_EDGES] = int(round(settle_s / self.cfg.period_s))
         self.ctl[C_TELEMETRY] = 1 if ring is not None else 0
         self.ring = ring if ring is not None else tl.Ring(64)
 
@@ -312,6 +339,6 @@ class SimulatedRun:
         """Run the loop to its end; returns the loop samples run."""
         if self.cfg.daq.clock == "realtime":
             self.backend.start_clock()
-        return run(self.kind, self.bi, self.bf, self.lp, self.od, self.rp, self.rs, self.samples,
-                         ctl_.new_state(), safety.new_state(self.lp), self.ctl, self.st, self.lp.copy(),
-                         self.rp.copy(), self.ring.data, self.ring.idx, self.hist, self.tbuf)
+        return run(self.kind, self.bi, self.bf, self.lp, self.od, self.rp, self.rs, self.samples, self.cs, self.ss,
+                   self.ctl, self.st, self.lp.copy(), self.rp.copy(), self.ring.data, self.ring.idx, self.hist,
+                   self.tbuf)

@@ -1,126 +1,173 @@
-"""Offline closed loop: controller + simulated stage, as fast as possible (experiments, tuning).
+"""The closed loop offline, as fast as the CPU allows: the hard loop itself on the simulated backend.
 
-:func:`simulate` runs the per-sample data path of the hard loop
-(sensor volts → nm → error → observer → σ̂ → law → safety → volts) against
-the simulated stage with the hardware-timed single-point timing (the command
-written in cycle k acts from edge k+1), and records every sample. It is what
-``piezo-rt experiment`` and the ``sim_closed_loop`` benchmark run.
+:func:`simulate` runs :func:`piezo_rt.runtime.loop.hard_loop` — the very function
+the daemon runs, late samples, fault drills, trips and the ramp to 0 V
+included — with the simulated backend's virtual clock and a telemetry ring
+large enough for the whole run, and returns the recorded samples. What the
+experiments and the tuning measure is what runs on the rig.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from .. import config as C
 from .. import metrics
-from ..control import controller as ctl
 from ..control import layout as cl
-from ..control import observer as obs
 from ..control import reference as ref
-from ..control import safety
 from ..jit import kernel
 from ..plant import stage as stg
-
-
-@kernel
-def simulate_kernel(n, lp, od, rp, rs, samples, p, s, cs, ss,
-                    rec_y, rec_yr, rec_u, rec_sigma, rec_ehat, rec_true, dtrue, record_every):
-    """Run ``n`` samples. Returns the sample index of a trip (or n) and the trip code.
-
-    Records every ``record_every``-th sample into the ``rec_*`` arrays (``rec_true``
-    holds the noise-free error and its analytic derivatives, nm/s^k).
-    """
-    r = rec_ehat.shape[1]
-    u_prev = 0.0
-    j = 0
-    for k in range(n):
-        # clock edge k: AI sampled, the command written in cycle k-1 becomes active
-        ai_v = stg.stage_clock_edge(p, s)
-        yr = ref.reference_value(rp, rs, samples)
-        trip = safety.check_input(lp, ss, ai_v, 0)
-        if trip != 0:
-            return k, trip
-        y, e, u = ctl.control_step(lp, od, cs, ai_v, yr, u_prev)
-        if u != u:
-            return k, cl.TRIP_NAN
-        u = safety.limit_output(lp, ss, u, u_prev)
-        stg.stage_write(p, s, u)
-        if k % record_every == 0 and j < rec_y.shape[0]:
-            rec_y[j] = y
-            rec_yr[j] = yr
-            rec_u[j] = u
-            rec_sigma[j] = cs[cl.CS_SIGMA]
-            for i in range(r):
-                rec_ehat[j, i] = cs[cl.CS_EHAT + i]
-            stg.clean_position_derivatives(p, s, dtrue)
-            for i in range(4):
-                rec_true[j, i] = dtrue[i] - ref.reference_derivative(rp, rs, samples, i)
-            j += 1
-        u_prev = u
-        ref.reference_advance(rp, rs)
-        # the stage moves over [t_k, t_k+1] with the command active since edge k
-        stg.stage_advance(p, s)
-    return n, 0
+from . import layout as rl
+from . import telemetry as tl
+from .loop import SimulatedRun
+from .simdaq import BF_S, BF_SIZE, sim_read, sim_wait, sim_write
 
 
 @dataclass
-class SimResult:
-    """Recorded run: time and signals (recorded samples), trip information."""
+class Record:
+    """A simulated run: every sample's signals (telemetry fields), and how it ended.
 
+    Attributes
+    ----------
+    cfg : Config
+    t_s, y_nm, yr_nm, e_nm, u_v, sigma : ndarray
+        Per sample (clock time, position, reference, error, command, σ̂).
+    e_hat : ndarray, shape (n, 4)
+        The observer's estimates, nm/τ^k.
+    flags : ndarray of int
+        Telemetry flag bits (:data:`piezo_rt.control.layout.FLAG_NAMES`).
+    trip : int
+        Trip code (0: none; ``TRIP_STOP`` is the end of the run, not a trip).
+    trip_t_s : float
+        When the trip began the ramp (NaN without one).
+    """
+
+    cfg: object
     t_s: np.ndarray
     y_nm: np.ndarray
     yr_nm: np.ndarray
+    e_nm: np.ndarray
     u_v: np.ndarray
     sigma: np.ndarray
     e_hat: np.ndarray
-    e_true: np.ndarray
-    samples: int
+    flags: np.ndarray
     trip: int
+    trip_t_s: float
 
     @property
-    def e_nm(self):
-        return self.y_nm - self.yr_nm
+    def tripped(self):
+        """Whether a safety trip ended the run."""
+        return self.trip not in cl.TRIPS_NORMAL
 
     def window(self, t0_s, t1_s=np.inf):
-        """Mask of the recorded samples in ``[t0, t1)``."""
-        return metrics.window(self.t_s, t0_s, t1_s)
+        """Mask of the tracking samples (no ramp) in ``[t0, t1)``."""
+        return metrics.window(self.t_s, t0_s, t1_s) & ((self.flags & cl.FLAG_RAMP) == 0)
 
     def e_rms_nm(self, t0_s, t1_s=np.inf):
-        """RMS of the measured error over ``[t0, t1)``."""
-        return metrics.e_rms(self.e_nm[self.window(t0_s, t1_s)])
+        """RMS of the measured error over ``[t0, t1)``; infinite after a trip."""
+        return math.inf if self.tripped else metrics.e_rms(self.e_nm[self.window(t0_s, t1_s)])
+
+    def judge(self, t0_s, t1_s=np.inf):
+        """The figures of :func:`piezo_rt.metrics.judge` over ``[t0, t1)``, with the trip.
+
+        After a trip, the figures are those of the samples before it (why it tripped), e_rms infinite.
+        """
+        m = self.window(t0_s, t1_s)
+        if self.tripped:
+            m = self.window(min(t0_s, 0.5 * self.trip_t_s), self.trip_t_s)
+        out = metrics.judge(self.e_nm[m], self.u_v[m], (self.flags[m] & cl.FLAG_SLEW) != 0, self.cfg.period_s,
+                            ref.period_s(self.cfg.reference))
+        out["trip"] = cl.TRIP_NAMES[self.trip] if self.tripped else None
+        if self.tripped:
+            out["e_rms_nm"] = math.inf
+            out["trip_t_s"] = self.trip_t_s
+        return out
+
+
+def simulate(cfg, duration_s, faults="", samples=None, seed=None, od=None):
+    """Run the hard loop for ``duration_s`` on the simulated stage of ``cfg``, from rest. Returns a :class:`Record`.
+
+    Parameters
+    ----------
+    cfg : Config
+    duration_s : float
+        Clock time to run (then the ramp to 0 V, recorded too).
+    faults : str, optional
+        Fault drills (``PIEZO_RT_SIM_FAULTS`` syntax: ``missed@N:M``, ``stalls@N:M:P:K``, ...).
+    samples : ndarray, optional
+        Reference samples (kind ``file``) instead of ``reference.file``.
+    seed : int, optional
+        The stage's noise seed (default ``stage.seed``).
+    od : ndarray, optional
+        A design vector (default from ``cfg``).
+    """
+    over = {"daq.backend": "sim", "daq.clock": "virtual"}
+    if seed is not None:
+        over["stage.seed"] = int(seed)
+    cfg = C.replace(cfg, **over)
+    n = int(round(duration_s / cfg.period_s))
+    extra = int(cfg.safety.ramp_down_s / cfg.period_s) + 64
+    ring = tl.Ring(n + extra)
+    run = SimulatedRun(cfg, n, ring=ring, od=od, faults=faults, samples=samples)
+    run.ctl[rl.C_BACKPRESSURE] = 0
+    run()
+    rows = ring.data[:int(ring.idx[tl.I_WRITTEN])]
+    trip = int(run.ctl[rl.C_TRIP])
+    if trip not in cl.TRIPS_NORMAL:
+        trip_t = float(rows[int(run.ctl[rl.C_RAMP_START]), tl.F_T_S])
+    else:
+        trip_t = math.nan
+    ehat = rows[:, tl.F_E_HAT0:tl.F_E_HAT3 + 1]
+    return Record(cfg=cfg, t_s=rows[:, tl.F_T_S].copy(), y_nm=rows[:, tl.F_Y_NM].copy(),
+                  yr_nm=rows[:, tl.F_YR_NM].copy(), e_nm=rows[:, tl.F_E_NM].copy(), u_v=rows[:, tl.F_U_V].copy(),
+                  sigma=rows[:, tl.F_SIGMA_HAT].copy(), e_hat=ehat.copy(),
+                  flags=rows[:, tl.F_FLAGS].astype(np.int64), trip=trip, trip_t_s=trip_t)
 
 
 class Simulation:
-    """A configured closed loop on the simulated stage, reusable for several runs."""
+    """A configured closed loop on the simulated stage, reusable for several runs.
+
+    Parameters
+    ----------
+    cfg : Config
+    observer_design : ObserverDesign, optional
+        Use this observer instead of designing the config's.
+    """
 
     def __init__(self, cfg, observer_design=None):
+        from ..control import controller as ctl
         self.cfg = cfg
-        self.T = cfg.period_s
-        self.design = observer_design or ctl.design_observer(cfg)
-        self.lam = ctl.surface_lambdas(cfg)
-        self.od = obs.pack(self.design, self.lam)
-        self.lp = ctl.loop_params(cfg)
-        self.stage = stg.build(cfg.stage, cfg.daq, self.T)
+        self.od = ctl.design_vector(cfg, observer_design)
 
-    def run(self, duration_s, record_every=1, seed=None):
-        """Simulate ``duration_s`` seconds from rest. Returns a :class:`SimResult`."""
-        cfg = self.cfg
-        n = int(round(duration_s / self.T))
-        d = self.design
-        r = d.r
-        rp, rs, samples = ref.arrays(cfg.reference, self.T)
-        s = self.stage.new_state(cfg.stage.seed if seed is None else seed)
-        m = (n + record_every - 1) // record_every
-        rec = dict(y=np.zeros(m), yr=np.zeros(m), u=np.zeros(m), sigma=np.zeros(m),
-                   ehat=np.zeros((m, r)), true=np.zeros((m, 4)))
-        cs = ctl.new_state()
-        ss = safety.new_state(self.lp)
-        k, trip = simulate_kernel(n, self.lp, self.od, rp, rs, samples, self.stage.params, s, cs, ss,
-                                  rec["y"], rec["yr"], rec["u"], rec["sigma"], rec["ehat"], rec["true"],
-                                  np.zeros(4), record_every)
-        t = np.arange(m) * self.T * record_every
-        used = (k + record_every - 1) // record_every
-        return SimResult(t_s=t[:used], y_nm=rec["y"][:used], yr_nm=rec["yr"][:used], u_v=rec["u"][:used],
-                         sigma=rec["sigma"][:used], e_hat=rec["ehat"][:used], e_true=rec["true"][:used],
-                         samples=int(k), trip=int(trip))
+    def run(self, duration_s, seed=None, faults="", samples=None):
+        """Simulate ``duration_s`` seconds from rest. Returns a :class:`Record`."""
+        return simulate(self.cfg, duration_s, faults=faults, samples=samples, seed=seed, od=self.od)
+
+
+@kernel
+def _replay(bi, bf, u, clean):
+    """Drive the simulated backend with the commands ``u`` (same timing as the loop); the noise-free position."""
+    s = bf[BF_S:BF_SIZE]
+    for k in range(u.shape[0]):
+        sim_wait(bi, bf)
+        sim_read(bi, bf)
+        clean[k] = s[stg.S_PS_NM]
+        sim_write(bi, bf, u[k])
+
+
+def clean_position(record):
+    """The sensed position of a run's stage without sensor noise and AI quantisation (nm), by replaying its commands.
+
+    The stage is deterministic and the noise only enters the measurement, so the
+    same commands move it the same way (for runs without fault drills).
+    """
+    from .simdaq import SimBackend
+    cfg = record.cfg
+    be = SimBackend(C.replace(cfg, **{"daq.clock": "virtual"}), faults="")
+    _, bi, bf = be.open()
+    clean = np.zeros(len(record.u_v))
+    _replay(bi, bf, np.ascontiguousarray(record.u_v), clean)
+    return clean

@@ -19,7 +19,8 @@ I/O protocol (:mod:`piezo_rt.runtime.backend`): ``sim_wait(bi, bf) -> status``
 Fault drills for tests and commissioning, from the environment variable
 ``PIEZO_RT_SIM_FAULTS`` (comma list, cycles counted from 0):
 ``nan@N`` (the read of cycle N is NaN), ``range@N`` (the read from cycle N on is
-11 V), ``missed@N:M`` (cycle N misses M clock edges).
+11 V), ``missed@N:M`` (cycle N misses M clock edges: a stall of M periods),
+``stalls@N:M:P:K`` (K stalls of M edges, every P cycles from cycle N).
 """
 
 from __future__ import annotations
@@ -37,8 +38,8 @@ from .layout import BACKEND_SIM, IO_EDGE_NS, IO_LATE, IO_RESERVED, IO_STATUS
 CLOCK_VIRTUAL, CLOCK_REALTIME = 0, 1
 # bi layout, after the I/O protocol's slots
 (BI_CLOCK, BI_FN_GETTIME, BI_FN_SLEEP, BI_PERIOD_NS, BI_DEADLINE_NS, BI_TS_SEC, BI_TS_NSEC, BI_CYCLE,
- BI_MISSED, BI_FAULT_NAN_AT, BI_FAULT_RANGE_AT, BI_FAULT_MISSED_AT, BI_FAULT_MISSED_N, BI_POLL) = \
-    range(IO_RESERVED, IO_RESERVED + 14)
+ BI_MISSED, BI_FAULT_NAN_AT, BI_FAULT_RANGE_AT, BI_STALL_AT, BI_STALL_N, BI_POLL, BI_STALL_EVERY, BI_STALL_COUNT) = \
+    range(IO_RESERVED, IO_RESERVED + 16)
 BI_SIZE = 24
 # bf layout
 BF_AI_V = IO_RESERVED
@@ -56,13 +57,19 @@ def parse_faults(text):
             name, at = item.split("@")
             if name == "missed":
                 n, m = at.split(":")
-                out["missed"] = (int(n), int(m))
+                out["stalls"] = (int(n), int(m), 1, 1)
+            elif name == "stalls":
+                n, m, every, count = at.split(":")
+                out["stalls"] = (int(n), int(m), int(every), int(count))
+                if int(every) < 1 or int(m) < 0 or int(count) < 0:
+                    raise ValueError
             elif name in ("nan", "range"):
                 out[name] = int(at)
             else:
                 raise ValueError
         except ValueError:
-            raise ValueError(f"PIEZO_RT_SIM_FAULTS: {item!r} is not allowed: use nan@N, range@N or missed@N:M")
+            raise ValueError(f"PIEZO_RT_SIM_FAULTS: {item!r} is not allowed: use nan@N, range@N, missed@N:M or "
+                             "stalls@N:M:P:K") from None
     return out
 
 
@@ -107,9 +114,10 @@ def sim_wait(bi, bf):
         bi[IO_EDGE_NS] = deadline
     else:
         late = 0
-    if cyc == bi[BI_FAULT_MISSED_AT]:
-        extra += bi[BI_FAULT_MISSED_N]
-        late += bi[BI_FAULT_MISSED_N]
+    d = cyc - bi[BI_STALL_AT]
+    if bi[BI_STALL_COUNT] > 0 and d >= 0 and d % bi[BI_STALL_EVERY] == 0 and d // bi[BI_STALL_EVERY] < bi[BI_STALL_COUNT]:
+        extra += bi[BI_STALL_N]      # a stall of N periods: the cycle is late and N edges passed unseen
+        late = (late if late > 0 else 1) + bi[BI_STALL_N]
     for _ in range(extra):  # HWTSP: the clock keeps running, the output is held
         _tick(bf)
     _tick(bf)
@@ -170,8 +178,8 @@ class SimBackend(Backend):
         bi[BI_POLL] = 1 if self.cfg.daq.wait_mode == "poll" else 0
         bi[BI_FAULT_NAN_AT] = self.faults.get("nan", NO_FAULT)
         bi[BI_FAULT_RANGE_AT] = self.faults.get("range", NO_FAULT)
-        m = self.faults.get("missed", (NO_FAULT, 0))
-        bi[BI_FAULT_MISSED_AT], bi[BI_FAULT_MISSED_N] = m
+        bi[BI_STALL_AT], bi[BI_STALL_N], bi[BI_STALL_EVERY], bi[BI_STALL_COUNT] = \
+            self.faults.get("stalls", (NO_FAULT, 0, 1, 0))
         bf[:] = 0.0
         bf[BF_P:BF_S] = self.model.params
         bf[BF_S:BF_SIZE] = self.model.new_state(self.cfg.stage.seed)

@@ -25,7 +25,6 @@ import numpy as np
 from .. import config as C
 from ..control import controller as ctl
 from ..control import layout as cl
-from ..control import observer as obs
 from ..control import reference as ref
 from ..control import safety
 from ..control.sensor import volts_to_nm
@@ -72,11 +71,17 @@ def machine_info():
 
 # ------------------------------------------------------------------ step
 @kernel
-def _step_kernel(lp, od, cs, e, out):
+def _step_kernel(lp, od, cs, ss, e, out):
     u_prev = 0.0
     for k in range(e.shape[0]):
-        y, ee, u = ctl.control_step(lp, od, cs, e[k], 0.0, u_prev)
+        y, ee, u = ctl.control_step(lp, od, cs, ss, e[k], 0.0, 0.0, u_prev, 0)
         out[k] = u
+
+
+def _eq27_config(cfg):
+    """``cfg`` with the paper's law alone: eq. (27) on σ̂ of the observer, no feedforward, no notch."""
+    return C.replace(cfg, **{"controller.law": "boundary_layer", "controller.feedforward.enabled": False,
+                             "filters.notch_hz": [], "filters.notch_depth_db": [], "filters.notch_width_hz": []})
 
 
 def step_numpy(cfg, design, e_v):
@@ -98,18 +103,20 @@ def step_numpy(cfg, design, e_v):
 
 
 def bench_step(cfg, n, repeats):
+    cfg = _eq27_config(cfg)
     d = ctl.design_observer(cfg)
-    od = obs.pack(d, ctl.surface_lambdas(cfg))
+    od = ctl.design_vector(cfg, d)
     lp = ctl.loop_params(cfg)
     rng = np.random.default_rng(0)
     e_v = 0.01 * np.sin(np.arange(n) * 1e-3) + 1e-4 * rng.standard_normal(n)
     out = np.zeros(n)
-    _step_kernel(lp, od, ctl.new_state(), e_v[:10], out[:10])
-    t_fast = _median_time(lambda: _step_kernel(lp, od, ctl.new_state(), e_v, out), repeats)
+    ss = safety.new_state(lp)
+    _step_kernel(lp, od, ctl.new_state(), ss, e_v[:10], out[:10])
+    t_fast = _median_time(lambda: _step_kernel(lp, od, ctl.new_state(), ss, e_v, out), repeats)
     n_np = min(n, 20000)
     ref = step_numpy(cfg, d, e_v[:n_np])
     t_np = _median_time(lambda: step_numpy(cfg, d, e_v[:n_np]), max(1, repeats // 2))
-    _step_kernel(lp, od, ctl.new_state(), e_v, out)
+    _step_kernel(lp, od, ctl.new_state(), ss, e_v, out)
     err = float(np.max(np.abs(out[:n_np] - ref)))
     if err > 1e-12:
         raise AssertionError(f"step: numba and NumPy outputs differ by {err:g} V")
@@ -163,10 +170,10 @@ def closed_loop_numpy(cfg, n):
 
 
 def bench_sim(cfg, seconds, repeats):
-    c = sine_config(cfg, [1.0])
+    c = sine_config(_eq27_config(cfg), [1.0])
     S = Simulation(c)
-    S.run(0.01, record_every=10**9)
-    t = _median_time(lambda: S.run(seconds, record_every=10**9), repeats)
+    S.run(0.01)
+    t = _median_time(lambda: S.run(seconds), repeats)
     rate = seconds * c.daq.sample_rate_hz / t
     n_np = 4000
     t_np = _median_time(lambda: closed_loop_numpy(c, n_np), max(1, repeats // 2))
@@ -180,8 +187,7 @@ def bench_loop_step(cfg, n, repeats):
     """The hard loop's own cost per sample, telemetry on, on the virtual simulated backend minus the stage."""
     from ..runtime.simdaq import SimBackend
     c = C.replace(cfg, **{"daq.backend": "sim", "daq.clock": "virtual"})
-    d = ctl.design_observer(c)
-    od = obs.pack(d, ctl.surface_lambdas(c))
+    od = ctl.design_vector(c)
 
     # a ring of the daemon's size (2 s at 20 kHz = 40000 rows), touched as mlockall leaves it, and runs
     # short enough that it never fills (no consumer here)
@@ -219,9 +225,11 @@ def bench_loop_step(cfg, n, repeats):
             sim_wait(bi, bf)
             v = sim_read(bi, bf)
             yr = ref.reference_value(rp, rs, smp)
+            ya = ref.reference_ahead(rp, rs, smp, od[cl.OD_FF_PREVIEW_S])
             safety.check_input(lp, ss, v, 0)
-            y, e, u_raw = ctl.control_step(lp, od, cs, v, yr, u)
+            y, e, u_raw = ctl.control_step(lp, od, cs, ss, v, yr, ya, u, 0)
             u = safety.limit_output(lp, ss, u_raw, u)
+            safety.check_motion(lp, od, ss, e, u)
             sim_write(bi, bf, u)
             tl.ring_push(ring.data, ring.idx, k, k * c.period_s, y, yr, e, u, cs[cl.CS_SIGMA], 0.0, 0.0, 0.0,
                          0.0, 0.0, 0.0)

@@ -18,11 +18,10 @@ from ..control import observer as obs
 from ..control.baselines import lowpass_difference_step, lowpass_differentiator_design
 from ..jit import kernel
 from ..plant import stage as stg
-from ..runtime.offline import Simulation
+from ..runtime.offline import Simulation, clean_position
 
 PAPER_TABLE1 = {1.0: 14.7, 10.0: 25.7, 50.0: 56.8, 100.0: 92.8}   # e_rms, nm (Table 1)
 PAPER_TABLE2 = {"smc_e_rms_nm": 97.8, "pi_e_rms_nm": 149.3, "ratio": 0.6579}  # Table 2
-SPAN_NM = metrics.SPAN_NM
 MULTISINE_HZ = (1.0, 10.0, 50.0, 100.0)
 LPF_Q_RAD_S = 20 * math.pi  # eq. 26: q = 20π
 
@@ -89,7 +88,7 @@ def stage_figures(cfg):
     stroke_um = a.piezo.nm_per_v * a.amplifier.gain * cfg.safety.u_max_v / 1000.0
     ai_lsb_nm = (d.ai_max_v - d.ai_min_v) / 2**d.ai_bits * a.sensor.nm_per_v if d.ai_bits else 0.0
     return {
-        "hysteresis_percent": round(hysteresis_percent(cfg, SPAN_NM), 3),
+        "hysteresis_percent": round(hysteresis_percent(cfg, metrics.SPAN_NM), 3),
         "hysteresis_full_stroke_percent": round(hysteresis_percent(cfg, stroke_um * 1000.0), 3),
         "noise_nm_rms": a.sensor.noise_nm_rms,
         "ai_lsb_nm": round(ai_lsb_nm, 4),
@@ -104,69 +103,71 @@ def stage_figures(cfg):
     }
 
 
-def sine_config(cfg, freqs, **extra):
-    """``cfg`` with the eq. (25) reference at ``freqs`` (one: sine, several: the multi-sine y_m)."""
+def sine_config(cfg, freqs, amplitude_nm=312.5, **extra):
+    """``cfg`` with the eq. (25) reference at ``freqs`` (one: sine, several: the multi-sine y_m).
+
+    ``y_r = A + A sin(2π f t + 1.5π)`` with ``A = amplitude_nm`` (eq. 25: 312.5 nm): offset = amplitude.
+    """
     kind = "sine" if len(freqs) == 1 else "multisine"
     return C.replace(cfg, **{"reference.kind": kind, "reference.freqs_hz": list(freqs),
-                             "reference.offset_nm": 312.5, "reference.amplitude_nm": 312.5,
+                             "reference.offset_nm": amplitude_nm, "reference.amplitude_nm": amplitude_nm,
                              "reference.phase_rad": 1.5 * math.pi}, **extra)
 
 
-def _run(cfg):
+def run_row(cfg, span_nm):
+    """Run ``cfg`` for the experiment's duration; its figures over the steady-state window (one table row)."""
     r = Simulation(cfg).run(run_duration(cfg))
     t0, t1 = steady_window(cfg)
-    e = r.e_rms_nm(t0, t1) if r.trip == 0 else math.inf
-    return r, e
-
-
-def _e_mean(cfg, r):
-    t0, t1 = steady_window(cfg)
-    return float(np.mean(r.e_nm[r.window(t0, t1)]))
-
-
-def _layer_fraction(cfg, r):
-    """Fraction of the window's samples with |σ̂| > ε (outside the boundary layer)."""
-    t0, t1 = steady_window(cfg)
-    m = r.window(t0, t1)
-    return float(np.mean(np.abs(r.sigma[m]) > cfg.controller.eps))
+    row = r.judge(t0, t1)
+    row["e_percent"] = metrics.e_percent(row["e_rms_nm"], span_nm)
+    return r, {k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v) for k, v in row.items()}
 
 
 # ----------------------------------------------------------------- Table 1
-def table1(cfg):
-    """e_rms and e_percent of the eq. (25) sine at 1, 10, 50, 100 Hz (Table 1)."""
+def table1(cfg, amplitude_nm=312.5):
+    """e_rms and e_percent of the eq. (25) sine at 1, 10, 50, 100 Hz (Table 1), scaled to ``amplitude_nm``.
+
+    e_percent is e_rms over the span ``2 A`` (the paper's 625 nm at ``A = 312.5``),
+    compared with the paper's e_percent at each frequency.
+    """
+    span = 2.0 * amplitude_nm
     rows = []
     for f, paper in PAPER_TABLE1.items():
-        c = sine_config(cfg, [f])
-        r, e = _run(c)
-        rows.append({"f_hz": f, "e_rms_nm": round(e, 3), "e_percent": round(100 * e / SPAN_NM, 3),
-                     "paper_e_rms_nm": paper, "paper_e_percent": round(100 * paper / SPAN_NM, 2),
-                     "e_mean_nm": round(_e_mean(c, r), 3), "trip": r.trip,
-                     "outside_layer_fraction": round(_layer_fraction(c, r), 4)})
+        _, row = run_row(sine_config(cfg, [f], amplitude_nm), span)
+        row.update(f_hz=f, paper_e_rms_nm=paper, paper_e_percent=round(metrics.e_percent(paper), 2))
+        rows.append(row)
     t0, t1 = steady_window(cfg)
-    return {"experiment": "table1", "law": cfg.controller.law, "window_s": [t0, t1], "rows": rows,
-            "grows_with_frequency": bool(all(a["e_rms_nm"] < b["e_rms_nm"] for a, b in zip(rows, rows[1:]))),
-            "at_or_below_paper": bool(all(x["e_rms_nm"] <= x["paper_e_rms_nm"] for x in rows)),
+    return {"experiment": "table1", "law": cfg.controller.law, "amplitude_nm": amplitude_nm, "span_nm": span,
+            "window_s": [t0, t1], "rows": rows,
+            "at_or_below_paper": bool(all(x["e_percent"] <= x["paper_e_percent"] for x in rows)),
+            "limit_cycle": bool(any(x["limit_cycle"] for x in rows)),
             "stage": stage_figures(cfg)}
 
 
 # ----------------------------------------------------------------- Table 2
 def table2(cfg):
-    """LTR+SMC against PI on the multi-sine y_m (Table 2)."""
+    """The config's law against the PI baseline on the multi-sine y_m (Table 2).
+
+    The PI runs with the config's PI gains and notch filters and, as the paper's
+    baseline, without feedforward; a second PI row gives it the config's
+    feedforward too.
+    """
     c = sine_config(cfg, MULTISINE_HZ)
-    r_smc, e_smc = _run(C.replace(c, **{"controller.law": cfg.controller.law if cfg.controller.law != "pi"
-                                        else "boundary_layer"}))
-    r_pi, e_pi = _run(C.replace(c, **{"controller.law": "pi"}))
+    law = cfg.controller.law if cfg.controller.law not in ("pi", "open_loop") else "tracking_smc"
+    _, smc = run_row(C.replace(c, **{"controller.law": law}), metrics.SPAN_NM)
+    _, pi = run_row(C.replace(c, **{"controller.law": "pi", "controller.feedforward.enabled": False}),
+                    metrics.SPAN_NM)
+    pi_ff = None
+    if cfg.controller.feedforward.enabled:
+        _, pi_ff = run_row(C.replace(c, **{"controller.law": "pi"}), metrics.SPAN_NM)
     t0, t1 = steady_window(cfg)
-    return {"experiment": "table2", "window_s": [t0, t1],
-            "smc_e_rms_nm": round(e_smc, 3), "pi_e_rms_nm": round(e_pi, 3),
-            "smc_e_percent": round(100 * e_smc / SPAN_NM, 3), "pi_e_percent": round(100 * e_pi / SPAN_NM, 3),
-            "ratio": round(e_smc / e_pi, 4) if e_pi > 0 else math.inf,
+    ratio = smc["e_rms_nm"] / pi["e_rms_nm"] if pi["e_rms_nm"] > 0 else math.inf
+    return {"experiment": "table2", "law": law, "window_s": [t0, t1], "smc": smc, "pi": pi, "pi_feedforward": pi_ff,
+            "smc_e_rms_nm": smc["e_rms_nm"], "pi_e_rms_nm": pi["e_rms_nm"], "ratio": round(ratio, 4),
+            "ratio_pi_feedforward": round(smc["e_rms_nm"] / pi_ff["e_rms_nm"], 4) if pi_ff else None,
             "pi_gains": {"kp_v_per_nm": cfg.controller.pi.kp_v_per_nm,
                          "ki_v_per_nm_s": cfg.controller.pi.ki_v_per_nm_s},
-            "pi_tuning": "least e_rms on this stage and reference: `piezo-rt tune pi CONFIG` "
-                         "(log grid, then Nelder-Mead), gains stored in the config",
-            "paper": PAPER_TABLE2, "smc_trip": r_smc.trip, "pi_trip": r_pi.trip,
-            "stage": stage_figures(cfg)}
+            "paper": PAPER_TABLE2, "stage": stage_figures(cfg)}
 
 
 # ----------------------------------------------------------------- Figs. 7-8
@@ -242,13 +243,13 @@ def derivatives(cfg):
     ltr, lpf = estimate_derivatives(cfg, r.e_nm, tau)
     t0, t1 = steady_window(c)
     m = r.window(t0, t1)
-    truth = band_limited_derivatives(r.e_true[m, 0], cfg.period_s, cfg.experiment.derivatives_band_hz)
+    e_clean = clean_position(r) - r.yr_nm       # the simulator's noise-free error
+    truth = band_limited_derivatives(e_clean[m], cfg.period_s, cfg.experiment.derivatives_band_hz)
     rows = []
     for k in range(4):
         true = truth[:, k]
-        rows.append({"order": k, "true_rms": float(np.sqrt(np.mean(true**2))),
-                     "ltr_rms": float(np.sqrt(np.mean((ltr[m, k] - true) ** 2))),
-                     "lpf_rms": float(np.sqrt(np.mean((lpf[m, k] - true) ** 2)))})
+        rows.append({"order": k, "true_rms": metrics.e_rms(true),
+                     "ltr_rms": metrics.e_rms(ltr[m, k] - true), "lpf_rms": metrics.e_rms(lpf[m, k] - true)})
     for row in rows:
         row["lpf_over_ltr"] = row["lpf_rms"] / row["ltr_rms"] if row["ltr_rms"] > 0 else math.inf
     xi = cfg.experiment.derivatives_xi
@@ -256,6 +257,6 @@ def derivatives(cfg):
     return {"experiment": "derivatives", "units": "nm/s^k", "window_s": [t0, t1],
             "observer_time_unit_s": tau, "observer_xi": xi, "observer_poles_hz": sorted(set(np.round(d.poles_hz, 3).tolist())),
             "tracking_time_unit_s": cfg.controller.time_unit_s, "lpf_q_rad_s": LPF_Q_RAD_S,
-            "error_rms_nm": float(np.sqrt(np.mean(r.e_nm[m] ** 2))), "truth_band_hz": cfg.experiment.derivatives_band_hz,
+            "error_rms_nm": metrics.e_rms(r.e_nm[m]), "truth_band_hz": cfg.experiment.derivatives_band_hz,
             "rows": rows,
-            "_series": {"t_s": r.t_s, "e_nm": r.e_nm, "true": r.e_true, "ltr": ltr, "lpf": lpf}}
+            "_series": {"t_s": r.t_s, "e_nm": r.e_nm, "e_clean_nm": e_clean, "ltr": ltr, "lpf": lpf}}

@@ -129,7 +129,7 @@ def _plot_derivatives(cfg, res, out):
     t0, t1 = res["window_s"]
     t = np.asarray(s["t_s"])
     m = (t >= t0) & (t < t1)
-    truth = E.band_limited_derivatives(np.asarray(s["true"])[m, 0], cfg.period_s,
+    truth = E.band_limited_derivatives(np.asarray(s["e_clean_nm"])[m], cfg.period_s,
                                        cfg.experiment.derivatives_band_hz)
     band = cfg.experiment.derivatives_band_hz
     tw = t[m]
@@ -177,10 +177,11 @@ def _plot_table1(cfg, res, out):
     fig = _figure(figsize=(11, 7.5), layout="constrained")
     axes = fig.subplots(2, 2).ravel()
     fig.suptitle(f"Fig. 9 — tracking of eq. (25), {_law_label(cfg.controller.law)}, end of the e_rms window")
+    amp = res.get("amplitude_nm", 312.5)
     for ax, f in zip(axes, E.PAPER_TABLE1):
-        c = E.sine_config(cfg, [f])
+        c = E.sine_config(cfg, [f], amp)
         r = Simulation(c).run(E.run_duration(c))
-        e = r.e_rms_nm(t0, t1) if r.trip == 0 else math.inf
+        e = r.e_rms_nm(t0, t1)
         span = min(max(2.0 / f, 0.05), t1 - t0)
         m = r.window(t1 - span, t1)
         _line(ax, r.t_s[m], r.yr_nm[m], color="k", lw=1.2, ls="--", label="$y_r$")
@@ -191,22 +192,25 @@ def _plot_table1(cfg, res, out):
         ax.set_ylabel("position (nm)")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
-    return [_save(fig, out / "fig9_tracking.png")]
+    return [_save(fig, out / (f"fig9_tracking_{amp:g}nm.png" if amp != 312.5 else "fig9_tracking.png"))]
 
 
 # ------------------------------------------------------------------ Fig. 10
 def _plot_table2(cfg, res, out):
     t0, t1 = res.get("window_s", E.steady_window(cfg))
     c = E.sine_config(cfg, E.MULTISINE_HZ)
-    smc_law = cfg.controller.law if cfg.controller.law != "pi" else "boundary_layer"
+    smc_law = res.get("law", cfg.controller.law)
     fig = _figure(figsize=(11, 7.5), layout="constrained")
     axes = fig.subplots(2, 1, sharex=True)
     fig.suptitle(f"Fig. 10 — multi-sine $y_m$ ({', '.join(f'{f:g}' for f in E.MULTISINE_HZ)} Hz), "
                  f"first second of the e_rms window")
     te = min(t0 + 1.0, t1)
     for ax, tag, law in zip(axes, ("(a)", "(b)"), (smc_law, "pi")):
-        r = Simulation(C.replace(c, **{"controller.law": law})).run(E.run_duration(c))
-        e = r.e_rms_nm(t0, t1) if r.trip == 0 else math.inf
+        over = {"controller.law": law}
+        if law == "pi":
+            over["controller.feedforward.enabled"] = False      # the paper's baseline, as table2 runs it
+        r = Simulation(C.replace(c, **over)).run(E.run_duration(c))
+        e = r.e_rms_nm(t0, t1)
         m = r.window(t0, te)
         _line(ax, r.t_s[m], r.yr_nm[m], color="k", lw=1.2, ls="--", label="$y_m$")
         _line(ax, r.t_s[m], r.y_nm[m], color="tab:blue" if law != "pi" else "tab:red", lw=0.8, label="$y$")
