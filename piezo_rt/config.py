@@ -91,15 +91,23 @@ class PIGains:
 
 @dataclass(frozen=True)
 class FeedforwardConfig:
-    """Equivalent control from the reference: the command that would put the stage on y_r (an extension)."""
+    """Equivalent control from the reference: the command that would put the model stage on y_r (an extension).
+
+    The model is the controller's own (``piezo-rt tune`` copies it from an
+    identified ``stage:``): ``y = gain [w0 u + Σ w_i play_{r_i}(u)]`` with the
+    command ``u`` in AO volts; the feedforward inverts it. Without operators it
+    is ``u = y_r / gain``.
+    """
 
     enabled: bool = _f(False, doc="add the feedforward command (paper: none)")
     gain_nm_per_v: float = _f(10000.0, "nm/V", "static gain of the stage, sensor nm per AO volt (identified: "
                               "piezo-rt identify, dc_gain_nm_per_v)", lo=0.0, lo_open=True, hi=1e7)
-    hysteresis_inverse: bool = _f(False, doc="invert the stage: section's Prandtl-Ishlinskii hysteresis (an identified "
-                                             "one) instead of dividing by the static gain")
     preview_s: float = _f(0.0, "s", "the reference this far ahead drives the feedforward (the stage's and filters' "
                                     "delay; set by piezo-rt tune)", lo=0.0, hi=0.01)
+    linear_weight: float = _f(1.0, "", "w0 of the model's hysteresis (Σ of all weights is 1)", lo=0.0, lo_open=True,
+                              hi=1.0)
+    thresholds_v: tuple = _f((), "V", "its play thresholds at the amplifier input (AO volts)", lo=0.0, hi=100.0)
+    weights: tuple = _f((), "", "its play weights", lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)
@@ -473,6 +481,10 @@ def _cross_checks(cfg):
             raise ConfigError("reference.file: '' is not allowed: kind file needs a samples file")
         if r.file_rate_hz <= 0:
             raise ConfigError(f"reference.file_rate_hz: {r.file_rate_hz} is not allowed: must be > 0 Hz for kind file")
+    ff = c.feedforward
+    if len(ff.thresholds_v) != len(ff.weights) or len(ff.thresholds_v) > 16:
+        raise ConfigError(f"controller.feedforward.weights: {len(ff.weights)} entries is not allowed: must match "
+                          f"thresholds_v ({len(ff.thresholds_v)} entries), at most 16")
     fl = cfg.filters
     if not (len(fl.notch_hz) == len(fl.notch_depth_db) == len(fl.notch_width_hz)) or len(fl.notch_hz) > MAX_NOTCHES:
         raise ConfigError(f"filters.notch_hz/notch_depth_db/notch_width_hz: {len(fl.notch_hz)}, {len(fl.notch_depth_db)}, "

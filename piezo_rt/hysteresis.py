@@ -24,7 +24,7 @@ def play(v, y_prev, r):
     return y_prev
 
 
-def inverse_prandtl_ishlinskii(h):
+def inverse_prandtl_ishlinskii(linear_weight, thresholds, weights):
     """The inverse of a Prandtl-Ishlinskii model, again a Prandtl-Ishlinskii model.
 
     For ``y = w0 v + Σ w_i play_{r_i}(v)`` (thresholds ascending, ``r_0 = 0``)
@@ -34,9 +34,10 @@ def inverse_prandtl_ishlinskii(h):
 
     Parameters
     ----------
-    h : HysteresisConfig
-        ``linear_weight`` (w0 > 0), ``thresholds_v``, ``weights``; a ``none``
-        model inverts to the identity.
+    linear_weight : float
+        w0 > 0.
+    thresholds, weights : sequence of float
+        The operators (zero weights are dropped).
 
     Returns
     -------
@@ -44,16 +45,12 @@ def inverse_prandtl_ishlinskii(h):
     thresholds : ndarray
     weights : ndarray
     """
-    if h.model == "none":
-        return 1.0, np.zeros(0), np.zeros(0)
-    if h.model != "prandtl_ishlinskii":
-        raise ValueError(f"the feedforward inverts a prandtl_ishlinskii hysteresis, not {h.model!r}")
-    w0 = float(h.linear_weight)
+    w0 = float(linear_weight)
     if w0 <= 0:
-        raise ValueError("stage.piezo.hysteresis.linear_weight must be > 0 for the inverse to exist")
-    order = np.argsort(h.thresholds_v)
-    r = np.asarray(h.thresholds_v, dtype=float)[order]
-    w = np.asarray(h.weights, dtype=float)[order]
+        raise ValueError("the linear weight must be > 0 for the inverse to exist")
+    order = np.argsort(thresholds)
+    r = np.asarray(thresholds, dtype=float)[order]
+    w = np.asarray(weights, dtype=float)[order]
     keep = w > 0
     r, w = r[keep], w[keep]
     cum = w0 + np.cumsum(w)                        # slope with operators 1..i moving

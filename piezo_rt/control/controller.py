@@ -29,8 +29,8 @@ from .layout import (CS_BUMP_V, CS_E_LAST, CS_EHAT, CS_FF_PLAY, CS_INT_V, CS_NOT
                      LP_BUMP_DECAY, LP_EPS, LP_FF_ON, LP_KI, LP_KI_SMC, LP_KP, LP_LAW, LP_MAX_ERROR_NM,
                      LP_MAX_ERROR_SAMPLES, LP_MAX_LATE_PER_S, LP_MAX_LATE_ROW, LP_NM_PER_V, LP_OFFSET_NM,
                      LP_RAMP_SAMPLES, LP_RESUME_DECAY, LP_RHO1, LP_RHO2, LP_SENSOR_MAX_V, LP_SENSOR_MIN_V, LP_SIZE,
-                     LP_SLEW_V, LP_T_S, LP_U_MAX_V, LP_U_MIN_V, LP_UHF_DECAY, LP_UHF_MAX_MS, MAX_FF_PLAY,
-                     OD_FF_AO_PER_V, OD_FF_GAIN, OD_FF_NM_PER_V, OD_FF_NPLAY, OD_FF_PREVIEW_S, OD_FF_R,
+                     LP_SLEW_V, LP_T_S, LP_U_MAX_V, LP_U_MIN_V, LP_UHF_DECAY, LP_UHF_MAX_MS,
+                     OD_FF_GAIN, OD_FF_NPLAY, OD_FF_PREVIEW_S, OD_FF_R,
                      OD_FF_W, OD_FF_W0, OD_HP, OD_NNOTCH, OD_NOTCH, OD_R, OD_XDC, ST_X, SS_SAT_DIR, BQ_SIZE)
 from .sensor import volts_to_nm
 from .smc import boundary_layer_law, sgn_law, sliding_variable
@@ -100,15 +100,10 @@ def design_vector(cfg, observer_design=None):
     ff = cfg.controller.feedforward
     od[OD_FF_GAIN] = 1.0 / ff.gain_nm_per_v
     od[OD_FF_PREVIEW_S] = ff.preview_s
-    if ff.hysteresis_inverse:
-        st = cfg.stage
-        w0, r_inv, w_inv = hysteresis.inverse_prandtl_ishlinskii(st.piezo.hysteresis)
-        if len(r_inv) > MAX_FF_PLAY:
-            raise ValueError(f"the inverse hysteresis has {len(r_inv)} operators, at most {MAX_FF_PLAY}")
+    if ff.thresholds_v:
+        w0, r_inv, w_inv = hysteresis.inverse_prandtl_ishlinskii(ff.linear_weight, ff.thresholds_v, ff.weights)
         od[OD_FF_NPLAY] = len(r_inv)
         od[OD_FF_W0] = w0
-        od[OD_FF_AO_PER_V] = 1.0 / st.amplifier.gain
-        od[OD_FF_NM_PER_V] = st.piezo.nm_per_v
         od[OD_FF_R:OD_FF_R + len(r_inv)] = r_inv
         od[OD_FF_W:OD_FF_W + len(w_inv)] = w_inv
     return od
@@ -123,21 +118,17 @@ def new_state():
 def feedforward(lp, od, cs, yr_ahead_nm):
     """Equivalent control (V): the command that puts the model stage on ``yr_ahead_nm`` (0 when off).
 
-    Linear: ``y_r / static gain``; with an identified Prandtl-Ishlinskii
-    hysteresis, its inverse (again play operators, ``OD_FF_*``) on the piezo
-    voltage the model needs. Its states advance every sample, also when off.
+    Linear: ``y_r / gain``; with the model's Prandtl-Ishlinskii hysteresis,
+    its inverse (again play operators, ``OD_FF_*``) on ``y_r / gain``. Its
+    states advance every sample, also when off.
     """
+    y = yr_ahead_nm * od[OD_FF_GAIN]        # the command a hysteresis-free stage would need, AO volts
     n = int(od[OD_FF_NPLAY])
-    if n == 0:
-        u = yr_ahead_nm * od[OD_FF_GAIN]
-    else:
-        yh = yr_ahead_nm / od[OD_FF_NM_PER_V]          # piezo-volt equivalent the model's hysteresis must output
-        v = od[OD_FF_W0] * yh
-        for i in range(n):
-            p = hysteresis.play(yh, cs[CS_FF_PLAY + i], od[OD_FF_R + i])
-            cs[CS_FF_PLAY + i] = p
-            v += od[OD_FF_W + i] * p
-        u = v * od[OD_FF_AO_PER_V]
+    u = y if n == 0 else od[OD_FF_W0] * y
+    for i in range(n):
+        p = hysteresis.play(y, cs[CS_FF_PLAY + i], od[OD_FF_R + i])
+        cs[CS_FF_PLAY + i] = p
+        u += od[OD_FF_W + i] * p
     cs[CS_U_FF] = u
     return u * lp[LP_FF_ON]
 

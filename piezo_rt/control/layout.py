@@ -51,10 +51,8 @@ OD_FF_GAIN = OD_HP + BQ_SIZE     #: AO volts per nm of reference (1 / static gai
 OD_FF_PREVIEW_S = OD_FF_GAIN + 1
 OD_FF_NPLAY = OD_FF_PREVIEW_S + 1    #: inverse hysteresis: operators (0: linear feedforward)
 OD_FF_W0 = OD_FF_NPLAY + 1           #: ... weight of the linear operator
-OD_FF_AO_PER_V = OD_FF_W0 + 1        #: ... AO volts per piezo volt (1 / amplifier gain)
-OD_FF_NM_PER_V = OD_FF_AO_PER_V + 1  #: ... nm per piezo volt of the model
 MAX_FF_PLAY = 16
-OD_FF_R = OD_FF_NM_PER_V + 1         #: ... thresholds (piezo V)
+OD_FF_R = OD_FF_W0 + 1               #: ... thresholds (AO V)
 OD_FF_W = OD_FF_R + MAX_FF_PLAY      #: ... weights
 OD_SIZE = OD_FF_W + MAX_FF_PLAY
 

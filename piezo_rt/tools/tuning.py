@@ -1,137 +1,333 @@
-"""Gain tuning on the simulated stage: least steady-state e_rms on a reference.
+"""Robust tuning: the config's law tuned for its ``stage:`` with margins that are computed, on a family of stages.
 
-How the presets' gains were found (``piezo-rt tune pi|smc CONFIG``): a coarse
-log-spaced grid, then Nelder-Mead (scipy) in log-parameters from the grid's
-best point, each candidate scored by the e_rms of a closed-loop run on the
-simulated stage of the same config, over the experiment's steady-state window.
-A run that trips (sensor out of range, NaN) scores infinity; so does a candidate
-whose command carries more than ``U_HF_MAX_V`` rms above ``U_HF_HZ`` or hits the
-slew limit in steady state (noise the amplifier would pass to the piezo), and
-one without a gain margin of ``GAIN_MARGIN`` (6 dB): with the law's gains
-doubled (PI: K_P and K_I; SMC: ρ1 and ρ2/ε) the loop must still run without a
-trip and with an e_rms below ``MARGIN_E_RMS_FACTOR`` times the nominal one. A
-loop tuned to the edge of instability rings and does not survive a few late
-samples on a real PC; the same rule applies to the PI baseline and the SMC.
+``piezo-rt tune CONFIG --out TUNED.yaml`` (``docs/tuning.md``):
+
+1. From the stage model: the notch at its resonance, the feedforward's model
+   (static gain, the hysteresis normalised to AO volts), the reference preview
+   (the model's and the notch's delay at low frequency).
+2. A candidate is admitted only if the linearised loop on the model has a gain
+   margin of at least :data:`GM_MIN_DB` and a phase margin of at least
+   :data:`PM_MIN_DEG`, and the loop is stable with :data:`MEMBER_GM_MIN_DB` of
+   gain margin on every member of the family (:func:`piezo_rt.tools.margins.family`).
+3. Its score is the worst multi-sine e_rms over the family, from nonlinear runs
+   of the hard loop; a run that trips, limit-cycles (:func:`piezo_rt.metrics.judge`)
+   or, on the model, carries more than :data:`U_HF_QUIET_V` rms above 1 kHz
+   scores infinity.
+4. Search: Sobol points screened by the linear checks, the best few scored,
+   Nelder-Mead from the best, on every core.
+5. The winner must also take steps of 1, 3 and 10 µm and a full-stroke triangle
+   on every member without a trip or a limit cycle; else the next best.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
+import multiprocessing
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import optimize
+from scipy.stats import qmc
 
 from .. import config as C
-from ..control.observer import ObserverDesignError
-from ..runtime.offline import Simulation
-from .experiments import steady_window
+from ..control import linear
+from ..control import filters
+from ..plant import model
+from ..runtime.offline import simulate
+from . import margins as M
+from .experiments import MULTISINE_HZ, run_duration, sine_config, steady_window
 
-#: parameters searched for each law, with the grid (per decade of τ-units where relevant)
-PI_KEYS = ("controller.pi.kp_v_per_nm", "controller.pi.ki_v_per_nm_s")
-SMC_KEYS = ("controller.time_unit_s", "observer.alpha", "controller.eps", "observer.xi")
-
-
-GAIN_MARGIN = 2.0          #: the margin a preset must have (checked by the tests)
-U_HF_HZ = 1000.0           #: above this the command is noise to the stage (resonance 700 Hz) ...
-U_HF_MAX_V = 0.01          #: ... and may carry at most this rms (100 mV at the piezo), never slew-limited
-TUNING_MARGIN = GAIN_MARGIN
-MARGIN_E_RMS_FACTOR = 2.0
-
-
-def gain_scaled(cfg, g):
-    """Overrides that multiply the law's loop gain by ``g`` (PI: K_P, K_I; SMC: ρ1 and ρ2/ε)."""
-    c = cfg.controller
-    if c.law == "pi":
-        return {"controller.pi.kp_v_per_nm": c.pi.kp_v_per_nm * g, "controller.pi.ki_v_per_nm_s": c.pi.ki_v_per_nm_s * g}
-    return {"controller.rho1": c.rho1 * g, "controller.eps": c.eps / g}
+GM_MIN_DB = 6.0            #: gain margin of the linearised loop on the model
+PM_MIN_DEG = 40.0          #: phase margin of the linearised loop on the model
+MEMBER_GM_MIN_DB = 1.0     #: gain margin every family member keeps
+U_HF_QUIET_V = 0.01        #: the command's rms above 1 kHz on the model (100 mV at the piezo)
+STEPS_NM = (1000.0, 3000.0, 10000.0)
+NOTCH_DEPTH_DB = 20.0
 
 
-def command_noise_v(u, period_s):
-    """rms (V) of the command samples ``u`` above ``U_HF_HZ``."""
-    U = np.fft.rfft(u - u.mean())
-    f = np.fft.rfftfreq(len(u), period_s)
-    return float(np.sqrt(2.0 * np.sum(np.abs(U[f > U_HF_HZ]) ** 2)) / len(u))
+@dataclass(frozen=True)
+class Param:
+    """A tuned key searched in ``[lo, hi]``, in log space."""
+
+    key: str
+    lo: float
+    hi: float
 
 
-def _e_rms(c, duration_s, t0_s, effort=False):
-    r = Simulation(c).run(duration_s)
-    if r.trip:
-        return math.inf
-    v = r.e_rms_nm(t0_s)
-    if effort:
-        u = r.u_v[r.window(t0_s)]
-        slewed = np.any(np.abs(np.diff(u)) >= 0.999 * c.safety.slew_v_per_s * c.period_s)
-        if command_noise_v(u, c.period_s) > U_HF_MAX_V or slewed:
-            return math.inf
-    return v if math.isfinite(v) else math.inf
+def space(cfg):
+    """The searched parameters of the config's law (ε searched as the law's gain ρ2/ε, in the key's units)."""
+    law = cfg.controller.law
+    fn = cfg.stage.mechanics.resonance_hz
+    notch = [Param("filters.notch_width_hz", 0.2 * fn, 2.0 * fn)]
+    if law == "pi":
+        return [Param("controller.pi.kp_v_per_nm", 1e-7, 1e-3), Param("controller.pi.ki_v_per_nm_s", 1e-4, 10.0)] \
+            + notch
+    smc = [Param("controller.time_unit_s", 2e-5, 3e-3), Param("observer.xi", 1e2, 1e10),
+           Param("observer.alpha", 1e-3, 1e4), Param("gain", 1e-9, 1e-3)]
+    if law == "tracking_smc":
+        smc.append(Param("controller.ki_v_per_nm_s", 1e-4, 10.0))
+    if law not in ("tracking_smc", "boundary_layer"):
+        raise ValueError(f"controller.law {law!r} cannot be tuned: tune tracking_smc, boundary_layer or pi")
+    return smc + notch
 
 
-def score(cfg, overrides, duration_s, t0_s, margin=GAIN_MARGIN):
-    """e_rms (nm) over ``[t0_s, duration_s)`` of ``cfg`` with ``overrides``.
+def feedforward_model(cfg):
+    """The ``controller.feedforward`` keys of the model stage: gain, its hysteresis in AO volts, normalised."""
+    st = cfg.stage
+    h = st.piezo.hysteresis
+    out = {"controller.feedforward.gain_nm_per_v": model.static_gain_nm_per_v(cfg),
+           "controller.feedforward.linear_weight": 1.0, "controller.feedforward.thresholds_v": [],
+           "controller.feedforward.weights": []}
+    if h.model == "prandtl_ishlinskii" and h.weights:
+        total = h.linear_weight + sum(h.weights)
+        pairs = [(r / st.amplifier.gain, w / total) for r, w in zip(h.thresholds_v, h.weights) if w > 0]
+        out.update({"controller.feedforward.linear_weight": h.linear_weight / total,
+                    "controller.feedforward.thresholds_v": [r for r, _ in pairs],
+                    "controller.feedforward.weights": [w for _, w in pairs]})
+    return out
 
-    Infinity on a trip, an invalid value, or a gain margin below ``margin``.
-    """
+
+def preview_s(cfg, f_hz=20.0):
+    """The model's and the notches' delay at low frequency: ``-φ(f) / 2πf`` of ``P(f) N(f)``."""
+    P = model.linear_model(cfg).frequency_response(f_hz)
+    fl = cfg.filters
+    for f, d, w in zip(fl.notch_hz, fl.notch_depth_db, fl.notch_width_hz):
+        P = P * filters.response(filters.notch(f, d, w, cfg.period_s), f_hz, cfg.period_s)
+    return float(min(max(-np.angle(P) / (2 * np.pi * f_hz), 0.0), 0.01))
+
+
+def prepared(cfg):
+    """``cfg`` with what the model fixes: notch at the resonance, the feedforward's model, the law's fixed gains."""
+    law = cfg.controller.law
+    fn = cfg.stage.mechanics.resonance_hz
+    over = {"filters.notch_hz": [fn], "filters.notch_depth_db": [NOTCH_DEPTH_DB], "filters.notch_width_hz": [0.5 * fn]}
+    if law in ("tracking_smc", "pi"):
+        over.update(feedforward_model(cfg))
+        over["controller.feedforward.enabled"] = law == "tracking_smc" or cfg.controller.feedforward.enabled
+    if law in ("tracking_smc", "boundary_layer"):
+        over["controller.rho1"] = 0.0
+        if law == "tracking_smc":
+            over["controller.rho2"] = max(cfg.controller.rho2, 2.0)
+    c = C.replace(cfg, **over)
+    return C.replace(c, **{"controller.feedforward.preview_s": preview_s(c)})
+
+
+def candidate(cfg, params, x):
+    """``cfg`` with the parameters at the log-space point ``x`` (clipped to the box); None if invalid."""
+    over = {}
+    for p, xi in zip(params, x):
+        v = float(np.exp(np.clip(xi, np.log(p.lo), np.log(p.hi))))
+        if p.key == "gain":
+            over["controller.eps"] = cfg.controller.rho2 / v
+        elif p.key == "filters.notch_width_hz":
+            over[p.key] = [v]
+        else:
+            over[p.key] = v
     try:
-        c = C.replace(cfg, **overrides)
-        v = _e_rms(c, duration_s, t0_s, effort=True)
-        if math.isfinite(v) and margin:
-            vm = _e_rms(C.replace(c, **gain_scaled(c, margin)), duration_s, t0_s)
-            if not vm <= MARGIN_E_RMS_FACTOR * v:
-                return math.inf
-    except (C.ConfigError, ObserverDesignError):
-        return math.inf
-    return v
+        c = C.replace(cfg, **over)
+        return C.replace(c, **{"controller.feedforward.preview_s": preview_s(c)})
+    except C.ConfigError:
+        return None
 
 
-def tune(cfg, keys, grid, log=print, maxiter=60):
-    """Grid then Nelder-Mead over ``keys`` (positive parameters, searched in log).
+def with_stage(cfg, member):
+    """``cfg``'s controller on ``member``'s stage."""
+    d = C.to_dict(cfg)
+    d["stage"] = C.to_dict(member)["stage"]
+    return C.from_dict(d)
 
-    Returns
-    -------
-    best : dict
-        The best overrides found.
-    e_rms : float
-        Their score, nm.
+
+# ------------------------------------------------------------------ linear screen
+class LinearScreen:
+    """The linear checks of a candidate against the family (plants built once)."""
+
+    def __init__(self, cfg):
+        self.members = M.family(cfg)
+        self.plants = [model.linear_model(c) for _, c in self.members]
+        self.f = M.frequency_grid(cfg, n=1200)
+        self.P = [p.frequency_response(self.f) for p in self.plants]
+
+    def __call__(self, cand):
+        """``(admitted, info)``: margins on the model, the worst member's, and a violation measure."""
+        try:
+            ctrl = linear.linear_controller(cand)
+        except (C.ConfigError, np.linalg.LinAlgError):
+            return False, {"violation": 1e3}
+        K = ctrl.frequency_response(self.f)
+        info = {}
+        violation = 0.0
+        for i, ((name, _), plant, P) in enumerate(zip(self.members, self.plants, self.P)):
+            m = M.margins(-K * P, self.f)
+            rad = float(np.max(np.abs(linear.closed_loop_poles(plant, ctrl))))
+            if i == 0:
+                info.update(gain_margin_db=m["gain_margin_db"], phase_margin_deg=m["phase_margin_deg"],
+                            crossover_hz=m["crossover_hz"], spectral_radius=rad)
+                violation += max(0.0, GM_MIN_DB - m["gain_margin_db"]) + max(0.0, PM_MIN_DEG - m["phase_margin_deg"])
+            violation += 100.0 * max(0.0, rad - 0.9999) + max(0.0, MEMBER_GM_MIN_DB - m["gain_margin_db"])
+            info.setdefault("member_gm_db", {})[name] = m["gain_margin_db"]
+        S = 1.0 / (1.0 - K * self.P[0])               # sensitivity e/d on the model (L = -K P)
+        info["sensitivity_50_100hz"] = float(np.max(np.abs(np.interp([50.0, 100.0], self.f, np.abs(S)))))
+        info["violation"] = violation
+        return violation == 0.0, info
+
+
+# ------------------------------------------------------------------ nonlinear runs
+def _run(job):
+    """One nonlinear run of a family member: ``(kind, cfg, arg) -> judged figures`` (in a worker process)."""
+    kind, cfg, arg = job
+    if kind == "multisine":
+        c = sine_config(cfg, MULTISINE_HZ)
+        t0, t1 = steady_window(c)
+        return simulate(c, run_duration(c)).judge(t0, t1)
+    if kind == "step":            # from rest to arg nm at 0.05 s; judged after 0.25 s
+        c = C.replace(cfg, **{"reference.kind": "step", "reference.offset_nm": 0.0, "reference.amplitude_nm": arg,
+                              "reference.step_time_s": 0.05})
+        return simulate(c, 0.5).judge(0.25, 0.5)
+    # full-stroke triangle: 0 to arg nm and back, 1 Hz, two periods
+    c = C.replace(cfg, **{"reference.kind": "triangle", "reference.freqs_hz": [1.0], "reference.offset_nm": arg / 2,
+                          "reference.amplitude_nm": arg / 2, "reference.phase_rad": 1.5 * math.pi})
+    return simulate(c, 2.0).judge(1.0, 2.0)
+
+
+def stroke_nm(cfg, fraction=0.9):
+    """The stage's reachable stroke: ``fraction`` of ``u_max`` through its static gain, inside the sensor's range."""
+    s = cfg.safety
+    reach = model.static_gain_nm_per_v(cfg) * s.u_max_v
+    sensor = (s.sensor_max_v - cfg.stage.sensor.offset_v) * cfg.sensor.nm_per_v
+    return fraction * min(reach, sensor)
+
+
+class Runner:
+    """Runs the family's nonlinear jobs on every core (fork: the compiled kernels are inherited)."""
+
+    def __init__(self, workers=None):
+        self.workers = workers or os.cpu_count() or 1
+        self.pool = None
+        if self.workers > 1:
+            self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork"))
+
+    def map(self, jobs):
+        return list(self.pool.map(_run, jobs)) if self.pool else [_run(j) for j in jobs]
+
+    def close(self):
+        if self.pool:
+            self.pool.shutdown()
+
+
+def _bad(row):
+    return row["trip"] is not None or row["limit_cycle"] or not math.isfinite(row["e_rms_nm"])
+
+
+def score(cand, members, runner):
+    """Worst multi-sine e_rms over the family (nm; inf on a trip, a limit cycle or a noisy command) and the rows."""
+    rows = runner.map([("multisine", with_stage(cand, c), None) for _, c in members])
+    worst = max(r["e_rms_nm"] for r in rows)
+    if any(_bad(r) for r in rows) or rows[0]["u_hf_rms_v"] > U_HF_QUIET_V:
+        worst = math.inf
+    return worst, rows
+
+
+def verify(cand, members, runner):
+    """Steps of 1, 3, 10 µm and a full-stroke triangle on every member: ``(passed, rows)``."""
+    jobs, names = [], []
+    for name, c in members:
+        mc = with_stage(cand, c)
+        for a in STEPS_NM:
+            jobs.append(("step", mc, a))
+            names.append(f"{name}: step {a / 1000:g} µm")
+        jobs.append(("triangle", mc, stroke_nm(mc)))
+        names.append(f"{name}: triangle 0-{stroke_nm(mc) / 1000:.0f} µm")
+    rows = runner.map(jobs)
+    for n, r in zip(names, rows):
+        r["test"] = n
+    return not any(r["trip"] is not None or r["limit_cycle"] for r in rows), rows
+
+
+# ------------------------------------------------------------------ the search
+def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=120, seed=0):
+    """Tune ``cfg``'s law for its ``stage:``. Returns ``(tuned config, report dict)``.
+
+    Raises
+    ------
+    RuntimeError
+        When no candidate passes the linear checks, or none passes verification.
     """
-    t0, t1 = steady_window(cfg)
-    best, best_v = None, math.inf
-    for point in itertools.product(*grid):
-        ov = dict(zip(keys, point))
-        v = score(cfg, ov, t1, t0, margin=TUNING_MARGIN)
-        if v < best_v:
-            best, best_v = ov, v
-            log(f"grid  {best_v:9.2f} nm  {ov}")
-    if best is None:
-        raise RuntimeError("every grid point tripped or was invalid")
-    x0 = np.log([best[k] for k in keys])
+    t_start = time.monotonic()
+    base = prepared(cfg)
+    params = space(base)
+    screen = LinearScreen(base)
+    members = screen.members
+    lo = np.log([p.lo for p in params])
+    hi = np.log([p.hi for p in params])
+    pts = lo + qmc.Sobol(len(params), seed=seed).random(n_screen) * (hi - lo)
+    admitted = []
+    for x in pts:
+        cand = candidate(base, params, x)
+        if cand is None:
+            continue
+        ok, info = screen(cand)
+        if ok:
+            admitted.append((info["sensitivity_50_100hz"], x))
+    log(f"screen: {len(admitted)} of {n_screen} points pass the linear checks "
+        f"(GM >= {GM_MIN_DB:g} dB, PM >= {PM_MIN_DEG:g} deg, every member stable)")
+    if not admitted:
+        raise RuntimeError("no candidate passes the linear margin checks on this stage: widen the search or "
+                           "check the stage model")
+    admitted.sort(key=lambda t: t[0])
+    runner = Runner(workers)
+    seen = []
+    try:
+        def objective(x):
+            cand = candidate(base, params, x)
+            if cand is None:
+                return 1e12
+            ok, info = screen(cand)
+            if not ok:
+                return 1e9 * (1.0 + info["violation"])
+            v, rows = score(cand, members, runner)
+            seen.append((v, tuple(x), info, rows))
+            if math.isfinite(v) and v <= min(s[0] for s in seen):
+                log(f"  {v:9.2f} nm worst multi-sine e_rms; GM {info['gain_margin_db']:.1f} dB, "
+                    f"PM {info['phase_margin_deg']:.1f} deg, crossover {info['crossover_hz'] or 0:.0f} Hz")
+            return v if math.isfinite(v) else 1e8
 
-    def f(x):
-        return score(cfg, dict(zip(keys, np.exp(x))), t1, t0, margin=TUNING_MARGIN)
+        for _, x in admitted[:n_score]:
+            objective(x)
+        start = min(seen, key=lambda s: s[0])[1]
+        res = optimize.minimize(objective, np.array(start), method="Nelder-Mead",
+                                options=dict(maxiter=maxiter, xatol=0.02, fatol=0.1))
+        objective(res.x)
+        for v, x, info, rows in sorted(seen, key=lambda s: s[0]):
+            if not math.isfinite(v):
+                break
+            cand = candidate(base, params, np.array(x))
+            passed, vrows = verify(cand, members, runner)
+            log(f"verify {v:.2f} nm: {'passed' if passed else 'failed'} steps and full-stroke triangle")
+            if passed:
+                report = _report(cand, params, info, rows, vrows, members, time.monotonic() - t_start)
+                return cand, report
+        raise RuntimeError("no candidate passed the steps and the full-stroke triangle on the whole family")
+    finally:
+        runner.close()
 
-    res = optimize.minimize(f, x0, method="Nelder-Mead",
-                            options=dict(maxiter=maxiter, xatol=0.02, fatol=0.05, initial_simplex=None))
-    if res.fun < best_v:
-        best, best_v = dict(zip(keys, np.exp(res.x))), float(res.fun)
-    log(f"final {best_v:9.2f} nm  {best}")
-    return best, best_v
 
-
-def tune_pi(cfg, log=print):
-    """Tune the PI baseline (K_P, K_I) for least e_rms on the config's reference."""
-    cfg = C.replace(cfg, **{"controller.law": "pi"})
-    grid = (list(np.logspace(-7, -4, 4)), list(np.logspace(-3, -0.5, 11)))
-    return tune(cfg, PI_KEYS, grid, log)
-
-
-def tune_smc(cfg, log=print, integral=False):
-    """Tune τ, α, ε, ξ of the boundary-layer SMC (ρ2 fixed) for least e_rms; with ``integral``, also λ_I."""
-    cfg = C.replace(cfg, **{"controller.law": "boundary_layer"})
-    rho2 = cfg.controller.rho2
-    grid = [[2e-4, 2.5e-4, 3.2e-4], [1e3, 4e3], [rho2 / k for k in (2e-6, 6.4e-6)], [1e7, 1e8, 3e8]]
-    keys = SMC_KEYS
-    if integral:
-        keys = SMC_KEYS + ("controller.lambda_i",)
-        grid.append([0.3, 1.0, 3.0])
-    # α and ε are given in τ-units; the grid above is for τ near 0.25 ms
-    return tune(cfg, keys, grid, log)
+def _report(cand, params, info, rows, vrows, members, wall_s):
+    worst = max(rows, key=lambda r: r["e_rms_nm"])
+    values = {}
+    for p in params:
+        key = "controller.eps" if p.key == "gain" else p.key
+        v = cand
+        for part in key.split("."):
+            v = getattr(v, part)
+        values[key] = list(v) if isinstance(v, tuple) else v
+    values["controller.feedforward.preview_s"] = cand.controller.feedforward.preview_s
+    return {"law": cand.controller.law, "wall_s": round(wall_s, 1), "workers": os.cpu_count(),
+            "gain_margin_db": info["gain_margin_db"], "phase_margin_deg": info["phase_margin_deg"],
+            "crossover_hz": info["crossover_hz"], "member_gain_margin_db": info["member_gm_db"],
+            "measured_margins": M.measured_margins(cand),
+            "family_worst_e_rms_nm": worst["e_rms_nm"],
+            "family": [dict(member=n, **r) for (n, _), r in zip(members, rows)],
+            "verification": vrows, "values": values}
