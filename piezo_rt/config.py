@@ -13,7 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
+import reprlib
+import stat
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +28,14 @@ from .errors import ConfigError  # noqa: F401 (re-exported: config errors are ra
 #: the presets (``configs/``) and the default one
 PRESETS_DIR = Path(__file__).resolve().parent.parent / "configs"
 DEFAULT_CONFIG = PRESETS_DIR / "sim.yaml"
+#: a config file larger than this is refused before it is read (the presets are about 8 kB)
+MAX_CONFIG_BYTES = 1 << 20
 
 
-def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False, choices=None):
-    """A config field with its unit, documentation and allowed range."""
-    meta = dict(unit=unit, doc=doc, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices)
+def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False, choices=None, required=False):
+    """A config field with its unit, documentation and allowed range; ``required``: a file must state it."""
+    meta = dict(unit=unit, doc=doc, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices,
+                required=required)
     if isinstance(default, (list, tuple)):
         return field(default=tuple(default), metadata=meta)
     if dataclasses.is_dataclass(default):
@@ -42,7 +48,10 @@ def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False,
 class DaqConfig:
     """The NI 6346 (or the simulated backend)."""
 
-    backend: str = _f("sim", doc="sim (simulated stage) or daqmx (NI-DAQmx)", choices=("sim", "daqmx"))
+    # required: a file must state it (a default would silently run the simulator beside real hardware);
+    # the default here serves only configs built in code
+    backend: str = _f("sim", doc="sim (simulated stage) or daqmx (NI-DAQmx); required, never defaulted",
+                      choices=("sim", "daqmx"), required=True)
     clock: str = _f("virtual", doc="sim backend pacing: virtual (as fast as possible) or realtime",
                     choices=("virtual", "realtime"))
     sample_rate_hz: float = _f(20000.0, "Hz", "loop rate, the AI sample clock (assumed: PI E-727 servo rate)",
@@ -277,6 +286,16 @@ class Config:
 
 
 # ------------------------------------------------------------------ loading
+_repr = reprlib.Repr()
+_repr.maxlevel, _repr.maxlist, _repr.maxtuple, _repr.maxdict = 3, 8, 8, 4
+_repr.maxstring, _repr.maxother, _repr.maxlong = 80, 80, 40
+
+
+def _short(v):
+    """``repr(v)``, cut to a readable length: an error message is one line, whatever the file holds."""
+    return _repr.repr(v)
+
+
 def _describe_rule(meta):
     parts = []
     if meta.get("choices"):
@@ -295,7 +314,7 @@ def _check_number(path, v, meta, typ):
     unit = f" ({meta['unit']})" if meta.get("unit") else ""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         kind = "an integer" if typ is int else "a float"
-        raise ConfigError(f"{path}: {v!r} is not allowed: must be {kind}{unit}")
+        raise ConfigError(f"{path}: {_short(v)} is not allowed: must be {kind}{unit}")
     if typ is int and not (isinstance(v, int) or float(v).is_integer()):
         raise ConfigError(f"{path}: {v!r} is not allowed: must be an integer{unit}")
     v = typ(v)
@@ -315,13 +334,13 @@ def _convert(path, v, typ, meta):
         return _load_section(typ, v, path)
     if typ is bool:
         if not isinstance(v, bool):
-            raise ConfigError(f"{path}: {v!r} is not allowed: must be true or false")
+            raise ConfigError(f"{path}: {_short(v)} is not allowed: must be true or false")
         return v
     if typ is str:
         if not isinstance(v, str):
-            raise ConfigError(f"{path}: {v!r} is not allowed: must be a string")
+            raise ConfigError(f"{path}: {_short(v)} is not allowed: must be a string")
         if meta.get("choices") and v not in meta["choices"]:
-            raise ConfigError(f"{path}: {v!r} is not allowed: must be {_describe_rule(meta)}")
+            raise ConfigError(f"{path}: {_short(v)} is not allowed: must be {_describe_rule(meta)}")
         return v
     if typ in (int, float):
         return _check_number(path, v, meta, typ)
@@ -329,7 +348,7 @@ def _convert(path, v, typ, meta):
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             v = [v]
         if not isinstance(v, (list, tuple)):
-            raise ConfigError(f"{path}: {v!r} is not allowed: must be a list of numbers")
+            raise ConfigError(f"{path}: {_short(v)} is not allowed: must be a list of numbers")
         return tuple(_check_number(f"{path}[{i}]", x, meta, float) for i, x in enumerate(v))
     raise TypeError(typ)  # pragma: no cover
 
@@ -338,13 +357,14 @@ def _load_section(cls, data, path):
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"{path or 'config'}: {data!r} is not allowed: must be a mapping of keys")
+        raise ConfigError(f"{path or 'config'}: {_short(data)} is not allowed: must be a mapping of keys")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(map(str, data)) - set(fields))
     if unknown:
         where = f"{path}." if path else ""
-        raise ConfigError(f"{where}{unknown[0]}: unknown key; allowed keys: {', '.join(fields)}")
+        key = unknown[0] if len(unknown[0]) <= 80 and unknown[0].isprintable() else _short(unknown[0])
+        raise ConfigError(f"{where}{key}: unknown key; allowed keys: {', '.join(fields)}")
     kwargs = {}
     for name, f in fields.items():
         if name in data:
@@ -371,19 +391,19 @@ def _cross_checks(cfg):
         raise ConfigError(f"safety.sensor_min_v: {s.sensor_min_v} is not allowed: "
                           f"must be < safety.sensor_max_v ({s.sensor_max_v})")
     if len(c.lambdas) != c.r - 1:
-        raise ConfigError(f"controller.lambdas: {list(c.lambdas)} is not allowed: must have r - 1 = {c.r - 1} "
-                          "entries (λ_(r-2) ... λ_0)")
+        raise ConfigError(f"controller.lambdas: {_short(list(c.lambdas))} is not allowed: must have "
+                          f"r - 1 = {c.r - 1} entries (λ_(r-2) ... λ_0)")
     if c.r > 1:
         import numpy as np
         roots = np.roots([1.0, *c.lambdas])
         if np.any(roots.real >= 0):
-            raise ConfigError(f"controller.lambdas: {list(c.lambdas)} is not allowed: the surface polynomial "
+            raise ConfigError(f"controller.lambdas: {_short(list(c.lambdas))} is not allowed: the surface polynomial "
                               f"must be Hurwitz (roots {np.round(roots, 4).tolist()})")
     r = cfg.reference
     if r.kind in ("sine", "multisine", "triangle") and not r.freqs_hz:
         raise ConfigError("reference.freqs_hz: [] is not allowed: needs at least one frequency")
     if len(r.freqs_hz) > 8:
-        raise ConfigError(f"reference.freqs_hz: {list(r.freqs_hz)} is not allowed: at most 8 frequencies")
+        raise ConfigError(f"reference.freqs_hz: {_short(list(r.freqs_hz))} is not allowed: at most 8 frequencies")
     for i, f in enumerate(r.freqs_hz):
         if not (0 <= f < d.sample_rate_hz / 2):
             raise ConfigError(f"reference.freqs_hz[{i}]: {f} is not allowed: must be in [0, "
@@ -400,12 +420,13 @@ def _cross_checks(cfg):
     if len(h.thresholds_v) > 16:
         raise ConfigError("stage.piezo.hysteresis.thresholds_v: at most 16 operators")
     if any(t < 0 for t in h.thresholds_v):
-        raise ConfigError(f"stage.piezo.hysteresis.thresholds_v: {list(h.thresholds_v)} is not allowed: must be >= 0 V")
+        raise ConfigError(f"stage.piezo.hysteresis.thresholds_v: {_short(list(h.thresholds_v))} is not allowed: "
+                          "must be >= 0 V")
     if any(w < 0 for w in h.weights):
-        raise ConfigError(f"stage.piezo.hysteresis.weights: {list(h.weights)} is not allowed: must be >= 0")
+        raise ConfigError(f"stage.piezo.hysteresis.weights: {_short(list(h.weights))} is not allowed: must be >= 0")
     cr = cfg.stage.piezo.creep
     if len(cr.time_constants_s) > 4 or any(t <= 0 for t in cr.time_constants_s):
-        raise ConfigError(f"stage.piezo.creep.time_constants_s: {list(cr.time_constants_s)} is not allowed: "
+        raise ConfigError(f"stage.piezo.creep.time_constants_s: {_short(list(cr.time_constants_s))} is not allowed: "
                           "at most 4 values, each > 0 s")
     a = cfg.stage.amplifier
     if a.output_min_v >= a.output_max_v:
@@ -419,7 +440,41 @@ def _cross_checks(cfg):
 
 
 class _Loader(yaml.SafeLoader):
-    """SafeLoader that reads ``1e7`` and ``1.0e-4`` as floats (YAML 1.2), not strings."""
+    """SafeLoader that reads ``1e7`` and ``1.0e-4`` as floats (YAML 1.2), not strings, and refuses a key
+    given twice in one mapping (plain YAML keeps the last), naming its key path and lines.
+
+    Merge keys (``<<: *base``) are allowed: the mapping's own keys override the merged ones.
+    """
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self.key_paths = {}           # id(node) -> key path, filled top-down as mappings are constructed
+
+    def construct_sequence(self, node, deep=False):
+        base = self.key_paths.get(id(node), "")
+        for i, child in enumerate(getattr(node, "value", ())):
+            self.key_paths.setdefault(id(child), f"{base}[{i}]")
+        return super().construct_sequence(node, deep=deep)
+
+    def construct_mapping(self, node, deep=False):
+        base = self.key_paths.get(id(node), "")
+        first_line = {}
+        for key_node, value_node in getattr(node, "value", ()):
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                seen = first_line.get(key)
+            except TypeError:         # unhashable: SafeLoader names it below
+                continue
+            path = f"{base}.{key}" if base else str(key)
+            line = key_node.start_mark.line + 1
+            if seen is not None:
+                raise ConfigError(f"line {line}: duplicate key {_short(path) if not path.isprintable() else path} "
+                                  f"(first at line {seen}): a key may appear once")
+            first_line[key] = line
+            self.key_paths.setdefault(id(value_node), path)
+        return super().construct_mapping(node, deep=deep)
 
 
 _Loader.add_implicit_resolver(
@@ -432,6 +487,20 @@ _Loader.add_implicit_resolver(
     list("-+0123456789."))
 
 
+def _yaml_problem(exc):
+    """One line of a YAML error: where (line, column) and what, without PyYAML's source snippet."""
+    if isinstance(exc, yaml.MarkedYAMLError):
+        mark = exc.problem_mark or exc.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        context = exc.context or ""
+        if exc.context and exc.context_mark and exc.problem_mark and exc.context_mark.line != exc.problem_mark.line:
+            context += f" (from line {exc.context_mark.line + 1})"
+        return where + "; ".join(p for p in (context, exc.problem) if p)
+    if isinstance(exc, yaml.reader.ReaderError) and isinstance(exc.character, int):
+        return f"character {exc.position + 1}: unacceptable character #x{exc.character:04x}: {exc.reason}"
+    return " ".join(str(exc).split())
+
+
 def parse_value(text):
     """A value given on the command line (``KEY=VALUE``), read as YAML like the config file; else the text."""
     try:
@@ -440,11 +509,108 @@ def parse_value(text):
         return text
 
 
+def _check_required(cls, data, path):
+    """Keys marked ``required`` must be stated: a missing one is an error, never a default."""
+    data = data if isinstance(data, dict) else {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = f"{path}.{f.name}" if path else f.name
+        if f.metadata.get("required") and f.name not in data:
+            raise ConfigError(f"{key}: not given: the config must state it ({_describe_rule(f.metadata)}); "
+                              "it has no default")
+        if dataclasses.is_dataclass(hints[f.name]):
+            _check_required(hints[f.name], data.get(f.name), key)
+
+
 def from_dict(data):
-    """Validate a mapping (as parsed from YAML) into a frozen :class:`Config`."""
+    """Validate a mapping (as parsed from YAML) into a frozen :class:`Config`.
+
+    Raises
+    ------
+    ConfigError
+        On a value that is not a mapping, an unknown key, a bad value, a missing required key
+        (``daq.backend``) or a broken rule across keys.
+    """
     cfg = _load_section(Config, data, "")
+    _check_required(Config, data, "")
     _cross_checks(cfg)
     return cfg
+
+
+def section_from_dict(name, data):
+    """Validate one section of a config alone (``section_from_dict("daq", {...})``): its keys and values,
+    with defaults for the keys it does not give, and none of the rules across sections."""
+    hints = typing.get_type_hints(Config)
+    if name not in hints or not dataclasses.is_dataclass(hints[name]):
+        raise ConfigError(f"{name}: unknown section; sections: {', '.join(hints)}")
+    sec = _load_section(hints[name], data, name)
+    _check_required(hints[name], data, name)
+    return sec
+
+
+def read_text(path, errors="strict"):
+    """The text of a config file, refused before reading if it is not a regular file of at most
+    :data:`MAX_CONFIG_BYTES`; ``errors`` as for ``bytes.decode`` (``"strict"``: invalid UTF-8 is an error).
+
+    Raises
+    ------
+    ConfigError
+        Naming the file and what is wrong, in one line.
+    """
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"{path}: cannot read config: not a regular file")
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: {st.st_size} bytes is too large for a config: at most "
+                              f"{MAX_CONFIG_BYTES} bytes (1 MiB)")
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from None
+    if len(raw) > MAX_CONFIG_BYTES:               # it grew after the stat
+        raise ConfigError(f"{path}: too large for a config: at most {MAX_CONFIG_BYTES} bytes (1 MiB)")
+    try:
+        return raw.decode("utf-8", errors=errors)
+    except UnicodeDecodeError as exc:
+        line = raw.count(b"\n", 0, exc.start) + 1
+        raise ConfigError(f"{path}: not UTF-8 text: byte 0x{raw[exc.start]:02x} at line {line} "
+                          f"(offset {exc.start}): save the file as UTF-8") from None
+
+
+def parse(text, name="config"):
+    """The one YAML document of a config's text, parsed with the strict loader (no validation).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``name`` and the line: invalid YAML, a duplicate key, more than one document, an
+        empty document (nothing but comments), or a document that is not a mapping of sections.
+    """
+    loader = _Loader(text)
+    try:
+        node = loader.get_single_node()
+        data = None if node is None else loader.construct_document(node)
+    except yaml.composer.ComposerError as exc:
+        if exc.problem == "but found another document":
+            raise ConfigError(f"{name}: line {exc.problem_mark.line + 1}: a second YAML document ('---'): "
+                              "a config is one document") from None
+        raise ConfigError(f"{name}: invalid YAML: {_yaml_problem(exc)}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{name}: invalid YAML: {_yaml_problem(exc)}") from None
+    except ConfigError as exc:
+        raise ConfigError(f"{name}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{name}: invalid config: nested too deeply to read") from None
+    finally:
+        loader.dispose()
+    if data is None:
+        raise ConfigError(f"{name}: empty config (no settings, only comments or nothing): "
+                          "it must state at least daq.backend (sim or daqmx)")
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}: the document is a {type(data).__name__} ({_short(data)}), "
+                          "not a mapping of sections (daq:, controller:, ...)")
+    return data
 
 
 def load(path):
@@ -453,18 +619,11 @@ def load(path):
     Raises
     ------
     ConfigError
-        On a missing file, invalid YAML, or any invalid value.
+        One line naming the file (or the key path) and what is wrong: a missing, unreadable, non-regular
+        or oversized (> :data:`MAX_CONFIG_BYTES`, refused before reading) file, invalid UTF-8, invalid
+        YAML, a duplicate key, several documents, an empty or non-mapping document, or any invalid value.
     """
-    p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from None
-    try:
-        data = yaml.load(text, Loader=_Loader)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: invalid YAML: {exc}") from None
-    return from_dict(data)
+    return from_dict(parse(read_text(path), str(path)))
 
 
 def replace(cfg, **dotted):

@@ -14,6 +14,7 @@ from piezo_rt import config as C
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
+SIM = "daq:\n  backend: sim\n"          # the one key every config must state
 
 
 def _write(tmp_path, text, name="cfg.yaml"):
@@ -102,19 +103,19 @@ def test_nan_and_inf_say_finite(tmp_path):
 
 
 def test_nan_in_list_names_allowed_range(tmp_path):
-    msg = _error(tmp_path, "reference:\n  freqs_hz: [1, .nan]\n")
+    msg = _error(tmp_path, SIM + "reference:\n  freqs_hz: [1, .nan]\n")
     assert msg.startswith("reference.freqs_hz[1]:")
     assert "finite" in msg and "[0, 250000)" in msg   # the Nyquist rule follows in the cross-checks
 
 
 def test_cross_checks_name_keys(tmp_path):
-    msg = _error(tmp_path, "safety:\n  u_max_v: 11\n")          # inside [-2, 12] but outside AO ±10 V
+    msg = _error(tmp_path, SIM + "safety:\n  u_max_v: 11\n")          # inside [-2, 12] but outside AO ±10 V
     assert "safety.u_min_v/u_max_v" in msg and "daq.ao_min_v" in msg
-    msg = _error(tmp_path, "controller:\n  lambdas: [12, 48]\n")
+    msg = _error(tmp_path, SIM + "controller:\n  lambdas: [12, 48]\n")
     assert msg.startswith("controller.lambdas:") and "r - 1 = 3" in msg
-    msg = _error(tmp_path, "controller:\n  lambdas: [-12, 48, 64]\n")
+    msg = _error(tmp_path, SIM + "controller:\n  lambdas: [-12, 48, 64]\n")
     assert msg.startswith("controller.lambdas:") and "Hurwitz" in msg
-    msg = _error(tmp_path, "reference:\n  freqs_hz: [1, 20000]\n")
+    msg = _error(tmp_path, SIM + "reference:\n  freqs_hz: [1, 20000]\n")
     assert msg.startswith("reference.freqs_hz[1]:") and "Nyquist" in msg
 
 
@@ -135,14 +136,14 @@ def test_missing_file(tmp_path):
 
 @pytest.mark.parametrize("lit", ["1e7", "1E7", "1.0e7", "+1e7"])
 def test_exponent_without_dot_is_float(tmp_path, lit):
-    cfg = C.load(_write(tmp_path, f"observer:\n  xi: {lit}\n"))
+    cfg = C.load(_write(tmp_path, SIM + f"observer:\n  xi: {lit}\n"))
     assert isinstance(cfg.observer.xi, float) and cfg.observer.xi == 1e7
-    cfg = C.load(_write(tmp_path, "controller:\n  time_unit_s: 1e-3\n"))
+    cfg = C.load(_write(tmp_path, SIM + "controller:\n  time_unit_s: 1e-3\n"))
     assert cfg.controller.time_unit_s == 1e-3
 
 
 def test_ints_promoted_to_float_and_ints_stay_int(tmp_path):
-    cfg = C.load(_write(tmp_path, "daq:\n  sample_rate_hz: 20000\n  ai_bits: 16.0\n"))
+    cfg = C.load(_write(tmp_path, SIM + "  sample_rate_hz: 20000\n  ai_bits: 16.0\n"))
     assert isinstance(cfg.daq.sample_rate_hz, float)
     assert isinstance(cfg.daq.ai_bits, int) and cfg.daq.ai_bits == 16
 
@@ -199,3 +200,152 @@ def test_cli_check_good_config_exits_0():
     assert res.returncode == 0, res.stderr
     assert "ok" in res.stdout
     assert "Traceback" not in res.stderr
+
+
+# ----------------------------------------------------------------- files that must not surprise (issue 9)
+BROKEN = {   # name: (file content, what the one-line message must say)
+    "empty": (b"", "empty config"),
+    "comments": (b"# a config\n\n   # with nothing in it\n", "empty config"),
+    "document_marker": (b"---\n", "empty config"),
+    "null": (b"~\n", "empty config"),
+    "daq_empty": (b"daq: {}\n", "daq.backend: not given"),
+    "no_backend": (b"daq:\n  device: Dev1\ncontroller:\n  rho2: 1.0\n", "daq.backend: not given"),
+    "duplicate_section": (b"daq:\n  backend: daqmx\ncontroller:\n  rho2: 1.0\ndaq:\n  backend: sim\n",
+                          "line 5: duplicate key daq (first at line 1)"),
+    "duplicate_nested": (b"daq:\n  backend: sim\nstage:\n  piezo:\n    hysteresis:\n      weights: [1]\n"
+                         b"      model: none\n      weights: [2]\n",
+                         "line 8: duplicate key stage.piezo.hysteresis.weights (first at line 6)"),
+    "duplicate_flow": (b"daq: {backend: sim, backend: daqmx}\n", "line 1: duplicate key daq.backend"),
+    "invalid_utf8": (b"daq:\n  backend: sim\n  device: Dev\xff1\n", "not UTF-8 text: byte 0xff at line 3"),
+    "list": (b"- daq\n- controller\n", "the document is a list"),
+    "scalar": (b"just some words\n", "the document is a str"),
+    "two_documents": (b"daq:\n  backend: sim\n---\ndaq:\n  backend: daqmx\n", "line 3: a second YAML document"),
+    "nested_too_deep": (b"[" * 100_000 + b"\n", "nested too deeply"),
+    "invalid_yaml": (b"daq:\n  backend: sim\ncontroller: [1\n", "invalid YAML: line 4"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BROKEN))
+def test_broken_files_are_refused_in_one_line_naming_the_file(tmp_path, name):
+    text, needle = BROKEN[name]
+    p = tmp_path / f"{name}.yaml"
+    p.write_bytes(text)
+    with pytest.raises(C.ConfigError) as exc:
+        C.load(p)
+    msg = str(exc.value)
+    assert needle in msg
+    assert "\n" not in msg and len(msg) < 400
+    if not needle.startswith("daq.backend"):          # a value error names the key path instead
+        assert msg.startswith(f"{p}: ")
+
+
+def test_backend_is_required_and_names_the_choices(tmp_path):
+    msg = _error(tmp_path, "daq:\n  clock: virtual\n")
+    assert msg.startswith("daq.backend: not given") and "sim, daqmx" in msg
+    with pytest.raises(C.ConfigError, match=r"^daq\.backend: not given"):
+        C.from_dict({})
+    with pytest.raises(C.ConfigError, match=r"^daq\.backend: not given"):
+        C.from_dict({"controller": {"rho2": 1.0}})
+    assert C.from_dict({"daq": {"backend": "daqmx"}}).daq.backend == "daqmx"
+    assert C.load(_write(tmp_path, SIM)).daq.backend == "sim"
+
+
+def test_from_dict_refuses_a_non_mapping():
+    with pytest.raises(C.ConfigError, match="mapping"):
+        C.from_dict(["daq"])
+
+
+def test_merge_keys_are_not_duplicates(tmp_path):
+    """``<<: *base`` then an own key is YAML's override, said in the file: allowed."""
+    cfg = C.load(_write(tmp_path, SIM + "observer: &o\n  xi: 1e6\n  mu: 2.0\n"
+                                        "controller:\n  <<: {rho2: 0.5, rho1: 0.1}\n  rho2: 0.25\n"))
+    assert (cfg.controller.rho2, cfg.controller.rho1, cfg.observer.xi) == (0.25, 0.1, 1e6)
+
+
+def test_large_file_is_refused_before_it_is_read(tmp_path):
+    """A 50 MB file (the issue's one-list config was killed at 6.9 GB RSS) is refused from its size."""
+    import tracemalloc
+    p = tmp_path / "big.yaml"
+    with open(p, "wb") as f:
+        f.write(b"reference:\n  freqs_hz: [")
+        f.truncate(50 * 2**20)                                 # sparse: no 50 MB written
+    tracemalloc.start()
+    try:
+        with pytest.raises(C.ConfigError) as exc:
+            C.load(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert str(exc.value).startswith(f"{p}: {50 * 2**20} bytes is too large for a config")
+    assert peak < 1 * 2**20                                     # nothing of the file was read
+
+
+def test_size_limit_is_exactly_one_mib(tmp_path):
+    head = SIM.encode() + b"# "
+    p = tmp_path / "at_limit.yaml"
+    p.write_bytes(head + b"x" * (C.MAX_CONFIG_BYTES - len(head) - 1) + b"\n")
+    assert p.stat().st_size == C.MAX_CONFIG_BYTES
+    assert C.load(p).daq.backend == "sim"
+    p.write_bytes(p.read_bytes() + b"\n")
+    with pytest.raises(C.ConfigError, match="too large"):
+        C.load(p)
+
+
+def test_a_directory_is_not_a_config(tmp_path):
+    with pytest.raises(C.ConfigError, match="not a regular file"):
+        C.load(tmp_path)
+
+
+def test_error_messages_stay_short_whatever_the_value(tmp_path):
+    long_list = "[" + ", ".join(["1"] * 20000) + "]"
+    for text in (SIM + f"reference:\n  freqs_hz: {long_list}\n", SIM + f"controller:\n  rho2: {long_list}\n",
+                 SIM + f"controller:\n  law: {'x' * 100000}\n", SIM + f"controller: {long_list}\n",
+                 SIM + f"stage:\n  piezo:\n    creep:\n      time_constants_s: {long_list}\n"):
+        msg = _error(tmp_path, text)
+        assert len(msg) < 300 and "..." in msg, msg[:300]
+
+
+def test_parse_value_refuses_duplicate_keys():
+    with pytest.raises(C.ConfigError, match="duplicate key a"):
+        C.parse_value("{a: 1, a: 2}")
+    assert C.parse_value("1e7") == 1e7 and C.parse_value("[1, 2]") == [1, 2]
+
+
+def test_section_from_dict_validates_one_section():
+    assert C.section_from_dict("daq", {"backend": "daqmx", "ao_channel": "Dev2/ao1"}).ao_channel == "Dev2/ao1"
+    with pytest.raises(C.ConfigError, match=r"^daq\.backend: not given"):
+        C.section_from_dict("daq", {"ao_channel": "Dev2/ao1"})
+    with pytest.raises(C.ConfigError, match=r"^daq\.ao_max_v:"):
+        C.section_from_dict("daq", {"backend": "daqmx", "ao_max_v": 99})
+    with pytest.raises(C.ConfigError, match="unknown section"):
+        C.section_from_dict("nope", {})
+
+
+BROKEN_FOR_CLI = ["empty", "daq_empty", "duplicate_section", "invalid_utf8", "two_documents", "nested_too_deep"]
+
+
+@pytest.mark.parametrize("name", BROKEN_FOR_CLI + ["too_large"])
+def test_cli_check_refuses_broken_files_in_one_line(tmp_path, name):
+    p = tmp_path / f"{name}.yaml"
+    if name == "too_large":
+        with open(p, "wb") as f:
+            f.truncate(2 * C.MAX_CONFIG_BYTES)
+        needle = "too large"
+    else:
+        p.write_bytes(BROKEN[name][0])
+        needle = BROKEN[name][1]
+    res = _cli("check", p)
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.count("\n") == 1 and res.stderr.startswith("piezo-rt: error: ") and needle in res.stderr
+    assert res.stdout == ""
+
+
+@pytest.mark.parametrize("command", [["run", "--duration", "0.1"], ["start", "--timeout", "5"]])
+@pytest.mark.parametrize("name", BROKEN_FOR_CLI)
+def test_cli_run_and_start_refuse_broken_files_in_one_line(tmp_path, command, name):
+    p = tmp_path / f"{name}.yaml"
+    p.write_bytes(BROKEN[name][0])
+    res = _cli(command[0], p, *command[1:])
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.count("\n") == 1 and res.stderr.startswith("piezo-rt: error: ")
+    assert BROKEN[name][1] in res.stderr and "Traceback" not in res.stderr
