@@ -344,14 +344,18 @@ def test_device_check_without_driver():
 
 
 # ------------------------------------------------------------------ piezo-rt-zero
-def _write_cfg(tmp_path, backend="daqmx", **daq):
-    d = dict(backend=backend, device="Dev1", ao_channel="Dev1/ao0", ao_min_v=-2.0, ao_max_v=10.0,
-             timeout_s=1.0, zero_ramp_s=0.0, zero_ramp_steps=10)
+def _zero_cfg_text(backend="daqmx", ramp_down_s=0.05, **daq):
+    """A valid config: schema keys only (the ramp is safety.ramp_down_s, in zero.RAMP_STEPS steps)."""
+    d = dict(backend=backend, device="Dev1", ao_channel="Dev1/ao0", ao_min_v=-2.0, ao_max_v=10.0, timeout_s=1.0)
     d.update(daq)
     lines = ["# test config", "daq:"] + [f"  {k}: {json.dumps(v)}" for k, v in d.items()]
-    lines += ["controller:", "  kind: smc  # ignored by piezo-rt-zero"]
+    lines += ["safety:", f"  ramp_down_s: {ramp_down_s}", "controller:", "  law: pi"]
+    return "\n".join(lines) + "\n"
+
+
+def _write_cfg(tmp_path, backend="daqmx", **kw):
     p = tmp_path / "cfg.yaml"
-    p.write_text("\n".join(lines) + "\n")
+    p.write_text(_zero_cfg_text(backend, **kw))
     return p
 
 
@@ -361,14 +365,31 @@ def _run_zero(cfg, env):
 
 
 def test_zero_ramps_to_zero(tmp_path, fake_daqmx_env):
+    from piezo_rt.daemon.zero import RAMP_STEPS
     log = tmp_path / "ao.bin"
     r = _run_zero(_write_cfg(tmp_path),
                   fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log), FAKE_DAQMX_AO_INITIAL="3.0"))
     assert r.returncode == 0, r.stderr
     vals = read_ao_log(log)
-    assert len(vals) == 10 and vals[-1] == 0.0
-    assert np.all(np.diff(vals) < 0) and vals[0] == pytest.approx(2.7)
-    assert "ramped Dev1/ao0 from 3.0000 V" in r.stderr
+    assert len(vals) == RAMP_STEPS == 50 and vals[-1] == 0.0
+    assert np.all(np.diff(vals) < 0) and vals[0] == pytest.approx(3.0 * (1 - 1 / RAMP_STEPS))
+    assert "ramped Dev1/ao0 from 3.0000 V" in r.stderr and "over 0.050 s" in r.stderr
+
+
+def test_zero_ramp_time_zero_writes_0v_at_once(tmp_path, fake_daqmx_env):
+    log = tmp_path / "ao.bin"
+    r = _run_zero(_write_cfg(tmp_path, ramp_down_s=0.0),
+                  fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log), FAKE_DAQMX_AO_INITIAL="3.0"))
+    assert r.returncode == 0, r.stderr
+    assert read_ao_log(log).tolist() == [0.0]
+
+
+def test_zero_takes_channel_and_range_from_the_validated_daq_section(tmp_path, fake_daqmx_env):
+    log = tmp_path / "ao.bin"
+    r = _run_zero(_write_cfg(tmp_path, ao_channel="Dev1/ao1", ao_min_v=-10.0),
+                  fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log), FAKE_DAQMX_AO_INITIAL="2.0"))
+    assert r.returncode == 0, r.stderr
+    assert "ramped Dev1/ao1 from 2.0000 V" in r.stderr and read_ao_log(log)[-1] == 0.0
 
 
 def test_zero_direct_write_without_internal_channel(tmp_path, fake_daqmx_env):
@@ -433,7 +454,84 @@ def test_zero_config_error_exits_2(tmp_path):
     p = tmp_path / "bad.yaml"
     p.write_text("daq:\n  backend: nope\n")
     r = _run_zero(p, _clean_env())
-    assert r.returncode == 2 and "daq.backend" in r.stderr
+    assert r.returncode == 2 and "daq.backend" in r.stderr and "NOT zeroed" in r.stderr
+
+
+def test_zero_refuses_the_keys_the_schema_does_not_know(tmp_path, fake_daqmx_env):
+    """The old daq.zero_ramp_s / zero_ramp_steps are unknown keys: the config is invalid (exit 5 after zeroing)."""
+    log = tmp_path / "ao.bin"
+    r = _run_zero(_write_cfg(tmp_path, zero_ramp_s=0.1), fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log)))
+    assert r.returncode == 5, r.stderr
+    assert "daq.zero_ramp_s: unknown key" in r.stderr and read_ao_log(log)[-1] == 0.0
+
+
+# A config that fails validation, with a daq: section that can still be read: zeroed anyway, exit 5.
+RESCUED = {
+    "bad_value": lambda t: t.replace("law: pi", "law: pid"),
+    "yaml_error_elsewhere": lambda t: t + "reference:\n  freqs_hz: [1, 10\nstage: {\n",
+    "duplicate_section": lambda t: t + "controller:\n  law: sgn\n",
+    "invalid_utf8_in_a_comment": lambda t: t.replace("# test config", "# test config \udcff"),
+    "two_documents": lambda t: t + "---\nsafety: {}\n",
+    "merge_conflict": lambda t: t.replace("safety:", "<<<<<<< HEAD\nsafety:") + "=======\n>>>>>>> x\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(RESCUED))
+def test_zero_puts_0v_on_the_ao_of_a_broken_config(tmp_path, fake_daqmx_env, name):
+    log = tmp_path / "ao.bin"
+    p = tmp_path / "cfg.yaml"
+    p.write_bytes(RESCUED[name](_zero_cfg_text()).encode("utf-8", "surrogateescape"))
+    r = _run_zero(p, fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log), FAKE_DAQMX_AO_INITIAL="3.0"))
+    assert r.returncode == 5, r.stderr
+    vals = read_ao_log(log)
+    assert vals[-1] == 0.0 and len(vals) == 50 and np.all(np.diff(vals) < 0)   # the default ramp
+    errors = [line for line in r.stderr.splitlines() if "ERROR" in line]
+    assert len(errors) == 1 and errors[0].startswith(f"piezo-rt-zero: ERROR {p}: ")
+    assert "zeroing Dev1/ao0 from its daq: section anyway" in errors[0] and "Traceback" not in r.stderr
+
+
+def test_zero_broken_config_naming_two_aos_zeroes_both(tmp_path, fake_daqmx_env):
+    log = tmp_path / "ao.bin"
+    p = tmp_path / "cfg.yaml"
+    p.write_text(_zero_cfg_text() + "daq:\n  backend: daqmx\n  ao_channel: Dev1/ao1\n")
+    r = _run_zero(p, fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log), FAKE_DAQMX_NO_INTERNAL="1"))
+    assert r.returncode == 5, r.stderr
+    assert "zeroing Dev1/ao0, Dev1/ao1" in r.stderr and read_ao_log(log).tolist() == [0.0, 0.0]
+
+
+def test_zero_broken_range_falls_back_to_10v(tmp_path, fake_daqmx_env):
+    log = tmp_path / "ao.bin"
+    p = _write_cfg(tmp_path, ao_min_v=5.0)            # invalid: 0 V outside the AO range
+    r = _run_zero(p, fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log), FAKE_DAQMX_NO_INTERNAL="1"))
+    assert r.returncode == 5, r.stderr
+    assert read_ao_log(log).tolist() == [0.0]
+
+
+NOT_RESCUED = {
+    "empty": b"",
+    "comments": b"# nothing\n",
+    "daq_empty": b"daq: {}\n",
+    "sim_backend": b"daq:\n  backend: sim\ncontroller:\n  law: pid\n",
+    "no_backend": b"daq:\n  ao_channel: Dev1/ao0\n",
+    "daq_unreadable": b"daq:\n  backend: daqmx\n  ao_channel: [Dev1/ao0\n",
+    "list": b"- daq\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(NOT_RESCUED) + ["too_large"])
+def test_zero_broken_config_without_a_daqmx_ao_exits_2_in_one_line(tmp_path, fake_daqmx_env, name):
+    log = tmp_path / "ao.bin"
+    p = tmp_path / "cfg.yaml"
+    if name == "too_large":
+        p.write_text(_zero_cfg_text())
+        with open(p, "ab") as f:
+            f.truncate(50 * 2**20)
+    else:
+        p.write_bytes(NOT_RESCUED[name])
+    r = _run_zero(p, fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log)))
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"piezo-rt-zero: ERROR {p}: ")
+    assert "the AO was NOT zeroed" in r.stderr and not log.exists()
 
 
 # ------------------------------------------------------------------ realtime clock (no timing asserts)

@@ -1,17 +1,28 @@
 """``piezo-rt-zero CONFIG``: put the amplifier input at 0 V (systemd ``ExecStopPost=``).
 
 A small separate program that runs after the daemon stopped, crashed or was
-killed. It reads only the ``daq:`` section of the YAML config (with
-``yaml.safe_load``; nothing of the control stack is imported, so a broken one
-cannot keep it from running) and, for ``backend: daqmx``, writes 0 V to
-``daq.ao_channel`` with an on-demand task. If the device's internal channel
+killed. It imports only :mod:`piezo_rt.config` (yaml and dataclasses; nothing
+of the control stack, so a broken one cannot keep it from running) and
+validates CONFIG as the daemon does. For ``daq.backend: daqmx`` it writes 0 V
+to ``daq.ao_channel`` (range ``daq.ao_min_v..ao_max_v``, timeout
+``daq.timeout_s``) with an on-demand task. If the device's internal channel
 ``<device>/_ao<N>_vs_aognd`` can be read, the output is ramped from its present
-value to 0 V (``zero_ramp_s``, default 0.1 s, in ``zero_ramp_steps``, default
-50, steps); otherwise 0 V is written directly.
+value to 0 V in :data:`RAMP_STEPS` equal steps over ``safety.ramp_down_s``
+(0 s: one write of 0 V); otherwise 0 V is written directly.
 
-Exit status: 0 on success (also for ``backend: sim``: nothing to zero), 2 for a
-config error, 3 for a driver error (including "no NI-DAQmx driver on this
-machine").
+A config that fails validation must not leave a piezo at its last voltage (this
+runs after a crash, perhaps one the broken file caused): the AO is then zeroed
+from the file's ``daq:`` section if one can be read at all (:func:`rescue_targets`:
+the whole file parsed leniently, else each top-level ``daq:`` block alone),
+with backend daqmx and an ``ao_channel`` that validates; range and timeout from
+the section when they validate, else the defaults (±10 V, 1 s); the ramp over
+the default ``safety.ramp_down_s``. Every AO so named is zeroed.
+
+Exit status: 0 the config is valid and the output is at 0 V (``backend: sim``:
+nothing to zero); 2 the config is invalid (or the command line is) and nothing
+was written: no ``daq:`` section names a daqmx AO; 3 a driver error, nothing or
+not all written; 5 the config is invalid, but 0 V was written to every AO its
+``daq:`` section names.
 """
 
 from __future__ import annotations
@@ -23,60 +34,20 @@ import re
 import sys
 import time
 
+from .. import config as C
 from ..errors import EXIT_DAQ as EXIT_DRIVER
 from ..errors import EXIT_OK
 from ..errors import EXIT_USAGE as EXIT_CONFIG
 from ..errors import ConfigError
 
+#: exit status: the config is invalid, but the AO its ``daq:`` section names was zeroed
+EXIT_ZEROED_BAD_CONFIG = 5
+#: the ramp to 0 V takes this many equal steps (at most 10 V / 50 = 0.2 V, 2 V at the piezo, per step)
+RAMP_STEPS = 50
+#: the ``daq:`` keys a rescue reads from a config that failed validation
+RESCUE_KEYS = ("backend", "ao_channel", "ao_min_v", "ao_max_v", "timeout_s")
+
 _log = logging.getLogger(__name__)
-
-_DEFAULTS = {
-    "backend": "sim",
-    "device": "Dev1",
-    "ao_channel": "Dev1/ao0",
-    "ao_min_v": -10.0,
-    "ao_max_v": 10.0,
-    "timeout_s": 1.0,
-    "zero_ramp_s": 0.1,
-    "zero_ramp_steps": 50,
-}
-
-
-def load_daq_section(path: str) -> dict:
-    """Load the ``daq:`` mapping of a YAML config, with defaults filled in.
-
-    Parameters
-    ----------
-    path : str
-        Config file.
-
-    Returns
-    -------
-    dict
-
-    Raises
-    ------
-    ConfigError
-    """
-    import yaml
-
-    try:
-        with open(path, "r", encoding="utf-8") as fh:
-            doc = yaml.safe_load(fh)
-    except OSError as exc:
-        raise ConfigError(f"cannot read {path}: {exc}") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path} is not valid YAML: {exc}") from exc
-    daq = (doc or {}).get("daq") if isinstance(doc, dict) else None
-    if daq is None:
-        daq = {}
-    if not isinstance(daq, dict):
-        raise ConfigError(f"{path}: 'daq' must be a mapping")
-    out = dict(_DEFAULTS)
-    out.update(daq)
-    if out["backend"] not in ("sim", "daqmx"):
-        raise ConfigError(f"{path}: daq.backend must be 'sim' or 'daqmx', not {out['backend']!r}")
-    return out
 
 
 def internal_ao_channel(ao_channel: str) -> str | None:
@@ -101,13 +72,17 @@ def _read_present_value(nidaqmx, channel: str, timeout: float):
         return None
 
 
-def zero_daqmx(daq: dict) -> list:
-    """Write 0 V to ``daq['ao_channel']``, ramping when the present value is known.
+def zero_daqmx(daq, ramp_s: float, steps: int = RAMP_STEPS) -> list:
+    """Write 0 V to ``daq.ao_channel``, ramping when the present value is known.
 
     Parameters
     ----------
-    daq : dict
-        The ``daq:`` section (see :func:`load_daq_section`).
+    daq : piezo_rt.config.DaqConfig
+        Its ``ao_channel``, ``ao_min_v``, ``ao_max_v`` and ``timeout_s`` are used.
+    ramp_s : float
+        Duration of the ramp (``safety.ramp_down_s``); 0 writes 0 V at once.
+    steps : int
+        Steps of the ramp.
 
     Returns
     -------
@@ -121,13 +96,9 @@ def zero_daqmx(daq: dict) -> list:
     import nidaqmx
     from nidaqmx.stream_writers import AnalogSingleChannelWriter
 
-    ch = str(daq["ao_channel"])
-    lo, hi = float(daq["ao_min_v"]), float(daq["ao_max_v"])
-    tmo = float(daq["timeout_s"])
+    ch, lo, hi, tmo = daq.ao_channel, daq.ao_min_v, daq.ao_max_v, daq.timeout_s
     internal = internal_ao_channel(ch)
-    present = _read_present_value(nidaqmx, internal, tmo) if internal else None
-    steps = max(1, int(daq["zero_ramp_steps"]))
-    dt = max(0.0, float(daq["zero_ramp_s"])) / steps
+    present = _read_present_value(nidaqmx, internal, tmo) if internal and ramp_s > 0 else None
     if present is not None and abs(present) < 1e-4:
         _log.info("%s reads %.6f V: writing 0 V directly", internal, present)
         present = None  # already at 0 V: a single write is enough
@@ -137,20 +108,123 @@ def zero_daqmx(daq: dict) -> list:
     else:
         values = [0.0]
     values[-1] = 0.0
+    dt = ramp_s / steps
     with nidaqmx.Task() as t:
         t.ao_channels.add_ao_voltage_chan(ch, min_val=lo, max_val=hi)
         w = AnalogSingleChannelWriter(t.out_stream, auto_start=True)
         for i, v in enumerate(values):
             w.write_one_sample(v, timeout=tmo)
-            if dt and i + 1 < len(values):
+            if i + 1 < len(values):
                 time.sleep(dt)
         t.stop()
     if present is not None:
-        _log.warning("piezo-rt-zero: ramped %s from %.4f V to 0 V in %d steps over %.3f s",
-                     ch, present, steps, dt * (steps - 1))
+        _log.warning("ramped %s from %.4f V to 0 V in %d steps over %.3f s", ch, present, steps, ramp_s)
     else:
-        _log.warning("piezo-rt-zero: wrote 0 V to %s (present value unknown)", ch)
+        _log.warning("wrote 0 V to %s (present value unknown)", ch)
     return values
+
+
+def _top_level_blocks(text: str, key: str) -> list:
+    """Each top-level ``key:`` block of a YAML text (its line and the indented lines after it), alone."""
+    blocks, cur = [], None
+    for line in text.splitlines():
+        if cur is not None and (not line.strip() or line[0] in " \t#"):
+            cur.append(line)
+            continue
+        if cur is not None:
+            blocks.append("\n".join(cur))
+            cur = None
+        if re.match(rf"{re.escape(key)}\s*:", line):
+            cur = [line]
+    if cur is not None:
+        blocks.append("\n".join(cur))
+    return blocks
+
+
+def _daq_sections(text: str) -> list:
+    """Every ``daq:`` mapping that can be read from a config text, leniently (YAML's last-key-wins)."""
+    import yaml
+
+    docs = []
+    for block in _top_level_blocks(text, "daq"):          # in file order, each alone: robust to errors elsewhere
+        try:
+            docs.append(yaml.safe_load(block))
+        except (yaml.YAMLError, RecursionError):
+            pass
+    try:                                                  # and what a whole-file parse sees (flow style, aliases)
+        docs += list(yaml.safe_load_all(text))
+    except (yaml.YAMLError, RecursionError):
+        pass
+    return [d["daq"] for d in docs if isinstance(d, dict) and isinstance(d.get("daq"), dict)]
+
+
+def rescue_targets(path) -> list:
+    """The daqmx AOs a config that failed validation names, for zeroing anyway.
+
+    Returns
+    -------
+    list of piezo_rt.config.DaqConfig
+        One per distinct ``ao_channel`` of a readable ``daq:`` section with ``backend: daqmx``; range
+        and timeout from the section if they validate, else the defaults. Empty if there is none.
+
+    Raises
+    ------
+    ConfigError
+        If the file cannot be read at all (missing, not a regular file, larger than 1 MiB).
+    """
+    text = C.read_text(path, errors="replace")
+    out = {}
+    for sec in _daq_sections(text):
+        given = {k: sec[k] for k in RESCUE_KEYS if k in sec}
+        for keys in (RESCUE_KEYS, ("backend", "ao_channel")):      # the section's range, else ±10 V
+            try:
+                daq = C.section_from_dict("daq", {k: v for k, v in given.items() if k in keys})
+            except ConfigError:
+                continue
+            if daq.backend == "daqmx" and daq.ao_channel.strip() and daq.ao_min_v <= 0.0 <= daq.ao_max_v:
+                out.setdefault(daq.ao_channel, daq)
+                break
+    return list(out.values())
+
+
+def _zero_all(targets, ramp_s: float) -> int:
+    """Zero each AO; EXIT_OK if all were written, else EXIT_DRIVER."""
+    try:
+        import nidaqmx.errors
+    except ImportError as exc:
+        _log.error("no NI-DAQmx driver on this machine (nidaqmx package missing: %s)", exc)
+        return EXIT_DRIVER
+    code = EXIT_OK
+    for daq in targets:
+        try:
+            zero_daqmx(daq, ramp_s)
+        except (nidaqmx.errors.DaqNotFoundError, nidaqmx.errors.DaqNotSupportedError) as exc:
+            _log.error("no NI-DAQmx driver on this machine: %s", " ".join(str(exc).split()))
+            return EXIT_DRIVER
+        except nidaqmx.errors.DaqError as exc:
+            msg = " ".join(str(exc).split())
+            _log.error("DAQmx error %d while zeroing %s: %s", exc.error_code, daq.ao_channel, msg)
+            code = EXIT_DRIVER
+        except OSError as exc:
+            _log.error("driver could not be loaded: %s", exc)
+            return EXIT_DRIVER
+    return code
+
+
+def _rescue(path, exc) -> int:
+    """Zero the AOs an invalid config names (:func:`rescue_targets`); the error and the outcome in one line."""
+    msg = str(exc) if str(exc).startswith(str(path)) else f"{path}: {exc}"
+    try:
+        targets = rescue_targets(path)
+    except Exception:               # noqa: BLE001 (unreadable: nothing to rescue; said below)
+        targets = []
+    if not targets:
+        _log.error("%s; the AO was NOT zeroed: no daq: section with backend daqmx and a valid ao_channel can be "
+                   "read", msg)
+        return EXIT_CONFIG
+    _log.error("%s; zeroing %s from its daq: section anyway", msg, ", ".join(d.ao_channel for d in targets))
+    code = _zero_all(targets, C.SafetyConfig().ramp_down_s)
+    return EXIT_ZEROED_BAD_CONFIG if code == EXIT_OK else code
 
 
 def main(argv=None) -> int:
@@ -164,41 +238,27 @@ def main(argv=None) -> int:
     Returns
     -------
     int
-        Exit status (0 ok, 2 config error, 3 driver error).
+        Exit status: 0 zeroed (or sim), 2 invalid config and nothing written, 3 driver error,
+        5 invalid config but zeroed from its ``daq:`` section.
     """
-    ap = argparse.ArgumentParser(prog="piezo-rt-zero",
-                                 description="Write 0 V to the piezo amplifier input.")
-    ap.add_argument("config", help="piezo_rt YAML config (only its daq: section is read)")
+    ap = argparse.ArgumentParser(prog="piezo-rt-zero", description="Write 0 V to the piezo amplifier input.",
+                                 epilog="exit status: 0 zeroed (or backend sim: nothing to zero), 2 invalid config "
+                                 "and nothing written, 3 driver error, 5 invalid config but the AO its daq: "
+                                 "section names was zeroed")
+    ap.add_argument("config", help="piezo_rt YAML config (validated; its daq: and safety.ramp_down_s are used)")
     args = ap.parse_args(argv)
     if not logging.getLogger().handlers:
-        logging.basicConfig(stream=sys.stderr, level=logging.INFO,
-                            format="piezo-rt-zero: %(levelname)s %(message)s")
+        logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="piezo-rt-zero: %(levelname)s %(message)s")
     try:
-        daq = load_daq_section(args.config)
+        cfg = C.load(args.config)
     except ConfigError as exc:
-        _log.error("%s", exc)
-        return EXIT_CONFIG
-    if daq["backend"] == "sim":
-        _log.warning("piezo-rt-zero: backend is sim: nothing to zero")
+        return _rescue(args.config, exc)
+    except Exception as exc:        # noqa: BLE001 (a bug or a broken install must not keep the AO from 0 V)
+        return _rescue(args.config, f"cannot validate: {type(exc).__name__}: {' '.join(str(exc).split())}")
+    if cfg.daq.backend == "sim":
+        _log.warning("backend is sim: nothing to zero")
         return EXIT_OK
-    try:
-        import nidaqmx.errors
-    except ImportError as exc:
-        _log.error("no NI-DAQmx driver on this machine (nidaqmx package missing: %s)", exc)
-        return EXIT_DRIVER
-    try:
-        zero_daqmx(daq)
-    except (nidaqmx.errors.DaqNotFoundError, nidaqmx.errors.DaqNotSupportedError) as exc:
-        _log.error("no NI-DAQmx driver on this machine: %s", exc)
-        return EXIT_DRIVER
-    except nidaqmx.errors.DaqError as exc:
-        msg = " ".join(str(exc).split())
-        _log.error("DAQmx error %d while zeroing %s: %s", exc.error_code, daq["ao_channel"], msg)
-        return EXIT_DRIVER
-    except OSError as exc:
-        _log.error("driver could not be loaded: %s", exc)
-        return EXIT_DRIVER
-    return EXIT_OK
+    return _zero_all([cfg.daq], cfg.safety.ramp_down_s)
 
 
 if __name__ == "__main__":
