@@ -6,7 +6,9 @@ naming the key path, the bad value and what is allowed, e.g.::
 
     controller.rho2: -1.0 is not allowed: must be >= 0 (V)
 
-``piezo-rt check CONFIG`` validates a file; ``configs/`` holds the presets.
+``piezo-rt check CONFIG`` validates a file. The presets live in the
+repository's ``configs/`` and are installed as the package ``piezo_rt.presets``
+(:func:`preset_path`, :func:`default_config`; ``piezo-rt configs`` lists them).
 """
 
 from __future__ import annotations
@@ -19,17 +21,51 @@ import reprlib
 import stat
 import typing
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 
 import yaml
 
 from .errors import ConfigError  # noqa: F401 (re-exported: config errors are raised from here)
 
-#: the presets (``configs/``) and the default one
-PRESETS_DIR = Path(__file__).resolve().parent.parent / "configs"
-DEFAULT_CONFIG = PRESETS_DIR / "sim.yaml"
+#: the package the presets are installed as (the repository's ``configs/``, mapped in pyproject.toml)
+PRESETS_PACKAGE = "piezo_rt.presets"
+#: the preset every command without a config uses
+DEFAULT_PRESET = "sim.yaml"
 #: a config file larger than this is refused before it is read (the presets are about 8 kB)
 MAX_CONFIG_BYTES = 1 << 20
+
+
+def presets():
+    """File names of the packaged presets, sorted (``["paper.yaml", "sim.yaml", ...]``)."""
+    try:
+        root = resources.files(PRESETS_PACKAGE)
+    except ModuleNotFoundError:
+        raise ConfigError(f"the presets package {PRESETS_PACKAGE} is not installed: reinstall piezo_rt") from None
+    return sorted(r.name for r in root.iterdir() if r.name.endswith(".yaml") and r.is_file())
+
+
+def preset_path(name):
+    """Path of the packaged preset ``name`` (``"sim"`` or ``"sim.yaml"``).
+
+    Raises
+    ------
+    ConfigError
+        If there is no such preset; the message lists the presets.
+    """
+    fname = name if str(name).endswith(".yaml") else f"{name}.yaml"
+    names = presets()
+    if fname not in names:
+        raise ConfigError(f"{name}: no such preset; presets: {', '.join(n[:-5] for n in names)}")
+    res = resources.files(PRESETS_PACKAGE) / fname
+    if not isinstance(res, Path):           # installed as files, never zipped: numba caches by source path
+        raise ConfigError(f"{name}: the presets are not installed as files ({res!r}): reinstall piezo_rt")
+    return res
+
+
+def default_config():
+    """Path of the default config: the packaged preset :data:`DEFAULT_PRESET`."""
+    return preset_path(DEFAULT_PRESET)
 
 
 def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False, choices=None, required=False):

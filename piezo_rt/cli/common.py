@@ -33,6 +33,6 @@ def print_json(obj):
 
 
 def load_config(path):
-    """The validated config at ``path`` (default :data:`piezo_rt.config.DEFAULT_CONFIG`)."""
+    """The validated config at ``path`` (default: the packaged preset, :func:`piezo_rt.config.default_config`)."""
     from .. import config as C
-    return C.load(path or C.DEFAULT_CONFIG)
+    return C.load(path or C.default_config())

@@ -184,7 +184,8 @@ def add_commands(sub, epilog):
     for name, fn, hlp in (("stop", cmd_stop, "ramp to 0 V, flush telemetry, print the final summary"),
                           ("status", cmd_status, "state, counters, e_rms, latency")):
         s = sub.add_parser(name, help=hlp, epilog=epilog)
-        s.add_argument("--config", help="config whose daemon.socket_path to use (default configs/sim.yaml)")
+        s.add_argument("--config", help="config whose daemon.socket_path to use (default: the packaged preset "
+                       "sim.yaml)")
         s.add_argument("--socket", help="control socket path")
         s.add_argument("--json", action="store_true")
         s.set_defaults(fn=fn)

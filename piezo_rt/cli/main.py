@@ -11,11 +11,13 @@ import sys
 
 from ..errors import EXIT_CODES, PiezoRtError
 from . import daemon as daemon_commands
-from .tools import cmd_bench, cmd_check, cmd_design, cmd_experiment, cmd_tune
+from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_tune
 
 EPILOG = EXIT_CODES + """
-configs: configs/sim.yaml (simulated rig, tuned), configs/paper.yaml (the paper's settings),
-configs/sim_integral.yaml (with an integral sliding surface, not in the paper)."""
+presets, installed with piezo_rt (`piezo-rt configs` lists them, `piezo-rt configs NAME --out PATH` copies one):
+sim (simulated rig, tuned; the default config), paper (the paper's settings), sim_integral (with an integral
+sliding surface, not in the paper)."""
+DEFAULT_HELP = "YAML config (default: the packaged preset sim.yaml)"
 
 
 # ------------------------------------------------------------------ parser
@@ -28,13 +30,13 @@ def build_parser():
     sub = p.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("design", help="observer gain, discrete matrices, observer and surface poles", epilog=EPILOG)
-    s.add_argument("config", nargs="?", help="YAML config (default configs/sim.yaml)")
+    s.add_argument("config", nargs="?", help=DEFAULT_HELP)
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_design)
 
     s = sub.add_parser("experiment", help="the paper's experiments on the simulated stage", epilog=EPILOG)
     s.add_argument("name", choices=("table1", "table2", "derivatives"))
-    s.add_argument("--config", help="YAML config (default configs/sim.yaml)")
+    s.add_argument("--config", help=DEFAULT_HELP)
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="DIR", help="write PNG figures (needs matplotlib)")
     s.set_defaults(fn=cmd_experiment)
@@ -46,9 +48,16 @@ def build_parser():
 
     s = sub.add_parser("tune", help="tune gains for least multi-sine e_rms on the simulated stage", epilog=EPILOG)
     s.add_argument("law", choices=("pi", "smc", "smc-integral"))
-    s.add_argument("config", nargs="?")
+    s.add_argument("config", nargs="?", help=DEFAULT_HELP)
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_tune)
+
+    s = sub.add_parser("configs", help="list the packaged presets, or copy one to edit", epilog=EPILOG)
+    s.add_argument("name", nargs="?", help="preset to copy (e.g. sim)")
+    s.add_argument("--out", metavar="PATH", help="where to copy it (a file or a directory; default ./NAME.yaml; "
+                   "- for stdout)")
+    s.add_argument("--force", action="store_true", help="overwrite PATH if it exists")
+    s.set_defaults(fn=cmd_configs)
 
     s = sub.add_parser("bench", help="benchmarks, each against its baseline", epilog=EPILOG)
     s.add_argument("--json", action="store_true")

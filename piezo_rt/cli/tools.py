@@ -1,4 +1,4 @@
-"""The tool commands of ``piezo-rt``: design, experiment, check, tune, bench."""
+"""The tool commands of ``piezo-rt``: design, experiment, check, tune, bench, configs."""
 
 from __future__ import annotations
 
@@ -170,4 +170,43 @@ def cmd_bench(args):
         print_json(res)
     else:
         bench.print_table(res)
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------ configs
+def _preset_title(path):
+    """The first comment line of a preset, without its ``# piezo_rt —`` prefix."""
+    with open(path, encoding="utf-8") as fh:
+        first = fh.readline()
+    return first.lstrip("#").strip().removeprefix("piezo_rt —").strip().rstrip(".")
+
+
+def cmd_configs(args):
+    """List the packaged presets, or copy one (``--out PATH``; refuses to overwrite without ``--force``)."""
+    from .. import config as C
+    if not args.name:
+        if args.out or args.force:
+            raise UsageError("--out and --force need a preset NAME: piezo-rt configs NAME --out PATH")
+        print(f"presets (installed in {C.default_config().parent}):")
+        for name in C.presets():
+            default = "  [default]" if name == C.DEFAULT_PRESET else ""
+            print(f"  {name.removesuffix('.yaml'):<14} {_preset_title(C.preset_path(name))}{default}")
+        print("copy one to edit: piezo-rt configs NAME --out PATH")
+        return EXIT_OK
+    src = C.preset_path(args.name)
+    data = src.read_bytes()
+    if args.out == "-":
+        sys.stdout.write(data.decode("utf-8"))
+        return EXIT_OK
+    out = Path(args.out) if args.out else Path(src.name)
+    if out.is_dir():
+        out = out / src.name
+    try:
+        with open(out, "wb" if args.force else "xb") as fh:
+            fh.write(data)
+    except FileExistsError:
+        raise UsageError(f"{out}: exists; not overwritten (--force to overwrite)") from None
+    except OSError as exc:
+        raise UsageError(f"{out}: cannot write: {exc.strerror}") from None
+    print(f"wrote {out} (preset {src.name}); check it with: piezo-rt check {out}")
     return EXIT_OK

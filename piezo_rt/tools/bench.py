@@ -422,7 +422,7 @@ def bench_pacing(cfg, seconds):
 # ------------------------------------------------------------------ driver
 def run(quick=False, soak_s=5.0, config=None, only=None):
     """Run every benchmark; returns ``{"machine": ..., "results": [...]}``."""
-    cfg = C.load(config or C.DEFAULT_CONFIG)
+    cfg = C.load(config or C.default_config())
     reps = 3 if quick else 7
     res = []
     todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing")
