@@ -105,14 +105,19 @@ def test_wheel_install_runs_from_any_directory(installed):
     r = _run(installed, "piezo-rt", "experiment", "table1", "--json")
     assert r.returncode == 0, r.stderr
     assert [row["f_hz"] for row in json.loads(r.stdout)["rows"]] == [1.0, 10.0, 50.0, 100.0]
-    r = _run(installed, "piezo-rt", "run", "sim.yaml", "--duration", "0.5", "--json")
+    # the preset paces in real time; on a shared CI machine late samples may trip it (exit 4): the same
+    # config on the virtual clock is the deterministic run
+    virtual = (work / "sim.yaml").read_text().replace("clock: realtime ", "clock: virtual  ")
+    assert "clock: virtual" in virtual
+    (work / "sim_virtual.yaml").write_text(virtual)
+    r = _run(installed, "piezo-rt", "run", "sim_virtual.yaml", "--duration", "0.5", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads(r.stdout)
-    assert s["backend"] == "sim" and s["samples"] > 0 and s["trip"] is None and s["final_output_v"] == 0.0
+    assert s["backend"] == "sim" and s["samples"] >= 10000 and s["trip"] is None and s["final_output_v"] == 0.0
     assert Path(s["telemetry"]).is_relative_to(env["STATE_DIRECTORY"])
     r = _run(installed, "piezo-rt-zero", "sim.yaml")
     assert r.returncode == 0 and "nothing to zero" in r.stderr, r.stderr
-    assert sorted(p.name for p in work.iterdir()) == ["sim.yaml"]      # nothing else written to the cwd
+    assert sorted(p.name for p in work.iterdir()) == ["sim.yaml", "sim_virtual.yaml"]   # nothing else in the cwd
 
 
 def test_editable_install_finds_the_presets_in_configs(tmp_path):
