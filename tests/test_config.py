@@ -4,6 +4,7 @@ the key path and the rule, configs are frozen, replace() validates, and the CLI'
 
 import dataclasses
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -340,12 +341,16 @@ def test_cli_check_refuses_broken_files_in_one_line(tmp_path, name):
     assert res.stdout == ""
 
 
-@pytest.mark.parametrize("command", [["run", "--duration", "0.1"], ["start", "--timeout", "5"]])
+@pytest.mark.parametrize("command", [["run", "--duration", "0.1"], ["start", "--duration", "0.1", "--timeout", "5"]])
 @pytest.mark.parametrize("name", BROKEN_FOR_CLI)
 def test_cli_run_and_start_refuse_broken_files_in_one_line(tmp_path, command, name):
     p = tmp_path / f"{name}.yaml"
     p.write_bytes(BROKEN[name][0])
-    res = _cli(command[0], p, *command[1:])
+    for d in ("run", "state"):             # were the file taken, the daemon would stay in here and stop by itself
+        (tmp_path / d).mkdir(mode=0o700)
+    env = {**os.environ, "RUNTIME_DIRECTORY": str(tmp_path / "run"), "STATE_DIRECTORY": str(tmp_path / "state")}
+    res = subprocess.run([sys.executable, "-m", "piezo_rt.cli", command[0], str(p), *command[1:]], cwd=ROOT,
+                         env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2, res.stderr
     assert res.stderr.count("\n") == 1 and res.stderr.startswith("piezo-rt: error: ")
     assert BROKEN[name][1] in res.stderr and "Traceback" not in res.stderr
