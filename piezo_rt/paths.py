@@ -11,7 +11,8 @@ Every directory is checked before use (:func:`secure_dir`): it must be a real
 directory (not a symlink), owned by us or root, and not writable by others
 unless it is sticky. Every file is opened with ``O_NOFOLLOW | O_CLOEXEC``
 (:func:`open_file`) and checked after opening: a regular file, owned by us,
-one link. Files are created 0640, directories 0750.
+one link. Files are created 0640, directories 0750. Files another user may own (a daemon's telemetry read
+by a member of its group) are opened for reading with :func:`open_read`.
 """
 
 from __future__ import annotations
@@ -110,7 +111,7 @@ def secure_dir(path, mode=DIR_MODE):
             os.chmod(cur, mode)          # not narrowed by the umask's defaults, nor widened
         except FileExistsError:
             pass
-        except PermissionError as exc:
+        except OSError as exc:           # EACCES, EROFS, ENOSPC, ENOTDIR, ...: one line, not a traceback
             raise UsageError(f"{cur}: cannot create the directory: {exc.strerror}") from None
         check_dir(cur)
     return path
@@ -150,6 +151,32 @@ def open_file(path, flags, mode=FILE_MODE):
             raise UsageError(f"{path}: has {st.st_nlink} hard links: refusing it")
         if stat.S_IMODE(st.st_mode) & ~mode:
             os.fchmod(fd, stat.S_IMODE(st.st_mode) & mode)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def open_read(path):
+    """Open an existing file read-only with ``O_NOFOLLOW | O_CLOEXEC | O_NONBLOCK``; it must be a regular file.
+
+    For files another user may own (the daemon's telemetry, read by a member of its group): the owner is
+    not checked, a symbolic link, a FIFO or a device is refused. The caller checks the content.
+
+    Returns
+    -------
+    int
+        The file descriptor.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK)
+    except OSError as exc:
+        if exc.errno == 40:   # ELOOP: the name is a symbolic link
+            raise UsageError(f"{path}: refusing to open a symbolic link") from None
+        raise
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise UsageError(f"{path}: not a regular file")
     except BaseException:
         os.close(fd)
         raise
