@@ -112,6 +112,9 @@ daemon:
   telemetry: true               # record every sample
   flush_interval_s: 0.2         # s; a SIGKILL loses at most this much telemetry
   ring_seconds: 2.0             # s of samples the telemetry ring holds
+  telemetry_file_mb: 256.0      # MiB; rotate telemetry files at this size (about 2 min at 20 kHz)
+  telemetry_max_total_mb: 16384.0  # MiB of telemetry kept in telemetry_dir, oldest deleted first (2.3 h at 20 kHz)
+  telemetry_min_free_mb: 1024.0 # MiB; stop writing telemetry below this free space (status says since when)
   metrics_window_s: 1.0         # s, window of e_rms and latency statistics
   rt_priority: 0                # SCHED_FIFO priority of the loop thread, 1-49 (0: unchanged)
   cpu: -1                       # CPU for the loop thread (-1: unchanged)

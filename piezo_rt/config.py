@@ -233,6 +233,14 @@ class DaemonConfig:
     flush_interval_s: float = _f(0.2, "s", "telemetry flush interval (a SIGKILL loses at most this)",
                                  lo=0.001, hi=60.0)
     ring_seconds: float = _f(2.0, "s", "telemetry ring capacity in seconds of samples", lo=0.01, hi=600.0)
+    # 104 B per sample: 2.08 MB/s, 7.5 GB/h at 20 kHz. Sized for weeks unattended (docs/telemetry.md).
+    telemetry_file_mb: float = _f(256.0, "MiB", "rotate telemetry files at this size (about 2 min at 20 kHz)",
+                                  lo=1.0, hi=65536.0)
+    telemetry_max_total_mb: float = _f(16384.0, "MiB", "most piezo-rt telemetry kept in telemetry_dir, oldest files "
+                                       "deleted first (16 GiB: the last 2.3 h at 20 kHz); >= 2 files",
+                                       lo=2.0, hi=1e7)
+    telemetry_min_free_mb: float = _f(1024.0, "MiB", "stop writing telemetry below this free space on its file "
+                                      "system; resume above it plus one file", lo=0.0, hi=1e7)
     metrics_window_s: float = _f(1.0, "s", "window of e_rms and latency statistics", lo=0.001, hi=600.0)
     rt_priority: int = _f(0, "", "SCHED_FIFO priority of the loop thread (0: leave it; 1-49)", lo=0, hi=49)
     cpu: int = _f(-1, "", "CPU to pin the loop thread to (-1: leave it)", lo=-1, hi=4095)
@@ -410,6 +418,10 @@ def _cross_checks(cfg):
     a = cfg.stage.amplifier
     if a.output_min_v >= a.output_max_v:
         raise ConfigError(f"stage.amplifier.output_min_v: {a.output_min_v} is not allowed: must be < output_max_v")
+    dm = cfg.daemon
+    if dm.telemetry_max_total_mb < 2 * dm.telemetry_file_mb:
+        raise ConfigError(f"daemon.telemetry_max_total_mb: {dm.telemetry_max_total_mb} is not allowed: must be >= "
+                          f"2 * daemon.telemetry_file_mb ({2 * dm.telemetry_file_mb:g}) MiB")
     for i, uid in enumerate(cfg.daemon.allowed_uids):
         if uid < 0 or not float(uid).is_integer():
             raise ConfigError(f"daemon.allowed_uids[{i}]: {uid} is not allowed: must be an integer >= 0")
