@@ -1,6 +1,8 @@
 """Tests of piezo_rt.runtime.telemetry: ring buffer, crash-safe .npy writer, metrics."""
 
+import errno
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -15,6 +17,7 @@ import pytest
 from numba import njit
 
 from piezo_rt.control import layout as FL
+from piezo_rt.errors import UsageError
 from piezo_rt.runtime import telemetry as T
 from piezo_rt.runtime.atomic import load_acquire
 from piezo_rt.runtime.telemetry import (
@@ -404,3 +407,306 @@ def test_window_metrics_from_ring_tail_and_empty():
     assert e.n == 0 and np.isnan(e.e_rms_nm) and e.late == 0
     with pytest.raises(ValueError):
         T.window_metrics(np.zeros((3, 4)))
+
+
+# ----------------------------------------------------------------------------- rotation, retention, disk full
+ITEM = RECORD_DTYPE.itemsize
+HDR = T._HEADER_LEN
+
+
+def _push_range(ring, k0, n):
+    for k in range(k0, k0 + n):
+        assert _push_k(ring, k, y_nm=2.0 * k)
+
+
+def _ours(directory):
+    return [os.path.basename(f["path"]) for f in T.telemetry_files(directory)]
+
+
+def _dir_bytes(directory):
+    return sum(f["bytes"] for f in T.telemetry_files(directory))
+
+
+def test_rotation_by_size_and_cap_deletes_oldest_only_ours(tmp_path):
+    # a previous run's telemetry (ours, older) and files that are not ours
+    old = TelemetryWriter(Ring(64), tmp_path / "20200101T000000-1.npy")
+    _push_range(old.ring, 0, 50)
+    old.stop()
+    os.utime(tmp_path / "20200101T000000-1.npy", ns=(10**18, 10**18))
+    foreign = {
+        "daemon.log": b"log line\n",
+        "notes.npy": None,                                   # np.save of the same dtype: no sidecar, other header
+        "fake.npy": b"\x93NUMPY garbage",                     # our kind of name, not our content
+        "fake.npy.json": b'{"file": "fake.npy"}',
+    }
+    for name, data in foreign.items():
+        if data is None:
+            np.save(tmp_path / name, np.zeros(3, RECORD_DTYPE))
+        else:
+            (tmp_path / name).write_bytes(data)
+    os.symlink(tmp_path / "20200101T000000-1.npy", tmp_path / "link.npy")
+    before = {n: (tmp_path / n).read_bytes() for n in foreign}
+
+    ring = Ring(256)
+    file_bytes = HDR + 100 * ITEM
+    cap = 4 * file_bytes
+    w = TelemetryWriter(ring, tmp_path / "run.npy", file_bytes=file_bytes, max_total_bytes=cap)
+    assert "20200101T000000-1.npy" in _ours(tmp_path)   # still fits: only deleted when the cap needs it
+    k = 0
+    for _ in range(30):                                   # 30 × 70 records: 21 files of 100
+        _push_range(ring, k, 70)
+        k += 70
+        assert w.flush() == 70
+        assert _dir_bytes(tmp_path) <= cap                # enforced at every new file, never exceeded
+        assert os.path.getsize(w.path) <= file_bytes
+    st = w.status()
+    w.stop()
+    assert st["state"] == "writing" and st["records_written"] == k and st["dropped"] == 0
+    assert st["dir_bytes"] == _dir_bytes(tmp_path) <= st["max_total_bytes"] == cap
+    ours = _ours(tmp_path)
+    assert "20200101T000000-1.npy" not in ours and not (tmp_path / "20200101T000000-1.npy.json").exists()
+    # the newest files are kept, oldest deleted first; each loads alone, together contiguous up to the last k
+    assert ours == [f"run.{i}.npy" for i in range(21 - len(ours), 21)] and len(ours) == st["files"] >= 3
+    ks = np.concatenate([np.load(tmp_path / n)["k"] for n in ours])
+    np.testing.assert_array_equal(ks, np.arange(k - len(ks), k, dtype=float))
+    assert all(len(np.load(tmp_path / n)) == 100 for n in ours[:-1])
+    for name, data in before.items():                     # never deleted nor changed
+        assert (tmp_path / name).read_bytes() == data
+    assert os.path.islink(tmp_path / "link.npy")
+    side = json.loads((tmp_path / (ours[0] + ".json")).read_text())
+    assert (side["series"], side["file"], side["sequence"]) == ("run", ours[0], int(ours[0].split(".")[1]))
+
+
+def test_min_free_stops_and_resumes_into_a_new_file(tmp_path, monkeypatch, caplog):
+    free = {"bytes": 10 * T.MIB}
+    monkeypatch.setattr(T, "free_bytes", lambda path: free["bytes"])
+    ring = Ring(256)
+    w = TelemetryWriter(ring, tmp_path / "run.npy", file_bytes=HDR + 1000 * ITEM, max_total_bytes=10 * T.MIB,
+                        min_free_bytes=2 * T.MIB, resume_margin_bytes=T.MIB, retry_interval_s=0.0)
+    _push_range(ring, 0, 10)
+    assert w.flush() == 10
+    free["bytes"] = T.MIB                                 # below the minimum
+    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.telemetry"):
+        _push_range(ring, 10, 5)
+        assert w.flush() == 0
+        st = w.status()
+        assert st["state"] == "stopped" and st["since_k"] == 10 and "low free space" in st["reason"]
+        free["bytes"] = int(2.5 * T.MIB)                  # above the minimum, not above it plus the margin
+        for j in range(3):
+            _push_range(ring, 15 + 5 * j, 5)
+            assert w.flush() == 0
+        assert w.status()["state"] == "stopped" and w.status()["dropped"] == 20
+        free["bytes"] = 4 * T.MIB                         # back above minimum + margin
+        _push_range(ring, 30, 5)
+        assert w.flush() == 5
+    st = w.status()
+    assert st["state"] == "writing" and st["reason"] is None and st["since_k"] is None
+    assert st["last_stop"]["since_k"] == 10 and st["last_stop"]["resumed_k"] == 30
+    assert st["last_stop"]["dropped"] == 20 and st["dropped"] == 20 and st["stops"] == 1
+    assert st["file"] == str(tmp_path / "run.1.npy")      # a new file, the stopped one left as it was
+    w.stop()
+    assert list(np.load(tmp_path / "run.npy")["k"]) == list(range(10))
+    assert list(np.load(tmp_path / "run.1.npy")["k"]) == list(range(30, 35))
+    msgs = [r.getMessage() for r in caplog.records if r.name == "piezo_rt.runtime.telemetry"]
+    assert sum("telemetry stopped" in m for m in msgs) == 1       # one line per state change
+    assert sum("telemetry resumed" in m for m in msgs) == 1
+
+
+def _enospc_after(monkeypatch, budget_bytes):
+    """os.pwrite that writes data (beyond the header) until ``budget_bytes``, then fails with ENOSPC."""
+    real = os.pwrite
+    left = {"bytes": budget_bytes, "calls": 0}
+
+    def fake(fd, data, offset):
+        if offset < HDR:                                  # the header count: overwrites allocated blocks
+            return real(fd, data, offset)
+        left["calls"] += 1
+        if left["bytes"] <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        data = memoryview(data)[:left["bytes"]]
+        n = real(fd, data, offset)
+        left["bytes"] -= n
+        return n
+
+    monkeypatch.setattr(os, "pwrite", fake)
+    return left
+
+
+def test_enospc_mid_block_keeps_every_complete_record(tmp_path, monkeypatch, caplog):
+    ring = Ring(512)
+    path = tmp_path / "run.npy"
+    w = TelemetryWriter(ring, path)
+    _push_range(ring, 0, 100)
+    assert w.flush() == 100
+    _enospc_after(monkeypatch, int(37.5 * ITEM))          # 37 whole records and half of one fit
+    with caplog.at_level(logging.WARNING, logger="piezo_rt.runtime.telemetry"):
+        _push_range(ring, 100, 100)
+        assert w.flush() == 37                            # no exception
+        for j in range(5):                                # the loop keeps running: the ring keeps draining
+            _push_range(ring, 200 + 50 * j, 50)
+            assert w.flush() == 0
+        w.stop()                                          # no exception either
+    a = np.load(path)                                     # np.load reads exactly the complete records
+    assert T.read_header_count(path) == len(a) == 137
+    np.testing.assert_array_equal(a["k"], np.arange(137, dtype=float))
+    np.testing.assert_array_equal(a["y_nm"], 2.0 * np.arange(137))
+    assert os.path.getsize(path) == HDR + 137 * ITEM      # the partial record is gone
+    st = w.status()
+    assert st["state"] == "stopped" and st["since_k"] == 137
+    assert "ENOSPC" in st["reason"] and "No space left" in st["reason"]
+    assert st["records_written"] == 137 and st["dropped"] == 63 + 250 and ring.overruns == 0
+    assert int(ring.idx[I_CONSUMED]) == 450
+    warnings_ = [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warnings_) == 1 and "k=137" in warnings_[0].getMessage()
+    assert not any(r.exc_info for r in caplog.records)    # no traceback
+
+
+def test_background_thread_on_enospc_logs_once_and_keeps_draining(tmp_path, monkeypatch, caplog):
+    ring = Ring(64)
+    w = TelemetryWriter(ring, tmp_path / "run.npy", flush_interval_s=0.001)
+    _enospc_after(monkeypatch, 10 * ITEM)
+    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.telemetry"):
+        w.start()
+        dropped = _produce(ring.data, ring.idx, 0, 20_000, True)   # back-pressure: hangs if nobody drains
+        w.stop()
+    assert dropped == 0 and w.records_written == 10 and w.dropped == 20_000 - 10
+    assert len(np.load(tmp_path / "run.npy")) == 10
+    assert sum(r.levelno >= logging.WARNING for r in caplog.records) == 1
+    assert not any(r.exc_info for r in caplog.records)
+
+
+def test_errors_at_close_and_start(tmp_path, monkeypatch):
+    ring = Ring(64)
+    w = TelemetryWriter(ring, tmp_path / "a.npy")
+    _push_range(ring, 0, 5)
+
+    def no_fsync(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", no_fsync)
+    w.stop()                                              # the fsync at close fails: logged, not raised
+    assert len(np.load(tmp_path / "a.npy")) == 5
+    monkeypatch.undo()
+
+    # a full directory: the writer starts stopped, no file, status says why
+    real_pwrite = os.pwrite
+
+    def full(fd, data, offset):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "pwrite", full)
+    w = TelemetryWriter(ring, tmp_path / "b.npy")
+    assert w.status()["state"] == "stopped" and "ENOSPC" in w.status()["reason"] and w.path is None
+    assert not (tmp_path / "b.npy").exists() and not (tmp_path / "b.npy.json").exists()
+    _push_range(ring, 5, 3)
+    assert w.flush() == 0 and w.status()["since_k"] == 5 and w.dropped == 3
+    w.stop()
+    monkeypatch.setattr(os, "pwrite", real_pwrite)
+
+    # below the minimum free space at start: stopped too
+    monkeypatch.setattr(T, "free_bytes", lambda path: T.MIB)
+    w = TelemetryWriter(Ring(8), tmp_path / "c.npy", min_free_bytes=2 * T.MIB)
+    assert w.status()["state"] == "stopped" and "low free space" in w.status()["reason"]
+    w.stop()
+
+    # an unwritable directory: one clear line (UsageError), no file
+    def refuse(path, flags, mode=0o640):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
+
+    monkeypatch.setattr(T.paths, "open_file", refuse)
+    with pytest.raises(UsageError, match=r"d\.npy: cannot write telemetry: Permission denied"):
+        TelemetryWriter(Ring(8), tmp_path / "d.npy")
+
+
+def test_files_and_sidecars_are_0640_sidecar_atomic(tmp_path):
+    old = os.umask(0o022)
+    try:
+        (tmp_path / "run.npy.json.tmp").write_text("left by a crash")
+        ring = Ring(64)
+        w = TelemetryWriter(ring, tmp_path / "run.npy", file_bytes=HDR + 10 * ITEM, max_total_bytes=10**6)
+        _push_range(ring, 0, 25)
+        w.flush()
+        w.stop()
+    finally:
+        os.umask(old)
+    names = sorted(os.listdir(tmp_path))
+    assert names == ["run.1.npy", "run.1.npy.json", "run.2.npy", "run.2.npy.json", "run.npy", "run.npy.json"]
+    for n in names:
+        assert (os.stat(tmp_path / n).st_mode & 0o777) == 0o640, n
+    assert json.loads((tmp_path / "run.npy.json").read_text())["file"] == "run.npy"
+
+
+# ----------------------------------------------------------------------------- readers
+def _write_file(path, n, ring_cap=8192):
+    ring = Ring(ring_cap)
+    w = TelemetryWriter(ring, path)
+    k = 0
+    while k < n:
+        m = min(ring_cap, n - k)
+        out = np.zeros((m, N_FIELDS))
+        out[:, T.F_K] = np.arange(k, k + m)
+        out[:, T.F_Y_NM] = 2.0 * out[:, T.F_K]
+        ring.data[:m] = out                               # fill the ring directly: fast
+        ring.idx[I_WRITTEN] += m
+        w.flush()
+        ring.idx[:2] = 0
+        k += m
+    w.stop()
+
+
+def test_reader_reads_only_the_tail_of_a_large_file(tmp_path, monkeypatch):
+    path = tmp_path / "big.npy"
+    n = 400_000                                           # 41.6 MB
+    _write_file(path, n)
+    monkeypatch.setattr(np, "load", lambda *a, **k: pytest.fail("np.load of the whole file"))
+    monkeypatch.setattr(T, "read", lambda *a, **k: pytest.fail("telemetry.read of the whole file"))
+    r = T.TelemetryReader(path)
+    r.seek_k(n - 1000)
+    rows = r.read()
+    np.testing.assert_array_equal(rows["k"], np.arange(n - 1000, n, dtype=float))
+    np.testing.assert_array_equal(rows["y_nm"], 2.0 * rows["k"])
+    assert r.bytes_read < 1000 * ITEM + 64 * 1024         # the records asked for, headers, a binary search
+    before = r.bytes_read
+    assert len(r.read()) == 0 and r.bytes_read - before < 1024   # an idle poll reads the header only
+    r.close()
+
+
+def test_reader_follows_rotation_even_into_deleted_files(tmp_path):
+    ring = Ring(512)
+    w = TelemetryWriter(ring, tmp_path / "run.npy", file_bytes=HDR + 100 * ITEM, max_total_bytes=3 * (HDR + 100 * ITEM))
+    _push_range(ring, 0, 50)
+    w.flush()
+    r = T.TelemetryReader(tmp_path / "run.npy")
+    r.seek_k(20)
+    got = []
+    k = 50
+    for step in range(40):
+        if step % 3 == 0:                                 # the reader falls behind: retention deletes its file
+            for _ in range(2):
+                _push_range(ring, k, 60)
+                k += 60
+                w.flush()
+        while True:
+            rows = r.read(max_records=37)
+            if not len(rows):
+                break
+            got.extend(rows["k"])
+    w.stop()
+    while len(rows := r.read()):
+        got.extend(rows["k"])
+    r.close()
+    # the deleted files' records came from the open descriptor; the others followed by name
+    assert got == list(range(20, k))
+    assert not (tmp_path / "run.npy").exists()
+
+
+def test_record_file_and_sink_checks(tmp_path):
+    rf = T.RecordFile(tmp_path)
+    a = np.zeros(5, RECORD_DTYPE)
+    a["k"] = range(5)
+    rf.append(a)
+    rf.append(a[:0])
+    rf.commit(tmp_path / "out.npy")
+    assert list(np.load(tmp_path / "out.npy")["k"]) == list(range(5))
+    assert os.listdir(tmp_path) == ["out.npy"] and (os.stat(tmp_path / "out.npy").st_mode & 0o777) == 0o640
+    assert _ours(tmp_path) == []                          # a record copy is never taken for telemetry
