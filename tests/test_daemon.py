@@ -464,3 +464,66 @@ def test_second_daemon_on_same_device_is_refused(make_cfg, daemons, tmp_path):
 
     s1 = wait_samples(sock1, k0 + 100)
     assert s1["state"] == "running" and s1["pid"] == pid and s1["trip"] is None
+
+
+# ----------------------------------------------------------------------------- 8. months on a lab PC: telemetry
+def test_run_rotates_telemetry_and_keeps_the_directory_under_the_cap(make_cfg, base_cfg):
+    cap_mb = 3.0
+    cfg = make_cfg("rot", **{"daemon.telemetry_file_mb": 1.0, "daemon.telemetry_max_total_mb": cap_mb})
+    s = cli_json("run", cfg, "--duration", 2, "--json")      # 41 000 records: 4.1 MiB in 1 MiB files
+    w = s["telemetry_writer"]
+    assert s["trip"] is None and w["state"] == "writing" and w["closed"] and w["reason"] is None
+    assert w["records_written"] == s["samples"] == s["telemetry_records"]
+    assert w["dropped"] == 0 and w["overruns"] == 0
+    tdir = Path(s["telemetry"]).parent
+    files = tl.telemetry_files(tdir)
+    assert w["dir_bytes"] == sum(f["bytes"] for f in files) <= cap_mb * 2**20
+    names = [Path(f["path"]).name for f in files]
+    stem = names[-1].split(".")[0]
+    assert names == [f"{stem}.3.npy", f"{stem}.4.npy"] and s["telemetry"] == files[-1]["path"]   # oldest deleted
+    assert "daemon.log" not in names
+    for f in files:
+        assert os.stat(f["path"]).st_mode & 0o777 == 0o640
+        assert os.stat(f["path"] + ".json").st_mode & 0o777 == 0o640
+    d = np.concatenate([load_telemetry(f["path"]) for f in files])
+    np.testing.assert_array_equal(d["k"], np.arange(s["samples"] - len(d), s["samples"], dtype=float))
+    assert_ends_in_ramp_to_zero(d)
+
+
+def test_run_below_min_free_space_keeps_control_and_reports_telemetry_stopped(make_cfg):
+    cfg = make_cfg("full", **{"daemon.telemetry_min_free_mb": 1e7})       # 10 TiB: more than any disk here
+    p = cli("run", cfg, "--duration", 1, "--json", check=0)
+    assert "Traceback" not in p.stderr
+    assert p.stderr.count("telemetry stopped") == 1, p.stderr             # one line, not one per flush
+    s = json.loads(p.stdout)
+    assert s["trip"] is None and s["final_output_v"] == 0.0 and s["samples"] > 20000
+    w = s["telemetry_writer"]
+    assert w["state"] == "stopped" and "low free space" in w["reason"] and w["since_k"] == 0
+    assert w["records_written"] == 0 and w["dropped"] == s["samples"] and s["telemetry"] is None
+    assert s["e_rms_nm"] is not None                                        # from the ring instead
+
+
+@pytest.fixture
+def immutable_dir(tmp_path):
+    """A directory nobody may create files in (root too: chattr +i; else mode 0500)."""
+    d = tmp_path / "ro"
+    d.mkdir()
+    if os.geteuid() == 0:
+        if subprocess.run(["chattr", "+i", str(d)], capture_output=True).returncode != 0:
+            pytest.skip("chattr +i is not available here")
+    else:
+        os.chmod(d, 0o500)
+    yield d
+    if os.geteuid() == 0:
+        subprocess.run(["chattr", "-i", str(d)], capture_output=True)
+    else:
+        os.chmod(d, 0o700)
+
+
+def test_unwritable_telemetry_dir_is_one_line_not_a_traceback(make_cfg, immutable_dir):
+    cfg = make_cfg("ro", **{"daemon.telemetry_dir": str(immutable_dir)})
+    p = cli("run", cfg, "--duration", 1)
+    assert p.returncode == 2, f"exit {p.returncode}\n{p.stdout}\n{p.stderr}"
+    assert "Traceback" not in p.stderr
+    last = p.stderr.strip().splitlines()[-1]
+    assert last.startswith("piezo-rt: error: ") and "cannot write telemetry" in last, p.stderr

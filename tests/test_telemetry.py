@@ -432,7 +432,8 @@ def test_rotation_by_size_and_cap_deletes_oldest_only_ours(tmp_path):
     old = TelemetryWriter(Ring(64), tmp_path / "20200101T000000-1.npy")
     _push_range(old.ring, 0, 50)
     old.stop()
-    os.utime(tmp_path / "20200101T000000-1.npy", ns=(10**18, 10**18))
+    # its mtime in 2096 (a clock stepped back since): still older than this run's files
+    os.utime(tmp_path / "20200101T000000-1.npy", ns=(4 * 10**18, 4 * 10**18))
     foreign = {
         "daemon.log": b"log line\n",
         "notes.npy": None,                                   # np.save of the same dtype: no sidecar, other header

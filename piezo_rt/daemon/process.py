@@ -125,10 +125,15 @@ class Daemon:
             tdir = paths.secure_dir(paths.telemetry_dir(cfg.daemon))
             stamp = time.strftime("%Y%m%dT%H%M%S")
             self.telemetry_path = str(tdir / f"{stamp}-{os.getpid()}.npy")
+            d = cfg.daemon
+            # raises UsageError (one line) on an unwritable directory; on a full one it starts stopped (status)
             self.writer = tl.TelemetryWriter(self.ring, self.telemetry_path,
-                                             flush_interval_s=cfg.daemon.flush_interval_s,
+                                             flush_interval_s=d.flush_interval_s,
                                              sample_rate_hz=cfg.daq.sample_rate_hz,
-                                             metadata={"config": C.to_dict(cfg), "config_path": self.config_path})
+                                             metadata={"config": C.to_dict(cfg), "config_path": self.config_path},
+                                             file_bytes=int(d.telemetry_file_mb * tl.MIB),
+                                             max_total_bytes=int(d.telemetry_max_total_mb * tl.MIB),
+                                             min_free_bytes=int(d.telemetry_min_free_mb * tl.MIB))
         sock = paths.socket_path(cfg.daemon)
         paths.secure_dir(sock.parent)
         self.server = ControlServer(str(sock), self.handle, allowed_uids=cfg.daemon.allowed_uids,
@@ -199,7 +204,10 @@ class Daemon:
                 self.zero_error = str(exc)
                 log.critical("could not write 0 V: %s", exc)
         if self.writer:
-            self.writer.stop()
+            try:
+                self.writer.stop()          # never raises for I/O (its status says what failed); a bug must not either
+            except Exception as exc:  # noqa: BLE001
+                log.error("telemetry: closing the writer failed: %r", exc)
         try:
             self.backend.close()
         except Exception as exc:  # noqa: BLE001
@@ -280,8 +288,9 @@ class Daemon:
             "window_s": self.cfg.daemon.metrics_window_s,
             "output_v": float(self.st[rl.T_U_V]), "y_nm": float(self.st[rl.T_Y_NM]),
             "yr_nm": float(self.st[rl.T_YR_NM]),
-            "trip": self.trip_reason(), "telemetry": self.telemetry_path,
+            "trip": self.trip_reason(), "telemetry": self.writer.path if self.writer else None,
             "telemetry_overruns": int(self.ring.idx[tl.I_OVERRUNS]),
+            "telemetry_writer": self.writer.status() if self.writer else None,
             "latency_us": latency_percentiles(self.hist), "rt_warnings": self.rt_warnings,
             "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
         }
@@ -313,9 +322,11 @@ class Daemon:
                 time.sleep(0.01)
             return dict(self.summary or self.status())
         if cmd == "record":
-            return {"telemetry": self.telemetry_path, "sample": int(self.ctl[rl.C_SAMPLES]),
+            # the reader follows rotation from the current file on (telemetry.TelemetryReader)
+            return {"telemetry": self.writer.path if self.writer else None, "sample": int(self.ctl[rl.C_SAMPLES]),
                     "records_written": self.writer.records_written if self.writer else 0,
-                    "sample_rate_hz": self.cfg.daq.sample_rate_hz}
+                    "sample_rate_hz": self.cfg.daq.sample_rate_hz,
+                    "telemetry_writer": self.writer.status() if self.writer else None}
         raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record")
 
     def set_values(self, values):

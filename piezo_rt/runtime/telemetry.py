@@ -750,14 +750,15 @@ class TelemetryWriter:
         self._own = {**self._own, self.path: size + self._sidecar_bytes}
 
     def _enforce_cap(self, reserve: int) -> None:
-        """Delete the oldest piezo-rt telemetry files until the others plus ``reserve`` fit the cap."""
+        """Delete the oldest piezo-rt telemetry files until the rest plus ``reserve`` fit the cap (no file is open)."""
         try:
             files = telemetry_files(self.directory)
         except OSError:
             return
         total = sum(f["bytes"] for f in files)
         deleted, freed = [], 0
-        for f in files:
+        # other runs' files before this run's (whatever their mtimes say after a clock step), oldest first
+        for f in sorted(files, key=lambda f: f["path"] in self._own):
             if self.max_total_bytes is None or total + reserve <= self.max_total_bytes:
                 break
             try:
