@@ -527,3 +527,28 @@ def test_unwritable_telemetry_dir_is_one_line_not_a_traceback(make_cfg, immutabl
     assert "Traceback" not in p.stderr
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith("piezo-rt: error: ") and "cannot write telemetry" in last, p.stderr
+
+
+def test_record_follows_rotation_on_a_running_daemon(make_cfg, daemons, tmp_path):
+    cfg = make_cfg("rec", **{**realtime_overrides(), "daemon.telemetry_file_mb": 1.0,
+                             "daemon.telemetry_max_total_mb": 4.0})      # at 5 kHz a new file every 2 s
+    sock, s = daemons.start(cfg)
+    wait_samples(sock, 1000)
+    out = tmp_path / "rec-out"
+    out.mkdir()
+    p = cli("record", "--socket", sock, "--seconds", 3, "--out", out, check=0)
+    (name,) = os.listdir(out)
+    k0 = int(name.rsplit("-k", 1)[1][:-len(".npy")])
+    assert f"to {out / name}" in p.stdout
+    d = load_telemetry(out / name)
+    st = status(sock)
+    assert len(d), (p.stdout, p.stderr, st)
+    lost = st["telemetry_writer"]["dropped"] + st["telemetry_overruns"]
+    assert d["k"][0] >= k0 and d["k"][-1] <= k0 + 3 * RT_RATE_HZ - 1
+    assert len(d) >= 3 * RT_RATE_HZ - lost and np.all(np.diff(d["k"]) > 0)
+    if lost == 0:
+        np.testing.assert_array_equal(d["k"], np.arange(k0, k0 + 3 * RT_RATE_HZ, dtype=float))
+    # the 3 s spanned a rotation: the samples are in at least two telemetry files
+    firsts = [float(np.load(f["path"], mmap_mode="r")["k"][0]) for f in tl.telemetry_files(Path(st["telemetry"]).parent)
+              if tl.read_header_count(f["path"]) > 0]
+    assert any(d["k"][0] < k <= d["k"][-1] for k in firsts), (firsts, d["k"][[0, -1]])

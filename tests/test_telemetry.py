@@ -711,3 +711,120 @@ def test_record_file_and_sink_checks(tmp_path):
     assert list(np.load(tmp_path / "out.npy")["k"]) == list(range(5))
     assert os.listdir(tmp_path) == ["out.npy"] and (os.stat(tmp_path / "out.npy").st_mode & 0o777) == 0o640
     assert _ours(tmp_path) == []                          # a record copy is never taken for telemetry
+
+
+# ----------------------------------------------------------------------------- record (the CLI side)
+class _FakeDaemon:
+    """Answers cmd_record's requests like the daemon, writing telemetry (rotating) as the polls go by."""
+
+    def __init__(self, tmp_path, stop_after_polls=None):
+        self.ring = Ring(4096)
+        fb = HDR + 300 * ITEM
+        self.w = TelemetryWriter(self.ring, tmp_path / "tel" / "run.npy", file_bytes=fb, max_total_bytes=50 * fb)
+        self.k = 0
+        self.requests = []
+        self.stop_after_polls = stop_after_polls
+        self.advance(20_000)                              # history: 66 full files, 50 kept (the cap)
+        self.k_record = self.k - 200                      # records k_record.. are in the file before the current one
+
+    def advance(self, n):
+        while n > 0:
+            m = min(n, 2000)
+            _push_range(self.ring, self.k, m)
+            self.k += m
+            n -= m
+            self.w.flush()
+
+    def __call__(self, args, obj, timeout_s=10.0):
+        self.requests.append(obj["cmd"])
+        if obj["cmd"] == "record":
+            self.record_path = self.w.path
+            return {"ok": True, "telemetry": self.w.path, "sample": self.k_record, "records_written": self.k,
+                    "sample_rate_hz": 1000.0, "telemetry_writer": self.w.status()}
+        polls = self.requests.count("status")
+        if self.stop_after_polls is not None and polls > self.stop_after_polls:
+            from piezo_rt.errors import UsageError as U
+            raise U("no piezo-rt daemon is listening")
+        self.advance(250)
+        return {"ok": True, "state": "running", "telemetry_writer": self.w.status()}
+
+
+def _record_args(out, seconds=2.0):
+    import argparse
+    return argparse.Namespace(out=None if out is None else str(out), seconds=seconds, socket="/nonexistent.sock",
+                              config=None)
+
+
+def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypatch):
+    from piezo_rt.cli import daemon as cd
+    monkeypatch.setattr(cd, "_request", lambda *a, **k: pytest.fail("--out must be checked first"))
+    with pytest.raises(UsageError, match="no such directory"):
+        cd.cmd_record(_record_args(tmp_path / "missing" / "x.npy"))
+    with pytest.raises(UsageError, match="no such directory"):
+        cd.cmd_record(_record_args(str(tmp_path / "missing") + "/"))
+    (tmp_path / "sub").mkdir()
+    os.chmod(tmp_path / "sub", 0o777)                     # others may plant files there: refused
+    with pytest.raises(UsageError, match="--out .*writable by others"):
+        cd.cmd_record(_record_args(tmp_path / "sub" / "x.npy"))
+
+    def cannot(directory):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+
+    monkeypatch.setattr(T, "RecordFile", cannot)
+    with pytest.raises(UsageError, match="--out .*cannot write in .*Permission denied"):
+        cd.cmd_record(_record_args(tmp_path / "x.npy"))
+    # through the command line: one line, exit 2, no traceback
+    p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "record", "--socket", "/nonexistent.sock",
+                        "--out", str(tmp_path / "missing" / "x.npy")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.strip().splitlines() == [f"piezo-rt: error: --out {tmp_path}/missing/x.npy: no such directory "
+                                             f"{tmp_path}/missing"]
+
+
+def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch, capsys):
+    from piezo_rt.cli import daemon as cd
+    (tmp_path / "tel").mkdir()
+    fake = _FakeDaemon(tmp_path)
+    monkeypatch.setattr(cd, "_request", fake)
+    monkeypatch.setattr(cd.time, "sleep", lambda s: None)
+    monkeypatch.setattr(np, "load", lambda *a, **k: pytest.fail("np.load of a telemetry file"))
+    readers = []
+
+    class Reader(T.TelemetryReader):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            readers.append(self)
+
+    monkeypatch.setattr(T, "TelemetryReader", Reader)
+    out = tmp_path / "out"
+    out.mkdir()
+    # 2000 samples from k0 = 19800: the first 100 are in the file before the current one (found backwards)
+    assert cd.cmd_record(_record_args(out, seconds=2.0)) == 0
+    monkeypatch.undo()
+    k0 = fake.k_record
+    files = os.listdir(out)
+    stem = os.path.basename(fake.record_path)[:-4]
+    assert stem == "run.66" and files == [f"{stem}-k{k0}.npy"]   # --out DIR: DIR/<telemetry stem>-k<first sample>.npy
+    d = np.load(out / files[0])
+    np.testing.assert_array_equal(d["k"], np.arange(k0, k0 + 2000, dtype=float))
+    np.testing.assert_array_equal(d["y_nm"], 2.0 * d["k"])
+    assert f"wrote 2000 samples (k {k0}..{k0 + 1999})" in capsys.readouterr().out
+    # what was read: the records from k0 on, headers, a binary search; not the 1.5 MB of history before
+    (r,) = readers
+    assert _dir_bytes(tmp_path / "tel") > 1_500_000
+    assert r.bytes_read < (fake.k - k0) * ITEM + 64 * 1024
+    fake.w.stop()
+
+
+def test_record_when_the_daemon_stops_early_writes_what_there_is(tmp_path, monkeypatch, capsys):
+    from piezo_rt.cli import daemon as cd
+    (tmp_path / "tel").mkdir()
+    fake = _FakeDaemon(tmp_path, stop_after_polls=2)
+    monkeypatch.setattr(cd, "_request", fake)
+    monkeypatch.setattr(cd.time, "sleep", lambda s: None)
+    assert cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=5.0)) == 0
+    d = np.load(tmp_path / "x.npy")
+    np.testing.assert_array_equal(d["k"], np.arange(fake.k_record, fake.k, dtype=float))
+    err = capsys.readouterr().err
+    assert f"{5000 - len(d)} of 5000 samples missing: no piezo-rt daemon is listening" in err
+    fake.w.stop()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -133,36 +134,107 @@ def cmd_set(args):
     return EXIT_OK
 
 
-def cmd_record(args):
-    """Copy the next ``--seconds`` of telemetry into ``--out`` (a .npy that numpy loads in one line)."""
-    import numpy as np
+def _record_out(out):
+    """``record --out``: the sink (created now, so an unwritable destination fails before any wait) and the target.
+
+    ``--out FILE`` writes FILE; ``--out DIR`` (an existing directory, or a path ending in ``/``) writes
+    ``DIR/<telemetry file stem>-k<first sample>.npy`` (target None: named once the first sample is known).
+    """
     from ..runtime import telemetry as tl
-    first = _request(args, {"cmd": "record"})
-    path = first.get("telemetry")
-    if not path:
-        raise UsageError("the daemon records no telemetry (daemon.telemetry: false)")
-    if not args.out:
-        print(path)
-        return EXIT_OK
-    k0 = first["sample"]
-    k1 = k0 + int(args.seconds * first["sample_rate_hz"])
-    deadline = time.monotonic() + args.seconds + 10.0
-    while True:
-        data = tl.read(path)
-        if len(data) and data["k"][-1] >= k1 - 1:
-            break
+    is_dir = out.endswith(os.sep) or os.path.isdir(out)
+    directory = out if is_dir else (os.path.dirname(out) or ".")
+    if not os.path.isdir(directory):
+        raise UsageError(f"--out {out}: no such directory {directory}")
+    if not is_dir and os.path.lexists(out) and not os.path.isfile(out):
+        raise UsageError(f"--out {out}: exists and is not a regular file")
+    try:
+        return tl.RecordFile(directory), (None if is_dir else out)
+    except OSError as exc:
+        raise UsageError(f"--out {out}: cannot write in {directory}: {exc.strerror}") from None
+    except UsageError as exc:
+        raise UsageError(f"--out {out}: {exc}") from None
+
+
+def _to_out(fn, arg, target):
+    try:
+        fn(arg)
+    except OSError as exc:
+        raise UsageError(f"--out {target}: {exc.strerror or exc}") from None
+
+
+def _stopped_text(w):
+    return f"telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}"
+
+
+def cmd_record(args):
+    """Print the telemetry file, or copy the next ``--seconds`` of telemetry into ``--out`` (``np.load`` reads it).
+
+    Reads only the records it needs (:class:`~piezo_rt.runtime.telemetry.TelemetryReader`: the header count,
+    a binary search for the first sample, then only new records), following rotated files.
+    """
+    from ..runtime import telemetry as tl
+    if args.seconds <= 0:
+        raise UsageError(f"--seconds {args.seconds:g}: must be > 0")
+    sink, target = _record_out(args.out) if args.out else (None, None)
+    try:
+        first = _request(args, {"cmd": "record"})
+        path, w = first.get("telemetry"), first.get("telemetry_writer") or {}
+        if sink is not None and w.get("state") == tl.STOPPED:
+            raise UsageError(_stopped_text(w) + "; nothing to record")
+        if not path:
+            raise UsageError(_stopped_text(w) if w else "the daemon records no telemetry (daemon.telemetry: false)")
+        if sink is None:
+            print(path)
+            if w.get("state") == tl.STOPPED:
+                print(f"piezo-rt: note: {_stopped_text(w)}", file=sys.stderr)
+            return EXIT_OK
+        k0 = int(first["sample"])
+        k1 = k0 + int(round(args.seconds * first["sample_rate_hz"]))
+        if target is None:
+            stem = os.path.basename(path)[:-len(".npy")] if path.endswith(".npy") else os.path.basename(path)
+            target = os.path.join(args.out, f"{stem}-k{k0}.npy")
+        why = None
         try:
-            s = _request(args, {"cmd": "status"})
-            if s["state"] != "running":
-                break
-        except UsageError:
-            break
-        if time.monotonic() > deadline:
-            break
-        time.sleep(0.1)
-    sel = data[(data["k"] >= k0) & (data["k"] < k1)]
-    np.save(args.out, sel)
-    print(f"wrote {len(sel)} samples to {args.out} (np.load it)")
+            reader = tl.TelemetryReader(path)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"{path}: cannot read the telemetry: {getattr(exc, 'strerror', None) or exc}") from None
+        deadline = time.monotonic() + args.seconds + 10.0
+        with reader:
+            reader.seek_k(k0)
+            done, daemon_gone = False, False
+            while not done:
+                rows = reader.read()
+                if len(rows):
+                    _to_out(sink.append, rows[(rows["k"] >= k0) & (rows["k"] < k1)], target)
+                    done = rows["k"][-1] >= k1 - 1
+                    continue
+                if daemon_gone:
+                    break                       # drained what it wrote before it stopped
+                try:
+                    s = _request(args, {"cmd": "status"})
+                    tw = s.get("telemetry_writer") or {}
+                    if tw.get("state") == tl.STOPPED:
+                        why = _stopped_text(tw)
+                        break
+                    daemon_gone = s["state"] != "running"
+                    why = f"the daemon is {s['state']}" if daemon_gone else None
+                except UsageError as exc:       # not running any more (or refusing)
+                    daemon_gone, why = True, str(exc)
+                if daemon_gone:
+                    continue                    # one more pass over what it flushed
+                if time.monotonic() > deadline:
+                    why = "timed out waiting for the telemetry"
+                    break
+                time.sleep(0.1)
+        _to_out(sink.commit, target, target)
+    finally:
+        if sink is not None:
+            sink.discard()                      # nothing left after commit
+    n = k1 - k0
+    print(f"wrote {sink.count} samples (k {k0}..{k1 - 1}) to {target} (np.load it)")
+    if sink.count < n:
+        print(f"piezo-rt: note: {n - sink.count} of {n} samples missing"
+              f"{': ' + why if why else ' (dropped by the daemon: see status telemetry_writer)'}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -199,7 +271,8 @@ def add_commands(sub, epilog):
 
     s = sub.add_parser("record", help="print the telemetry file, or copy the next --seconds into --out", epilog=epilog)
     s.add_argument("--seconds", type=float, default=1.0)
-    s.add_argument("--out", help="output .npy")
+    s.add_argument("--out", metavar="FILE|DIR", help="output .npy; a directory gets DIR/<telemetry file stem>-k<first "
+                   "sample>.npy (checked before waiting)")
     s.add_argument("--config")
     s.add_argument("--socket")
     s.set_defaults(fn=cmd_record)
