@@ -735,7 +735,9 @@ class _FakeDaemon:
             n -= m
             self.w.flush()
 
-    def __call__(self, args, obj, timeout_s=10.0):
+    def __call__(self, path, obj, timeout_s=10.0):
+        """``piezo_rt.daemon.ipc.request``."""
+        from piezo_rt.daemon.ipc import DaemonNotRunning
         self.requests.append(obj["cmd"])
         if obj["cmd"] == "record":
             self.record_path = self.w.path
@@ -743,8 +745,9 @@ class _FakeDaemon:
                     "sample_rate_hz": 1000.0, "telemetry_writer": self.w.status()}
         polls = self.requests.count("status")
         if self.stop_after_polls is not None and polls > self.stop_after_polls:
-            from piezo_rt.errors import UsageError as U
-            raise U("no piezo-rt daemon is listening")
+            raise DaemonNotRunning(f"no piezo-rt daemon listening on {path}")
+        if polls == 2:                                    # a failed request is not the end of the daemon
+            return {"ok": False, "error": "internal error: RuntimeError: ..."}
         self.advance(250)
         return {"ok": True, "state": "running", "telemetry_writer": self.w.status()}
 
@@ -757,7 +760,8 @@ def _record_args(out, seconds=2.0):
 
 def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypatch):
     from piezo_rt.cli import daemon as cd
-    monkeypatch.setattr(cd, "_request", lambda *a, **k: pytest.fail("--out must be checked first"))
+    from piezo_rt.daemon import ipc
+    monkeypatch.setattr(ipc, "request", lambda *a, **k: pytest.fail("--out must be checked first"))
     with pytest.raises(UsageError, match="no such directory"):
         cd.cmd_record(_record_args(tmp_path / "missing" / "x.npy"))
     with pytest.raises(UsageError, match="no such directory"):
@@ -783,9 +787,10 @@ def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypa
 
 def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch, capsys):
     from piezo_rt.cli import daemon as cd
+    from piezo_rt.daemon import ipc
     (tmp_path / "tel").mkdir()
     fake = _FakeDaemon(tmp_path)
-    monkeypatch.setattr(cd, "_request", fake)
+    monkeypatch.setattr(ipc, "request", fake)
     monkeypatch.setattr(cd.time, "sleep", lambda s: None)
     monkeypatch.setattr(np, "load", lambda *a, **k: pytest.fail("np.load of a telemetry file"))
     readers = []
@@ -818,13 +823,14 @@ def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch,
 
 def test_record_when_the_daemon_stops_early_writes_what_there_is(tmp_path, monkeypatch, capsys):
     from piezo_rt.cli import daemon as cd
+    from piezo_rt.daemon import ipc
     (tmp_path / "tel").mkdir()
-    fake = _FakeDaemon(tmp_path, stop_after_polls=2)
-    monkeypatch.setattr(cd, "_request", fake)
+    fake = _FakeDaemon(tmp_path, stop_after_polls=3)
+    monkeypatch.setattr(ipc, "request", fake)
     monkeypatch.setattr(cd.time, "sleep", lambda s: None)
     assert cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=5.0)) == 0
     d = np.load(tmp_path / "x.npy")
     np.testing.assert_array_equal(d["k"], np.arange(fake.k_record, fake.k, dtype=float))
     err = capsys.readouterr().err
-    assert f"{5000 - len(d)} of 5000 samples missing: no piezo-rt daemon is listening" in err
+    assert f"{5000 - len(d)} of 5000 samples missing: the daemon stopped" in err
     fake.w.stop()

@@ -162,6 +162,18 @@ def _to_out(fn, arg, target):
         raise UsageError(f"--out {target}: {exc.strerror or exc}") from None
 
 
+def _poll_status(args):
+    """The daemon's status; None once it is gone; {} for a failed or refused request (try again)."""
+    from ..daemon.ipc import DaemonNotRunning, request
+    try:
+        reply = request(_socket_path(args), {"cmd": "status"}, timeout_s=10.0)
+    except (DaemonNotRunning, ConnectionError):
+        return None
+    except (OSError, ValueError):
+        return {}
+    return reply if reply.get("ok") else {}
+
+
 def _stopped_text(w):
     return f"telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}"
 
@@ -210,16 +222,16 @@ def cmd_record(args):
                     continue
                 if daemon_gone:
                     break                       # drained what it wrote before it stopped
-                try:
-                    s = _request(args, {"cmd": "status"})
+                s = _poll_status(args)
+                if s is None:
+                    daemon_gone, why = True, "the daemon stopped"
+                elif s:
                     tw = s.get("telemetry_writer") or {}
                     if tw.get("state") == tl.STOPPED:
                         why = _stopped_text(tw)
                         break
-                    daemon_gone = s["state"] != "running"
-                    why = f"the daemon is {s['state']}" if daemon_gone else None
-                except UsageError as exc:       # not running any more (or refusing)
-                    daemon_gone, why = True, str(exc)
+                    daemon_gone = s.get("state") != "running"
+                    why = f"the daemon is {s.get('state')}" if daemon_gone else None
                 if daemon_gone:
                     continue                    # one more pass over what it flushed
                 if time.monotonic() > deadline:
