@@ -374,29 +374,68 @@ def _rss_kb(pid):
 WARMUP_S = 5.0
 
 
+#: the soak's telemetry rotation: small, so that rotation and retention run many times in a short soak
+SOAK_FILE_MB, SOAK_MAX_TOTAL_MB = 5.0, 20.0
+
+
+def _watch_telemetry(tdir, seconds, seen):
+    """Poll the telemetry directory for ``seconds``: the most bytes of piezo-rt telemetry in it, the files seen."""
+    end = time.monotonic() + seconds
+    while True:
+        try:
+            files = tl.telemetry_files(tdir)
+        except OSError:
+            files = []
+        seen["max_bytes"] = max(seen.get("max_bytes", 0), sum(f["bytes"] for f in files))
+        seen.setdefault("paths", set()).update(f["path"] for f in files)
+        if time.monotonic() >= end:
+            return
+        time.sleep(min(0.2, max(end - time.monotonic(), 0.0)))
+
+
 def bench_memory(cfg, soak_s):
-    """Peak RSS of the daemon and its growth over a soak on the simulated backend (realtime clock)."""
+    """Peak RSS of the daemon and its growth over a soak (simulated backend, realtime clock); telemetry on disk.
+
+    The soak rotates telemetry every ``SOAK_FILE_MB`` and caps it at ``SOAK_MAX_TOTAL_MB``: it reports
+    the most telemetry the directory held (it must stay under the cap), the files it saw, and the
+    records lost (samples minus records written; the writer's and the ring's counts say why).
+    """
     from ..daemon.ipc import request
     with tempfile.TemporaryDirectory() as tmp:
         # the robust PI law and no late-sample trip: the soak measures memory, not this VM's scheduling
         path = _daemon_cfg(cfg, tmp, **{"daq.clock": "realtime", "controller.law": "pi",
-                                         "safety.max_late_in_row": 10**9, "safety.max_late_per_s": 10**9})
+                                         "safety.max_late_in_row": 10**9, "safety.max_late_per_s": 10**9,
+                                         "daemon.telemetry_file_mb": SOAK_FILE_MB,
+                                         "daemon.telemetry_max_total_mb": SOAK_MAX_TOTAL_MB})
         sock = str(Path(tmp) / "control.sock")
+        tdir = Path(tmp) / "telemetry"
         r = _cli("start", str(path), "--duration", str(soak_s + 60), "--json")
         if r.returncode != 0:
             raise RuntimeError(f"memory bench: start failed: {r.stderr[-500:]}")
         pid = json.loads(r.stdout)["pid"]
-        time.sleep(WARMUP_S)            # the first seconds fill the telemetry ring and the writer's buffers
+        seen = {}
+        _watch_telemetry(tdir, WARMUP_S, seen)   # the first seconds fill the telemetry ring and the writer's buffers
         samples0 = request(sock, {"cmd": "status"})["samples"]   # status allocates its metrics window once
         first = _rss_kb(pid)
-        time.sleep(soak_s)
+        _watch_telemetry(tdir, soak_s, seen)
         samples1 = request(sock, {"cmd": "status"})["samples"]
         last = _rss_kb(pid)
-        _cli("stop", "--socket", sock)
+        stop = _cli("stop", "--socket", sock, "--json")
+        _watch_telemetry(tdir, 0.0, seen)
+    summary = json.loads(stop.stdout) if stop.returncode == 0 else {}
+    w = summary.get("telemetry_writer") or {}
     growth = last["VmRSS"] - first["VmRSS"]
+    cap = int(SOAK_MAX_TOTAL_MB * tl.MIB)
+    lost = summary["samples"] - w["records_written"] if w else None
     return _entry("memory", round(last["VmHWM"] / 1024, 1), "MiB peak RSS", None, None, None,
                   rss_growth_kib=growth, soak_s=soak_s, warmup_s=WARMUP_S, samples_during_soak=samples1 - samples0,
-                  note="RSS includes everything mlockall locked (numba/LLVM)")
+                  telemetry_file_bytes=int(SOAK_FILE_MB * tl.MIB), telemetry_cap_bytes=cap,
+                  telemetry_max_dir_bytes=seen["max_bytes"], telemetry_under_cap=seen["max_bytes"] <= cap,
+                  telemetry_files_seen=len(seen["paths"]), telemetry_files_left=w.get("files"),
+                  telemetry_state=w.get("state"), telemetry_reason=w.get("reason"),
+                  records_lost=lost, records_dropped=w.get("dropped"), ring_overruns=w.get("overruns"),
+                  note="RSS includes everything mlockall locked (numba/LLVM); records_lost = samples - records "
+                       "written, reported by the writer as dropped (while stopped) plus ring overruns")
 
 
 def bench_pacing(cfg, seconds):
@@ -466,7 +505,12 @@ def markdown(res):
         if r["name"] == "startup":
             extra = f" (cold {r['cold_s']} s)"
         if r["name"] == "memory":
-            extra = f" (growth {r['rss_growth_kib']} KiB over {r['soak_s']} s)"
+            extra = f" (growth {r['rss_growth_kib']} KiB over {r['soak_s']} s"
+            if "telemetry_max_dir_bytes" in r:
+                extra += (f"; telemetry at most {r['telemetry_max_dir_bytes'] / tl.MIB:.1f} of "
+                          f"{r['telemetry_cap_bytes'] / tl.MIB:g} MiB, {r['telemetry_files_seen']} files, "
+                          f"{r['records_lost']} records lost")
+            extra += ")"
         if r["name"].startswith("pacing"):
             mx = r["max_us"]
             mx = f"≥ {mx:g}" if mx is not None and mx >= rl.HIST_BINS - 1 else f"{mx}"   # the overflow bin
@@ -486,7 +530,9 @@ def print_table(res):
         if r.get("baseline"):
             base = f"   vs {r['baseline']}: {_fmt(r['baseline_value'])}  (ratio {_fmt(r['ratio'])})"
         print(f"{r['name']:>16}: {_fmt(r['value'])} {r['unit']}{base}")
-        for k in ("cold_s", "rss_growth_kib", "p50_us", "p99_9_us", "max_us", "late", "missed", "skipped"):
+        for k in ("cold_s", "rss_growth_kib", "telemetry_max_dir_bytes", "telemetry_cap_bytes", "telemetry_files_seen",
+                  "records_lost", "records_dropped", "ring_overruns", "p50_us", "p99_9_us", "max_us", "late", "missed",
+                  "skipped"):
             if k in r:
                 print(f"{'':>18}{k} = {r[k]}")
 
