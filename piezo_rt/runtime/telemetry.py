@@ -398,9 +398,10 @@ def _pread_exact(fd: int, n: int, offset: int) -> bytes:
 
 
 def _read_small(path, limit: int = 1 << 20) -> bytes:
+    """The first ``limit`` bytes of a file (a buffer of the file's size: no large transient allocation)."""
     fd = paths.open_read(path)
     try:
-        return _pread_exact(fd, limit, 0)
+        return _pread_exact(fd, min(os.fstat(fd).st_size, limit), 0)
     finally:
         os.close(fd)
 
