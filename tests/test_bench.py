@@ -27,6 +27,11 @@ def test_bench_quick_reports_every_entry():
         assert e["baseline"] and e["baseline_value"] > 0 and e["ratio"] > 0
     assert by_name["step"]["max_abs_diff_v"] <= 1e-12          # checked inside the benchmark too
     assert by_name["startup"]["cold_s"] > 0 and by_name["startup"]["warm_s"] > 0
-    assert "rss_growth_kib" in by_name["memory"]
+    mem = by_name["memory"]
+    assert "rss_growth_kib" in mem
+    # the soak's telemetry rotates and stays under its cap; every record is written or counted as lost
+    assert mem["telemetry_cap_bytes"] >= 2 * mem["telemetry_file_bytes"] > 0
+    assert 0 < mem["telemetry_max_dir_bytes"] <= mem["telemetry_cap_bytes"] and mem["telemetry_under_cap"]
+    assert mem["records_lost"] == mem["records_dropped"] + mem["ring_overruns"]
     for k in ("p50_us", "p99_us", "p99_9_us", "max_us", "missed"):
         assert k in by_name["pacing_20khz"]
