@@ -576,6 +576,35 @@ def test_background_thread_on_enospc_logs_once_and_keeps_draining(tmp_path, monk
     assert not any(r.exc_info for r in caplog.records)
 
 
+def test_a_persistent_write_error_does_not_flap(tmp_path, monkeypatch, caplog):
+    """Space looks free (statvfs) but writes fail (a quota, a full btrfs): retries stay quiet and leave no files."""
+    ring = Ring(64)
+    w = TelemetryWriter(ring, tmp_path / "run.npy", retry_interval_s=0.0)
+    _push_range(ring, 0, 5)
+    w.flush()
+    _enospc_after(monkeypatch, 0)
+    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.telemetry"):
+        for j in range(10):                               # each flush tries a new file, and fails writing it
+            _push_range(ring, 5 + 10 * j, 10)
+            assert w.flush() == 0
+        st = w.status()
+        assert st["state"] == "stopped" and st["since_k"] == 5 and st["stops"] == 1 and st["dropped"] == 100
+        assert st["file"] == str(tmp_path / "run.npy") and st["files"] == 1
+        assert sorted(os.listdir(tmp_path)) == ["run.npy", "run.npy.json"]
+        monkeypatch.undo()                                # the disk works again
+        _push_range(ring, 105, 10)
+        assert w.flush() == 10
+    st = w.status()
+    assert st["state"] == "writing" and st["stops"] == 1
+    assert st["last_stop"] == {"since_k": 5, "resumed_k": 105, "reason": st["last_stop"]["reason"], "dropped": 100}
+    assert "ENOSPC" in st["last_stop"]["reason"]
+    msgs = [r.getMessage() for r in caplog.records]
+    assert sum("telemetry stopped" in m for m in msgs) == 1 and sum("telemetry resumed" in m for m in msgs) == 1
+    w.stop()
+    (newer,) = [n for n in os.listdir(tmp_path) if n.endswith(".npy") and n != "run.npy"]
+    assert list(np.load(tmp_path / newer)["k"]) == list(range(105, 115))
+
+
 def test_errors_at_close_and_start(tmp_path, monkeypatch):
     ring = Ring(64)
     w = TelemetryWriter(ring, tmp_path / "a.npy")

@@ -659,7 +659,10 @@ class TelemetryWriter:
         self._free = None
         self._episode_dropped = 0
         self._next_retry = 0.0
+        self._retry_s = self.retry_interval_s
         self._may_resume = True
+        self._resuming = None                  # (since_k, reason, dropped, resumed_k) until the first commit
+        self._prev_path = None
         self._last_bug = None
 
         paths.check_dir(self.directory)                  # UsageError: missing or untrusted directory
@@ -793,33 +796,57 @@ class TelemetryWriter:
             self.reason = reason                       # the latest cause; logged once already
             return
         self._close_file(fsync=False, truncate=True)
+        if self._resuming is not None:                 # failed before its first record: the same stop goes on
+            since, _, dropped, _ = self._resuming
+            self._resuming = None
+            if self._file_records == 0:                # holds nothing: no litter from retries
+                for p in (self.path, sidecar_path(self.path)):
+                    _unlink_quietly(p)
+                self._own = {p: b for p, b in self._own.items() if p != self.path}
+                self.path = self._prev_path
+            self.state, self.reason, self.since_k, self._episode_dropped = STOPPED, reason, since, dropped
+            self._backoff()
+            return
         self.state, self.reason, self.since_k = STOPPED, reason, since_k
         self.stops += 1
         self._episode_dropped = 0
-        self._next_retry = time.monotonic() + self.retry_interval_s
+        self._retry_s = self.retry_interval_s
+        self._next_retry = time.monotonic() + self._retry_s
         at = f" at k={since_k}" if since_k is not None else ""
         log.warning("telemetry stopped%s: %s; the loop keeps running, records are dropped (and counted) until a "
-                    "new file can be started with %s free (tried every %g s)", at, reason,
-                    _mib(self.min_free_bytes + self.resume_margin_bytes), self.retry_interval_s)
+                    "new file can be started with %s free", at, reason,
+                    _mib(self.min_free_bytes + self.resume_margin_bytes))
+
+    def _backoff(self) -> None:
+        """After a failed attempt to resume: try again less often (doubling, at most every 5 minutes)."""
+        self._retry_s = min(max(2.0 * self._retry_s, self.retry_interval_s), 300.0)
+        self._next_retry = time.monotonic() + self._retry_s
 
     def _try_resume(self, next_k: int) -> bool:
         now = time.monotonic()
         if not self._may_resume or now < self._next_retry:
             return False
         self._may_resume = False                       # once per flush
-        self._next_retry = now + self.retry_interval_s
+        self._next_retry = now + self._retry_s
         free = self._probe_free()
         if free is not None and free < self.min_free_bytes + self.resume_margin_bytes:
-            return False
-        since, reason = self.since_k, self.reason
+            return False                               # polled at retry_interval_s: statvfs is cheap
+        episode = (self.since_k, self.reason, self._episode_dropped, next_k)
+        prev = self.path
         if not self._start_file(next_k):               # still stopped: only the reason is updated
+            self._backoff()
             return False
-        self.last_stop = {"since_k": since, "resumed_k": next_k, "reason": reason,
-                          "dropped": self._episode_dropped}
-        self.state, self.reason, self.since_k = WRITING, None, None
-        log.info("telemetry resumed at k=%d into %s (stopped since k=%s: %s; %d records dropped)",
-                 next_k, self.path, since, reason, self._episode_dropped)
+        self._prev_path = prev
+        self.state, self._resuming = WRITING, episode  # confirmed (and logged) by the first commit
         return True
+
+    def _resumed(self) -> None:
+        since, reason, dropped, next_k = self._resuming
+        self._resuming = None
+        self.last_stop = {"since_k": since, "resumed_k": next_k, "reason": reason, "dropped": dropped}
+        self.reason, self.since_k, self._retry_s = None, None, self.retry_interval_s
+        log.info("telemetry resumed at k=%d into %s (stopped since k=%s: %s; %d records dropped)",
+                 next_k, self.path, since, reason, dropped)
 
     def status(self) -> dict:
         """What the writer does, for the daemon's ``status``: a JSON-serialisable dict.
@@ -977,6 +1004,8 @@ class TelemetryWriter:
                 self._file_records += complete
                 self.records_written += complete
                 self._dirty_since_fsync = True
+                if self._resuming is not None:
+                    self._resumed()
                 if fsync_due:
                     try:
                         self._fsync()
