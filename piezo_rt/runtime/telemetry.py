@@ -591,7 +591,10 @@ class TelemetryWriter:
         Stop writing below this free space (:func:`free_bytes`).
     resume_margin_bytes : int, optional
         After a stop, start a new file once free space is at least ``min_free_bytes`` plus this
-        (default ``file_bytes``, or 16 MiB without rotation), checked every ``retry_interval_s``.
+        (default ``file_bytes``, or 16 MiB without rotation).
+    retry_interval_s : float, optional
+        How often a stopped writer checks free space; after a failed attempt to resume, twice as
+        long each time (at most 300 s).
 
     Attributes
     ----------
@@ -626,8 +629,8 @@ class TelemetryWriter:
         if max_total_bytes is not None and (file_bytes is None or max_total_bytes < file_bytes):
             raise ValueError("max_total_bytes needs file_bytes (rotation) and must be >= file_bytes")
         self.ring = ring
-        self.first_path = os.fspath(path)
-        self.directory = os.path.dirname(os.path.abspath(self.first_path))
+        self.first_path = os.path.abspath(os.fspath(path))    # absolute: compared with directory scans
+        self.directory = os.path.dirname(self.first_path)
         self.flush_interval_s = float(flush_interval_s)
         self.fsync_interval_s = None if fsync_interval_s is None else float(fsync_interval_s)
         self.file_bytes = None if file_bytes is None else int(file_bytes)
@@ -663,6 +666,7 @@ class TelemetryWriter:
         self._may_resume = True
         self._resuming = None                  # (since_k, reason, dropped, resumed_k) until the first commit
         self._prev_path = None
+        self._rows_done = 0
         self._last_bug = None
 
         paths.check_dir(self.directory)                  # UsageError: missing or untrusted directory
@@ -943,12 +947,13 @@ class TelemetryWriter:
                 n = int(ring_copy(self.ring.data, self.ring.idx, self._buf))
                 if n == 0:
                     break
+                self._rows_done = 0
                 try:
                     done = self._write_rows(n)
                 except Exception as exc:  # noqa: BLE001 - a bug must not stop the draining
                     log.exception("telemetry: internal error")
-                    done = 0
-                    self._stop_writing(f"internal error: {exc!r}", int(self._buf[0, F_K]))
+                    done = self._rows_done
+                    self._stop_writing(f"internal error: {exc!r}", int(self._buf[min(done, n - 1), F_K]))
                 if done < n:
                     if self.since_k is None:
                         self.since_k = int(self._buf[done, F_K])
@@ -982,6 +987,7 @@ class TelemetryWriter:
             m = min(n - i, room)
             done = self._commit(i, m)
             i += done
+            self._rows_done = i
             if done < m:
                 break
         return i
