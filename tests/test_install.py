@@ -149,8 +149,8 @@ def test_configs_command_copies_and_refuses_to_overwrite(tmp_path):
     r = cli("sim", "--out", "mine.yaml", "--force")
     assert r.returncode == 0 and (tmp_path / "mine.yaml").read_bytes() == (ROOT / "configs" / "sim.yaml").read_bytes()
     (tmp_path / "d").mkdir()
-    assert cli("sim_integral", "--out", "d").returncode == 0 and (tmp_path / "d" / "sim_integral.yaml").is_file()
+    assert cli("paper", "--out", "d").returncode == 0 and (tmp_path / "d" / "paper.yaml").is_file()
     r = cli("sim", "--out", "-")
     assert r.returncode == 0 and r.stdout == (ROOT / "configs" / "sim.yaml").read_text()
     r = cli("nope")
-    assert r.returncode == 2 and "no such preset" in r.stderr and "sim_integral" in r.stderr
+    assert r.returncode == 2 and "no such preset" in r.stderr and "paper" in r.stderr

@@ -15,8 +15,8 @@ from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment
 
 EPILOG = EXIT_CODES + """
 presets, installed with piezo_rt (`piezo-rt configs` lists them, `piezo-rt configs NAME --out PATH` copies one):
-sim (simulated rig, tuned; the default config), paper (the paper's settings), sim_integral (with an integral
-sliding surface, not in the paper)."""
+sim (the simulated rig with the product's controller, identified and tuned; the default config),
+paper (the paper's settings, eq. 27 exactly)."""
 DEFAULT_HELP = "YAML config (default: the packaged preset sim.yaml)"
 
 
