@@ -43,9 +43,18 @@ def _print_summary(s, as_json, title="summary"):
           f"{title}: state {s.get('state')}, {s.get('samples')} samples, {s.get('late')} late")
     out = s.get("final_output_v", s.get("output_v"))
     print(f"  output {out:.4f} V, trip: {s.get('trip') or 'none'}")
+    if s.get("slew_limited_fraction") is not None and s.get("error_peak_hz") is not None:
+        print(f"  slew-limited {100 * s['slew_limited_fraction']:.2f} %, command above 1 kHz "
+              f"{1000 * (s.get('u_hf_rms_v') or 0.0):.2f} mV rms, error peak {s['error_peak_nm']:.2f} nm at "
+              f"{s['error_peak_hz']:.1f} Hz, limit cycle: {'yes' if s.get('limit_cycle') else 'no'}")
     print(f"  latency µs: p50 {lat.get('p50')}, p99 {lat.get('p99')}, max {lat.get('max')}")
     if s.get("telemetry"):
         print(f"  telemetry: {s['telemetry']}")
+    w = s.get("telemetry_writer") or {}
+    if w.get("state") == "stopped":
+        print(f"  telemetry stopped at sample {w.get('since_k')}: {w.get('reason')}")
+    for err in s.get("stop_errors") or ():
+        print(f"  on the way out: {err}")
 
 
 def cmd_run(args):
@@ -59,7 +68,10 @@ def cmd_run(args):
             raise UsageError(f"the control socket {paths.socket_path(cfg.daemon)} is in use by another daemon "
                              "(daemon.socket_path)") from None
         raise
-    _print_summary(summary, args.json)
+    try:
+        _print_summary(summary, args.json)
+    except OSError:             # the terminal went away (SIGHUP): the run still ended at 0 V; the code says how
+        pass
     return code
 
 

@@ -23,15 +23,13 @@ import os
 import signal
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 
 from .. import config as C
-from .. import paths
+from .. import metrics, paths
 from ..control import controller as ctl
 from ..control import layout as cl
-from ..control import observer as obs
 from ..control import reference as ref
 from ..control import safety
 from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
@@ -49,13 +47,26 @@ SETTABLE = {
     "reference.freqs_hz": "reference", "reference.amplitude_nm": "reference", "reference.offset_nm": "reference",
     "reference.slew_nm_s": "reference",
     "controller.rho1": "loop", "controller.rho2": "loop", "controller.eps": "loop",
+    "controller.ki_v_per_nm_s": "loop", "controller.feedforward.enabled": "loop",
     "controller.pi.kp_v_per_nm": "loop", "controller.pi.ki_v_per_nm_s": "loop", "controller.law": "loop",
-    "safety.slew_v_per_s": "loop",
 }
+#: safety limits ``set`` may change, and which way is stricter: +1 a smaller value, -1 a larger one.
+#: A value is refused when it is looser than the config the daemon started with.
+SAFETY_STRICTER = {
+    "safety.u_max_v": +1, "safety.u_min_v": -1, "safety.slew_v_per_s": +1, "safety.sensor_max_v": +1,
+    "safety.sensor_min_v": -1, "safety.max_late_in_row": +1, "safety.max_late_per_s": +1,
+    "safety.max_error_nm": +1, "safety.max_error_s": +1, "safety.max_u_hf_rms_v": +1,
+}
+SETTABLE.update({k: "loop" for k in SAFETY_STRICTER})
+#: signals that would end the process and can be caught: each ramps to 0 V, flushes and prints the summary
+STOP_SIGNALS = tuple(getattr(signal, n) for n in (
+    "SIGHUP", "SIGINT", "SIGQUIT", "SIGABRT", "SIGUSR1", "SIGUSR2", "SIGALRM", "SIGTERM", "SIGVTALRM", "SIGPROF",
+    "SIGXCPU", "SIGXFSZ", "SIGIO", "SIGPWR", "SIGSTKFLT", "SIGTRAP", "SIGSYS") if hasattr(signal, n))
 
 
 def latency_percentiles(hist):
     """p50, p99, p99.9 and max (µs) of a 1 µs-bin histogram (last bin = overflow)."""
+    hist = hist.copy()            # the loop goes on counting: work on one snapshot
     n = int(hist.sum())
     if n == 0:
         return {"p50": None, "p99": None, "p99_9": None, "max": None}
@@ -94,6 +105,8 @@ class Daemon:
         self.started_at = None
         self.telemetry_path = None
         self.zero_error = None
+        self.stop_errors = []           # what failed on the way out (the summary names each)
+        self.cfg_started = cfg          # safety limits may get stricter than this, never looser
 
     # ---------------------------------------------------------------- setup
     def prepare(self):
@@ -113,6 +126,7 @@ class Daemon:
         cap = max(1024, int(cfg.daemon.ring_seconds * cfg.daq.sample_rate_hz))
         self.ring = tl.Ring(cap)
         self.ctl[rl.C_TELEMETRY] = 1 if cfg.daemon.telemetry else 0
+        self.ctl[rl.C_SETTLE_EDGES] = int(round(cfg.experiment.settle_s * cfg.daq.sample_rate_hz))
         # a virtual clock has no deadline to miss: it waits for the telemetry writer instead of dropping
         self.ctl[rl.C_BACKPRESSURE] = 1 if (cfg.daq.backend == "sim" and cfg.daq.clock == "virtual") else 0
         self.lock = DeviceLock.for_device(cfg.daq.device if cfg.daq.backend == "daqmx" else f"sim-{cfg.daq.device}",
@@ -185,13 +199,27 @@ class Daemon:
     def wait(self, timeout=None):
         return self._done.wait(timeout)
 
+    def _step(self, what, fn):
+        """Run one step of the way out; a failure is logged and named in the summary, never raised."""
+        try:
+            return fn()
+        except BaseException as exc:  # noqa: BLE001 - disk full, memory, a driver error: the rest must still run
+            self.stop_errors.append(f"{what}: {type(exc).__name__}: {exc}")
+            log.error("stopping: %s failed: %r", what, exc)
+            return None
+
     def finish(self):
-        """After the loop: make sure the output is 0 V, flush telemetry, release everything. Returns the summary."""
+        """After the loop: make sure the output is 0 V, flush telemetry, release everything. Returns the summary.
+
+        Exception-safe: whatever fails on the way (disk full, memory, the driver),
+        the output ends at 0 V, the summary is built from the loop's counters, the
+        socket and the lock are removed; ``stop_errors`` names what failed.
+        """
         if self.summary is not None:
             return self.summary
-        sdnotify.stopping("ramped to 0 V, flushing telemetry")
+        self._step("sd_notify", lambda: sdnotify.stopping("ramped to 0 V, flushing telemetry"))
         if self.watchdog:
-            self.watchdog.stop()
+            self._step("watchdog", self.watchdog.stop)
         u_last = float(self.st[rl.T_U_V])
         if (self.ctl[rl.C_STATE] != rl.STATE_STOPPED or u_last != 0.0 or self.exc is not None
                 or not self.ctl[rl.C_LAST_WRITE_OK]):
@@ -200,25 +228,29 @@ class Daemon:
             try:
                 self.backend.write_zero_on_demand()
                 u_last = 0.0
-            except Exception as exc:  # noqa: BLE001
+            except BaseException as exc:  # noqa: BLE001
                 self.zero_error = str(exc)
                 log.critical("could not write 0 V: %s", exc)
         if self.writer:
-            try:
-                self.writer.stop()          # never raises for I/O (its status says what failed); a bug must not either
-            except Exception as exc:  # noqa: BLE001
-                log.error("telemetry: closing the writer failed: %r", exc)
-        try:
-            self.backend.close()
-        except Exception as exc:  # noqa: BLE001
-            log.error("closing the DAQ: %s", exc)
-        self.summary = self._summary(final_output_v=u_last)
+            self._step("telemetry", self.writer.stop)   # never raises for I/O: its status says what failed
+        if self.backend:
+            self._step("closing the DAQ", self.backend.close)
+        summary = self._step("summary", lambda: self._summary(final_output_v=u_last))
+        self.summary = summary if summary is not None else self._minimal_summary(u_last)
         if self.server:
-            self.server.close()   # lets a stop request in progress send its reply (the summary) first
+            self._step("control socket", self.server.close)   # a stop request in progress gets its reply first
         if self.lock:
-            self.lock.release()
-        log.info("stopped: %s", {k: self.summary[k] for k in ("samples", "late", "e_rms_nm", "trip")})
+            self._step("device lock", self.lock.release)
+        log.info("stopped: %s", {k: self.summary.get(k) for k in ("samples", "late", "e_rms_nm", "trip")})
         return self.summary
+
+    def _minimal_summary(self, final_output_v):
+        """The summary when building the full one failed: the counters only."""
+        c = self.ctl
+        return {"state": "stopped", "samples": int(c[rl.C_SAMPLES]), "late": int(c[rl.C_LATE]),
+                "missed": int(c[rl.C_MISSED]), "trip": self._step("trip reason", self.trip_reason),
+                "e_rms_nm": self._run_e_rms(), "final_output_v": final_output_v, "zero_error": self.zero_error,
+                "stop_errors": list(self.stop_errors)}
 
     def close_on_error(self):
         """Release what ``prepare`` took when start-up fails."""
@@ -255,37 +287,48 @@ class Daemon:
         return rows[(flags & cl.FLAG_RAMP) == 0]
 
     def metrics(self):
+        """The figures of the last ``daemon.metrics_window_s`` of tracking (ring), or None before any."""
         n = int(self.cfg.daemon.metrics_window_s * self.cfg.daq.sample_rate_hz)
-        rows = self._tracking_rows(min(n, self.ring.data.shape[0]))
+        rows = self._tracking_rows(min(n, self.ring.data.shape[0] - 1))
         if len(rows) == 0:
             return None
-        return tl.window_metrics(rows).as_dict()
+        out = tl.window_metrics(rows).as_dict()
+        e = rows[:, tl.F_E_NM]
+        ok = np.isfinite(e)
+        judged = metrics.judge(e[ok], rows[ok, tl.F_U_V], (rows[ok, tl.F_FLAGS].astype(np.int64) & cl.FLAG_SLEW) != 0,
+                               self.cfg.period_s, self._reference_period_s())
+        out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
+                                           "oscillation_hz", "oscillation_nm", "limit_cycle")})
+        return out
 
-    def _e_rms_run(self):
-        """e_rms over the run after ``experiment.settle_s``, excluding the ramp (from the telemetry file)."""
-        data = None
-        if self.telemetry_path and os.path.exists(self.telemetry_path):
-            data = tl.read(self.telemetry_path)
-            e, t, flags = data["e_nm"], data["t_s"], data["flags"].astype(np.int64)
-        else:
-            rows = self.ring.tail(self.ring.data.shape[0])
-            e, t, flags = rows[:, tl.F_E_NM], rows[:, tl.F_T_S], rows[:, tl.F_FLAGS].astype(np.int64)
-        m = ((flags & cl.FLAG_RAMP) == 0) & (t >= self.cfg.experiment.settle_s) & np.isfinite(e)
-        if not np.any(m):
-            m = ((flags & cl.FLAG_RAMP) == 0) & np.isfinite(e)
-        return float(np.sqrt(np.mean(e[m] ** 2))) if np.any(m) else None
+    def _reference_period_s(self):
+        try:
+            return ref.period_s(self.cfg.reference)
+        except (OSError, ValueError):
+            return None
+
+    def _run_e_rms(self):
+        """e_rms over the run after ``experiment.settle_s``, ramp excluded: from the loop's own sums."""
+        n = int(self.ctl[rl.C_TRACK_N])
+        return float(np.sqrt(self.st[rl.T_E2_SUM] / n)) if n else None
 
     def status(self):
         c = self.ctl
         m = self.metrics()
+        n = int(c[rl.C_TRACK_N])
+        figures = ("e_rms_nm", "e_percent", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
+                   "oscillation_hz", "oscillation_nm", "limit_cycle")
         return {
             "state": rl.STATE_NAMES.get(int(c[rl.C_STATE]), "?"), "pid": os.getpid(),
             "backend": self.cfg.daq.backend, "clock": self.cfg.daq.clock, "config": self.config_path,
-            "sample_rate_hz": self.cfg.daq.sample_rate_hz,
+            "law": self.cfg.controller.law, "sample_rate_hz": self.cfg.daq.sample_rate_hz,
             "samples": int(c[rl.C_SAMPLES]), "late": int(c[rl.C_LATE]), "missed": int(c[rl.C_MISSED]),
-            "warnings": int(c[rl.C_WARNINGS]),
-            "e_rms_nm": m["e_rms_nm"] if m else None, "e_percent": m["e_percent"] if m else None,
+            "resumes": int(c[rl.C_RESUMES]), "warnings": int(c[rl.C_WARNINGS]),
+            **{k: (m[k] if m else None) for k in figures},
             "window_s": self.cfg.daemon.metrics_window_s,
+            "run_e_rms_nm": self._run_e_rms(),
+            "run_slew_limited_fraction": float(c[rl.C_SLEW_N]) / n if n else None,
+            "run_u_hf_rms_max_v": float(self.st[rl.T_UHF_MAX_V]),
             "output_v": float(self.st[rl.T_U_V]), "y_nm": float(self.st[rl.T_Y_NM]),
             "yr_nm": float(self.st[rl.T_YR_NM]),
             "trip": self.trip_reason(), "telemetry": self.writer.path if self.writer else None,
@@ -296,10 +339,13 @@ class Daemon:
         }
 
     def _summary(self, final_output_v):
+        """The final summary: the status, the run's e_rms from the loop's sums, the last window's figures."""
         s = self.status()
-        s.update(state="stopped", final_output_v=final_output_v, e_rms_nm=self._e_rms_run(),
-                 zero_error=self.zero_error,
-                 e_rms_window="t >= experiment.settle_s, ramp excluded",
+        s.update(state="stopped", final_output_v=final_output_v, e_rms_nm=self._run_e_rms(),
+                 slew_limited_fraction=s["run_slew_limited_fraction"], zero_error=self.zero_error,
+                 stop_errors=list(self.stop_errors),
+                 e_rms_window="t >= experiment.settle_s, ramp excluded (the loop's sums); spectral figures: "
+                              "the last daemon.metrics_window_s of tracking",
                  duration_s=int(self.ctl[rl.C_EDGES]) / self.cfg.daq.sample_rate_hz,
                  telemetry_records=self.writer.records_written if self.writer else 0)
         return s
@@ -336,6 +382,8 @@ class Daemon:
         for key in values:
             if key not in SETTABLE:
                 raise RequestError(f"{key}: cannot be set while running; allowed: {', '.join(sorted(SETTABLE))}")
+        if values.get("controller.law") == "open_loop":
+            raise RequestError("controller.law: 'open_loop' is not allowed while running: piezo-rt identify runs it")
         if "reference.freqs_hz" in values and isinstance(values["reference.freqs_hz"], (list, tuple)):
             if len(values["reference.freqs_hz"]) != len(self.cfg.reference.freqs_hz):
                 raise RequestError(f"reference.freqs_hz: {values['reference.freqs_hz']} is not allowed: must keep "
@@ -347,6 +395,14 @@ class Daemon:
             new = C.replace(self.cfg, **values)
         except C.ConfigError as exc:
             raise RequestError(str(exc)) from None
+        for key, direction in SAFETY_STRICTER.items():
+            if key in values:
+                sec, name = key.split(".")
+                start, now = getattr(self.cfg_started.safety, name), getattr(new.safety, name)
+                if direction * (now - start) > 0:
+                    bound = "<=" if direction > 0 else ">="
+                    raise RequestError(f"{key}: {now!r} is not allowed: safety limits may only get stricter at run "
+                                       f"time: must be {bound} {start!r}, the value the daemon started with")
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
             raise RequestError(f"not running ({rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]))})")
         with self._stop_lock:
@@ -364,6 +420,12 @@ class Daemon:
         return {"applied": values, "sample": int(self.ctl[rl.C_SAMPLES])}
 
 
+def _notify_status(st):
+    e = st["e_rms_nm"]
+    sdnotify.status(f"{st['state']}: {st['samples']} samples, {st['late']} late"
+                    + (f", e_rms {e:.2f} nm" if e is not None else ""))
+
+
 def run_foreground(cfg, config_path=None, duration_s=None):
     """``piezo-rt run``: run until the duration ends, a stop request, a trip or SIGTERM/SIGINT.
 
@@ -371,30 +433,34 @@ def run_foreground(cfg, config_path=None, duration_s=None):
     -------
     summary : dict
     exit_code : int
-        0, 3 (DAQ/driver error) or 4 (safety trip).
+        0 (stopped: end of the duration, ``stop``, a signal), 3 (a DAQ or driver error, or 0 V could not be
+        written), 4 (a safety trip). A failure on the way out that still ended at 0 V (a full disk) does not
+        change the code; the summary's ``stop_errors`` names it.
     """
     d = Daemon(cfg, config_path)
-    try:
-        d.prepare()
-    except Exception:
-        d.close_on_error()
-        raise
 
     def on_signal(signum, frame):
         log.info("%s: ramping to 0 V", signal.Signals(signum).name)
         d.request_stop(cl.TRIP_SIGNAL)
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    # before anything is touched: a signal during the start-up stops the loop at its first sample
+    old = {s: signal.signal(s, on_signal) for s in STOP_SIGNALS}
+    old[signal.SIGPIPE] = signal.signal(signal.SIGPIPE, signal.SIG_IGN)
+    try:
+        d.prepare()
+    except BaseException:
+        d.close_on_error()
+        for s, h in old.items():
+            signal.signal(s, h)
+        raise
+
     try:
         d.start(duration_s)
         n = 0
         while not d.wait(0.2):
             n += 1
-            if n % 10 == 0:            # systemd STATUS= every 2 s
-                st = d.status()
-                e = st["e_rms_nm"]
-                sdnotify.status(f"{st['state']}: {st['samples']} samples, {st['late']} late, "
-                                f"e_rms {e:.2f} nm" if e is not None else f"{st['state']}: {st['samples']} samples")
+            if n % 10 == 0:            # systemd STATUS= every 2 s; a failure here must not end the run
+                d._step("STATUS=", lambda: _notify_status(d.status()))
     except BaseException:
         d.request_stop(cl.TRIP_EXCEPTION)
         d.wait(5.0)
@@ -404,7 +470,7 @@ def run_foreground(cfg, config_path=None, duration_s=None):
         for s, h in old.items():
             signal.signal(s, h)
     trip = int(d.ctl[rl.C_TRIP])
-    if trip == cl.TRIP_DAQ or d.exc is not None:
+    if trip == cl.TRIP_DAQ or d.exc is not None or d.zero_error:
         code = EXIT_DAQ
     elif trip in cl.TRIPS_NORMAL:
         code = EXIT_OK

@@ -186,10 +186,10 @@ def _run(job):
         c = C.replace(cfg, **{"reference.kind": "step", "reference.offset_nm": 0.0, "reference.amplitude_nm": arg,
                               "reference.step_time_s": 0.05})
         return simulate(c, 0.5).judge(0.25, 0.5)
-    # full-stroke triangle: 0 to arg nm and back, 1 Hz, two periods
+    # full-stroke triangle: 0 to arg nm and back at 1 Hz; judged over two whole periods after the first
     c = C.replace(cfg, **{"reference.kind": "triangle", "reference.freqs_hz": [1.0], "reference.offset_nm": arg / 2,
                           "reference.amplitude_nm": arg / 2, "reference.phase_rad": 1.5 * math.pi})
-    return simulate(c, 2.0).judge(1.0, 2.0)
+    return simulate(c, 3.0).judge(1.0, 3.0)
 
 
 def stroke_nm(cfg, fraction=0.9):
@@ -305,7 +305,11 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=120, see
                 break
             cand = candidate(base, params, np.array(x))
             passed, vrows = verify(cand, members, runner)
-            log(f"verify {v:.2f} nm: {'passed' if passed else 'failed'} steps and full-stroke triangle")
+            bad = [r for r in vrows if r["trip"] is not None or r["limit_cycle"]]
+            log(f"verify {v:.2f} nm: " + ("passed steps and full-stroke triangle" if passed else
+                "failed " + "; ".join(f"{r['test']} ({r['trip'] or 'limit cycle'}, oscillation "
+                                      f"{r['oscillation_nm']:.1f} nm at {r['oscillation_hz']:.0f} Hz, slew "
+                                      f"{100 * r['slew_limited_fraction']:.1f} %)" for r in bad[:4])))
             if passed:
                 report = _report(cand, params, info, rows, vrows, members, time.monotonic() - t_start)
                 return cand, report
