@@ -237,8 +237,21 @@ class DaemonConfig:
     rt_priority: int = _f(0, "", "SCHED_FIFO priority of the loop thread (0: leave it; 1-49)", lo=0, hi=49)
     cpu: int = _f(-1, "", "CPU to pin the loop thread to (-1: leave it)", lo=-1, hi=4095)
     lock_memory: bool = _f(True, doc="mlockall(MCL_CURRENT|MCL_FUTURE)")
-    allowed_uids: tuple = _f((), doc="uids allowed on the control socket besides root and our own")
+    allowed_uids: tuple = _f((), doc="uids allowed on the control socket besides root and our own; the CLI also "
+                             "believes a daemon running as one of them")
+    allowed_users: tuple[str, ...] = _f((), doc="user names, as allowed_uids (resolved when the daemon starts), e.g. "
+                                        "the service account piezo-rt")
     allowed_gids: tuple = _f((), doc="gids allowed on the control socket")
+    allowed_groups: tuple[str, ...] = _f((), doc="group names allowed on the control socket (resolved when the daemon "
+                                         "starts); the first one (else the first allowed_gids) is the socket's group")
+    max_clients: int = _f(16, "connections", "control connections at once; one more is refused with a one-line error",
+                          lo=1, hi=1024)
+    client_idle_timeout_s: float = _f(10.0, "s", "a control connection with no request in progress for this long is "
+                                      "closed", lo=0.01, hi=3600.0)
+    request_timeout_s: float = _f(5.0, "s", "a request still waiting for the handler after this long is answered "
+                                  "busy", lo=0.01, hi=600.0)
+    max_requests_per_s: float = _f(50.0, "1/s", "requests per control connection per second (token bucket, burst "
+                                   "as many); more are answered with an error", lo=1.0, hi=100000.0)
 
 
 @dataclass(frozen=True)
@@ -296,17 +309,22 @@ def _check_number(path, v, meta, typ):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         kind = "an integer" if typ is int else "a float"
         raise ConfigError(f"{path}: {v!r} is not allowed: must be {kind}{unit}")
+    rule = _describe_rule(meta)
+    if isinstance(v, int) and v.bit_length() > 1023:
+        # beyond every float (float(v) overflows) and every range; repr(v) may exceed int_max_str_digits
+        digits = int((v.bit_length() - 1) * math.log10(2)) + 1
+        raise ConfigError(f"{path}: an integer of about {digits} digits is not allowed: "
+                          f"must be {rule or 'below 1e308'}{unit}")
     if typ is int and not (isinstance(v, int) or float(v).is_integer()):
         raise ConfigError(f"{path}: {v!r} is not allowed: must be an integer{unit}")
     v = typ(v)
     if not math.isfinite(v):
-        rule = _describe_rule(meta)
         raise ConfigError(f"{path}: {v!r} is not allowed: must be finite{', ' + rule if rule else ''}{unit}")
     lo, hi = meta.get("lo"), meta.get("hi")
     bad = (lo is not None and (v < lo or (meta["lo_open"] and v == lo))) or \
           (hi is not None and (v > hi or (meta["hi_open"] and v == hi)))
     if bad:
-        raise ConfigError(f"{path}: {v!r} is not allowed: must be {_describe_rule(meta)}{unit}")
+        raise ConfigError(f"{path}: {v!r} is not allowed: must be {rule}{unit}")
     return v
 
 
@@ -325,6 +343,12 @@ def _convert(path, v, typ, meta):
         return v
     if typ in (int, float):
         return _check_number(path, v, meta, typ)
+    if typing.get_origin(typ) is tuple and typing.get_args(typ)[:1] == (str,):     # names: tuple[str, ...]
+        if isinstance(v, str):
+            v = [v]
+        if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) and x for x in v):
+            raise ConfigError(f"{path}: {v!r} is not allowed: must be a list of names")
+        return tuple(v)
     if typ is tuple:
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             v = [v]

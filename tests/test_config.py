@@ -199,3 +199,31 @@ def test_cli_check_good_config_exits_0():
     assert res.returncode == 0, res.stderr
     assert "ok" in res.stdout
     assert "Traceback" not in res.stderr
+
+
+# ----------------------------------------------------------------- huge numbers
+@pytest.mark.parametrize("key, digits", [("controller.rho2", 4000), ("controller.rho2", 400),
+                                         ("safety.max_late_in_row", 5000), ("reference.freqs_hz", 4000)])
+def test_huge_integers_are_a_config_error_naming_key_and_range(key, digits):
+    """A 4000-digit integer (as `piezo-rt set controller.rho2=999...` sends it) is refused, not an OverflowError."""
+    cfg = C.load(CONFIGS / "sim.yaml")
+    value = 10**digits - 1                               # (int("9" * 5000) exceeds int_max_str_digits)
+    if key == "reference.freqs_hz":
+        value = [value]
+    with pytest.raises(C.ConfigError) as ei:
+        C.replace(cfg, **{key: value})
+    msg = str(ei.value)
+    assert msg.startswith(key) and f"about {digits} digits" in msg and "must be in [" in msg
+    assert len(msg) < 200
+
+
+def test_large_integers_within_range_still_load():
+    cfg = C.load(CONFIGS / "sim.yaml")
+    assert C.replace(cfg, **{"observer.xi": 10**20}).observer.xi == 1e20
+
+
+def test_name_lists(tmp_path):
+    cfg = C.load(_write(tmp_path, "daemon:\n  allowed_groups: [piezo-rt, lab]\n  allowed_users: piezo-rt\n"))
+    assert cfg.daemon.allowed_groups == ("piezo-rt", "lab") and cfg.daemon.allowed_users == ("piezo-rt",)
+    msg = _error(tmp_path, "daemon:\n  allowed_groups: [7]\n")
+    assert msg.startswith("daemon.allowed_groups:") and "list of names" in msg
