@@ -2,6 +2,7 @@
 
 import os
 import signal
+import stat
 import subprocess
 import sys
 import textwrap
@@ -9,6 +10,9 @@ import textwrap
 import pytest
 
 from piezo_rt.daemon.lock import DeviceBusy, DeviceLock
+from piezo_rt.errors import UsageError
+
+needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="needs root to make files of another uid")
 
 _HOLDER = textwrap.dedent("""
     import sys, time
@@ -111,3 +115,69 @@ def test_lock_not_inherited_by_exec_children(tmp_path):
         child.kill()
         child.wait()
         child.stdout.close()
+
+
+# -- a runtime directory someone hostile prepared --------------------------------
+
+def _victim(tmp_path):
+    """A 0600 file of ours outside the lock directory, with content to lose."""
+    victim = tmp_path / "shadow"
+    victim.write_text("root:secret\n")
+    victim.chmod(0o600)
+    return victim
+
+
+def test_new_lock_file_is_0640(tmp_path):
+    with DeviceLock(tmp_path / "run" / "Dev1.lock") as lk:
+        assert stat.S_IMODE(os.stat(lk.path).st_mode) == 0o640
+        assert stat.S_IMODE(os.stat(tmp_path / "run").st_mode) == 0o750
+
+
+def test_symlink_at_lock_path_is_refused_and_target_untouched(tmp_path):
+    victim = _victim(tmp_path)
+    run = tmp_path / "run"
+    run.mkdir(mode=0o750)
+    (run / "Dev1.lock").symlink_to(victim)
+    with pytest.raises(UsageError, match="symbolic link"):
+        DeviceLock(run / "Dev1.lock").acquire()
+    assert victim.read_text() == "root:secret\n"
+    assert stat.S_IMODE(victim.stat().st_mode) == 0o600
+
+
+def test_hard_link_at_lock_path_is_refused(tmp_path):
+    victim = _victim(tmp_path)
+    run = tmp_path / "run"
+    run.mkdir(mode=0o750)
+    os.link(victim, run / "Dev1.lock")
+    with pytest.raises(UsageError, match="hard links"):
+        DeviceLock(run / "Dev1.lock").acquire()
+    assert victim.read_text() == "root:secret\n"
+
+
+@needs_root
+def test_lock_file_of_another_uid_is_refused_not_truncated(tmp_path):
+    path = tmp_path / "Dev1.lock"
+    path.write_text("4242\n")
+    os.chown(path, 65534, 65534)
+    with pytest.raises(UsageError, match="owned by uid 65534"):
+        DeviceLock(path).acquire()
+    assert path.read_text() == "4242\n"
+
+
+@needs_root
+def test_lock_directory_of_another_uid_is_refused(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir(mode=0o755)
+    os.chown(run, 65534, 65534)
+    with pytest.raises(UsageError, match="owned by uid 65534"):
+        DeviceLock(run / "Dev1.lock").acquire()
+    assert os.listdir(run) == []
+
+
+def test_world_writable_lock_directory_is_refused(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    run.chmod(0o777)
+    with pytest.raises(UsageError, match="writable by others"):
+        DeviceLock(run / "Dev1.lock").acquire()
+    assert os.listdir(run) == []

@@ -16,9 +16,11 @@ close-on-exec descriptors, so for a few microseconds after ``Popen()``
 returns the child may still appear as a holder.
 
 The lock file is deliberately never unlinked: removing it would let a second
-process lock a fresh inode while a third still holds the old one. The file
-descriptor is opened close-on-exec, so helper processes spawned by the daemon
-do not inherit (and prolong) the lock.
+process lock a fresh inode while a third still holds the old one. It is opened
+with :func:`piezo_rt.paths.open_file` (close-on-exec, so helper processes spawned
+by the daemon do not inherit and prolong the lock): in a checked directory,
+never through a symbolic link, and only if it is a regular file of ours with one
+link, so it is never someone else's file that gets truncated. New files are 0640.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import fcntl
 import logging
 import os
 
+from .. import paths
 from ..errors import UsageError
 
 __all__ = ["DeviceBusy", "DeviceLock"]
@@ -60,7 +63,8 @@ class DeviceLock:
     Parameters
     ----------
     path : str or os.PathLike
-        Lock file path. Its parent directory is created if missing.
+        Lock file path. Its parent directory is created (0750) if missing and
+        checked (:func:`piezo_rt.paths.secure_dir`).
     device : str, optional
         Device name used in messages (default: the file name without
         ``.lock``).
@@ -111,13 +115,14 @@ class DeviceLock:
         DeviceBusy
             If another open file description holds the lock (another process,
             or another ``DeviceLock`` on the same path in this process).
+        UsageError
+            If the directory or the file is not one we may trust (a symbolic
+            link, someone else's, hard-linked, not a regular file).
         """
         if self._fd is not None:
             raise RuntimeError(f"{self.path} already locked by this object")
-        parent = os.path.dirname(self.path)
-        if parent:
-            os.makedirs(parent, mode=0o755, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        paths.secure_dir(os.path.dirname(os.path.abspath(self.path)))
+        fd = paths.open_file(self.path, os.O_RDWR | os.O_CREAT)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:
