@@ -92,8 +92,17 @@ def check_dir(path):
     return st
 
 
-def secure_dir(path, mode=DIR_MODE):
+def secure_dir(path, mode=DIR_MODE, group=None):
     """Create ``path`` (and missing parents, ``mode``) and check every component from the root down.
+
+    Parameters
+    ----------
+    path : path-like
+    mode : int
+        Permission bits of the directories it creates (default 0750).
+    group : int, optional
+        Group of the directories it creates (e.g. the control socket's, so that its
+        members can reach the socket); existing directories are left as they are.
 
     Returns
     -------
@@ -107,11 +116,14 @@ def secure_dir(path, mode=DIR_MODE):
         cur = cur / part
         try:
             os.mkdir(cur, mode)
+            if group is not None:
+                os.chown(cur, -1, group, follow_symlinks=False)
             os.chmod(cur, mode)          # not narrowed by the umask's defaults, nor widened
         except FileExistsError:
             pass
         except PermissionError as exc:
-            raise UsageError(f"{cur}: cannot create the directory: {exc.strerror}") from None
+            raise UsageError(f"{cur}: cannot create the directory{'' if group is None else f' of group {group}'}: "
+                             f"{exc.strerror}") from None
         check_dir(cur)
     return path
 
