@@ -5,7 +5,11 @@ import os
 import shutil
 import socket
 import stat
+import subprocess
+import sys
 import tempfile
+import threading
+import time
 
 import pytest
 
@@ -14,6 +18,7 @@ from piezo_rt.daemon.ipc import (
     MAX_LINE, RequestError, ControlServer, DaemonNotRunning, PeerCred,
     peer_allowed, request,
 )
+from piezo_rt.errors import ConfigError, UsageError
 
 
 @pytest.fixture
@@ -64,7 +69,10 @@ def _raw(path, payload: bytes, n_replies=1):
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(10.0)
         s.connect(path)
-        s.sendall(payload)
+        try:
+            s.sendall(payload)
+        except (BrokenPipeError, ConnectionResetError):
+            pass                          # refused and closed before we sent: the refusal is still there to read
         buf = b""
         while buf.count(b"\n") < n_replies:
             chunk = s.recv(65536)
@@ -258,7 +266,8 @@ def _as_nobody_request(path, allowed_check=True):
             try:
                 reply = request(path, {"cmd": "echo", "arg": "nobody"})
             except Exception as exc:               # report, never raise in child
-                reply = {"exception": type(exc).__name__, "msg": str(exc)}
+                reply = {"exception": type(exc).__name__, "msg": str(exc),
+                         "permission": isinstance(exc, PermissionError)}
             os.write(w, json.dumps(reply).encode())
         finally:
             os._exit(0)
@@ -288,4 +297,307 @@ def test_real_other_uid_refused_then_allowed(sockdir):
         assert _as_nobody_request(path) == {"echo": "nobody", "ok": True}
     with ControlServer(path, rec):                 # 0660 root:root -> EACCES
         reply = _as_nobody_request(path)
-        assert reply["exception"] == "PermissionError"
+        assert reply["exception"] == "SocketPermissionError" and reply["permission"]
+        assert "permission denied connecting to" in reply["msg"]
+
+
+# -- a bounded server -----------------------------------------------------------
+
+POLL_S = 30.0          # generous: a hang guard, never a timing expectation
+
+
+def _poll(cond, what, timeout_s=POLL_S):
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+def _connect(path):
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(POLL_S)
+    s.connect(path)
+    return s
+
+
+def _read_until_eof(s, limit=1 << 20):
+    """Everything the server sends until it closes (a clean close: EOF or a reset after the reply)."""
+    buf = b""
+    while len(buf) < limit:
+        try:
+            chunk = s.recv(65536)
+        except ConnectionResetError:
+            break
+        if not chunk:
+            break
+        buf += chunk
+    return buf
+
+
+def test_idle_connections_cost_no_thread(sockdir):
+    path = os.path.join(sockdir, "t.sock")
+    with ControlServer(path, Recorder(), max_clients=64) as srv:
+        before = threading.active_count()
+        conns = [_connect(path) for _ in range(50)]
+        try:
+            _poll(lambda: srv.clients == 50, "50 accepted connections")
+            assert threading.active_count() == before
+            conns[17].sendall(b'{"cmd":"echo","arg":17}\n')
+            assert json.loads(conns[17].recv(65536)) == {"echo": 17, "ok": True}
+            assert threading.active_count() == before
+        finally:
+            for c in conns:
+                c.close()
+        _poll(lambda: srv.clients == 0, "closed connections to be dropped")
+
+
+def test_max_clients_refused_with_one_line(sockdir):
+    path = os.path.join(sockdir, "m.sock")
+    with ControlServer(path, Recorder(), max_clients=2) as srv:
+        a, b = _connect(path), _connect(path)
+        try:
+            _poll(lambda: srv.clients == 2, "2 accepted connections")
+            with _connect(path) as c:
+                lines = _read_until_eof(c).splitlines()
+            assert len(lines) == 1
+            reply = json.loads(lines[0])
+            assert reply["ok"] is False and "too many clients: at most 2" in reply["error"]
+            r = request(path, {"cmd": "echo"})
+            assert r["ok"] is False and "too many clients" in r["error"]
+        finally:
+            a.close()
+            b.close()
+        _poll(lambda: srv.clients == 0, "closed connections to be dropped")
+        assert request(path, {"cmd": "echo", "arg": 1}) == {"echo": 1, "ok": True}
+
+
+def test_idle_connection_is_closed(sockdir):
+    path = os.path.join(sockdir, "i.sock")
+    with ControlServer(path, Recorder(), idle_timeout_s=0.2) as srv:
+        with _connect(path) as s:
+            s.sendall(b'{"cmd":"echo","arg":1}\n')
+            assert json.loads(s.recv(65536))["echo"] == 1
+            assert _read_until_eof(s) == b""           # then idle: closed by the server
+        slow = _connect(path)                          # a slow sender is cut as well
+        with slow:
+            slow.sendall(b'{"cmd":')
+            assert _read_until_eof(slow) == b""
+        _poll(lambda: srv.clients == 0, "no connection left")
+
+
+@pytest.mark.parametrize("line", [
+    b"[" * 20000,
+    b'{"cmd":"echo","arg":' + b"[" * 100 + b"]" * 100 + b"}",
+    b'{"cmd":"echo","arg":' + b"{\"a\":" * 5000 + b"1" + b"}" * 5000 + b"}",
+], ids=["open-20000", "array-100", "object-5000"])
+def test_deep_json_is_a_bad_request(server, line):
+    srv, rec = server
+    (reply,) = _raw(srv.path, line + b"\n")
+    assert reply["ok"] is False and "nested deeper than" in reply["error"]
+    assert rec.calls == []
+
+
+def test_brackets_in_strings_and_moderate_depth_are_fine(server):
+    srv, rec = server
+    arg = "[{" * 5000 + '\\"[['
+    assert request(srv.path, {"cmd": "echo", "arg": arg}) == {"echo": arg, "ok": True}
+    nested = [[[[[[[[1]]]]]]]]
+    assert request(srv.path, {"cmd": "echo", "arg": nested}) == {"echo": nested, "ok": True}
+
+
+def test_huge_integer_is_a_bad_request_and_connection_stays(server):
+    srv, rec = server
+    replies = _raw(srv.path, b'{"cmd":"echo","arg":' + b"9" * 5000 + b'}\n{"cmd":"echo","arg":2}\n', 2)
+    assert replies[0]["ok"] is False and "bad request" in replies[0]["error"]
+    assert "digits" in replies[0]["error"]
+    assert replies[1] == {"echo": 2, "ok": True}
+    assert rec.calls == [{"cmd": "echo", "arg": 2}]
+
+
+def test_ten_megabyte_line_gets_a_reply_and_a_clean_close(server):
+    srv, rec = server
+    with _connect(srv.path) as s:
+        def send():
+            try:
+                s.sendall(b"x" * (10 << 20) + b"\n")
+            except OSError:
+                pass                                   # the server closed: expected
+        t = threading.Thread(target=send, daemon=True)
+        t.start()
+        data = _read_until_eof(s)
+        t.join(POLL_S)
+        assert not t.is_alive()
+    (line,) = data.splitlines()
+    reply = json.loads(line)
+    assert reply["ok"] is False and f"exceeds {MAX_LINE} bytes" in reply["error"]
+    assert rec.calls == []
+    assert request(srv.path, {"cmd": "echo", "arg": 1})["ok"] is True
+
+
+def test_many_malformed_lines_all_answered(sockdir):
+    path = os.path.join(sockdir, "f.sock")
+    with ControlServer(path, Recorder(), max_requests_per_s=1e5) as srv:
+        replies = _raw(path, b"x\n" * 5000, 5000)
+        assert len(replies) == 5000 and all("invalid JSON" in r["error"] for r in replies)
+
+
+def test_requests_per_second_limited(sockdir):
+    path = os.path.join(sockdir, "r.sock")
+    rec = Recorder()
+    with ControlServer(path, rec, max_requests_per_s=5):
+        replies = _raw(path, b'{"cmd":"echo","arg":1}\n' * 20, 20)
+    assert len(replies) == 20
+    refused = [r for r in replies if not r["ok"]]
+    assert refused and all("too many requests: at most 5 per second" in r["error"] for r in refused)
+    assert len(rec.calls) == 20 - len(refused) < 20
+
+
+class Slow(Recorder):
+    """``wait`` defers its reply until ``release`` is set; ``block`` blocks the handler itself."""
+
+    def __init__(self):
+        super().__init__()
+        self.release = threading.Event()
+
+    def __call__(self, req):
+        if req["cmd"] in ("wait", "block"):
+            self.calls.append(req)
+        if req["cmd"] == "wait":
+            return control.Deferred(lambda: {"waited": self.release.wait(POLL_S)})
+        if req["cmd"] == "block":
+            self.release.wait(POLL_S)
+            return {"blocked": True}
+        return super().__call__(req)
+
+
+def test_a_deferred_reply_does_not_hold_up_other_clients(sockdir):
+    path = os.path.join(sockdir, "d.sock")
+    h = Slow()
+    with ControlServer(path, h):
+        with _connect(path) as slow:
+            slow.sendall(b'{"cmd":"wait"}\n')
+            _poll(lambda: h.calls, "the wait request to reach the handler")
+            assert request(path, {"cmd": "echo", "arg": 5}) == {"echo": 5, "ok": True}   # answered meanwhile
+            h.release.set()
+            assert json.loads(slow.recv(65536)) == {"waited": True, "ok": True}
+
+
+def test_queued_request_answered_busy_when_the_handler_is_stuck(sockdir):
+    path = os.path.join(sockdir, "b.sock")
+    h = Slow()
+    with ControlServer(path, h, request_timeout_s=0.2):
+        with _connect(path) as blocker:
+            blocker.sendall(b'{"cmd":"block"}\n')
+            _poll(lambda: h.calls, "the block request to reach the handler")
+            r = request(path, {"cmd": "echo"}, timeout_s=POLL_S)
+            assert r["ok"] is False and "daemon busy" in r["error"] and "'block'" in r["error"]
+            h.release.set()
+            assert json.loads(blocker.recv(65536)) == {"blocked": True, "ok": True}
+    assert [c["cmd"] for c in h.calls] == ["block"]
+
+
+def test_close_lets_a_deferred_reply_out(sockdir):
+    path = os.path.join(sockdir, "c.sock")
+    h = Slow()
+    srv = ControlServer(path, h).start()
+    with _connect(path) as s:
+        s.sendall(b'{"cmd":"wait"}\n')
+        _poll(lambda: h.calls, "the wait request to reach the handler")
+        threading.Timer(0.1, h.release.set).start()
+        srv.close(drain_s=POLL_S)
+        assert json.loads(s.recv(65536)) == {"waited": True, "ok": True}
+    assert not os.path.exists(path)
+
+
+# -- the client: full backlog, untrusted servers ------------------------------------
+
+def test_full_backlog_is_a_clear_client_error(sockdir):
+    path = os.path.join(sockdir, "full.sock")
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(path)
+    listener.listen(0)                                  # never accepts
+    fillers = []
+    try:
+        while True:
+            c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            c.setblocking(False)
+            fillers.append(c)
+            try:
+                c.connect(path)
+            except BlockingIOError:
+                break
+            assert len(fillers) < 1000
+        with pytest.raises(control.SocketBusy, match="listen backlog stayed full"):
+            request(path, {"cmd": "status"}, timeout_s=POLL_S)
+        p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "status", "--socket", path],
+                           capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2, p
+        assert "Traceback" not in p.stderr
+        assert p.stderr.startswith("piezo-rt: error: the control socket") and p.stderr.count("\n") == 1
+    finally:
+        for c in fillers:
+            c.close()
+        listener.close()
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="needs root to serve a socket as another uid")
+def test_client_refuses_a_socket_served_by_an_untrusted_uid(sockdir):
+    from hostile import NOBODY, fake_daemon
+    os.chown(sockdir, NOBODY, NOBODY)               # the other user's directory
+    path = os.path.join(sockdir, "fake.sock")
+    with fake_daemon(path) as received:
+        with pytest.raises(control.UntrustedDaemon, match="served by uid 65534"):
+            request(path, {"cmd": "stop"})
+        for cmd in ("stop", "status"):
+            p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", cmd, "--socket", path],
+                               capture_output=True, text=True, timeout=120)
+            assert p.returncode == 2, p
+            assert "Traceback" not in p.stderr and "stopped" not in p.stdout
+            assert p.stderr.startswith("piezo-rt: error: refusing the control socket")
+        assert request(path, {"cmd": "status"}, trusted_uids=[NOBODY])["state"] == "stopped"  # believed if trusted
+    assert b"stop" not in b"".join(received)         # nothing was sent to the untrusted one
+
+
+# -- the socket file ------------------------------------------------------------------
+
+@pytest.mark.skipif(os.getuid() != 0, reason="needs root to chown")
+def test_socket_in_a_directory_of_another_uid_is_refused(sockdir):
+    os.chown(sockdir, 65534, 65534)
+    with pytest.raises(UsageError, match="owned by uid 65534"):
+        ControlServer(os.path.join(sockdir, "x.sock"), Recorder())
+    assert os.listdir(sockdir) == []
+
+
+def test_socket_in_a_world_writable_directory_is_refused(sockdir):
+    os.chmod(sockdir, 0o777)
+    with pytest.raises(UsageError, match="writable by others"):
+        ControlServer(os.path.join(sockdir, "x.sock"), Recorder())
+
+
+@pytest.mark.skipif(os.getuid() != 0, reason="needs root to give the socket another group")
+def test_socket_group_lets_members_in(sockdir):
+    path = os.path.join(sockdir, "g.sock")
+    rec = Recorder()
+    with ControlServer(path, rec, group=65534, allowed_gids=[65534]):
+        st = os.stat(path)
+        assert st.st_gid == 65534 and stat.S_IMODE(st.st_mode) == 0o660
+        assert _as_nobody_request(path) == {"echo": "nobody", "ok": True}   # via the group, not the mode
+
+
+def test_socket_group_we_may_not_use_is_a_clear_error(sockdir):
+    if os.getuid() == 0:
+        pytest.skip("root may use any group")
+    with pytest.raises(UsageError, match="cannot give the control socket group"):
+        ControlServer(os.path.join(sockdir, "g.sock"), Recorder(), group=0)
+    assert os.listdir(sockdir) == []
+
+
+def test_resolve_names():
+    assert control.resolve_users(["root"]) == (0,)
+    assert control.resolve_groups(["root"]) == (0,)
+    with pytest.raises(ConfigError, match=r"^daemon\.allowed_groups\[1\]: 'no-such-grp' .*no such group"):
+        control.resolve_groups(["root", "no-such-grp"])
+    with pytest.raises(ConfigError, match=r"^daemon\.allowed_users\[0\]: 'no-such-usr'"):
+        control.resolve_users(["no-such-usr"])
+    assert control.resolve_users(["no-such-usr", "root"], strict=False) == (0,)

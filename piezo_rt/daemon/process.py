@@ -8,8 +8,9 @@ preallocated arrays):
     compiled :func:`piezo_rt.runtime.loop.hard_loop`, which holds no GIL.
 ``telemetry``
     drains the ring into the telemetry file (:mod:`piezo_rt.runtime.telemetry`).
-``control``
-    the Unix-socket server (:mod:`piezo_rt.daemon.ipc`): status, set, stop, record.
+``control-io``, ``control-handler``, ``control-wait``
+    the Unix-socket server (:mod:`piezo_rt.daemon.ipc`): status, set, stop, record
+    (one selector thread, one thread calling :meth:`Daemon.handle`, one for the wait of ``stop``).
 ``watchdog``
     feeds systemd's watchdog while the loop's heartbeat advances.
 main
@@ -21,6 +22,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import stat
 import threading
 import time
 from pathlib import Path
@@ -39,7 +41,8 @@ from ..runtime import layout as rl
 from ..runtime import loop as L
 from ..runtime import telemetry as tl
 from . import sched, sdnotify
-from .ipc import ControlServer, RequestError
+from . import ipc
+from .ipc import ControlServer, Deferred, RequestError
 from .lock import DeviceLock
 
 log = logging.getLogger("piezo_rt.daemon")
@@ -103,6 +106,7 @@ class Daemon:
         for w in self.design.warnings:
             log.warning("observer: %s", w)
         self.od = obs.pack(self.design, ctl.surface_lambdas(cfg))
+        self._socket_access()                            # unknown users/groups fail here, before any I/O
         self.lp = ctl.loop_params(cfg)
         self.rp, self.rs, self.samples = ref.arrays(cfg.reference, cfg.period_s)
         self.cs = ctl.new_state()
@@ -129,10 +133,24 @@ class Daemon:
                                              flush_interval_s=cfg.daemon.flush_interval_s,
                                              sample_rate_hz=cfg.daq.sample_rate_hz,
                                              metadata={"config": C.to_dict(cfg), "config_path": self.config_path})
-        sock = paths.socket_path(cfg.daemon)
-        paths.secure_dir(sock.parent)
-        self.server = ControlServer(str(sock), self.handle, allowed_uids=cfg.daemon.allowed_uids,
-                                    allowed_gids=cfg.daemon.allowed_gids)
+        d = cfg.daemon
+        self.server = ControlServer(str(self.socket_path), self.handle, allowed_uids=self.allowed_uids,
+                                    allowed_gids=self.allowed_gids, group=self.socket_group,
+                                    max_clients=d.max_clients, idle_timeout_s=d.client_idle_timeout_s,
+                                    request_timeout_s=d.request_timeout_s, max_requests_per_s=d.max_requests_per_s)
+
+    def _socket_access(self):
+        """Resolve ``daemon.allowed_users``/``allowed_groups``; create the socket's directory (of its group)."""
+        d = self.cfg.daemon
+        self.allowed_uids = tuple(int(u) for u in d.allowed_uids) + ipc.resolve_users(d.allowed_users)
+        self.allowed_gids = ipc.resolve_groups(d.allowed_groups) + tuple(int(g) for g in d.allowed_gids)
+        self.socket_group = self.allowed_gids[0] if self.allowed_gids else None
+        self.socket_path = paths.socket_path(d)
+        parent = paths.secure_dir(self.socket_path.parent, group=self.socket_group)
+        st = os.stat(parent)
+        if self.socket_group is not None and st.st_gid != self.socket_group and not st.st_mode & stat.S_IXOTH:
+            log.warning("members of group %d cannot reach the control socket: its directory %s is group %d, "
+                        "mode %04o", self.socket_group, parent, st.st_gid, stat.S_IMODE(st.st_mode))
 
     def _warm_up(self):
         """Compile (or load from cache) the loop by running it on a throw-away simulated stage."""
@@ -304,19 +322,22 @@ class Daemon:
             return self.set_values(req.get("values"))
         if cmd == "stop":
             self.request_stop()
-            if not self._done.wait(30.0):
-                raise RequestError("the loop did not stop within 30 s")
-            # the main thread writes the summary; wait for it
-            for _ in range(3000):
-                if self.summary is not None:
-                    break
-                time.sleep(0.01)
-            return dict(self.summary or self.status())
+            return Deferred(self._stopped)      # waits on the server's wait thread: status still answers
         if cmd == "record":
             return {"telemetry": self.telemetry_path, "sample": int(self.ctl[rl.C_SAMPLES]),
                     "records_written": self.writer.records_written if self.writer else 0,
                     "sample_rate_hz": self.cfg.daq.sample_rate_hz}
         raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record")
+
+    def _stopped(self):
+        """The reply of ``stop``: the summary, once the loop has ramped to 0 V and the main thread wrote it."""
+        if not self._done.wait(30.0):
+            raise RequestError("the loop did not stop within 30 s")
+        for _ in range(3000):
+            if self.summary is not None:
+                break
+            time.sleep(0.01)
+        return dict(self.summary or self.status())
 
     def set_values(self, values):
         """Validate ``{key: value}`` and hand the new parameters to the loop (bumpless)."""
