@@ -117,7 +117,13 @@ daemon:
   cpu: -1                       # CPU for the loop thread (-1: unchanged)
   lock_memory: true             # mlockall
   allowed_uids: []              # uids allowed on the control socket besides root and our own
+  allowed_users: [piezo-rt]     # the service's account: operators' piezo-rt believes its replies
   allowed_gids: []              # gids allowed on the control socket
+  allowed_groups: [piezo-rt]    # operators (usermod -aG piezo-rt) may use the socket: its group
+  max_clients: 16               # control connections at once
+  client_idle_timeout_s: 10.0   # s, a connection without a request in progress is closed
+  request_timeout_s: 5.0        # s, a request queued behind a busy handler is answered busy
+  max_requests_per_s: 50.0      # 1/s per connection
 
 experiment:
   settle_s: 1.0                 # s discarded before the e_rms window

@@ -436,10 +436,17 @@ def test_malformed_socket_requests_are_rejected(make_cfg, daemons):
     s0 = wait_samples(sock, 100)
     for line, needle in ((b"not json\n", "invalid JSON"),
                          (b'{"cmd": 5}\n', "cmd"),
-                         (b'{"cmd":"set","values":{"nope":1}}\n', "nope")):
+                         (b'{"cmd":"set","values":{"nope":1}}\n', "nope"),
+                         (b'{"cmd":"set","values":{"controller.rho2":' + b"9" * 4000 + b'}}\n',
+                          "controller.rho2: an integer of about 4000 digits is not allowed: must be in [0, 20]"),
+                         (b'{"cmd":"set","values":{"controller.rho2":' + b"9" * 5000 + b'}}\n', "bad request"),
+                         (b'{"cmd":"set","values":' + b"[" * 20000 + b"}\n", "nested deeper than")):
         rep = _raw_request(sock, line)
         assert rep["ok"] is False, (line, rep)
         assert isinstance(rep.get("error"), str) and needle in rep["error"], (line, rep)
+        assert "internal error" not in rep["error"]
+    p = cli("set", "--socket", sock, "controller.rho2=" + "9" * 5000)      # the CLI's own parsing
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "controller.rho2" in p.stderr, p
     s1 = status(sock)
     assert s1["state"] == "running" and s1["trip"] is None and s1["pid"] == s["pid"]
     wait_samples(sock, s1["samples"] + 100)   # and the loop keeps running
@@ -464,3 +471,117 @@ def test_second_daemon_on_same_device_is_refused(make_cfg, daemons, tmp_path):
 
     s1 = wait_samples(sock1, k0 + 100)
     assert s1["state"] == "running" and s1["pid"] == pid and s1["trip"] is None
+
+
+# ----------------------------------------------------------------------------- 8. a hostile runtime directory
+def _victim(tmp_path):
+    victim = tmp_path / "victim"
+    victim.write_text("root only\n")
+    victim.chmod(0o600)
+    return victim
+
+
+def test_start_refuses_a_symlinked_daemon_log(make_cfg, tmp_path):
+    cfg = make_cfg("symlog")
+    tel = Path(yaml.safe_load(cfg.read_text())["daemon"]["telemetry_dir"])
+    tel.mkdir(mode=0o750)
+    victim = _victim(tmp_path)
+    (tel / "daemon.log").symlink_to(victim)
+    p = cli("start", cfg)
+    assert p.returncode == 2, p
+    assert "daemon.log: refusing to open a symbolic link" in p.stderr and "Traceback" not in p.stderr
+    assert victim.read_text() == "root only\n" and (victim.stat().st_mode & 0o777) == 0o600
+    assert not os.path.exists(yaml.safe_load(cfg.read_text())["daemon"]["socket_path"])
+
+
+def test_start_log_is_0640_and_shows_the_daemon_error(make_cfg, tmp_path):
+    cfg = make_cfg("log0640", **{"daemon.allowed_groups": ["no-such-group-here"]})   # the daemon exits at once
+    tel = Path(yaml.safe_load(cfg.read_text())["daemon"]["telemetry_dir"])
+    tel.mkdir(mode=0o750)
+    fd = os.open(tel / "daemon.log", os.O_WRONLY | os.O_CREAT, 0o666)
+    os.fchmod(fd, 0o666)                 # a wider log of an older version is narrowed
+    os.close(fd)
+    p = cli("start", cfg)
+    assert p.returncode == 2 and "the daemon exited with 2" in p.stderr and "no such group" in p.stderr, p
+    assert (os.stat(tel / "daemon.log").st_mode & 0o777) == 0o640
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to make a directory of another uid")
+def test_start_refuses_a_runtime_directory_of_another_user(make_cfg, sockdir):
+    run = Path(sockdir) / "run"
+    run.mkdir(mode=0o755)
+    os.chown(run, 65534, 65534)
+    cfg = make_cfg("hostile", **{"daemon.socket_path": str(run / "control.sock"), "daemon.lock_dir": str(run)})
+    p = cli("start", cfg)
+    assert p.returncode == 2, p
+    assert f"{run}: owned by uid 65534" in p.stderr and "Traceback" not in p.stderr
+    assert os.listdir(run) == []
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to serve a socket as another uid")
+def test_start_and_stop_refuse_a_fake_daemon_of_another_user(make_cfg, sockdir):
+    from hostile import fake_daemon
+    os.chmod(sockdir, 0o1777)                      # sticky and world-writable, like /tmp: a trusted directory
+    cfg = make_cfg("fake")
+    sock = yaml.safe_load(cfg.read_text())["daemon"]["socket_path"]
+    with fake_daemon(sock) as received:
+        p = cli("start", cfg)
+        assert p.returncode == 2, p
+        assert "refusing the control socket" in p.stderr and "served by uid 65534" in p.stderr
+        assert "already listening" not in p.stderr and "Traceback" not in p.stderr
+        p = cli("stop", "--config", cfg)
+        assert p.returncode == 2 and "refusing the control socket" in p.stderr and "stopped" not in p.stdout, p
+    assert b"".join(received) == b""
+
+
+def test_unknown_group_is_a_clear_error(make_cfg):
+    cfg = make_cfg("nogrp", **{"daemon.allowed_groups": ["no-such-group-here"]})
+    p = cli("run", cfg, "--duration", 0.1)
+    assert p.returncode == 2, p
+    assert "daemon.allowed_groups[0]: 'no-such-group-here' is not allowed: no such group" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def _request_as(uid, gid, sock):
+    """Fork, become uid:gid (gid also the only supplementary group), send status; the reply or the error."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.close(r)
+            os.setgroups([gid])
+            os.setgid(gid)
+            os.setuid(uid)
+            try:
+                reply = request(sock, {"cmd": "status"}, timeout_s=30.0)
+            except Exception as exc:  # noqa: BLE001 - report, never raise in the child
+                reply = {"exception": type(exc).__name__, "msg": str(exc)}
+            os.write(w, json.dumps(reply).encode())
+        finally:
+            os._exit(0)
+    os.close(w)
+    data = b""
+    while chunk := os.read(r, 65536):
+        data += chunk
+    os.close(r)
+    os.waitpid(pid, 0)
+    return json.loads(data)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to act as a group member")
+def test_allowed_group_members_use_the_socket(make_cfg, daemons, sockdir):
+    """The README's recipe: daemon.allowed_groups names the operators' group; its members connect."""
+    os.chmod(sockdir, 0o755)
+    run = Path(sockdir) / "run"                    # created by the daemon: 0750, of the socket's group
+    cfg = make_cfg("grp", **{"daemon.socket_path": str(run / "control.sock"), "daemon.allowed_groups": ["nogroup"]},
+                   **realtime_overrides())
+    sock, s = daemons.start(cfg)
+    st_dir, st_sock = os.stat(run), os.stat(sock)
+    assert (st_dir.st_gid, st_dir.st_mode & 0o777) == (65534, 0o750)
+    assert (st_sock.st_gid, st_sock.st_mode & 0o777) == (65534, 0o660)
+    lock = os.path.join(yaml.safe_load(cfg.read_text())["daemon"]["lock_dir"], "sim-Dev1.lock")
+    assert os.stat(lock).st_mode & 0o777 == 0o640
+    rep = _request_as(65534, 65534, sock)                      # a member of the group
+    assert rep.get("ok") is True and rep["pid"] == s["pid"], rep
+    rep = _request_as(65534, 100, sock)                        # not a member (gid 100: users)
+    assert rep.get("exception") == "SocketPermissionError", rep

@@ -2,28 +2,40 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 from .. import paths
 from ..errors import EXIT_DAQ, EXIT_OK, UsageError
 from .common import load_config, print_json
 
 
-def _socket_path(args):
-    if getattr(args, "socket", None):
-        return args.socket
-    cfg = load_config(getattr(args, "config", None))
-    return str(paths.socket_path(cfg.daemon))
+def _trusted_uids(daemon_cfg):
+    """Uids whose daemon the CLI believes besides root and itself: ``allowed_uids`` and ``allowed_users``."""
+    from ..daemon.ipc import resolve_users
+    return tuple(int(u) for u in daemon_cfg.allowed_uids) + resolve_users(daemon_cfg.allowed_users, strict=False)
+
+
+def _target(args):
+    """The control socket (``--socket``, else the config's) and the uids trusted to serve it.
+
+    Trusted besides root and us: the ``--config``'s ``allowed_uids``/``allowed_users``
+    (with ``--socket`` alone: nobody else).
+    """
+    config, sock = getattr(args, "config", None), getattr(args, "socket", None)
+    if sock and not config:
+        return sock, ()
+    cfg = load_config(config)
+    return sock or str(paths.socket_path(cfg.daemon)), _trusted_uids(cfg.daemon)
 
 
 def _request(args, obj, timeout_s=10.0):
     from ..daemon.ipc import DaemonNotRunning, request
-    path = _socket_path(args)
+    path, trusted = _target(args)
     try:
-        reply = request(path, obj, timeout_s=timeout_s)
+        reply = request(path, obj, timeout_s=timeout_s, trusted_uids=trusted)
     except DaemonNotRunning as exc:
         raise UsageError(f"{exc} (start one with: piezo-rt start CONFIG)") from None
     if not reply.get("ok", False):
@@ -66,9 +78,12 @@ def cmd_start(args):
     """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error."""
     cfg = load_config(args.config)      # a bad config fails here, before anything starts
     from ..daemon.ipc import DaemonNotRunning, request
-    sock = str(paths.socket_path(cfg.daemon))
+    sock = paths.socket_path(cfg.daemon)
+    if os.path.lexists(sock.parent):    # a directory someone else prepared is refused before we talk to it
+        paths.secure_dir(sock.parent)   # (a missing one is the daemon's to create, of the socket's group)
+    sock, trusted = str(sock), _trusted_uids(cfg.daemon)
     try:
-        request(sock, {"cmd": "status"}, timeout_s=2.0)
+        request(sock, {"cmd": "status"}, timeout_s=2.0, trusted_uids=trusted)
         raise UsageError(f"a piezo-rt daemon is already listening on {sock}")
     except DaemonNotRunning:
         pass
@@ -77,19 +92,32 @@ def cmd_start(args):
     cmd = [sys.executable, "-m", "piezo_rt.cli", "run", args.config]
     if args.duration:
         cmd += ["--duration", str(args.duration)]
-    with open(log_path, "ab") as logf:
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=logf, stderr=logf, start_new_session=True)
+    log_fd = paths.open_file(log_path, os.O_RDWR | os.O_APPEND | os.O_CREAT)   # no symlink, ours, 0640
+    try:
+        return _wait_ready(args, cmd, sock, trusted, log_fd, log_path)
+    finally:
+        os.close(log_fd)
+
+
+def _log_tail(fd, lines=5):
+    size = os.fstat(fd).st_size
+    text = os.pread(fd, 8192, max(0, size - 8192)).decode("utf-8", "replace")
+    return text.strip().splitlines()[-lines:]
+
+
+def _wait_ready(args, cmd, sock, trusted, log_fd, log_path):
+    from ..daemon.ipc import DaemonNotRunning, request
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_fd, stderr=log_fd, start_new_session=True)
     deadline = time.monotonic() + args.timeout
     while time.monotonic() < deadline:
         rc = proc.poll()
         if rc is not None:
-            tail = log_path.read_text(errors="replace").strip().splitlines()[-5:]
             print(f"piezo-rt: error: the daemon exited with {rc} before it was ready:", file=sys.stderr)
-            for line in tail:
+            for line in _log_tail(log_fd):
                 print(f"  {line}", file=sys.stderr)
             return rc or EXIT_DAQ
         try:
-            s = request(sock, {"cmd": "status"}, timeout_s=1.0)
+            s = request(sock, {"cmd": "status"}, timeout_s=1.0, trusted_uids=trusted)
             if s.get("state") in ("running", "ramping to 0 V", "stopped"):
                 if args.json:
                     print_json(s)
@@ -124,7 +152,10 @@ def cmd_set(args):
         if "=" not in item:
             raise UsageError(f"{item!r}: expected KEY=VALUE, e.g. reference.freqs_hz=10")
         k, v = item.split("=", 1)
-        values[k.strip()] = parse_value(v.strip())
+        try:
+            values[k.strip()] = parse_value(v.strip())
+        except ValueError as exc:                      # e.g. an integer beyond int_max_str_digits
+            raise UsageError(f"{k.strip()}: the value is not allowed: {str(exc).split(';')[0]}") from None
     reply = _request(args, {"cmd": "set", "values": values})
     if args.json:
         print_json(reply)
