@@ -195,3 +195,20 @@ def test_tmpfiles_sample_mentions_config_dir():
     lines = [l.split() for l in (SYSTEMD_DIR / "piezo-rt.conf").read_text().splitlines()
              if l.strip() and not l.lstrip().startswith("#")]
     assert ["d", "/etc/piezo-rt", "0750", "root", "piezo-rt", "-", "-"] in lines
+
+
+def test_the_group_recipe_lets_members_in():
+    """README: `usermod -aG piezo-rt` is enough: the rig's config names the group (the socket's group) and the
+    service account (whose replies operators believe); /run/piezo-rt is one the daemon accepts."""
+    from piezo_rt import config as C
+    cfg = C.load(SYSTEMD_DIR.parent / "hil" / "rig.yaml")
+    assert cfg.daemon.allowed_groups[:1] == ("piezo-rt",)
+    assert "piezo-rt" in cfg.daemon.allowed_users
+    assert cfg.daemon.socket_path == "/run/piezo-rt/control.sock"
+    lines = [l.split() for l in (SYSTEMD_DIR / "piezo-rt.conf").read_text().splitlines()
+             if l.strip() and not l.lstrip().startswith("#")]
+    run = [l for l in lines if l[1] == "/run/piezo-rt"]
+    assert run == [["d", "/run/piezo-rt", "0750", "piezo-rt", "piezo-rt", "-", "-"]]   # not group-writable
+    for name in UNITS:
+        unit = parse_unit(SYSTEMD_DIR / name)
+        assert svc(unit, "RuntimeDirectoryMode") == ["0750"] and svc(unit, "Group") == ["piezo-rt"]
