@@ -10,6 +10,7 @@ import sys
 import tempfile
 import threading
 import time
+import tracemalloc
 
 import pytest
 
@@ -339,14 +340,28 @@ def test_idle_connections_cost_no_thread(sockdir):
     path = os.path.join(sockdir, "t.sock")
     with ControlServer(path, Recorder(), max_clients=64) as srv:
         before = threading.active_count()
-        conns = [_connect(path) for _ in range(50)]
+        tracemalloc.start(25)
         try:
+            snap0 = tracemalloc.take_snapshot()
+            conns = [_connect(path) for _ in range(50)]
             _poll(lambda: srv.clients == 50, "50 accepted connections")
             assert threading.active_count() == before
-            conns[17].sendall(b'{"cmd":"echo","arg":17}\n')
-            assert json.loads(conns[17].recv(65536)) == {"echo": 17, "ok": True}
+            conns[17].sendall(b'{"cmd":"echo","arg":"' + b"p" * 60000 + b'"}\n')    # one big request, answered
+            reply = b""
+            while not reply.endswith(b"\n"):
+                reply += conns[17].recv(65536)
+            assert json.loads(reply)["ok"] is True
             assert threading.active_count() == before
+            srv.handler.calls.clear()              # (the recorder keeps the requests, not the server)
+            only_ipc = [tracemalloc.Filter(True, control.__file__, all_frames=True)]
+
+            def grown():
+                return sum(d.size_diff for d in tracemalloc.take_snapshot().filter_traces(only_ipc).compare_to(
+                    snap0.filter_traces(only_ipc), "filename"))
+            # once the threads are done with the big request, 50 idle connections keep < 4 KiB each
+            _poll(lambda: grown() < 50 * 4096, "the server to keep less than 4 KiB per idle connection")
         finally:
+            tracemalloc.stop()
             for c in conns:
                 c.close()
         _poll(lambda: srv.clients == 0, "closed connections to be dropped")

@@ -390,7 +390,7 @@ class _Lane:
             except Exception:  # noqa: BLE001 - the lane must survive; _run answers its own errors
                 log.exception("control %s failed", self.name)
             finally:
-                self.current = None
+                self.current = job = None          # keep no request alive while waiting
 
 
 class _Conn:
