@@ -123,7 +123,7 @@ daemon:
   allowed_groups: []            # group names allowed; the first is the socket's group
   max_clients: 16               # control connections at once
   client_idle_timeout_s: 10.0   # s, a connection without a request in progress is closed
-  request_timeout_s: 5.0        # s, a request queued behind a busy handler is answered busy
+  request_timeout_s: 10.0       # s, a request queued behind a busy handler is answered busy
   max_requests_per_s: 50.0      # 1/s per connection
 
 experiment:

@@ -248,8 +248,8 @@ class DaemonConfig:
                           lo=1, hi=1024)
     client_idle_timeout_s: float = _f(10.0, "s", "a control connection with no request in progress for this long is "
                                       "closed", lo=0.01, hi=3600.0)
-    request_timeout_s: float = _f(5.0, "s", "a request still waiting for the handler after this long is answered "
-                                  "busy", lo=0.01, hi=600.0)
+    request_timeout_s: float = _f(10.0, "s", "a request still waiting for the handler after this long is answered "
+                                  "busy (above the slowest call: set waits up to 5 s for the loop)", lo=0.01, hi=600.0)
     max_requests_per_s: float = _f(50.0, "1/s", "requests per control connection per second (token bucket, burst "
                                    "as many); more are answered with an error", lo=1.0, hi=100000.0)
 

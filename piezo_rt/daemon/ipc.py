@@ -457,7 +457,7 @@ class ControlServer:
     def __init__(self, path, handler: Callable[[dict], dict | None],
                  allowed_uids: Iterable[int] = (), allowed_gids: Iterable[int] = (),
                  mode: int = 0o660, group: int | None = None, max_clients: int = 16,
-                 idle_timeout_s: float | None = 10.0, request_timeout_s: float = 5.0,
+                 idle_timeout_s: float | None = 10.0, request_timeout_s: float = 10.0,
                  max_requests_per_s: float = 50.0):
         self.path = os.fspath(path)
         self.handler = handler
