@@ -90,7 +90,7 @@ _SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)   # Linux >= 4.13
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\[\s\S])*(?:"|\\?\Z)')   # always matches at a quote: linear
 _NOT_BRACKET = bytes(b for b in range(256) if b not in b"[]{}")
 _LEADING_WS = re.compile(rb"[ \t\r\n]*")
-_IO_STACK = 1 << 20            # the io and wait threads need little stack (mlockall locks all of it)
+_IO_STACK = 1 << 20            # the io thread (no handler code) needs little stack; mlockall locks all of it
 _stack_lock = threading.Lock()
 
 
@@ -471,7 +471,7 @@ class ControlServer:
         self._conns: set[_Conn] = set()
         self._done: collections.deque = collections.deque()      # (job, reply bytes) from the lanes
         self._handler_lane = _Lane("control-handler", self._run_handler)
-        self._wait_lane = _Lane("control-wait", self._run_deferred, _IO_STACK)
+        self._wait_lane = _Lane("control-wait", self._run_deferred)     # daemon code: the default stack
         self._thread: threading.Thread | None = None
         self._closed = False               # close() was called
         self._closing = False              # the io thread is draining
