@@ -1,4 +1,4 @@
-"""The daemon's control socket: line-based JSON over a Unix stream socket, bounded, with peer credentials checked both ways.
+"""The daemon's control socket: line-based JSON over a Unix stream socket, bounded, peer credentials checked both ways.
 
 Protocol
 --------
