@@ -764,7 +764,7 @@ class _FakeDaemon:
             n -= m
             self.w.flush()
 
-    def __call__(self, path, obj, timeout_s=10.0):
+    def __call__(self, path, obj, timeout_s=10.0, **kw):
         """``piezo_rt.daemon.ipc.request``."""
         from piezo_rt.daemon.ipc import DaemonNotRunning
         self.requests.append(obj["cmd"])
