@@ -793,6 +793,34 @@ def parse(text, name="config"):
     return data
 
 
+def merge_fragment(cfg, path, sections=("stage", "identified")):
+    """``cfg`` with the named sections taken from the config fragment at ``path`` (e.g. ``piezo-rt identify``'s).
+
+    Sections the fragment lacks stay as they are; the result is validated as a whole.
+    """
+    data = parse(read_text(path), str(path))
+    unknown = sorted(set(data) - set(sections))
+    if unknown:
+        raise ConfigError(f"{path}: {unknown[0]}: not taken from a fragment; it may hold {', '.join(sections)}")
+    whole = to_dict(cfg)
+    for name in sections:
+        if name in data:
+            whole[name] = data[name]
+    return from_dict(whole)
+
+
+def flatten(data, prefix=""):
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: the dotted keys of a nested mapping."""
+    out = {}
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
 def load(path):
     """Load and validate a YAML config file.
 

@@ -35,7 +35,7 @@ def build_parser():
     s.set_defaults(fn=cmd_design)
 
     s = sub.add_parser("experiment", help="the paper's experiments on the simulated stage", epilog=EPILOG)
-    s.add_argument("name", choices=("table1", "table2", "derivatives"))
+    s.add_argument("name", choices=("table1", "table2", "derivatives", "robustness"))
     s.add_argument("--config", help=DEFAULT_HELP)
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="DIR", help="write PNG figures (needs matplotlib)")
@@ -48,9 +48,18 @@ def build_parser():
     s.add_argument("--hardware", action="store_true", help="also check the NI-DAQmx driver and device (exit 3)")
     s.set_defaults(fn=cmd_check)
 
-    s = sub.add_parser("tune", help="tune gains for least multi-sine e_rms on the simulated stage", epilog=EPILOG)
-    s.add_argument("law", choices=("pi", "smc", "smc-integral"))
-    s.add_argument("config", nargs="?", help=DEFAULT_HELP)
+    s = sub.add_parser("tune", help="robust tuning of the config's law for its stage: (margins, a family of stages)",
+                       epilog=EPILOG)
+    s.add_argument("target", nargs="+", metavar="[LAW] CONFIG",
+                   help="the config (its controller.law, or LAW: tracking_smc, boundary_layer, pi)")
+    s.add_argument("--stage", metavar="MODEL.yaml", help="take stage: and identified: from piezo-rt identify's output")
+    s.add_argument("--out", metavar="TUNED.yaml", help="write the config with the tuned values replaced")
+    s.add_argument("--keep-stage", action="store_true",
+                   help="with --stage: tune on the model but keep the config's own stage: in --out (a simulated rig)")
+    s.add_argument("--fixed-filters", action="store_true",
+                   help="keep the config's notch filters (tune a second law on the first one's)")
+    s.add_argument("--workers", type=int, help="processes (default: every core)")
+    s.add_argument("--quick", action="store_true", help="a small search budget (for checks, not for presets)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_tune)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -99,6 +100,18 @@ def _print_table2(res):
     print(f"  PI gains K_P = {g['kp_v_per_nm']:.4g} V/nm, K_I = {g['ki_v_per_nm_s']:.4g} V/(nm s)")
 
 
+def _print_robustness(res):
+    print(f"The {res['law']} controller on the family of stages around the config's (multi-sine y_m):")
+    print(f"{'stage':>20} {'GM dB':>6} {'PM deg':>7} {'stable':>6} {'e_rms nm':>9} " + _JUDGE_HEAD)
+    for r in res["rows"]:
+        gm = f"{r['gain_margin_db']:6.1f}" if "gain_margin_db" in r else f"{'—':>6}"
+        pm = f"{r['phase_margin_deg']:7.1f}" if "phase_margin_deg" in r else f"{'—':>7}"
+        st = ("yes" if r["stable"] else "NO") if "stable" in r else "—"
+        print(f"{r['member']:>20} {gm} {pm} {st:>6} {r['e_rms_nm']:9.2f} " + _judge_cells(r))
+    print(f"worst e_rms {res['worst_e_rms_nm']:.2f} nm; limit cycle in any row: {res['limit_cycle']}; "
+          f"tripped: {', '.join(res['tripped']) or 'none'}")
+
+
 def _print_derivatives(res):
     print(f"Derivatives of the noisy 1 Hz tracking error (rms {res['error_rms_nm']:.2f} nm), rms estimation error "
           f"in nm/s^k; LTR time unit {res['observer_time_unit_s']:g} s (poles {res['observer_poles_hz']} Hz), "
@@ -128,7 +141,7 @@ def cmd_experiment(args):
     if args.name == "table1":
         res = E.table1(cfg, args.amplitude_nm if args.amplitude_nm is not None else 312.5)
     else:
-        res = {"table2": E.table2, "derivatives": E.derivatives}[args.name](cfg)
+        res = {"table2": E.table2, "derivatives": E.derivatives, "robustness": E.robustness}[args.name](cfg)
     if args.name == "derivatives":
         res["stage"] = E.stage_figures(cfg)
     if args.plot:
@@ -137,7 +150,8 @@ def cmd_experiment(args):
     if args.json:
         print_json(res)
     else:
-        {"table1": _print_table1, "table2": _print_table2, "derivatives": _print_derivatives}[args.name](res)
+        {"table1": _print_table1, "table2": _print_table2, "derivatives": _print_derivatives,
+         "robustness": _print_robustness}[args.name](res)
         _print_stage(res["stage"])
         for p in res.get("plots", []):
             print(f"wrote {p}")
@@ -163,21 +177,65 @@ def cmd_check(args):
 
 
 def cmd_tune(args):
-    from ..tools import experiments as E
-    from ..tools import tuning
-    cfg = E.sine_config(load_config(args.config), E.MULTISINE_HZ)
+    """``piezo-rt tune [LAW] CONFIG [--stage MODEL.yaml] [--out TUNED.yaml]``: the robust tuning."""
+    import time as _time
+    from .. import config as C
+    from ..tools import tuning, yamledit
+    if len(args.target) > 2:
+        raise UsageError("tune takes [LAW] CONFIG")
+    law, path = (args.target if len(args.target) == 2 else (None, args.target[0]))
+    legacy = {"smc": "boundary_layer"}
+    law = legacy.get(law, law)
+    if law is not None and law not in ("tracking_smc", "boundary_layer", "pi"):
+        raise UsageError(f"{law!r}: the law to tune must be one of tracking_smc, boundary_layer (or smc), pi")
+    cfg = load_config(path)
+    if args.stage:
+        cfg = C.merge_fragment(cfg, args.stage)
+    if law:
+        cfg = C.replace(cfg, **{"controller.law": law})
+    if args.out and os.path.isdir(args.out):
+        raise UsageError(f"--out {args.out}: is a directory; name the file to write")
     log = (lambda s: print(s, file=sys.stderr, flush=True))
-    if args.law == "pi":
-        best, v = tuning.tune_pi(cfg, log=log)
-    else:
-        best, v = tuning.tune_smc(cfg, log=log, integral=args.law == "smc-integral")
-    res = {"law": args.law, "e_rms_nm": v, "reference": "multisine 1+10+50+100 Hz", "best": best}
+    budget = dict(n_screen=48, maxiter=15, n_score=3) if args.quick else {}
+    try:
+        best, report = tuning.tune(cfg, log=log, workers=args.workers, fixed_filters=args.fixed_filters, **budget)
+    except RuntimeError as exc:
+        raise UsageError(f"tune: {exc}") from None
+    report["config"] = path
+    report["stage_from"] = args.stage
+    if args.out:
+        values = dict(report["values"])
+        if law is None:
+            values["controller.law"] = best.controller.law
+        else:       # a second law tuned on the config's: its gains, not its law or its feedforward
+            values = {k: v for k, v in values.items() if not k.startswith("controller.feedforward.")}
+        if args.stage and not args.keep_stage:
+            full = C.to_dict(best)
+            values.update(C.flatten({"stage": full["stage"], "identified": full["identified"]}))
+        text = yamledit.replace_values(open(path, encoding="utf-8").read(), values)
+        head = (f"# tuned by `piezo-rt tune {' '.join(sys.argv[2:])}` on {_time.strftime('%Y-%m-%d %H:%M')}: "
+                f"law {best.controller.law}, gain margin {report['gain_margin_db']:.1f} dB, phase margin "
+                f"{report['phase_margin_deg']:.1f} deg, crossover {report['crossover_hz'] or 0:.0f} Hz;\n"
+                f"# worst multi-sine e_rms over the family {report['family_worst_e_rms_nm']:.2f} nm; "
+                f"no trip or limit cycle on the family's steps and full-stroke triangle; {report['wall_s']:g} s on "
+                f"{report['workers']} cores\n")
+        with open(args.out, "w", encoding="utf-8") as f:
+            f.write(head + text)
+        C.load(args.out)                      # what was written is a valid config
+        report["out"] = args.out
     if args.json:
-        print_json(res)
+        print_json(report)
     else:
-        print(f"least multi-sine e_rms {v:.3f} nm with:")
-        for k, val in best.items():
-            print(f"  {k}: {val:.6g}")
+        print(f"{best.controller.law}: gain margin {report['gain_margin_db']:.1f} dB, phase margin "
+              f"{report['phase_margin_deg']:.1f} deg, crossover {report['crossover_hz'] or 0:.0f} Hz; worst "
+              f"multi-sine e_rms over the family {report['family_worst_e_rms_nm']:.2f} nm; {report['wall_s']:g} s")
+        for row in report["family"]:
+            print(f"  {row['member']:>20}: e_rms {row['e_rms_nm']:8.2f} nm, limit cycle "
+                  f"{'yes' if row['limit_cycle'] else 'no'}, trip {row['trip'] or 'none'}")
+        for k, v in report["values"].items():
+            print(f"  {k}: {v}")
+        if args.out:
+            print(f"wrote {args.out}")
     return EXIT_OK
 
 

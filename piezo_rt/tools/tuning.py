@@ -57,16 +57,16 @@ class Param:
     hi: float
 
 
-def space(cfg):
+def space(cfg, fixed_filters=False):
     """The searched parameters of the config's law (ε searched as the law's gain ρ2/ε, in the key's units)."""
     law = cfg.controller.law
     fn = cfg.stage.mechanics.resonance_hz
-    notch = [Param("filters.notch_width_hz", 0.2 * fn, 2.0 * fn)]
+    notch = [] if fixed_filters else [Param("filters.notch_width_hz", 0.2 * fn, 2.0 * fn)]
     if law == "pi":
         return [Param("controller.pi.kp_v_per_nm", 1e-7, 1e-3), Param("controller.pi.ki_v_per_nm_s", 1e-4, 10.0)] \
             + notch
     smc = [Param("controller.time_unit_s", 2e-5, 3e-3), Param("observer.xi", 1e2, 1e10),
-           Param("observer.alpha", 1e-3, 1e4), Param("gain", 1e-9, 1e-3)]
+           Param("observer.alpha", 1e-3, 1e6), Param("gain", 1e-9, 1e-3)]
     if law == "tracking_smc":
         smc.append(Param("controller.ki_v_per_nm_s", 1e-4, 10.0))
     if law not in ("tracking_smc", "boundary_layer"):
@@ -99,14 +99,18 @@ def preview_s(cfg, f_hz=20.0):
     return float(min(max(-np.angle(P) / (2 * np.pi * f_hz), 0.0), 0.01))
 
 
-def prepared(cfg):
-    """``cfg`` with what the model fixes: notch at the resonance, the feedforward's model, the law's fixed gains."""
+def prepared(cfg, fixed_filters=False):
+    """``cfg`` with what the model fixes: notch at the resonance, the feedforward's model, the law's fixed gains.
+
+    The PI is the paper's baseline, without feedforward; boundary_layer is eq. (27), without it too.
+    """
     law = cfg.controller.law
     fn = cfg.stage.mechanics.resonance_hz
-    over = {"filters.notch_hz": [fn], "filters.notch_depth_db": [NOTCH_DEPTH_DB], "filters.notch_width_hz": [0.5 * fn]}
-    if law in ("tracking_smc", "pi"):
+    over = {} if fixed_filters else {"filters.notch_hz": [fn], "filters.notch_depth_db": [NOTCH_DEPTH_DB],
+                                     "filters.notch_width_hz": [0.5 * fn]}
+    if law == "tracking_smc":
         over.update(feedforward_model(cfg))
-        over["controller.feedforward.enabled"] = law == "tracking_smc" or cfg.controller.feedforward.enabled
+    over["controller.feedforward.enabled"] = law == "tracking_smc"
     if law in ("tracking_smc", "boundary_layer"):
         over["controller.rho1"] = 0.0
         if law == "tracking_smc":
@@ -247,8 +251,11 @@ def verify(cand, members, runner):
 
 
 # ------------------------------------------------------------------ the search
-def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=120, seed=0):
+def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=120, seed=0, fixed_filters=False):
     """Tune ``cfg``'s law for its ``stage:``. Returns ``(tuned config, report dict)``.
+
+    ``fixed_filters`` keeps the config's notch filters instead of placing one at the resonance and
+    searching its width (to tune a second law on the first one's filters).
 
     Raises
     ------
@@ -256,8 +263,8 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=120, see
         When no candidate passes the linear checks, or none passes verification.
     """
     t_start = time.monotonic()
-    base = prepared(cfg)
-    params = space(base)
+    base = prepared(cfg, fixed_filters)
+    params = space(base, fixed_filters)
     screen = LinearScreen(base)
     members = screen.members
     lo = np.log([p.lo for p in params])
@@ -327,7 +334,16 @@ def _report(cand, params, info, rows, vrows, members, wall_s):
         for part in key.split("."):
             v = getattr(v, part)
         values[key] = list(v) if isinstance(v, tuple) else v
-    values["controller.feedforward.preview_s"] = cand.controller.feedforward.preview_s
+    ff = cand.controller.feedforward
+    values["controller.feedforward.enabled"] = ff.enabled
+    if ff.enabled:
+        values.update({f"controller.feedforward.{k}": (list(getattr(ff, k)) if isinstance(getattr(ff, k), tuple)
+                                                       else getattr(ff, k))
+                       for k in ("gain_nm_per_v", "preview_s", "linear_weight", "thresholds_v", "weights")})
+    if cand.controller.law in ("tracking_smc", "boundary_layer"):
+        values.update({"controller.rho1": cand.controller.rho1, "controller.rho2": cand.controller.rho2})
+    for k in ("notch_hz", "notch_depth_db", "notch_width_hz"):
+        values[f"filters.{k}"] = list(getattr(cand.filters, k))
     return {"law": cand.controller.law, "wall_s": round(wall_s, 1), "workers": os.cpu_count(),
             "gain_margin_db": info["gain_margin_db"], "phase_margin_deg": info["phase_margin_deg"],
             "crossover_hz": info["crossover_hz"], "member_gain_margin_db": info["member_gm_db"],
