@@ -39,6 +39,19 @@ LC_LINE_NM = 5.0
 LC_MIN_HZ = 10.0
 #: ... or this fraction of the samples slew-limited
 LC_SLEW_FRACTION = 0.01
+#: the transient after missed samples is not a limit cycle: this long after each is left out of the verdict (s)
+LC_SETTLE_AFTER_LATE_S = 0.02
+
+
+def after(mask, period_s, hold_s=LC_SETTLE_AFTER_LATE_S):
+    """``mask`` extended ``hold_s`` forward: the samples within ``hold_s`` after any marked one."""
+    mask = np.asarray(mask, dtype=bool)
+    n = int(round(hold_s / period_s))
+    if n <= 0 or not mask.any():
+        return mask.copy()
+    c = np.cumsum(mask.astype(np.int64))
+    shifted = np.concatenate([np.zeros(n, dtype=np.int64), c[:-n]]) if n < c.size else np.zeros_like(c)
+    return (c - shifted) > 0
 
 
 def amplitude_spectrum(x, period_s):
@@ -99,8 +112,11 @@ def non_synchronous(e, period_s, reference_period_s):
     return seg
 
 
-def judge(e_nm, u_v, slewed, period_s, reference_period_s=None):
+def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None):
     """The figures a loop is judged by over a steady-state window (every experiment row and run summary).
+
+    ``disturbed`` marks samples that follow missed clock edges (:func:`after`):
+    the verdict leaves them out, the other figures do not.
 
     Returns
     -------
@@ -113,10 +129,15 @@ def judge(e_nm, u_v, slewed, period_s, reference_period_s=None):
         slew-limited or the oscillation line exceeds :data:`LC_LINE_NM`.
     """
     e = np.asarray(e_nm, dtype=float)
+    slewed = np.asarray(slewed, dtype=bool)
+    quiet = np.ones(e.size, dtype=bool) if disturbed is None else ~np.asarray(disturbed, dtype=bool)
     slew = slew_limited_fraction(slewed)
     f_pk, a_pk = peak_line(e, period_s)
-    f_os, a_os = peak_line(non_synchronous(e, period_s, reference_period_s), period_s, LC_MIN_HZ)
+    rem = non_synchronous(e, period_s, reference_period_s)
+    rem = rem * quiet[e.size - rem.size:]
+    f_os, a_os = peak_line(rem, period_s, LC_MIN_HZ)
+    slew_quiet = slew_limited_fraction(slewed[quiet])
     return {"e_rms_nm": e_rms(e), "e_mean_nm": float(np.mean(e)) if e.size else float("nan"),
             "slew_limited_fraction": slew, "u_hf_rms_v": u_hf_rms(u_v, period_s),
             "error_peak_hz": f_pk, "error_peak_nm": a_pk, "oscillation_hz": f_os, "oscillation_nm": a_os,
-            "limit_cycle": bool(slew > LC_SLEW_FRACTION or a_os > LC_LINE_NM)}
+            "limit_cycle": bool(slew_quiet > LC_SLEW_FRACTION or a_os > LC_LINE_NM)}

@@ -1,9 +1,7 @@
-"""The paper's claims on the simulated stage, as the issue states them.
+"""The paper's claims and the issue's bar on the simulated stage, for the presets as they are.
 
-Table 1 on this stage is *not* at or below the paper's figures at 1 and 10 Hz:
-eq. (27) has no integral action, so the 312.5 nm offset of eq. (25) leaves a
-steady error (README, "What limits Table 1"). The test pins what holds and
-what does not, so a change in either direction is seen.
+configs/sim.yaml is the product (tracking_smc: eq. 27 + feedforward + integral action, tuned robustly
+on the identified default stage); configs/paper.yaml is eq. (27) with the paper's gains.
 """
 
 import math
@@ -12,11 +10,15 @@ import numpy as np
 import pytest
 
 from piezo_rt import config as C
+from piezo_rt import metrics
+from piezo_rt.runtime.offline import simulate
 from piezo_rt.tools import experiments as E
+from piezo_rt.tools import margins as M
 from piezo_rt.tools import tuning
 
 SIM = C.load("configs/sim.yaml")
 PAPER = C.load("configs/paper.yaml")
+PI = C.replace(SIM, **{"controller.law": "pi", "controller.feedforward.enabled": False})
 
 
 @pytest.fixture(scope="module")
@@ -24,21 +26,37 @@ def table2():
     return E.table2(SIM)
 
 
-def test_table2_smc_beats_tuned_pi_by_the_papers_margin(table2):
-    assert table2["smc_trip"] == 0 and table2["pi_trip"] == 0
+@pytest.mark.parametrize("amplitude_nm", [312.5, 5000.0, 40000.0])
+def test_table1_at_or_below_the_paper_without_a_limit_cycle(amplitude_nm):
+    res = E.table1(SIM, amplitude_nm)
+    assert [r["f_hz"] for r in res["rows"]] == [1.0, 10.0, 50.0, 100.0]
+    for r in res["rows"]:
+        assert r["trip"] is None and not r["limit_cycle"], r
+        assert r["e_percent"] <= r["paper_e_percent"], r
+        assert r["slew_limited_fraction"] == 0.0 and r["u_hf_rms_v"] < tuning.U_HF_QUIET_V, r
+    assert res["at_or_below_paper"] and not res["limit_cycle"]
+
+
+def test_table2_against_a_pi_tuned_by_the_same_rule(table2):
+    assert table2["smc"]["trip"] is None and table2["pi"]["trip"] is None
+    assert not table2["smc"]["limit_cycle"] and not table2["pi"]["limit_cycle"]
     assert table2["ratio"] <= 0.66, table2
+    # the PI is the paper's baseline, without the feedforward; with it, the law still does better
+    assert table2["ratio_pi_feedforward"] < 1.0
 
 
-def test_pi_gains_are_a_local_optimum_on_this_stage():
-    """The stored PI gains: no ±25 % change of K_P or K_I lowers the multi-sine e_rms by more than 1 %."""
-    cfg = E.sine_config(C.replace(SIM, **{"controller.law": "pi"}), E.MULTISINE_HZ)
-    t0, t1 = E.steady_window(cfg)
-    kp, ki = SIM.controller.pi.kp_v_per_nm, SIM.controller.pi.ki_v_per_nm_s
-    base = tuning.score(cfg, {}, t1, t0)
-    for dkp, dki in ((1.25, 1), (0.75, 1), (1, 1.25), (1, 0.75)):
-        v = tuning.score(cfg, {"controller.pi.kp_v_per_nm": kp * dkp, "controller.pi.ki_v_per_nm_s": ki * dki},
-                         t1, t0)
-        assert v >= 0.99 * base, (dkp, dki, v, base)
+@pytest.mark.parametrize("cfg", [SIM, PI], ids=["tracking_smc", "pi"])
+def test_presets_have_their_margins_on_the_model(cfg):
+    a = M.analyse(cfg)
+    assert a["stable"] and a["gain_margin_db"] >= 6.0 and a["phase_margin_deg"] >= 40.0, a
+
+
+@pytest.mark.parametrize("cfg", [SIM, PI], ids=["tracking_smc", "pi"])
+def test_presets_hold_the_family_without_a_trip_or_a_limit_cycle(cfg):
+    res = E.robustness(cfg)
+    assert not res["tripped"] and not res["limit_cycle"], [(r["member"], r["trip"], r["limit_cycle"])
+                                                          for r in res["rows"]]
+    assert all(r["stable"] for r in res["rows"])
 
 
 def test_stage_is_not_made_easy(table2):
@@ -48,25 +66,40 @@ def test_stage_is_not_made_easy(table2):
     assert st["noise_nm_rms"] >= 2.0
     assert st["stroke_um"] >= 100.0
     assert st["ai_lsb_nm"] == pytest.approx(20.0 / 2**16 * 10000.0, rel=1e-3)
+    assert st["resonance_hz"] == 700.0 and st["damping_ratio"] == 0.05
 
 
-def test_table1_rows_and_the_gap_to_the_paper():
-    res = E.table1(SIM)
-    rows = {r["f_hz"]: r for r in res["rows"]}
-    assert set(rows) == {1.0, 10.0, 50.0, 100.0}
-    assert all(r["trip"] == 0 and math.isfinite(r["e_rms_nm"]) for r in rows.values())
-    # The tuned SMC is not at or below the paper's figures on this stage: eq. (27) has no integral
-    # action, and the steady error from the 312.5 nm offset dominates at every frequency (README).
-    assert res["at_or_below_paper"] is False
-    assert rows[1.0]["e_rms_nm"] > 14.7
-    # the error is mostly that offset: its mean is most of its rms at 1 Hz
-    assert res["rows"][0]["e_mean_nm"] ** 2 > 0.5 * rows[1.0]["e_rms_nm"] ** 2
+def test_paper_preset_is_eq27_exactly():
+    c = PAPER.controller
+    assert c.law == "boundary_layer" and c.rho1 == 0.0 and c.rho2 == 0.7 and c.eps == 10.0
+    assert c.lambdas == (12.0, 48.0, 64.0) and PAPER.observer.xi == 1e7 and PAPER.observer.alpha == 0.0
+    assert not c.feedforward.enabled and not PAPER.filters.notch_hz and c.ki_v_per_nm_s == 0.0
 
 
-def test_paper_gains_chatter_by_micrometres():
+def test_paper_gains_chatter_and_the_oscillation_trip_stops_them():
     """NOTES §2: with ρ2 = 0.7 V and ε = 10 (1 ms time unit) the loop is a relay on a 10 µm/V stage."""
     res = E.table1(C.replace(PAPER, **{"experiment.window_s": 1.0}))
-    assert all(r["e_rms_nm"] > 1000.0 for r in res["rows"])
+    for r in res["rows"]:
+        assert r["trip"] and "oscillation" in r["trip"] and r["limit_cycle"], r
+        assert r["error_peak_nm"] > 1000.0
+
+
+@pytest.mark.parametrize("faults", ["missed@30000:20", "missed@30000:160", "stalls@25000:80:4000:8",
+                                    "stalls@25000:160:6000:5"])
+def test_stalls_of_1_to_8_ms_resume_without_exciting_the_resonance(faults):
+    """Single and repeated stalls (1-8 ms at 20 kHz): no trip, no limit cycle, a quiet command."""
+    c = E.sine_config(C.replace(SIM, **{"safety.max_late_in_row": 200}), E.MULTISINE_HZ)
+    r = simulate(c, 3.0, faults=faults)
+    j = r.judge(1.0, 3.0)
+    assert j["trip"] is None and not j["limit_cycle"], j
+    assert j["u_hf_rms_v"] < tuning.U_HF_QUIET_V, j
+    resumed = np.nonzero(r.flags & 32)[0]
+    assert len(resumed) == (1 if faults.startswith("missed") else int(faults.rsplit(":", 1)[1]))
+    # 20 ms after each stall the error is back to what it is without stalls
+    base = metrics.e_rms(simulate(c, 3.0).e_nm[r.window(1.0, 3.0)])
+    for k in resumed:
+        tail = r.e_nm[k + 400:k + 800]
+        assert metrics.e_rms(tail) < 3.0 * base + 5.0, (k, metrics.e_rms(tail), base)
 
 
 def test_derivatives_ltr_beats_lowpass_difference():
@@ -86,40 +119,3 @@ def test_band_limited_derivatives_are_exact_for_a_sine():
     w1, w3 = 2 * np.pi, 6 * np.pi
     np.testing.assert_allclose(d[:, 1], 2 * w1 * np.cos(w1 * t) - 0.5 * w3 * np.sin(w3 * t), atol=1e-9)
     np.testing.assert_allclose(d[:, 3], -2 * w1**3 * np.cos(w1 * t) + 0.5 * w3**3 * np.sin(w3 * t), atol=1e-6)
-
-
-@pytest.mark.parametrize("law", ["boundary_layer", "pi"])
-@pytest.mark.parametrize("preset", ["configs/sim.yaml", "configs/sim_integral.yaml"])
-def test_presets_keep_a_6db_gain_margin(law, preset):
-    """Both laws were tuned under the same rule: with the loop gain doubled the loop still tracks."""
-    cfg = E.sine_config(C.replace(C.load(preset), **{"controller.law": law}), E.MULTISINE_HZ)
-    t0, t1 = E.steady_window(cfg)
-    nominal = tuning._e_rms(cfg, t1, t0)
-    doubled = tuning._e_rms(C.replace(cfg, **tuning.gain_scaled(cfg, tuning.GAIN_MARGIN)), t1, t0)
-    assert math.isfinite(nominal) and doubled <= tuning.MARGIN_E_RMS_FACTOR * nominal
-
-
-@pytest.mark.parametrize("preset", ["configs/sim.yaml", "configs/sim_integral.yaml"])
-def test_presets_command_is_quiet_and_never_slew_limited(preset):
-    """The tuning rule's effort condition: at most U_HF_MAX_V rms above 1 kHz, no slew limiting."""
-    cfg = E.sine_config(C.load(preset), E.MULTISINE_HZ)
-    t0, t1 = E.steady_window(cfg)
-    r = tuning.Simulation(cfg).run(t1)
-    u = r.u_v[r.window(t0)]
-    assert tuning.command_noise_v(u, cfg.period_s) <= tuning.U_HF_MAX_V * 1.0001
-    assert np.max(np.abs(np.diff(u))) < cfg.safety.slew_v_per_s * cfg.period_s
-
-
-def test_command_noise_of_a_pure_tone():
-    """command_noise_v against the analytic rms of a sine above and below the cut."""
-    T = 5e-5
-    t = np.arange(40000) * T
-    u = 0.01 + 0.003 * np.sin(2 * np.pi * 2000 * t) + 0.02 * np.sin(2 * np.pi * 100 * t)
-    assert tuning.command_noise_v(u, T) == pytest.approx(0.003 / np.sqrt(2), rel=1e-6)
-
-
-def test_integral_preset_removes_the_offset_and_grows_with_frequency():
-    res = E.table1(C.load("configs/sim_integral.yaml"))
-    assert res["grows_with_frequency"] is True
-    assert all(abs(r["e_mean_nm"]) < 1.0 for r in res["rows"])
-    assert res["rows"][0]["e_rms_nm"] <= 14.7

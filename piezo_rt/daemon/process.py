@@ -313,8 +313,11 @@ class Daemon:
         out = tl.window_metrics(rows).as_dict()
         e = rows[:, tl.F_E_NM]
         ok = np.isfinite(e)
-        judged = metrics.judge(e[ok], rows[ok, tl.F_U_V], (rows[ok, tl.F_FLAGS].astype(np.int64) & cl.FLAG_SLEW) != 0,
-                               self.cfg.period_s, self._reference_period_s())
+        flags = rows[ok, tl.F_FLAGS].astype(np.int64)
+        judged = metrics.judge(e[ok], rows[ok, tl.F_U_V], (flags & cl.FLAG_SLEW) != 0, self.cfg.period_s,
+                               self._reference_period_s(),
+                               disturbed=metrics.after((flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0,
+                                                       self.cfg.period_s))
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
                                            "oscillation_hz", "oscillation_nm", "limit_cycle")})
         return out

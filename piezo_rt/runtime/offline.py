@@ -78,8 +78,9 @@ class Record:
         m = self.window(t0_s, t1_s)
         if self.tripped:
             m = self.window(min(t0_s, 0.5 * self.trip_t_s), self.trip_t_s)
+        late = metrics.after((self.flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0, self.cfg.period_s)
         out = metrics.judge(self.e_nm[m], self.u_v[m], (self.flags[m] & cl.FLAG_SLEW) != 0, self.cfg.period_s,
-                            ref.period_s(self.cfg.reference))
+                            ref.period_s(self.cfg.reference), disturbed=late[m])
         out["trip"] = cl.TRIP_NAMES[self.trip] if self.tripped else None
         if self.tripped:
             out["e_rms_nm"] = math.inf
