@@ -11,7 +11,7 @@ import sys
 
 from ..errors import EXIT_CODES, PiezoRtError
 from . import daemon as daemon_commands
-from .tools import cmd_bench, cmd_check, cmd_design, cmd_experiment, cmd_tune
+from .tools import cmd_bench, cmd_check, cmd_design, cmd_experiment, cmd_identify, cmd_tune
 
 EPILOG = EXIT_CODES + """
 configs: configs/sim.yaml (simulated rig, tuned), configs/paper.yaml (the paper's settings),
@@ -51,6 +51,17 @@ def build_parser():
     s.add_argument("config", nargs="?")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_tune)
+
+    s = sub.add_parser("identify", help="measure the stage in open loop and fit a stage: model (MODEL.yaml)",
+                       epilog=EPILOG, description="Open-loop identification through the hard loop on the configured "
+                       "backend, the safety chain active (docs/identify.md): creep hold, multi-sine, hysteresis "
+                       "triangles. Writes a config fragment with the fitted stage: and the measured identified: "
+                       "section.")
+    s.add_argument("config", help="YAML config (backend, safety, identify:, sensor: calibration)")
+    s.add_argument("--out", required=True, metavar="MODEL.yaml", help="where the fitted model goes")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--plot", metavar="DIR", help="write the Bode plot and the hysteresis loops as PNG (matplotlib)")
+    s.set_defaults(fn=cmd_identify)
 
     s = sub.add_parser("bench", help="benchmarks, each against its baseline", epilog=EPILOG)
     s.add_argument("--json", action="store_true")

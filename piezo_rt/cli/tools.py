@@ -1,4 +1,4 @@
-"""The tool commands of ``piezo-rt``: design, experiment, check, tune, bench."""
+"""The tool commands of ``piezo-rt``: design, experiment, check, tune, identify, bench."""
 
 from __future__ import annotations
 
@@ -178,6 +178,50 @@ def cmd_tune(args):
         print(f"least multi-sine e_rms {v:.3f} nm with:")
         for k, val in best.items():
             print(f"  {k}: {val:.6g}")
+    return EXIT_OK
+
+
+def _print_identify(res):
+    ex = res["excitation"]
+    print(f"identified on the {res['backend']} backend: {ex['lines']} lines {ex['f_min_hz']:g}-{ex['f_max_hz']:g} Hz, "
+          f"{ex['amplitude_v_rms']:g} V rms around {ex['operating_point_v']:g} V, {ex['duration_s']:.2f} s; trip: none")
+    print(f"  resonance {res['resonance_hz']:.2f} Hz, damping {res['damping_ratio']:.4g}, amplifier "
+          f"{res['amplifier_bandwidth_hz']:.0f} Hz, sensor {res['sensor_bandwidth_hz']:.0f} Hz (interchangeable), "
+          f"extra delay {res['extra_delay_samples']} samples")
+    print(f"  static gain {res['dc_gain_nm_per_v']:.6g} nm/V, small-signal {res['small_signal_gain_nm_per_v']:.6g} "
+          f"nm/V; fit {res['fit_error_db']:.3f} dB, {res['phase_error_deg']:.2f} deg rms over {res['lines_used']} "
+          f"lines (coherence >= 0.9, min {res['coherence_min']:.3f})")
+    r = res["hysteresis_residual_rms_nm"]
+    print(f"  hysteresis {res['hysteresis_model']} (residual {r['prandtl_ishlinskii']:.3g} nm PI, "
+          f"{r['bouc_wen']:.3g} nm Bouc-Wen), minor loop {res['hysteresis_percent']:.2f} % (model "
+          f"{res['hysteresis_percent_model']:.2f} %); creep γ {res['creep_gamma']:.4g}; noise "
+          f"{res['noise_nm_rms']:.3g} nm rms")
+    print(f"wrote {res['out']}")
+    for p in res.get("plots", []):
+        print(f"wrote {p}")
+
+
+def cmd_identify(args):
+    from ..tools import identify as I
+    cfg = load_config(args.config)
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401  (only to fail early with a clear message)
+        except ImportError:
+            raise UsageError("--plot needs matplotlib: pip install 'piezo_rt[plot]'") from None
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: no such directory {out.parent}")
+    res = I.identify(cfg, log=lambda s: print(s, file=sys.stderr, flush=True))
+    out.write_text(I.model_yaml(res, args.config))
+    res["out"] = str(out)
+    if args.plot:
+        from ..tools import plots
+        res["plots"] = plots.plot_identification(res, Path(args.plot))
+    if args.json:
+        print_json(res)
+    else:
+        _print_identify(res)
     return EXIT_OK
 
 
