@@ -221,3 +221,71 @@ def _plot_table2(cfg, res, out):
     axes[-1].set_xlabel("t (s)")
     axes[-1].set_xlim(t0, te)
     return [_save(fig, out / "fig10_multisine.png")]
+
+
+# ------------------------------------------------------------------ piezo-rt identify
+def plot_identification(res, out_dir):
+    """The figures of ``piezo-rt identify``: ``identify_bode.png`` (measured response and the fitted linear
+    part: magnitude, phase, coherence) and ``identify_hysteresis.png`` (the minor and the large loop,
+    measured and the fitted model's), into ``out_dir``.
+
+    Parameters
+    ----------
+    res : dict
+        The result of :func:`piezo_rt.tools.identify.identify` (its ``_series``).
+    out_dir : path-like
+
+    Returns
+    -------
+    list of str
+    """
+    _use_agg()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    s = res["_series"]
+    f, H, coh = np.asarray(s["freqs_hz"]), np.asarray(s["H"]), np.asarray(s["coherence"])
+    used = coh >= 0.9
+    fd, Hd = np.asarray(s["f_dense_hz"]), np.asarray(s["H_dense"])
+    fig = _figure(figsize=(9, 9), layout="constrained")
+    ax_m, ax_p, ax_c = fig.subplots(3, 1, sharex=True)
+    fig.suptitle(f"identify: {res['backend']} backend, {len(f)} lines, {res['excitation']['amplitude_v_rms']:g} V rms "
+                 f"around {res['excitation']['operating_point_v']:g} V\nfit: {res['resonance_hz']:.1f} Hz, "
+                 f"ζ = {res['damping_ratio']:.3g}, small-signal gain {res['small_signal_gain_nm_per_v']:.4g} nm/V, "
+                 f"{res['fit_error_db']:.2f} dB / {res['phase_error_deg']:.2f}° rms over {res['lines_used']} lines")
+    ax_m.loglog(fd, np.abs(Hd), color="k", lw=1.2, label="model (plant.model.linear_model)")
+    ax_m.loglog(f[used], np.abs(H[used]), "o", ms=3.5, color="tab:blue", label="measured, coherence ≥ 0.9")
+    ax_m.loglog(f[~used], np.abs(H[~used]), "x", ms=4, color="tab:gray", label="measured, coherence < 0.9")
+    ax_m.set_ylabel("|Y/U| (nm/V)")
+    ax_m.legend(loc="lower left", fontsize=8)
+    ph = np.asarray(s["phase_deg"])
+    ax_p.semilogx(fd, np.degrees(np.unwrap(np.angle(Hd))), color="k", lw=1.2)
+    ax_p.semilogx(f[used], ph[used], "o", ms=3.5, color="tab:blue")
+    ax_p.semilogx(f[~used], ph[~used], "x", ms=4, color="tab:gray")
+    ax_p.set_ylabel("phase (°)")
+    ax_c.semilogx(f, coh, "o-", ms=3, lw=0.8, color="tab:blue")
+    ax_c.axhline(0.9, color="tab:red", lw=0.8, ls="--", label="0.9: used by the fit")
+    ax_c.set_ylim(-0.05, 1.05)
+    ax_c.set_ylabel("coherence")
+    ax_c.set_xlabel("f (Hz)")
+    ax_c.legend(loc="lower left", fontsize=8)
+    for ax in (ax_m, ax_p, ax_c):
+        ax.grid(True, which="both", alpha=0.3)
+    paths = [_save(fig, out / "identify_bode.png")]
+    fig = _figure(figsize=(11, 5), layout="constrained")
+    axes = fig.subplots(1, 2)
+    fig.suptitle(f"identify: hysteresis at {res['excitation']['triangle_hz']:g} Hz, model {res['hysteresis_model']} "
+                 f"(static gain {res['dc_gain_nm_per_v']:.5g} nm/V)")
+    for ax, key, name in ((axes[0], "minor", "minor loop"), (axes[1], "large", "large loop")):
+        m, mm = s[key], s[key + "_model"]
+        for branch, color in (("down_nm", "tab:blue"), ("up_nm", "tab:orange")):
+            ax.plot(m["grid_v"], m[branch], ".", ms=3, color=color, label=f"measured, {branch[:-3]}")
+            ax.plot(mm["grid_v"], mm[branch], "-", lw=1.0, color="k")
+        ax.plot([], [], "-", color="k", label="model")
+        ax.set_title(f"{name}: {m['hysteresis_percent']:.2f} % of {m['span_nm']:.4g} nm "
+                     f"(model {mm['hysteresis_percent']:.2f} %)")
+        ax.set_xlabel("command (V)")
+        ax.set_ylabel("position (nm)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper left", fontsize=8)
+    paths.append(_save(fig, out / "identify_hysteresis.png"))
+    return [str(p) for p in paths]
