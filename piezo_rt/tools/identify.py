@@ -574,10 +574,10 @@ def fit_linear(cfg, f_hz, H, coherence):
 
     Complex log-error least squares, ``Σ |log H_model - log H|²`` over the lines with coherence >=
     :data:`COHERENCE_MIN` (magnitude in nepers and phase in radians weigh alike). Multi-start over the
-    resonance (a log grid and the measured peak) and two dampings, for each delay 0..:data:`MAX_DELAY`, on a
-    fast continuous-time form of the model corrected to ``linear_model`` at each start's neighbourhood; the
-    best start of each delay is then refined on ``linear_model`` itself and the delay with the least error
-    kept. The amplifier and the sensor lag are interchangeable in the response: the lower bandwidth is
+    resonance (a log grid and the measured peak) and two dampings at delay 0, and from its two best for each
+    delay 1..:data:`MAX_DELAY`, on a fast continuous-time form of the model corrected to ``linear_model`` at
+    the start; the best of each delay is then refined on ``linear_model`` itself and the delay with the least
+    error kept. The amplifier and the sensor lag are interchangeable in the response: the lower bandwidth is
     assigned to the amplifier.
 
     Returns
@@ -602,24 +602,20 @@ def fit_linear(cfg, f_hz, H, coherence):
     def model(x, d):
         return pm.linear_model(trial_config(cfg, *np.exp(x), d)).frequency_response(fu)
 
+    def surrogate_fit(x0, d):
+        corr = model(x0, d) / _surrogate(fu, x0, d, T)         # the discretisation, nearly constant
+        return optimize.least_squares(lambda x: _log_residual(_surrogate(fu, x, d, T) * corr, Hu), x0,
+                                      bounds=(lo, hi), method="trf", max_nfev=300)
+
+    # multi-start at delay 0; the other delays start from its two best
+    first = sorted((surrogate_fit(np.clip(np.log([K0, fn0, z0, 0.1 / T, 0.3 / T]), lo + 1e-9, hi - 1e-9), 0)
+                    for fn0 in starts_fn for z0 in (0.03, 0.3)), key=lambda r: r.cost)
     results = {}
     for d in range(MAX_DELAY + 1):
-        best = None
-        for fn0 in starts_fn:
-            for z0 in (0.03, 0.3):
-                x0 = np.clip(np.log([K0, fn0, z0, 0.1 / T, 0.3 / T]), lo + 1e-9, hi - 1e-9)
-                corr = model(x0, d) / _surrogate(fu, x0, d, T)     # the discretisation, nearly constant
-                r = optimize.least_squares(lambda x: _log_residual(_surrogate(fu, x, d, T) * corr, Hu), x0,
-                                           bounds=(lo, hi), method="trf", max_nfev=300)
-                if best is None or r.cost < best.cost:
-                    best = r
-        x = best.x
-        corr = model(x, d) / _surrogate(fu, x, d, T)
-        r = optimize.least_squares(lambda x: _log_residual(_surrogate(fu, x, d, T) * corr, Hu), x,
-                                   bounds=(lo, hi), method="trf", max_nfev=300)
-        r = optimize.least_squares(lambda x: _log_residual(model(x, d), Hu), r.x, bounds=(lo, hi), method="trf",
-                                   max_nfev=60, diff_step=1e-6)
-        results[d] = r
+        best = first[0] if d == 0 else min((surrogate_fit(r.x, d) for r in first[:2]), key=lambda r: r.cost)
+        r = surrogate_fit(best.x, d)                          # corrected again at the optimum
+        results[d] = optimize.least_squares(lambda x: _log_residual(model(x, d), Hu), r.x, bounds=(lo, hi),
+                                            method="trf", max_nfev=60, diff_step=1e-6)
     d = min(results, key=lambda k: results[k].cost)
     x = np.exp(results[d].x)
     p = dict(zip(LINEAR_PARAMS, map(float, x)))
@@ -790,18 +786,23 @@ def fit_bouc_wen(cfg, v, y_nm, weights, gamma, every=FIT_EVERY):
             "bw_dp": float(dp), "fit_nm": fit, "residual_rms_nm": _wrms(weights, y_nm - fit)}
 
 
-def loop_branches(u_v, y_nm, first, n, bins=200, edge=20):
+def remove_creep(cfg, y_nm, gamma, rounds=3):
+    """``y_0`` with ``y = y_0 + γ Σ_j L_j[y_0]`` (the fitted creep taken out of a record from rest)."""
+    y = np.asarray(y_nm, dtype=float)
+    y0 = y
+    for _ in range(rounds):
+        y0 = y - gamma * creep_lags(cfg, y0)
+    return y0
+
+
+def loop_branches(u_v, y_nm, first, n, bins=200):
     """One triangle period ``[first, first + n)`` (down, then up) as two branches binned on the input.
 
-    The period starts and ends at its top: what the output moved between its first and last ``edge``
-    samples is drift (the creep of the operating point, tens of nm/s seconds after a step to it), removed
-    linearly over the period. Returns ``(grid_v, down_nm, up_nm)``: bin centres over the period's input span
-    and the mean output of each branch in each bin (the noise averages out; NaN where a branch has no sample).
+    Returns ``(grid_v, down_nm, up_nm)``: bin centres over the period's input span and the mean output of
+    each branch in each bin (the noise averages out; NaN where a branch has no sample).
     """
     u = np.asarray(u_v[first:first + n])
     y = np.asarray(y_nm[first:first + n], dtype=float)
-    drift = float(np.mean(y[-edge:]) - np.mean(y[:edge]))
-    y = y - drift * (np.arange(n) - 0.5 * edge) / (n - edge)
     half = n // 2
     lo, hi = float(np.min(u)), float(np.max(u))
     edges = np.linspace(lo, hi, bins + 1)
@@ -964,10 +965,13 @@ def identify(cfg, log=None):
     pi = fit_prandtl_ishlinskii(cfg, v[:end], y2[:end], weights, creep["gamma"], grid)
     bw = fit_bouc_wen(cfg, v[:end], y2[:end], weights, creep["gamma"])
     hyst = pi if pi["residual_rms_nm"] <= bw["residual_rms_nm"] else bw
-    minor = _loop_figures(u_al, y2, m0 + n_tri, n_tri)
-    large = _loop_figures(u_al, y2, l0 + n_tri, n_tri)
-    minor_model = _loop_figures(u_al[:end], hyst["fit_nm"], m0 + n_tri, n_tri)
-    large_model = _loop_figures(u_al[:end], hyst["fit_nm"], l0 + n_tri, n_tri)
+    # the loops without the creep: at the operating point it drifts by tens of nm/s, as wide as the minor loop
+    y2_0 = remove_creep(cfg, y2, creep["gamma"])
+    fit_0 = remove_creep(cfg, hyst["fit_nm"], creep["gamma"])
+    minor = _loop_figures(u_al, y2_0, m0 + n_tri, n_tri)
+    large = _loop_figures(u_al, y2_0, l0 + n_tri, n_tri)
+    minor_model = _loop_figures(u_al[:end], fit_0, m0 + n_tri, n_tri)
+    large_model = _loop_figures(u_al[:end], fit_0, l0 + n_tri, n_tri)
     stage = fitted_stage(cfg, lin, hyst, creep)
     phase = phase_on_model_deg(H, lin["model_response"])
     identified = {
@@ -990,6 +994,7 @@ def identify(cfg, log=None):
         "coherence_min": lin["coherence_min"], "lines_used": lin["lines_used"],
         "hysteresis_percent": minor["hysteresis_percent"],
         "hysteresis_percent_model": minor_model["hysteresis_percent"],
+        "hysteresis_percent_with_creep": _loop_figures(u_al, y2, m0 + n_tri, n_tri)["hysteresis_percent"],
         "large_loop_hysteresis_percent": large["hysteresis_percent"],
         "large_loop_hysteresis_percent_model": large_model["hysteresis_percent"],
         "minor_span_nm": minor["span_nm"], "large_span_nm": large["span_nm"],

@@ -1,0 +1,297 @@
+"""Tests of piezo_rt.tools.identify (``piezo-rt identify``): on simulated stages across the box the issue names
+(resonance 300-2000 Hz, damping 0.01-0.3, gain x0.5-x2, amplifier 1-6 kHz, sensor 2-10 kHz, either hysteresis
+model) the fitted resonance is within 5 % and the static gain within 10 % of the truth; the excitation never
+trips and is never slew-limited; MODEL.yaml validates and drops into configs/sim.yaml; the fitted stage's
+linear model agrees with the measured response; the CLI; the same identification through the NI-DAQmx
+backend on the fake driver."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from piezo_rt import config as C
+from piezo_rt.control import layout as cl
+from piezo_rt.daemon.lock import DeviceBusy, DeviceLock
+from piezo_rt.errors import ConfigError, SafetyTrip
+from piezo_rt.plant import model as pm
+from piezo_rt.tools import identify as I
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_YAML = ROOT / "configs" / "sim.yaml"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+# resonance Hz, damping, gain (x piezo.nm_per_v), amplifier Hz, sensor Hz, hysteresis: the corners of the box
+STAGES = [
+    (300, 0.01, 0.5, 1000, 2000, "prandtl_ishlinskii"),
+    (300, 0.3, 2.0, 6000, 10000, "bouc_wen"),
+    (2000, 0.01, 2.0, 1000, 10000, "prandtl_ishlinskii"),
+    (2000, 0.3, 0.5, 6000, 2000, "bouc_wen"),
+    (300, 0.01, 2.0, 6000, 2000, "bouc_wen"),
+    (2000, 0.01, 0.5, 6000, 10000, "bouc_wen"),
+    (300, 0.3, 0.5, 1000, 10000, "prandtl_ishlinskii"),
+    (2000, 0.3, 2.0, 1000, 2000, "prandtl_ishlinskii"),
+    (1000, 0.1, 1.4, 2000, 4000, "prandtl_ishlinskii"),
+    (700, 0.05, 1.0, 3000, 5000, "bouc_wen"),
+]
+
+
+def _stage_id(s):
+    return f"{s[0]}Hz-z{s[1]}-x{s[2]}-amp{s[3]}-sens{s[4]}-{'pi' if s[5] == 'prandtl_ishlinskii' else 'bw'}"
+
+
+@pytest.fixture(scope="module")
+def sim_cfg():
+    return C.load(SIM_YAML)
+
+
+def _truth(base, fn, zeta, gain, amp_hz, sens_hz, hyst):
+    return C.replace(base, **{"stage.mechanics.resonance_hz": fn, "stage.mechanics.damping_ratio": zeta,
+                              "stage.piezo.nm_per_v": base.stage.piezo.nm_per_v * gain,
+                              "stage.amplifier.bandwidth_hz": amp_hz, "stage.sensor.bandwidth_hz": sens_hz,
+                              "stage.piezo.hysteresis.model": hyst})
+
+
+@pytest.fixture(scope="module")
+def default_run(sim_cfg):
+    """The identification of configs/sim.yaml's stage (shared by the tests below)."""
+    return I.identify(sim_cfg)
+
+
+def _assert_safe(res, cfg):
+    """No trip, no slew-limited or clamped sample, the command's rms above 1 kHz well inside the trip."""
+    assert res["trip"] is None
+    for run in res["runs"]:
+        assert run["trip"] is None and run["trip_code"] in cl.TRIPS_NORMAL
+        assert run["slew_limited"] == 0 and run["clamped"] == 0
+        assert run["late"] == 0 and run["missed"] == 0
+        assert run["u_hf_rms_max_v"] <= I.HF_FRACTION * cfg.safety.max_u_hf_rms_v * 1.001
+    ex = res["excitation"]
+    assert ex["max_step_v"] <= I.SLEW_FRACTION * cfg.safety.slew_v_per_s * cfg.period_s
+
+
+# ----------------------------------------------------------------- accuracy over the box
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", STAGES, ids=_stage_id)
+def test_resonance_and_static_gain_across_the_box(sim_cfg, stage):
+    truth = _truth(sim_cfg, *stage)
+    res = I.identify(truth)
+    _assert_safe(res, truth)
+    assert res["resonance_hz"] == pytest.approx(stage[0], rel=0.05)
+    assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(truth), rel=0.10)
+    # the model that fits the triangles better is the stage's own
+    assert res["hysteresis_model"] == stage[5]
+    assert res["fit_error_db"] < 0.5 and res["phase_error_deg"] < 3.0
+    assert res["coherence_min"] >= I.COHERENCE_MIN and res["lines_used"] >= 40
+    assert 0 <= res["extra_delay_samples"] <= I.MAX_DELAY
+    assert res["amplifier_bandwidth_hz"] <= res["sensor_bandwidth_hz"]
+
+
+def test_default_stage(sim_cfg, default_run):
+    res = default_run
+    _assert_safe(res, sim_cfg)
+    st = sim_cfg.stage
+    assert res["resonance_hz"] == pytest.approx(st.mechanics.resonance_hz, rel=0.01)
+    assert res["damping_ratio"] == pytest.approx(st.mechanics.damping_ratio, rel=0.2)
+    assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(sim_cfg), rel=0.02)
+    assert res["extra_delay_samples"] == st.extra_delay_samples
+    assert res["creep_gamma"] == pytest.approx(st.piezo.creep.gamma, rel=0.05)
+    assert res["noise_nm_rms"] == pytest.approx(st.sensor.noise_nm_rms, rel=0.1)
+    assert res["hysteresis_model"] == "prandtl_ishlinskii"
+    # the minor loop: sized by the small-signal gain, its width as the fitted model predicts it
+    assert res["minor_span_nm"] == pytest.approx(sim_cfg.identify.minor_span_nm, rel=0.15)
+    assert res["hysteresis_percent"] == pytest.approx(res["hysteresis_percent_model"], abs=0.5)
+    assert 0.0 < res["hysteresis_percent"] < 20.0
+
+
+def test_extra_delay_is_found(sim_cfg):
+    truth = C.replace(sim_cfg, **{"stage.extra_delay_samples": 2})
+    res = I.identify(truth)
+    assert res["extra_delay_samples"] == 2
+    assert res["resonance_hz"] == pytest.approx(700.0, rel=0.01)
+
+
+# ----------------------------------------------------------------- the excitation
+def test_multisine_design(sim_cfg):
+    ms = I.multisine(sim_cfg)
+    idf = sim_cfg.identify
+    f = ms.freqs_hz
+    assert len(f) >= I.MIN_LINES and len(np.unique(f)) == len(f) and np.all(np.diff(f) > 0)
+    np.testing.assert_allclose(f / idf.f_min_hz, np.round(f / idf.f_min_hz))
+    assert f[0] == idf.f_min_hz and f[-1] <= idf.f_max_fraction * sim_cfg.daq.sample_rate_hz
+    assert len(ms.u_v) == round(sim_cfg.daq.sample_rate_hz / idf.f_min_hz)
+    assert np.sqrt(np.mean(ms.u_v ** 2)) == pytest.approx(idf.amplitude_v, rel=1e-9)
+    assert abs(np.mean(ms.u_v)) < 1e-12
+    # only the lines are excited
+    X = np.abs(np.fft.rfft(ms.u_v))
+    other = np.ones(len(X), dtype=bool)
+    other[ms.harmonics] = False
+    assert X[other].max() < 1e-9 * X[ms.harmonics].max()
+    assert ms.crest_factor < 2.5
+    assert ms.max_step_v <= I.SLEW_FRACTION * sim_cfg.safety.slew_v_per_s * sim_cfg.period_s
+    assert I.hf_rms_peak(sim_cfg, np.tile(ms.u_v, 3)) <= I.HF_FRACTION * sim_cfg.safety.max_u_hf_rms_v
+    assert abs(ms.u_v[0]) <= ms.max_step_v          # starts near the operating point
+
+
+def test_multisine_follows_tighter_safety_limits(sim_cfg):
+    tight = C.replace(sim_cfg, **{"safety.slew_v_per_s": 300.0, "safety.max_u_hf_rms_v": 0.02})
+    ms, ms0 = I.multisine(tight), I.multisine(sim_cfg)
+    assert ms.corner_hz < ms0.corner_hz
+    assert ms.max_step_v <= I.SLEW_FRACTION * 300.0 * tight.period_s
+    assert I.hf_rms_peak(tight, np.tile(ms.u_v, 3)) <= I.HF_FRACTION * 0.02
+    with pytest.raises(ConfigError, match="identify.amplitude_v"):
+        I.multisine(C.replace(sim_cfg, **{"identify.amplitude_v": 2.0, "safety.slew_v_per_s": 10.0}))
+
+
+def test_excitation_refused_before_anything_runs(sim_cfg):
+    with pytest.raises(ConfigError, match="identify.lines"):
+        I.multisine(C.replace(sim_cfg, **{"identify.lines": 40}))
+    with pytest.raises(ConfigError, match="identify.operating_point_v"):
+        I.identify(C.replace(sim_cfg, **{"identify.operating_point_v": 9.95}))
+    with pytest.raises(ConfigError, match="identify.large_min_v"):
+        I.identify(C.replace(sim_cfg, **{"identify.large_max_v": 11.0}))
+    with pytest.raises(ConfigError, match="identify.triangle_hz"):
+        I.identify(C.replace(sim_cfg, **{"identify.triangle_hz": 100.0}))
+
+
+def test_the_safety_chain_stays_active(sim_cfg):
+    """A sensor trip level below the operating point's output stops the run (exit 4) at 0 V."""
+    cfg = C.replace(sim_cfg, **{"safety.sensor_max_v": 1.0})
+    with pytest.raises(SafetyTrip, match="sensor out of range"):
+        I.identify(cfg)
+    ms = I.multisine(sim_cfg)
+    seq = I.first_sequence(sim_cfg, ms)
+    with pytest.raises(SafetyTrip):
+        I.play_sequence(cfg, seq.u_v)
+
+
+def test_large_loop_stays_inside_the_sensor_range(sim_cfg):
+    """On a x2 stage the large loop's top is lowered so the output stays below the sensor trip level."""
+    truth = _truth(sim_cfg, 700, 0.05, 2.0, 3000, 5000, "prandtl_ishlinskii")
+    creep = {"y_hold_nm": 2.0 * 15705.0}
+    top = I.large_loop_top(truth, creep, 2 * 5922.0)
+    assert 2.0 < top < truth.identify.large_max_v
+    g_up = I.GAIN_MARGIN * 2 * 15705.0 / 2.0
+    assert 2 * 15705.0 + g_up * (top - 2.0) <= I.SENSOR_FRACTION * 9.99 * 10000.0 * (1 + 1e-9)
+    assert I.large_loop_top(sim_cfg, {"y_hold_nm": 15705.0}, 5922.0) == sim_cfg.identify.large_max_v
+
+
+def test_daqmx_identification_takes_the_device_lock(sim_cfg, tmp_path):
+    cfg = C.replace(sim_cfg, **{"daq.backend": "daqmx", "daemon.lock_dir": str(tmp_path)})
+    with DeviceLock.for_device(cfg.daq.device, str(tmp_path)):
+        with pytest.raises(DeviceBusy):
+            I.identify(cfg)
+
+
+# ----------------------------------------------------------------- MODEL.yaml
+def test_model_yaml_drops_into_sim_yaml(sim_cfg, default_run, tmp_path):
+    text = I.model_yaml(default_run, str(SIM_YAML))
+    head = text.split("\nstage:")[0]
+    assert all(line.startswith("#") for line in head.strip().splitlines())
+    assert "measured:" in head and str(SIM_YAML) in head and default_run["started"] in head
+    frag = yaml.safe_load(text)                    # plain YAML 1.1: every number reads back as a number
+    assert set(frag) == {"stage", "identified"}
+    assert frag["stage"] == default_run["stage"]
+    alone = C.from_dict(frag)                      # the fragment is a config by itself
+    assert alone.stage.mechanics.resonance_hz == default_run["resonance_hz"]      # full precision
+    data = C.to_dict(sim_cfg)
+    data.update(frag)
+    merged = C.from_dict(data)                     # ... and drops into configs/sim.yaml as it is
+    before, rest = SIM_YAML.read_text().split("\nstage:", 1)        # sim.yaml with MODEL.yaml for its stage:
+    path = tmp_path / "merged.yaml"
+    path.write_text(before + "\n" + text + "\ndaemon:" + rest.split("\ndaemon:", 1)[1])
+    from_file = C.load(path)
+    assert from_file.stage == merged.stage and from_file.identified == merged.identified
+    assert pm.static_gain_nm_per_v(merged) == pytest.approx(default_run["dc_gain_nm_per_v"], rel=1e-12)
+    assert merged.stage.sensor.nm_per_v == sim_cfg.sensor.nm_per_v
+    assert merged.stage.amplifier.gain == sim_cfg.stage.amplifier.gain
+    assert merged.identified.small_signal_gain_nm_per_v == default_run["small_signal_gain_nm_per_v"]
+
+
+def test_measured_response_agrees_with_the_fitted_stage(sim_cfg, default_run):
+    """plant.model.linear_model of the stage in MODEL.yaml, scaled to the small-signal gain, reproduces the
+    measured response stored beside it."""
+    frag = yaml.safe_load(I.model_yaml(default_run))
+    data = C.to_dict(sim_cfg)
+    data.update(frag)
+    cfg = C.from_dict(data)
+    idf = cfg.identified
+    f, coh = np.asarray(idf.freqs_hz), np.asarray(idf.coherence)
+    H = np.asarray(idf.magnitude_nm_per_v) * np.exp(1j * np.radians(idf.phase_deg))
+    scale = idf.small_signal_gain_nm_per_v / pm.static_gain_nm_per_v(cfg)
+    Hm = pm.linear_model(cfg, gain_scale=scale).frequency_response(f)
+    use = coh >= 0.9
+    err = np.log(Hm[use] / H[use])
+    db = 20 / np.log(10) * np.sqrt(np.mean(err.real ** 2))
+    deg = np.degrees(np.sqrt(np.mean(np.angle(np.exp(1j * err.imag)) ** 2)))
+    assert db == pytest.approx(idf.fit_error_db, rel=1e-3, abs=1e-3) and db < 0.5
+    assert deg < 3.0
+    # the stored phase is continuous along the model's (no 360° jumps between lines)
+    assert np.max(np.abs(np.degrees(np.unwrap(np.angle(Hm[use]))) - np.asarray(idf.phase_deg)[use])) < 20.0
+    # and the margins tool reads it
+    from piezo_rt.tools import margins
+    assert margins.measured_margins(cfg) is not None
+
+
+# ----------------------------------------------------------------- the CLI
+def _cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "piezo_rt.cli", *args], capture_output=True, text=True,
+                          timeout=600, env=env, cwd=ROOT)
+
+
+JSON_KEYS = {"resonance_hz", "damping_ratio", "dc_gain_nm_per_v", "fit_error_db", "coherence_min",
+             "hysteresis_percent", "amplifier_bandwidth_hz", "sensor_bandwidth_hz", "extra_delay_samples",
+             "small_signal_gain_nm_per_v", "hysteresis_model", "creep_gamma", "noise_nm_rms", "runs", "trip",
+             "excitation", "stage", "identified", "out"}
+
+
+def test_cli_json_model_and_plots(tmp_path):
+    pytest.importorskip("matplotlib")
+    out = tmp_path / "MODEL.yaml"
+    r = _cli("identify", "configs/sim.yaml", "--out", str(out), "--json", "--plot", str(tmp_path / "png"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = json.loads(r.stdout)
+    assert JSON_KEYS <= set(d)
+    assert d["trip"] is None and all(run["trip"] is None for run in d["runs"])
+    assert d["resonance_hz"] == pytest.approx(700.0, rel=0.05)
+    assert d["dc_gain_nm_per_v"] == pytest.approx(10000.0, rel=0.10)
+    assert C.from_dict(yaml.safe_load(out.read_text())).stage.mechanics.resonance_hz == d["resonance_hz"]
+    assert [Path(p).name for p in d["plots"]] == ["identify_bode.png", "identify_hysteresis.png"]
+    for p in d["plots"]:
+        assert Path(p).read_bytes()[:8] == PNG_SIGNATURE and Path(p).stat().st_size > 1000
+
+
+def test_cli_trip_exits_4(tmp_path):
+    from piezo_rt.cli.main import main
+    data = yaml.safe_load(SIM_YAML.read_text().replace("sensor_max_v: 9.99", "sensor_max_v: 1.0"))
+    cfg = tmp_path / "trip.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    assert main(["identify", str(cfg), "--out", str(tmp_path / "m.yaml")]) == 4
+    assert not (tmp_path / "m.yaml").exists()
+    assert main(["identify", str(cfg), "--out", str(tmp_path / "no" / "m.yaml")]) == 2
+
+
+# ----------------------------------------------------------------- through NI-DAQmx (the fake driver)
+def test_daqmx_backend_on_the_fake_driver(tmp_path, fake_daqmx_env, default_run):
+    data = yaml.safe_load(SIM_YAML.read_text())
+    data["daq"].update(backend="daqmx", clock="virtual", wait_mode="wait_for_interrupt")
+    data["daemon"].update(lock_dir=str(tmp_path), socket_path=str(tmp_path / "c.sock"),
+                          telemetry_dir=str(tmp_path / "tlm"))
+    cfg = tmp_path / "daqmx.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    out = tmp_path / "MODEL.yaml"
+    r = _cli("identify", str(cfg), "--out", str(out), "--json", env=fake_daqmx_env())
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "fake driver" in r.stderr and "locked device Dev1" in r.stderr
+    d = json.loads(r.stdout)
+    assert d["backend"] == "daqmx" and d["trip"] is None
+    assert all(run["slew_limited"] == 0 and run["trip"] is None for run in d["runs"])
+    assert d["resonance_hz"] == pytest.approx(default_run["resonance_hz"], rel=0.05)
+    assert d["resonance_hz"] == pytest.approx(700.0, rel=0.05)
+    assert d["dc_gain_nm_per_v"] == pytest.approx(default_run["dc_gain_nm_per_v"], rel=0.10)
+    assert os.path.exists(out)
