@@ -295,3 +295,36 @@ def test_daqmx_backend_on_the_fake_driver(tmp_path, fake_daqmx_env, default_run)
     assert d["resonance_hz"] == pytest.approx(700.0, rel=0.05)
     assert d["dc_gain_nm_per_v"] == pytest.approx(default_run["dc_gain_nm_per_v"], rel=0.10)
     assert os.path.exists(out)
+
+
+def test_daqmx_sigterm_ramps_to_0v(tmp_path, fake_daqmx_env):
+    """SIGTERM while the loop runs on NI-DAQmx: the loop ramps to 0 V (the last AO writes are 0), the device
+    lock is released, exit 130."""
+    import signal
+    import time
+    from piezo_rt.fakedaq.build import read_ao_log
+    data = yaml.safe_load(SIM_YAML.read_text())
+    data["daq"].update(backend="daqmx", clock="virtual", wait_mode="wait_for_interrupt")
+    data["daemon"].update(lock_dir=str(tmp_path))
+    data["safety"].update(max_late_per_s=10**9, max_late_in_row=10**9)   # the paced fake on a shared CI machine
+    cfg = tmp_path / "daqmx.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    log = tmp_path / "ao.bin"
+    env = fake_daqmx_env(FAKE_DAQMX_CLOCK="realtime", FAKE_DAQMX_AO_LOG=str(log))
+    p = subprocess.Popen([sys.executable, "-m", "piezo_rt.cli", "identify", str(cfg), "--out", str(tmp_path / "m.yaml")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    try:
+        while p.poll() is None and not (log.exists() and log.stat().st_size > 8 * 20000):   # 1 s into run 1
+            time.sleep(0.1)
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err[-2000:]
+    ao = read_ao_log(log)
+    assert ao.max() > 1.0 and np.all(ao[-2:] == 0.0)
+    assert np.max(np.abs(np.diff(ao))) <= 0.1 + 1e-9          # the ramp too is within the slew limit
+    assert not (tmp_path / "m.yaml").exists()
+    with DeviceLock.for_device("Dev1", str(tmp_path)):         # released
+        pass

@@ -342,8 +342,8 @@ def play_sequence(cfg, u_v):
     ``daq.backend: sim``: :class:`~piezo_rt.runtime.loop.SimulatedRun` on the virtual clock (a fresh stage at
     rest). ``daqmx``: :func:`~piezo_rt.runtime.loop.make_backend` and :func:`~piezo_rt.runtime.loop.run` with a
     telemetry ring for the whole sequence, the backend closed in any case; the caller holds the device lock
-    (:class:`DeviceLockFor`). The loop ramps to 0 V at the end (the
-    sequence already ends there) and on a trip.
+    (:class:`DeviceLockFor`) and SIGINT/SIGTERM ramp the output to 0 V. The loop ramps to 0 V at the end
+    (the sequence already ends there) and on a trip.
 
     Returns
     -------
@@ -397,6 +397,38 @@ class DeviceLockFor:
             self.lock.release()
 
 
+def _run_in_thread(ctl, fn):
+    """Run the compiled loop ``fn`` in a thread (it holds no GIL) while this one waits: SIGINT and SIGTERM
+    then ask the loop to ramp to 0 V (``C_STOP``, as the daemon does) instead of leaving the output where
+    it is. Exceptions of ``fn`` are raised here."""
+    import signal
+    import threading
+    box = []
+
+    def target():
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001 - raised again in the caller's thread
+            box.append(exc)
+
+    def on_signal(signum, frame):
+        if ctl[rl.C_STOP] == 0:
+            ctl[rl.C_STOP] = cl.TRIP_SIGNAL
+
+    main = threading.current_thread() is threading.main_thread()
+    old = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        t = threading.Thread(target=target, name="piezo-rt-identify-loop", daemon=True)
+        t.start()
+        while t.is_alive():
+            t.join(0.05)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    if box:
+        raise box[0]
+
+
 def _run_daqmx(c, n, samples, ring):
     """The hard loop on the NI-DAQmx backend (the caller holds the device lock: :class:`DeviceLockFor`)."""
     from ..errors import DriverError
@@ -412,8 +444,10 @@ def _run_daqmx(c, n, samples, ring):
         backend = L.make_backend(c)
         kind, bi, bf = backend.open()
         backend.start_clock()
-        L.run(kind, bi, bf, lp, od, rp, rs, smp, cs, ss, ctl, st, lp.copy(), rp.copy(), ring.data, ring.idx,
-              hist, tbuf)
+        _run_in_thread(ctl, lambda: L.run(kind, bi, bf, lp, od, rp, rs, smp, cs, ss, ctl, st, lp.copy(), rp.copy(),
+                                          ring.data, ring.idx, hist, tbuf))
+        if int(ctl[rl.C_TRIP]) == cl.TRIP_SIGNAL:
+            raise KeyboardInterrupt("identify: stopped by a signal; the output ramped to 0 V")
         if int(ctl[rl.C_TRIP]) == cl.TRIP_DAQ:
             from ..runtime.daqmx import describe_status
             raise DriverError(f"identify: {describe_status(int(ctl[rl.C_TRIP_STATUS]))}")
