@@ -617,8 +617,9 @@ def fit_linear(cfg, f_hz, H, coherence):
     Returns
     -------
     dict
-        The parameters (:data:`LINEAR_PARAMS`, ``extra_delay_samples``), ``lines_used``, ``cost`` per delay,
-        ``fit_error_db`` (rms of ``20 log10 |H_model / H|``), ``phase_error_deg`` (rms), ``coherence_min``.
+        The parameters (:data:`LINEAR_PARAMS`, ``extra_delay_samples``), ``lines_used``, ``cost_per_delay``,
+        ``fit_error_db`` (rms of ``20 log10 |H_model / H|``), ``phase_error_deg`` (rms), ``coherence_min``,
+        ``model_response`` (at ``f_hz``).
     """
     T = cfg.period_s
     f = np.asarray(f_hz, dtype=float)
@@ -991,7 +992,7 @@ def identify(cfg, log=None):
     y2 = rec2.y_nm
     n_tri = int(round(1.0 / (idf.triangle_hz * T)))
     m0, m1 = seq2.parts["minor"]
-    l0, l1 = seq2.parts["large"]
+    l0 = seq2.parts["large"][0]
     end = seq2.parts["ramp_down"][0]
     weights = np.ones(end)
     weights[m0:m1] = max(1.0, (top - idf.large_min_v) / minor_v)      # both loops' relative errors count
