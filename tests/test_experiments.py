@@ -4,13 +4,13 @@ configs/sim.yaml is the product (tracking_smc: eq. 27 + feedforward + integral a
 on the identified default stage); configs/paper.yaml is eq. (27) with the paper's gains.
 """
 
-import math
 
 import numpy as np
 import pytest
 
 from piezo_rt import config as C
 from piezo_rt import metrics
+from piezo_rt.control import layout as cl
 from piezo_rt.runtime.offline import simulate
 from piezo_rt.tools import experiments as E
 from piezo_rt.tools import margins as M
@@ -93,7 +93,7 @@ def test_stalls_of_1_to_8_ms_resume_without_exciting_the_resonance(faults):
     j = r.judge(1.0, 3.0)
     assert j["trip"] is None and not j["limit_cycle"], j
     assert j["u_hf_rms_v"] < tuning.U_HF_QUIET_V, j
-    resumed = np.nonzero(r.flags & 32)[0]
+    resumed = np.nonzero(r.flags & cl.FLAG_RESUME)[0]
     assert len(resumed) == (1 if faults.startswith("missed") else int(faults.rsplit(":", 1)[1]))
     # 20 ms after each stall the error is back to what it is without stalls
     base = metrics.e_rms(simulate(c, 3.0).e_nm[r.window(1.0, 3.0)])

@@ -11,7 +11,7 @@ import sys
 
 from ..errors import EXIT_CODES, PiezoRtError
 from . import daemon as daemon_commands
-from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_tune
+from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_identify, cmd_tune
 
 EPILOG = EXIT_CODES + """
 presets, installed with piezo_rt (`piezo-rt configs` lists them, `piezo-rt configs NAME --out PATH` copies one):
@@ -69,6 +69,17 @@ def build_parser():
                    "- for stdout)")
     s.add_argument("--force", action="store_true", help="overwrite PATH if it exists")
     s.set_defaults(fn=cmd_configs)
+
+    s = sub.add_parser("identify", help="measure the stage in open loop and fit a stage: model (MODEL.yaml)",
+                       epilog=EPILOG, description="Open-loop identification through the hard loop on the configured "
+                       "backend, the safety chain active (docs/identify.md): creep hold, multi-sine, hysteresis "
+                       "triangles. Writes a config fragment with the fitted stage: and the measured identified: "
+                       "section.")
+    s.add_argument("config", help="YAML config (backend, safety, identify:, sensor: calibration)")
+    s.add_argument("--out", required=True, metavar="MODEL.yaml", help="where the fitted model goes")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--plot", metavar="DIR", help="write the Bode plot and the hysteresis loops as PNG (matplotlib)")
+    s.set_defaults(fn=cmd_identify)
 
     s = sub.add_parser("bench", help="benchmarks, each against its baseline", epilog=EPILOG)
     s.add_argument("--json", action="store_true")
