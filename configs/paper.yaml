@@ -1,11 +1,12 @@
 # piezo_rt — the paper's settings (Yeh, Pan & Shen 2023, Section 5) on the simulated rig.
 # Time unit: 1 ms (NOTES §2: seconds put the observer at 1.3 Hz, milliseconds at 1.3 kHz).
-# Expect the paper's gains to chatter by micrometres here: they carry units the paper does not state.
+# eq. (27) exactly: no feedforward, no integral action, no notch. Expect the paper's gains to chatter by
+# micrometres here (they carry units the paper does not state): the oscillation trip ends such a run.
 # Units are in the key names; each value says where it comes from:
 #   paper    = Yeh, Pan & Shen, Machines 2023, 11, 152
 #   datasheet = PI / NI product conventions (see NOTES.md §3)
 #   assumed  = a plausible value where no source gives one
-#   tuned    = found by `piezo-rt tune smc|pi` on this stage (multi-sine, least e_rms)
+#   tuned    = the PI baseline's gains from configs/sim.yaml (`piezo-rt tune pi`, docs/tuning.md)
 
 daq:
   backend: sim                  # sim | daqmx
@@ -32,18 +33,26 @@ sensor:                         # controller-side E-509 calibration: the one pla
   offset_nm: 0.0                # nm at 0 V
 
 controller:
-  law: boundary_layer           # boundary_layer (eq. 27) | sgn (eq. 20) | pi
+  law: boundary_layer           # eq. (27) exactly | tracking_smc | sgn (eq. 20) | pi
   time_unit_s: 1.0e-3           # s, time unit τ of λ, δ, μ, ξ, ε (assumed: 1 ms; paper: not stated)
   r: 4                          # relative degree (paper)
   lambdas: [12.0, 48.0, 64.0]   # λ2, λ1, λ0 in 1/τ^k: (s+4)^3 (paper)
-
   rho1: 0.0                     # V per nm/τ^3 (paper: 0)
   rho2: 0.7                     # V (paper)
   eps: 10.0                     # nm/τ^3, boundary layer ε (paper)
+  ki_v_per_nm_s: 0.0            # V/(nm·s), tracking_smc's integral (paper: none)
   bump_time_s: 0.01             # s, an output step from a parameter change fades with this time constant
-  pi:                           # PI baseline (Table 2), tuned on this stage: `piezo-rt tune pi`
-    kp_v_per_nm: 3.4669637427509447e-07  # V/nm (tuned on this stage; paper 2.7 in unstated units)
-    ki_v_per_nm_s: 0.04522888907740024  # V/(nm·s) (tuned on this stage; paper 0.42 in unstated units)
+  resume_time_s: 0.003          # s, after missed samples the command blends from its held value
+  feedforward:
+    enabled: false              # paper: none
+  pi:                           # PI baseline (Table 2): the gains of configs/sim.yaml, tuned there
+    kp_v_per_nm: 9.999999999999996e-11  # V/nm (tuned; paper 2.7 in unstated units)
+    ki_v_per_nm_s: 0.15617476446187306  # V/(nm·s) (tuned; paper 0.42 in unstated units)
+
+filters:                        # paper: none
+  notch_hz: []
+  notch_depth_db: []
+  notch_width_hz: []
 
 observer:
   delta: 1.0                    # 1/τ, δ of eq. 17 (paper)

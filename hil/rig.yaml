@@ -1,11 +1,15 @@
 # piezo_rt — the real rig (NI 6346 + E-503 + E-509): copy and edit before the first power-up (hil/README.md).
-# The controller values were tuned on the simulated stage: retune on the rig, starting with the PI law.
+# The controller below is configs/sim.yaml's, made for the simulated stage: on the rig, identify the stage and
+# tune on it before tracking (hil/README.md, "Identify, tune, check, track"):
+#   piezo-rt identify /etc/piezo-rt/piezo-rt.yaml --out model.yaml --plot identify-plots
+#   piezo-rt tune /etc/piezo-rt/piezo-rt.yaml --stage model.yaml --out tuned.yaml
+#   piezo-rt tune pi tuned.yaml --fixed-filters --out tuned.yaml
+#   piezo-rt experiment robustness --config tuned.yaml; then run it at low amplitude first
 # Units are in the key names; each value says where it comes from:
-#   paper    = Yeh, Pan & Shen, Machines 2023, 11, 152
+#   paper     = Yeh, Pan & Shen, Machines 2023, 11, 152
 #   datasheet = PI / NI product conventions (see NOTES.md §3)
-#   assumed  = a plausible value where no source gives one
-#   tuned    = found by `piezo-rt tune smc|pi` on this stage: least multi-sine e_rms with a 6 dB gain
-#              margin and a quiet command (README, "The paper's experiments")
+#   assumed   = a plausible value where no source gives one
+#   tuned     = found by `piezo-rt tune` on an identified model (docs/tuning.md)
 
 daq:
   backend: daqmx                # sim | daqmx
@@ -32,24 +36,37 @@ sensor:                         # controller-side E-509 calibration: the one pla
   offset_nm: 0.0                # nm at 0 V
 
 controller:
-  law: pi                       # start with the PI; switch with `piezo-rt set controller.law=boundary_layer`
-  time_unit_s: 0.00019255984956668626 # s, time unit τ of λ, δ, μ, ξ, α, ε (tuned; paper: not stated, NOTES §2)
+  law: tracking_smc             # tracking_smc (eq. 27 + feedforward + integral: the product) | boundary_layer (eq. 27) | sgn (eq. 20) | pi
+  time_unit_s: 0.0007539444627018473  # s, time unit τ of λ, δ, μ, ξ, α, ε (tuned; paper: not stated, NOTES §2)
   r: 4                          # relative degree (paper)
   lambdas: [12.0, 48.0, 64.0]   # λ2, λ1, λ0 in 1/τ^k: (s+4)^3 (paper)
-
   rho1: 0.0                     # V per nm/τ^3 (paper: 0)
-  rho2: 1.0                     # V (tuned; paper 0.7): bounds |u| from the law
-  eps: 176664.5995449269        # nm/τ^3, boundary layer ε (tuned; paper 10): |σ̂| stays inside, the law is linear
+  rho2: 2.0                     # V: the feedback's authority (the feedforward and the integral carry the stroke)
+  eps: 18286289.944763996       # nm/τ^3, boundary layer ε (tuned as the law's gain ρ2/ε; paper 10): the law is linear inside
+  ki_v_per_nm_s: 0.22321018763338177  # V/(nm·s), integral action outside the saturating law (tuned)
   bump_time_s: 0.01             # s, an output step from a parameter change fades with this time constant
-  pi:                           # PI baseline (Table 2), tuned on this stage: `piezo-rt tune pi`
-    kp_v_per_nm: 3.4669637427509447e-07  # V/nm (tuned; paper 2.7 in unstated units)
-    ki_v_per_nm_s: 0.04522888907740024  # V/(nm·s) (tuned; paper 0.42 in unstated units)
+  resume_time_s: 0.003          # s, after missed samples the command blends from its held value (no ringing)
+  feedforward:                  # equivalent control from the identified model (piezo-rt tune copies it)
+    enabled: true
+    gain_nm_per_v: 10005.239920991864  # sensor nm per AO volt, the identified static gain
+    preview_s: 0.00045493219047348503  # s, the reference ahead by the stage's and the notch's delay
+    linear_weight: 0.39353115253768084  # the identified hysteresis, normalised (Σ weights = 1), thresholds in AO volts
+    thresholds_v: [0.005193818699694695, 0.05449987789546823, 0.13955937848763553, 0.22332676521496317, 0.5718791629741609, 0.9151368037381689, 1.464427144365026, 2.3434166917918895, 3.75, 5.625]
+    weights: [0.15461798581532293, 0.09148186633395208, 0.0009986600014532535, 0.058160160671805655, 0.08364989234578996, 0.04068865965678125, 0.051385961912157066, 0.0849329309314727, 0.03932294982296305, 0.0012297799706213475]
+  pi:                           # PI baseline (Table 2), tuned by the same robust rule: `piezo-rt tune pi --fixed-filters`
+    kp_v_per_nm: 9.999999999999996e-11  # V/nm (tuned; paper 2.7 in unstated units)
+    ki_v_per_nm_s: 0.15617476446187306  # V/(nm·s) (tuned; paper 0.42 in unstated units)
+
+filters:                        # notch on the command at the identified resonance (tuned width)
+  notch_hz: [699.23268641502]   # Hz
+  notch_depth_db: [20.0]        # dB
+  notch_width_hz: [969.7823993374051]  # Hz
 
 observer:
   delta: 1.0                    # 1/τ, δ of eq. 17 (paper)
   mu: 1.0                       # μ of eq. 17 (paper)
-  xi: 890124.1406724314         # ξ of eq. 17 (tuned; paper 1e7)
-  alpha: 492.0032646749317      # (nm/τ^4)/V, α·u term of eq. 16 (tuned; paper: model-free, not stated)
+  xi: 40928.93681855162         # ξ of eq. 17 (tuned; paper 1e7)
+  alpha: 0.5508983512203253     # (nm/τ^4)/V, α·u term of eq. 16 (tuned; paper: model-free, not stated)
   method: bilinear              # discretisation, chosen by measurement (tests/test_observer.py, NOTES §2)
 
 reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5π)
@@ -59,6 +76,7 @@ reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5�
   freqs_hz: [1.0]               # Hz (paper: 1, 10, 50, 100)
   phase_rad: 4.71238898038469   # rad, 1.5π (paper)
   step_time_s: 0.0              # s (kind step)
+  step_slewed: false            # kind step: move at slew_nm_s instead of jumping
   file: ""                      # samples file (kind file), one value per line, × amplitude_nm
   file_rate_hz: 0.0             # Hz (kind file)
   slew_nm_s: 1.0e6              # nm/s: amplitude/offset changes applied at this rate (bumpless)
@@ -66,16 +84,21 @@ reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5�
 safety:
   u_min_v: -1.0                 # V, lowest amplifier input (datasheet: E-503 accepts -2 V)
   u_max_v: 10.0                 # V, highest amplifier input (E-503 gain 10: 100 V at the piezo)
-  slew_v_per_s: 2000.0          # V/s at the amplifier input (assumed: 0.1 V per sample at 20 kHz)
+  slew_v_per_s: 5000.0          # V/s at the amplifier input (assumed: 0.25 V per sample at 20 kHz; a 40 µm, 100 Hz sine needs 2500)
   sensor_min_v: -1.0            # V, trip below (E-509 0-10 V over the travel)
   sensor_max_v: 9.99            # V, trip above (the AI clips at 10 V)
   max_late_in_row: 10           # samples missed in a row before a trip (PREEMPT_RT rig)
   max_late_per_s: 2000          # samples late within one second before a trip (10 %)
   ramp_down_s: 0.05             # s, every exit ramps the output to 0 V over this time
+  max_error_nm: 10000.0         # nm, following-error trip: |e| above this ... (10 % of the stroke)
+  max_error_s: 0.005            # s, ... for this long (servo off on motion error)
+  max_u_hf_rms_v: 0.1           # V, oscillation trip: the command's rms above 1 kHz (10 x the tuning's quiet bound)
+  u_hf_window_s: 0.02           # s, window of that rms
 
 stage:                          # the simulated rig (sim backend and the fake NI-DAQmx driver)
   substeps: 2                   # integration steps per sample
   seed: 1                       # noise seed
+  extra_delay_samples: 0        # samples of AO delay beyond HWTSP's one (the tuning's family adds one)
   amplifier:                    # PI E-503
     gain: 10.0                  # V/V (datasheet)
     output_min_v: -20.0         # V (datasheet)
@@ -134,3 +157,16 @@ experiment:
   derivatives_band_hz: 10.0     # Hz, band of the true derivatives (the low-pass differentiator's q/2π)
   derivatives_xi: 1.0e7         # ξ of that observer (paper)
   derivatives_time_unit_s: 0.3  # s, observer time unit for the derivatives experiment (NOTES §2)
+
+identify:                       # piezo-rt identify: open loop around an operating point (safe defaults)
+  operating_point_v: 2.0        # V at the amplifier input (20 µm on this stage)
+  amplitude_v: 0.05             # V rms of the multi-sine
+  f_min_hz: 5.0                 # Hz, lowest line and line spacing
+  f_max_fraction: 0.45          # highest line / sample rate
+  lines: 100                    # log-spaced lines (at least 50 distinct after rounding)
+  periods: 8                    # measured periods (one more discarded)
+  triangle_hz: 1.0              # Hz, hysteresis triangles (paper: 1 Hz)
+  minor_span_nm: 625.0          # nm, span of the minor loop (paper: 625 nm)
+  large_min_v: 0.5              # V, bottom of the large loop
+  large_max_v: 8.0              # V, top of the large loop (lowered to stay inside the sensor's range)
+  creep_s: 2.0                  # s, hold at the operating point for the creep

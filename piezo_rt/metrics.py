@@ -33,10 +33,16 @@ def window(t_s, t0_s, t1_s=np.inf):
 
 # ---- what e_rms hides: slew limiting, the command's high-frequency content, the error's spectrum, limit cycles
 #: the limit-cycle rule (README, "What e_rms hides"): a line of the error that the reference does not explain,
-#: this large (amplitude, nm) ...
+#: this large (amplitude, nm), or this fraction of the reference's span if that is larger (the creep and the
+#: hysteresis let a large motion's error drift from one period to the next) ...
 LC_LINE_NM = 5.0
+LC_LINE_FRACTION = 1e-3
 #: ... above this frequency (Hz; below it creep and drift) ...
 LC_MIN_HZ = 10.0
+#: ... and standing this many times above the median of its neighbourhood (a line, not the bump of a
+#: lightly damped mode that the sensor's noise drives)
+LC_PEAK_RATIO = 10.0
+_LC_NEIGHBOURS = 30
 #: ... or this fraction of the samples slew-limited
 LC_SLEW_FRACTION = 0.01
 #: the transient after missed samples is not a limit cycle: this long after each is left out of the verdict (s)
@@ -80,10 +86,19 @@ def u_hf_rms(u, period_s, f_hz=U_HF_HZ):
     return float(np.sqrt(2.0 * np.sum(np.abs(U[f > f_hz]) ** 2)) / u.size)
 
 
-def peak_line(x, period_s, f_min_hz=0.0):
-    """``(f_hz, amplitude)`` of the largest line of ``x`` above ``f_min_hz``."""
+def peak_line(x, period_s, f_min_hz=0.0, peak_ratio=0.0):
+    """``(f_hz, amplitude)`` of the largest line of ``x`` above ``f_min_hz``.
+
+    With ``peak_ratio``, only a bin that stands that many times above the median of its
+    neighbourhood (``±30`` bins, the window's main lobe left out) counts as a line.
+    """
     f, a = amplitude_spectrum(x, period_s)
     m = f > f_min_hz
+    if peak_ratio and a.size:
+        pad = np.pad(a, _LC_NEIGHBOURS, mode="edge")
+        w = np.lib.stride_tricks.sliding_window_view(pad, 2 * _LC_NEIGHBOURS + 1)
+        side = np.concatenate([w[:, :_LC_NEIGHBOURS - 2], w[:, _LC_NEIGHBOURS + 3:]], axis=1)
+        m &= a >= peak_ratio * np.median(side, axis=1)
     if not np.any(m):
         return 0.0, 0.0
     i = int(np.argmax(np.where(m, a, -1.0)))
@@ -112,11 +127,12 @@ def non_synchronous(e, period_s, reference_period_s):
     return seg
 
 
-def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None):
+def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, span_nm=0.0):
     """The figures a loop is judged by over a steady-state window (every experiment row and run summary).
 
     ``disturbed`` marks samples that follow missed clock edges (:func:`after`):
-    the verdict leaves them out, the other figures do not.
+    the verdict leaves them out, the other figures do not. ``span_nm``: the
+    reference's peak-to-peak span over the window.
 
     Returns
     -------
@@ -124,9 +140,11 @@ def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None):
         ``e_rms_nm``, ``e_mean_nm``, ``slew_limited_fraction``, ``u_hf_rms_v``,
         ``error_peak_hz``/``error_peak_nm`` (the error's dominant line),
         ``oscillation_hz``/``oscillation_nm`` (the dominant line of its
-        non-synchronous part, :func:`non_synchronous`), and ``limit_cycle``:
+        non-synchronous part, :func:`non_synchronous`, standing
+        :data:`LC_PEAK_RATIO` above its neighbourhood), and ``limit_cycle``:
         true when more than :data:`LC_SLEW_FRACTION` of the samples are
-        slew-limited or the oscillation line exceeds :data:`LC_LINE_NM`.
+        slew-limited or the oscillation line exceeds :data:`LC_LINE_NM` or
+        :data:`LC_LINE_FRACTION` of ``span_nm``, whichever is larger.
     """
     e = np.asarray(e_nm, dtype=float)
     slewed = np.asarray(slewed, dtype=bool)
@@ -135,9 +153,9 @@ def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None):
     f_pk, a_pk = peak_line(e, period_s)
     rem = non_synchronous(e, period_s, reference_period_s)
     rem = rem * quiet[e.size - rem.size:]
-    f_os, a_os = peak_line(rem, period_s, LC_MIN_HZ)
+    f_os, a_os = peak_line(rem, period_s, LC_MIN_HZ, LC_PEAK_RATIO)
     slew_quiet = slew_limited_fraction(slewed[quiet])
     return {"e_rms_nm": e_rms(e), "e_mean_nm": float(np.mean(e)) if e.size else float("nan"),
             "slew_limited_fraction": slew, "u_hf_rms_v": u_hf_rms(u_v, period_s),
             "error_peak_hz": f_pk, "error_peak_nm": a_pk, "oscillation_hz": f_os, "oscillation_nm": a_os,
-            "limit_cycle": bool(slew_quiet > LC_SLEW_FRACTION or a_os > LC_LINE_NM)}
+            "limit_cycle": bool(slew_quiet > LC_SLEW_FRACTION or a_os > max(LC_LINE_NM, LC_LINE_FRACTION * span_nm))}

@@ -96,7 +96,8 @@ def test_stalls_of_1_to_8_ms_resume_without_exciting_the_resonance(faults):
     resumed = np.nonzero(r.flags & cl.FLAG_RESUME)[0]
     assert len(resumed) == (1 if faults.startswith("missed") else int(faults.rsplit(":", 1)[1]))
     # 20 ms after each stall the error is back to what it is without stalls
-    base = metrics.e_rms(simulate(c, 3.0).e_nm[r.window(1.0, 3.0)])
+    r0 = simulate(c, 3.0)
+    base = metrics.e_rms(r0.e_nm[r0.window(1.0, 3.0)])
     for k in resumed:
         tail = r.e_nm[k + 400:k + 800]
         assert metrics.e_rms(tail) < 3.0 * base + 5.0, (k, metrics.e_rms(tail), base)

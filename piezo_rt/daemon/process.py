@@ -317,7 +317,8 @@ class Daemon:
         judged = metrics.judge(e[ok], rows[ok, tl.F_U_V], (flags & cl.FLAG_SLEW) != 0, self.cfg.period_s,
                                self._reference_period_s(),
                                disturbed=metrics.after((flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0,
-                                                       self.cfg.period_s))
+                                                       self.cfg.period_s),
+                               span_nm=float(np.ptp(rows[ok, tl.F_YR_NM])) if ok.any() else 0.0)
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
                                            "oscillation_hz", "oscillation_nm", "limit_cycle")})
         return out

@@ -38,7 +38,7 @@ def run_duration(cfg):
 
 
 # ----------------------------------------------------------------- stage figures
-def _open_loop_response(cfg, u_v, noise=False):
+def open_loop_response(cfg, u_v, noise=False):
     """AI volts of the simulated stage driven open loop by the command samples ``u_v``."""
     c = cfg if noise else C.replace(cfg, **{"stage.sensor.noise_nm_rms": 0.0})
     model = stg.build(c.stage, c.daq, c.period_s)
@@ -70,7 +70,7 @@ def hysteresis_percent(cfg, span_nm, freq_hz=1.0):
     n_per = int(round(1.0 / (freq_hz * T)))
     t = np.arange(3 * n_per) * T
     u = 0.5 * u_span * (1 - np.cos(2 * np.pi * freq_hz * t))
-    y = _open_loop_response(cfg, u) * a.sensor.nm_per_v
+    y = open_loop_response(cfg, u) * a.sensor.nm_per_v
     # the response appears two samples later (AO delay + AI edge): align
     u_l, y_l = u[-n_per - 2:-2], y[-n_per:]
     half = n_per // 2
@@ -260,7 +260,9 @@ def band_limited_derivatives(x, period_s, band_hz, orders=4):
 def derivatives(cfg):
     """Fig. 7 against Fig. 8: derivative estimates of the noisy 1 Hz tracking error.
 
-    The error is that of the 1 Hz tracking run (noise on). The truth is what
+    The error is that of the 1 Hz tracking run (noise on) of the paper's law,
+    eq. (27) alone (the config's observer and gains, law ``boundary_layer``,
+    no feedforward), as the paper's figures show it. The truth is what
     the simulator knows: the noise-free error (before sensor noise and AI
     quantisation), and its derivatives of its deterministic, periodic part below
     ``experiment.derivatives_band_hz``, by spectral differentiation over the
@@ -270,7 +272,8 @@ def derivatives(cfg):
     recovers and the control does not need; both estimators are scored against
     the same truth.
     """
-    c = sine_config(cfg, [1.0])
+    c = sine_config(C.replace(cfg, **{"controller.law": "boundary_layer", "controller.feedforward.enabled": False}),
+                    [1.0])
     r = Simulation(c).run(run_duration(c))
     tau = cfg.experiment.derivatives_time_unit_s
     ltr, lpf = estimate_derivatives(cfg, r.e_nm, tau)

@@ -8,15 +8,16 @@
 2. A candidate is admitted only if the linearised loop on the model has a gain
    margin of at least :data:`GM_MIN_DB` and a phase margin of at least
    :data:`PM_MIN_DEG`, and the loop is stable with :data:`MEMBER_GM_MIN_DB` of
-   gain margin on every member of the family (:func:`piezo_rt.tools.margins.family`).
+   gain margin and a peak sensitivity below :data:`MEMBER_MAX_SENSITIVITY` on
+   every member of the family (:func:`piezo_rt.tools.margins.family`).
 3. Its score is the worst multi-sine e_rms over the family, from nonlinear runs
    of the hard loop; a run that trips, limit-cycles (:func:`piezo_rt.metrics.judge`)
    or, on the model, carries more than :data:`U_HF_QUIET_V` rms above 1 kHz
    scores infinity.
 4. Search: Sobol points screened by the linear checks, the best few scored,
-   Nelder-Mead from the best, on every core.
+   Nelder-Mead from the best two, on every core.
 5. The winner must also take steps of 1, 3 and 10 µm and a full-stroke triangle
-   on every member without a trip or a limit cycle; else the next best.
+   (:func:`stroke_nm`) on every member without a trip or a limit cycle; else the next best.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from .experiments import MULTISINE_HZ, run_duration, sine_config, steady_window
 GM_MIN_DB = 6.0            #: gain margin of the linearised loop on the model
 PM_MIN_DEG = 40.0          #: phase margin of the linearised loop on the model
 MEMBER_GM_MIN_DB = 1.0     #: gain margin every family member keeps
+MEMBER_MAX_SENSITIVITY = 4.0   #: and its peak sensitivity |1/(1+L)| (12 dB): no closed-loop pole near the unit circle
 U_HF_QUIET_V = 0.01        #: the command's rms above 1 kHz on the model (100 mV at the piezo)
 STEPS_NM = (1000.0, 3000.0, 10000.0)
 NOTCH_DEPTH_DB = 20.0
@@ -63,10 +65,10 @@ def space(cfg, fixed_filters=False):
     fn = cfg.stage.mechanics.resonance_hz
     notch = [] if fixed_filters else [Param("filters.notch_width_hz", 0.2 * fn, 2.0 * fn)]
     if law == "pi":
-        return [Param("controller.pi.kp_v_per_nm", 1e-7, 1e-3), Param("controller.pi.ki_v_per_nm_s", 1e-4, 10.0)] \
+        return [Param("controller.pi.kp_v_per_nm", 1e-10, 1e-3), Param("controller.pi.ki_v_per_nm_s", 1e-4, 10.0)] \
             + notch
     smc = [Param("controller.time_unit_s", 2e-5, 3e-3), Param("observer.xi", 1e2, 1e10),
-           Param("observer.alpha", 1e-3, 1e6), Param("gain", 1e-9, 1e-3)]
+           Param("observer.alpha", 1e-3, 1e9), Param("gain", 1e-9, 1e-3)]
     if law == "tracking_smc":
         smc.append(Param("controller.ki_v_per_nm_s", 1e-4, 10.0))
     if law not in ("tracking_smc", "boundary_layer"):
@@ -170,8 +172,11 @@ class LinearScreen:
                 info.update(gain_margin_db=m["gain_margin_db"], phase_margin_deg=m["phase_margin_deg"],
                             crossover_hz=m["crossover_hz"], spectral_radius=rad)
                 violation += max(0.0, GM_MIN_DB - m["gain_margin_db"]) + max(0.0, PM_MIN_DEG - m["phase_margin_deg"])
-            violation += 100.0 * max(0.0, rad - 0.9999) + max(0.0, MEMBER_GM_MIN_DB - m["gain_margin_db"])
+            s_peak = float(np.max(np.abs(1.0 / (1.0 - K * P))))
+            violation += (100.0 * max(0.0, rad - 0.9999) + max(0.0, MEMBER_GM_MIN_DB - m["gain_margin_db"])
+                          + max(0.0, np.log(s_peak / MEMBER_MAX_SENSITIVITY)))
             info.setdefault("member_gm_db", {})[name] = m["gain_margin_db"]
+            info.setdefault("member_sensitivity_peak", {})[name] = s_peak
         S = 1.0 / (1.0 - K * self.P[0])               # sensitivity e/d on the model (L = -K P)
         info["sensitivity_50_100hz"] = float(np.max(np.abs(np.interp([50.0, 100.0], self.f, np.abs(S)))))
         info["violation"] = violation
@@ -186,22 +191,34 @@ def _run(job):
         c = sine_config(cfg, MULTISINE_HZ)
         t0, t1 = steady_window(c)
         return simulate(c, run_duration(c)).judge(t0, t1)
-    if kind == "step":            # from rest to arg nm at 0.05 s; judged after 0.25 s
+    if kind == "step":            # from rest to arg nm at 0.05 s; judged over 2 s after 0.25 s
         c = C.replace(cfg, **{"reference.kind": "step", "reference.offset_nm": 0.0, "reference.amplitude_nm": arg,
                               "reference.step_time_s": 0.05})
-        return simulate(c, 0.5).judge(0.25, 0.5)
-    # full-stroke triangle: 0 to arg nm and back at 1 Hz; judged over two whole periods after the first
-    c = C.replace(cfg, **{"reference.kind": "triangle", "reference.freqs_hz": [1.0], "reference.offset_nm": arg / 2,
-                          "reference.amplitude_nm": arg / 2, "reference.phase_rad": 1.5 * math.pi})
+        return simulate(c, 2.25).judge(0.25, 2.25)
+    # full-stroke triangle over arg = (low, high) nm at 1 Hz; judged over two whole periods after the first
+    lo, hi = arg
+    c = C.replace(cfg, **{"reference.kind": "triangle", "reference.freqs_hz": [1.0],
+                          "reference.offset_nm": (lo + hi) / 2, "reference.amplitude_nm": (hi - lo) / 2,
+                          "reference.phase_rad": 1.5 * math.pi})
     return simulate(c, 3.0).judge(1.0, 3.0)
 
 
-def stroke_nm(cfg, fraction=0.9):
-    """The stage's reachable stroke: ``fraction`` of ``u_max`` through its static gain, inside the sensor's range."""
+def stroke_nm(cfg, margin=0.05):
+    """``(low, high)``: the positions the stage can hold under the output limits, ``margin`` of the span inside.
+
+    From a slow open-loop sweep of the noise-free stage, 0 V → ``u_max`` → ``u_min`` → ``u_max``: the
+    hysteresis keeps a descending stage above its start, so the lowest position is the descending
+    branch's at ``u_min``; the highest is ``u_max``'s, inside the sensor's range.
+    """
+    from .experiments import open_loop_response
     s = cfg.safety
-    reach = model.static_gain_nm_per_v(cfg) * s.u_max_v
-    sensor = (s.sensor_max_v - cfg.stage.sensor.offset_v) * cfg.sensor.nm_per_v
-    return fraction * min(reach, sensor)
+    n = int(0.5 / cfg.period_s)
+    u = np.concatenate([np.linspace(0.0, s.u_max_v, n), np.linspace(s.u_max_v, s.u_min_v, 2 * n),
+                        np.linspace(s.u_min_v, s.u_max_v, 2 * n)])
+    y = open_loop_response(cfg, u) * cfg.sensor.nm_per_v
+    sensor = [(v - cfg.stage.sensor.offset_v) * cfg.sensor.nm_per_v for v in (s.sensor_min_v, s.sensor_max_v)]
+    lo, hi = max(float(y[n:].min()), sensor[0]), min(float(y.max()), sensor[1])
+    return lo + margin * (hi - lo), hi - margin * (hi - lo)
 
 
 class Runner:
@@ -242,8 +259,9 @@ def verify(cand, members, runner):
         for a in STEPS_NM:
             jobs.append(("step", mc, a))
             names.append(f"{name}: step {a / 1000:g} µm")
-        jobs.append(("triangle", mc, stroke_nm(mc)))
-        names.append(f"{name}: triangle 0-{stroke_nm(mc) / 1000:.0f} µm")
+        lo, hi = stroke_nm(mc)
+        jobs.append(("triangle", mc, (lo, hi)))
+        names.append(f"{name}: triangle {lo / 1000:.0f}-{hi / 1000:.0f} µm")
     rows = runner.map(jobs)
     for n, r in zip(names, rows):
         r["test"] = n
@@ -251,7 +269,7 @@ def verify(cand, members, runner):
 
 
 # ------------------------------------------------------------------ the search
-def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=120, seed=0, fixed_filters=False):
+def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed=0, fixed_filters=False, n_starts=2):
     """Tune ``cfg``'s law for its ``stage:``. Returns ``(tuned config, report dict)``.
 
     ``fixed_filters`` keeps the config's notch filters instead of placing one at the resonance and
@@ -303,10 +321,12 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=120, see
 
         for _, x in admitted[:n_score]:
             objective(x)
-        start = min(seen, key=lambda s: s[0])[1]
-        res = optimize.minimize(objective, np.array(start), method="Nelder-Mead",
-                                options=dict(maxiter=maxiter, xatol=0.02, fatol=0.1))
-        objective(res.x)
+        starts = [s[1] for s in sorted(seen, key=lambda s: s[0])[:n_starts] if math.isfinite(s[0])]
+        for i, start in enumerate(starts):       # Nelder-Mead is local: from the best few scored points
+            log(f"Nelder-Mead {i + 1} of {len(starts)}")
+            res = optimize.minimize(objective, np.array(start), method="Nelder-Mead",
+                                    options=dict(maxiter=maxiter, xatol=0.02, fatol=0.1))
+            objective(res.x)
         for v, x, info, rows in sorted(seen, key=lambda s: s[0]):
             if not math.isfinite(v):
                 break
