@@ -64,7 +64,7 @@ def test_a_line_off_the_harmonics_of_a_1hz_reference_is_flagged(f_line):
 @pytest.mark.parametrize("f_ref", [1.0, 10.0])
 def test_a_10nm_line_at_1300hz_is_flagged_on_the_papers_references(f_ref):
     j = _judge(_tracking_error(f_ref) + LINE, 1 / f_ref)
-    assert j["limit_cycle"]
+    assert j["limit_cycle"], (j["oscillation_hz"], j["oscillation_nm"])
 
 
 def test_limit_cycle_by_slew_fraction():
