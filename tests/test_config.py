@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import re
+
 import pytest
 
 from piezo_rt import config as C
@@ -161,9 +163,10 @@ def test_configs_are_frozen():
 
 def test_replace_validates():
     cfg = C.load(CONFIGS / "sim.yaml")
+    before = cfg.controller.rho2
     c2 = C.replace(cfg, **{"controller.rho2": 0.5, "reference.freqs_hz": [10.0, 50.0]})
-    assert c2.controller.rho2 == 0.5 and c2.reference.freqs_hz == (10.0, 50.0)
-    assert cfg.controller.rho2 == 1.0                     # the original is untouched
+    assert c2.controller.rho2 == 0.5 and c2.reference.freqs_hz == (10.0, 50.0) and before != 0.5
+    assert cfg.controller.rho2 == before                  # the original is untouched
     with pytest.raises(C.ConfigError, match=r"^controller\.rho2:.*\[0, 20\]"):
         C.replace(cfg, **{"controller.rho2": -1.0})
     with pytest.raises(C.ConfigError, match=r"^controller\.nope: unknown key"):
@@ -183,12 +186,13 @@ def _cli(*args):
 @pytest.mark.parametrize("text,needle", [
     ("safety:\n  u_max_v: 15\n", "safety.u_max_v"),
     ("stage:\n  mechanics:\n    bogus: 1\n", "stage.mechanics.bogus"),
-    ("observer:\n  method: euler\n", "unstable"),   # sim.yaml's observer at 20 kHz: euler diverges
+    ("observer:\n  method: euler\n", "unstable"),   # sim.yaml's observer, 50 times faster, at 20 kHz: euler diverges
 ])
 def test_cli_check_bad_config_exits_2(tmp_path, text, needle):
     if needle == "unstable":
         text = (CONFIGS / "sim.yaml").read_text().replace("method: bilinear", "method: euler")
-        assert "method: euler" in text
+        text = re.sub(r"(?m)^  time_unit_s: \S+", "  time_unit_s: 1.5e-5", text)
+        assert "method: euler" in text and "time_unit_s: 1.5e-5" in text
     p = _write(tmp_path, text, "BAD.yaml")
     res = _cli("check", p)
     assert res.returncode == 2, res.stderr

@@ -14,9 +14,10 @@ from piezo_rt import config as C
 from piezo_rt.control import controller as ctl
 from piezo_rt.control import safety
 from piezo_rt.control import layout as L
+from plain import PLAIN  # noqa: E402 (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = C.load(ROOT / "configs" / "sim.yaml")
+BASE = PLAIN
 T = BASE.period_s
 #: a layer small enough for the boundary-layer law to be non-linear at these errors, and every gain non-zero
 LAWCFG = {"controller.rho1": 2e-7, "controller.rho2": 0.5, "controller.eps": 3000.0, "controller.ki_v_per_nm_s": 0.02,

@@ -53,7 +53,7 @@ def test_presets_have_their_margins_on_the_model(cfg):
 
 @pytest.mark.parametrize("cfg", [SIM, PI], ids=["tracking_smc", "pi"])
 def test_presets_hold_the_family_without_a_trip_or_a_limit_cycle(cfg):
-    res = E.robustness(cfg)
+    res = tuning.robustness(cfg)
     assert not res["tripped"] and not res["limit_cycle"], [(r["member"], r["trip"], r["limit_cycle"])
                                                           for r in res["rows"]]
     assert all(r["stable"] for r in res["rows"])

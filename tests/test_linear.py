@@ -19,9 +19,10 @@ from piezo_rt.plant import model
 from piezo_rt.runtime import loop
 from piezo_rt.runtime import simdaq as sd
 from piezo_rt.runtime import telemetry as tl
+from plain import PLAIN  # noqa: E402 (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = C.replace(C.load(ROOT / "configs" / "sim.yaml"), **{"daq.clock": "virtual"})
+BASE = C.replace(PLAIN, **{"daq.clock": "virtual"})
 T = BASE.period_s
 NOTCH = {"filters.notch_hz": [700.0], "filters.notch_depth_db": [20.0], "filters.notch_width_hz": [200.0]}
 CONTROLLERS = {
@@ -160,14 +161,23 @@ def test_closed_loop_poles_equal_python_controls_feedback():
     np.testing.assert_allclose(ours, theirs, rtol=1e-7, atol=1e-9)
 
 
+#: the previous session's tuned eq. (27) (git 9123409), unstable at the stage's large-signal gain (issue 8)
+OLD = C.replace(BASE, **{"controller.law": "boundary_layer", "controller.time_unit_s": 0.00019255984956668626,
+                         "observer.xi": 890124.1406724314, "observer.alpha": 492.0032646749317,
+                         "controller.eps": 176664.5995449269, "controller.rho2": 1.0, "controller.rho1": 0.0,
+                         "controller.ki_v_per_nm_s": 0.0, "controller.feedforward.enabled": False,
+                         "filters.notch_hz": [], "filters.notch_depth_db": [], "filters.notch_width_hz": [],
+                         "safety.slew_v_per_s": 2000.0})
+
+
 def test_closed_loop_poles_predict_the_simulated_loop():
-    """sim.yaml on the stage's linear part (hysteresis none: its large-signal gain): the model has a pole
+    """The old tuning on the stage's linear part (hysteresis none: its large-signal gain): the model has a pole
     outside the unit circle near 2.55 kHz, and the simulated loop rings there; at a quarter of ρ2 both are quiet."""
     results = []
-    for rho2 in (BASE.controller.rho2, BASE.controller.rho2 / 4):
-        cfg = C.replace(BASE, **{"stage.piezo.hysteresis.model": "none", "controller.rho2": rho2})
+    for rho2 in (OLD.controller.rho2, OLD.controller.rho2 / 4):
+        cfg = C.replace(OLD, **{"stage.piezo.hysteresis.model": "none", "controller.rho2": rho2,
+                                "safety.max_u_hf_rms_v": 20.0})
         p = linear.closed_loop_poles(model.linear_model(cfg), linear.linear_controller(cfg))
-        p = p[np.abs(p - 1.0) > 1e-9]                    # the dead integral state of a law without one
         worst = p[np.argmax(np.abs(p))]
         r = loop.SimulatedRun(cfg, 12000, ring=tl.Ring(14000))
         r()
@@ -180,10 +190,6 @@ def test_closed_loop_poles_predict_the_simulated_loop():
     assert rad1 < 1.0 and uhf1 < 0.01
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "linear_controller keeps the integral state for every law; with k_I = 0 (boundary_layer) it is I+ = I, an "
-    "uncontrollable, unobservable eigenvalue of exactly 1, so closed_loop_poles reports a spectral radius of 1.0 "
-    "for a loop that is stable (rest of the spectrum 0.989 here) and margins.analyse says stable=False"))
 def test_a_stable_boundary_layer_loop_has_its_poles_inside_the_unit_circle():
     cfg = C.replace(BASE, **{"controller.rho2": 0.01})
     p = linear.closed_loop_poles(model.linear_model(cfg), linear.linear_controller(cfg))

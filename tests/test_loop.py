@@ -26,9 +26,10 @@ from piezo_rt.runtime import clock, daqmx
 from piezo_rt.runtime import layout as rl
 from piezo_rt.runtime import loop
 from piezo_rt.runtime import telemetry as tl
+from plain import PLAIN  # noqa: E402 (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = C.replace(C.load(ROOT / "configs" / "sim.yaml"), **{"daq.clock": "virtual", "safety.ramp_down_s": 0.002})
+BASE = C.replace(PLAIN, **{"daq.clock": "virtual", "safety.ramp_down_s": 0.002})
 T = BASE.period_s
 RAMP_N = 40                                # 2 ms at 20 kHz
 
@@ -102,7 +103,7 @@ def test_missed_edges_advance_t_s_and_the_reference():
     c = r.ctl
     assert c[rl.C_TRIP] == cl.TRIP_NONE
     assert c[rl.C_LATE] == 1 and c[rl.C_RESUMES] == 1
-    assert c[rl.C_MISSED] == 1 + m                            # the late cycle's IO_LATE: itself plus the missed edges
+    assert c[rl.C_MISSED] == m                                # the edges that passed without a sample
     assert c[rl.C_EDGES] - c[rl.C_SAMPLES] == m               # edges that passed without a loop sample
     assert c[rl.C_RAMP_START] == 3000 - m                     # the run ends on its edge count, not its samples
     np.testing.assert_array_equal(d[:, F["k"]], np.arange(k))           # telemetry k stays contiguous
@@ -132,7 +133,7 @@ def test_repeated_stalls_trip_the_late_per_second_rate():
     r, k, d = _run(20000, faults="stalls@100:4:100:20", cfg=cfg)   # 5 late edges every 100 cycles
     assert r.ctl[rl.C_TRIP] == cl.TRIP_LATE_RATE
     assert r.ctl[rl.C_RAMP_START] == 100 + 9 * 100                   # the 10th stall: 50 late edges
-    assert r.ctl[rl.C_LATE] == 10 and r.ctl[rl.C_MISSED] == 50      # the ramp ends before the next stall
+    assert r.ctl[rl.C_LATE] == 10 and r.ctl[rl.C_MISSED] == 40      # the ramp ends before the next stall
 
 
 @pytest.mark.parametrize("fault, trip", [("nan@700", cl.TRIP_NAN), ("range@700", cl.TRIP_SENSOR_RANGE)])
@@ -265,7 +266,7 @@ def test_daq_warnings_are_counted_not_tripped():
     assert s.ctl[rl.C_TRIP] == 0 and k == 100 + RAMP_N + 1
     assert s.ctl[rl.C_WARNINGS] == 3 and s.ctl[rl.C_LAST_WARNING] == 209801
     assert s.ctl[rl.C_DAQ_ERRORS] == 0
-    assert s.ctl[rl.C_LATE] == 1 and s.ctl[rl.C_MISSED] == 1 and _flags(s.data)[3] & cl.FLAG_LATE
+    assert s.ctl[rl.C_LATE] == 1 and s.ctl[rl.C_MISSED] == 0 and _flags(s.data)[3] & cl.FLAG_LATE
 
 
 @pytest.mark.parametrize("where", ["wait", "read", "write"])
@@ -310,7 +311,7 @@ def test_daqmx_late_flag_with_missed_edges():
     """isLate from the driver and the edges missed from the clock: the late count, like the simulator's."""
     s = Scripted(100).at(10, late=1)
     s()
-    assert s.ctl[rl.C_LATE] == 1 and s.ctl[rl.C_MISSED] == 1 and s.ctl[rl.C_RESUMES] == 0
+    assert s.ctl[rl.C_LATE] == 1 and s.ctl[rl.C_MISSED] == 0 and s.ctl[rl.C_RESUMES] == 0
 
 
 # ------------------------------------------------------------------------------------- parameter double buffer

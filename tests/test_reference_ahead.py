@@ -55,10 +55,6 @@ def test_slewed_step_moves_at_the_slew_rate_from_its_sample():
     assert y[-1] == 150.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "reference_ahead of a slewed step returns the present value, whatever ahead_s: on the ramp of a 10 nm/sample "
-    "slewed step the feedforward's preview of 5 samples reads 120 nm where the reference will be at 170 nm "
-    "(the unslewed step and every other kind look ahead)"))
 def test_reference_ahead_of_a_slewed_step_looks_ahead():
     rp = ref.make_params("step", 100.0, 500.0, [], 0.0, T, slew_nm_s=2e5, step_time_s=0.01, step_slewed=True)
     rs = ref.make_state(rp)

@@ -102,10 +102,6 @@ def test_late_per_second_a_stall_counts_its_edges():
     assert safety.check_input(lp, ss, 0.0, 6) == L.TRIP_LATE_RATE    # 4 + 6 in the same second
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "check_input resets the one-second window before it checks it: with safety.max_late_per_s = 1 at 1 kHz a "
-    "single late sample at edge 998 or 999 of the window is never tripped (at edges 0..997 it is), because "
-    "SS_WINDOW_LEFT reaches 0 in that call and SS_LATE_WINDOW is zeroed before the comparison"))
 @pytest.mark.parametrize("pos", [998, 999])
 def test_late_per_second_a_late_sample_closing_the_window_still_counts(pos):
     lp = _lp(1e-3, max_late_per_s=1)
@@ -114,11 +110,6 @@ def test_late_per_second_a_late_sample_closing_the_window_still_counts(pos):
     assert trips[pos] == L.TRIP_LATE_RATE
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the window is consumed by 1 + late edges per cycle, but a late cycle takes late edges of the clock (the hard "
-    "loop: edge += 1 + (late - 1)); so a late sample without missed edges shortens the window by one edge: after "
-    "9 late cycles at 1 kHz the window closes at edge 990 instead of 1000, and 9 + 9 late samples inside the first "
-    "second (edges 0-8 and 991-999) do not trip max_late_per_s = 10"))
 def test_late_per_second_window_is_one_second_of_clock_edges():
     lp = _lp(1e-3, max_late_per_s=10)
     ss = safety.new_state(lp)

@@ -12,9 +12,10 @@ from piezo_rt import config as C
 from piezo_rt.plant import stage as stg
 from piezo_rt.runtime import simdaq as sd
 from piezo_rt.runtime.layout import IO_EDGE_NS, IO_LATE, IO_STATUS
+from plain import PLAIN  # noqa: E402 (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = C.replace(C.load(ROOT / "configs" / "sim.yaml"), **{"daq.clock": "virtual"})
+BASE = C.replace(PLAIN, **{"daq.clock": "virtual"})
 T = BASE.period_s
 
 

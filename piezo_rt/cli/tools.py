@@ -141,7 +141,8 @@ def cmd_experiment(args):
     if args.name == "table1":
         res = E.table1(cfg, args.amplitude_nm if args.amplitude_nm is not None else 312.5)
     else:
-        res = {"table2": E.table2, "derivatives": E.derivatives, "robustness": E.robustness}[args.name](cfg)
+        from ..tools import tuning
+        res = {"table2": E.table2, "derivatives": E.derivatives, "robustness": tuning.robustness}[args.name](cfg)
     if args.name == "derivatives":
         res["stage"] = E.stage_figures(cfg)
     if args.plot:

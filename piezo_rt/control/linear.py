@@ -43,7 +43,7 @@ def linear_controller(cfg, observer_design=None):
     """The linearised controller of ``cfg`` (laws tracking_smc, boundary_layer, pi).
 
     State: the observer's ``x`` (r), the last command (the α·u input), the
-    integral, two per notch. Built by stepping the exactly linear recursion on
+    integral (for a law with one), two per notch. Built by stepping the exactly linear recursion on
     unit vectors, so the matrices are the recursion's.
     """
     c = cfg.controller
@@ -60,27 +60,29 @@ def linear_controller(cfg, observer_design=None):
     law = c.law
     gain = c.rho1 + c.rho2 / c.eps
     ki = c.ki_v_per_nm_s if law == "tracking_smc" else (c.pi.ki_v_per_nm_s if law == "pi" else 0.0)
-    n = r + 2 + 2 * len(notches)
+    ni = 1 if ki else 0                              # no integral state without an integral (it would be a unit pole)
+    n = r + 1 + ni + 2 * len(notches)
     iu, ii = r, r + 1
+    nb = r + 1 + ni                                  # first notch state
 
     def step(x, e):
-        xo, u_last, integ = x[:r], x[iu], x[ii]
+        xo, u_last = x[:r], x[iu]
         ehat = d.Cd @ xo + d.Dd[:, 0] * e + d.Dd[:, 1] * u_last
         sigma = w @ ehat + lam[0] * e
-        integ = integ + ki * e * T
         u = (-c.pi.kp_v_per_nm * e if law == "pi" else -gain * sigma)
-        if ki:
-            u -= integ
         nx = np.zeros(n)
+        if ni:
+            integ = x[ii] + ki * e * T
+            u -= integ
+            nx[ii] = integ
         for j, (b0, b1, b2, a1, a2) in enumerate(notches):
-            s0, s1 = x[r + 2 + 2 * j], x[r + 3 + 2 * j]
+            s0, s1 = x[nb + 2 * j], x[nb + 1 + 2 * j]
             y = b0 * u + s0
-            nx[r + 2 + 2 * j] = b1 * u - a1 * y + s1
-            nx[r + 3 + 2 * j] = b2 * u - a2 * y
+            nx[nb + 2 * j] = b1 * u - a1 * y + s1
+            nx[nb + 1 + 2 * j] = b2 * u - a2 * y
             u = y
         nx[:r] = d.Ad @ xo + d.Bd[:, 0] * e + d.Bd[:, 1] * u_last
         nx[iu] = u
-        nx[ii] = integ
         return nx, u
 
     A, B = np.zeros((n, n)), np.zeros((n, 1))

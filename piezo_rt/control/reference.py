@@ -139,8 +139,9 @@ def reference_ahead(rp, rs, samples, ahead_s):
             acc += np.sin(rs[RS_PHASE0 + i] + 2.0 * np.pi * rp[RP_FREQ0 + i] * ahead_s)
         return off + amp * acc
     if kind == STEP:
-        if rp[RP_STEP_SLEWED] != 0.0:
-            return off + rs[RS_STEP_NM]
+        if rp[RP_STEP_SLEWED] != 0.0:      # ahead: where the slew takes it toward the target of then
+            target = amp if rs[RS_T_S] + ahead_s >= rp[RP_STEP_TIME_S] - 0.5 * rp[RP_PERIOD_S] else 0.0
+            return off + _slew(rs[RS_STEP_NM], target, rp[RP_SLEW_NM_S] * ahead_s)
         # half a sample of tolerance: the step lands on the sample nearest step_time_s
         return off + (amp if rs[RS_T_S] + ahead_s >= rp[RP_STEP_TIME_S] - 0.5 * rp[RP_PERIOD_S] else 0.0)
     if kind == TRIANGLE:

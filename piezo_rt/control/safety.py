@@ -29,20 +29,20 @@ def check_input(lp, ss, ai_v, late):
 
     ``late`` is the number of missed/late clocks the backend reported for this cycle.
     """
-    # missed-sample policy: N in a row, or M in a one-second window
+    # missed-sample policy: N in a row, or M in a one-second window of clock edges
     if late > 0:
         ss[SS_LATE_ROW] += late
         ss[SS_LATE_WINDOW] += late
     else:
         ss[SS_LATE_ROW] = 0.0
-    ss[SS_WINDOW_LEFT] -= 1.0 + late
-    if ss[SS_WINDOW_LEFT] <= 0.0:
-        ss[SS_WINDOW_LEFT] = np.floor(1.0 / lp[LP_T_S] + 0.5)
-        ss[SS_LATE_WINDOW] = 0.0
     if ss[SS_LATE_ROW] >= lp[LP_MAX_LATE_ROW]:
         return TRIP_LATE_ROW
     if ss[SS_LATE_WINDOW] >= lp[LP_MAX_LATE_PER_S]:
         return TRIP_LATE_RATE
+    ss[SS_WINDOW_LEFT] -= late if late > 0 else 1.0     # the edges this cycle took (HWTSP: 1 + missed)
+    if ss[SS_WINDOW_LEFT] <= 0.0:                       # the window closes after its last edge was counted
+        ss[SS_WINDOW_LEFT] = np.floor(1.0 / lp[LP_T_S] + 0.5)
+        ss[SS_LATE_WINDOW] = 0.0
     if ai_v != ai_v:
         return TRIP_NAN
     if ai_v < lp[LP_SENSOR_MIN_V] or ai_v > lp[LP_SENSOR_MAX_V]:

@@ -227,7 +227,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
                          cs[cl.CS_EHAT + 1], cs[cl.CS_EHAT + 2], cs[cl.CS_EHAT + 3], flags, lat_us)
         if late > 0:
             ctl[C_LATE] += 1
-            ctl[C_MISSED] += late
+            ctl[C_MISSED] += skipped            # clock edges that passed without a sample
         if not ramping and e == e and edge >= ctl[C_SETTLE_EDGES]:     # the run's e_rms, from sums kept here
             ctl[C_TRACK_N] += 1
             st[T_E2_SUM] += e * e

@@ -170,39 +170,6 @@ def table2(cfg):
             "paper": PAPER_TABLE2, "stage": stage_figures(cfg)}
 
 
-# ----------------------------------------------------------------- robustness
-def robustness(cfg, workers=None):
-    """The config's controller on the family of stages around its ``stage:`` (the tuning's family).
-
-    Each row: the linearised loop's margins and stability on that stage, and the
-    multi-sine run's figures (e_rms, slew-limited fraction, command above 1 kHz,
-    error peak, limit cycle, trip). Runs on every core.
-    """
-    from . import margins as M
-    from .tuning import Runner, with_stage
-    members = M.family(cfg)
-    law = cfg.controller.law
-    lin = law in ("tracking_smc", "boundary_layer", "pi")
-    runner = Runner(workers)
-    try:
-        rows = runner.map([("multisine", with_stage(cfg, c), None) for _, c in members])
-    finally:
-        runner.close()
-    out = []
-    for (name, c), row in zip(members, rows):
-        if lin:
-            m = M.analyse(with_stage(cfg, c))
-            row.update(gain_margin_db=m["gain_margin_db"], phase_margin_deg=m["phase_margin_deg"],
-                       stable=m["stable"])
-        row["member"] = name
-        row["e_percent"] = metrics.e_percent(row["e_rms_nm"])
-        out.append(row)
-    return {"experiment": "robustness", "law": law, "rows": out,
-            "worst_e_rms_nm": max(r["e_rms_nm"] for r in out),
-            "limit_cycle": bool(any(r["limit_cycle"] for r in out)),
-            "tripped": [r["member"] for r in out if r["trip"]], "stage": stage_figures(cfg)}
-
-
 # ----------------------------------------------------------------- Figs. 7-8
 def estimate_derivatives(cfg, e_nm, time_unit_s, xi=None):
     """Estimates of e, ė, ë, e⃛ (nm/s^k) from the sampled error ``e_nm``.

@@ -34,12 +34,13 @@ from scipy import optimize
 from scipy.stats import qmc
 
 from .. import config as C
+from .. import metrics
 from ..control import linear
 from ..control import filters
 from ..plant import model
 from ..runtime.offline import simulate
 from . import margins as M
-from .experiments import MULTISINE_HZ, run_duration, sine_config, steady_window
+from .experiments import MULTISINE_HZ, run_duration, sine_config, stage_figures, steady_window
 
 GM_MIN_DB = 6.0            #: gain margin of the linearised loop on the model
 PM_MIN_DEG = 40.0          #: phase margin of the linearised loop on the model
@@ -266,6 +267,37 @@ def verify(cand, members, runner):
     for n, r in zip(names, rows):
         r["test"] = n
     return not any(r["trip"] is not None or r["limit_cycle"] for r in rows), rows
+
+
+# ------------------------------------------------------------------ robustness
+def robustness(cfg, workers=None):
+    """The config's controller on the family of stages around its ``stage:`` (the tuning's family).
+
+    Each row: the linearised loop's margins and stability on that stage, and the
+    multi-sine run's figures (e_rms, slew-limited fraction, command above 1 kHz,
+    error peak, limit cycle, trip). Runs on every core.
+    """
+    members = M.family(cfg)
+    law = cfg.controller.law
+    lin = law in ("tracking_smc", "boundary_layer", "pi")
+    runner = Runner(workers)
+    try:
+        rows = runner.map([("multisine", with_stage(cfg, c), None) for _, c in members])
+    finally:
+        runner.close()
+    out = []
+    for (name, c), row in zip(members, rows):
+        if lin:
+            m = M.analyse(with_stage(cfg, c))
+            row.update(gain_margin_db=m["gain_margin_db"], phase_margin_deg=m["phase_margin_deg"],
+                       stable=m["stable"])
+        row["member"] = name
+        row["e_percent"] = metrics.e_percent(row["e_rms_nm"])
+        out.append(row)
+    return {"experiment": "robustness", "law": law, "rows": out,
+            "worst_e_rms_nm": max(r["e_rms_nm"] for r in out),
+            "limit_cycle": bool(any(r["limit_cycle"] for r in out)),
+            "tripped": [r["member"] for r in out if r["trip"]], "stage": stage_figures(cfg)}
 
 
 # ------------------------------------------------------------------ the search
