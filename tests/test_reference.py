@@ -30,7 +30,7 @@ def test_sine_matches_eq25(f):
 def test_reference_value_does_not_advance():
     rp = ref.make_params("sine", 312.5, 312.5, [10.0], 1.5 * math.pi, T)
     rs = ref.make_state(rp)
-    ref.reference_advance(rp, rs)
+    ref.reference_advance(rp, rs, NOSAMP)
     a = ref.reference_value(rp, rs, NOSAMP)
     assert ref.reference_value(rp, rs, NOSAMP) == a
     assert ref.reference_step(rp, rs, NOSAMP) == a

@@ -1,10 +1,18 @@
 """Reference trajectories: the eq. (25) sine, the multi-sine y_m, step,
-triangle and samples from a file.
+triangle and sampled trajectories (a file, or uploaded at run time).
 
 A reference is a parameter vector ``rp`` (changeable between two samples, see
 :mod:`piezo_rt.runtime.loop`) and a state vector ``rs`` advanced by :func:`reference_step`.
 Phase is accumulated, so a change of frequency is continuous; a change of
 amplitude or offset is slewed at ``RP_SLEW_NM_S`` (bumpless).
+
+Sampled trajectories live in one preallocated ``samples`` vector the loop receives
+once; ``rp`` names the active window of it (``RP_SAMPLES_START``, ``RP_SAMPLES_N``:
+the daemon keeps two banks there and writes a new trajectory into the bank not
+playing). A new ``RP_GENERATION`` in the parameters :func:`reference_apply` takes
+restarts the reference: its state goes back to t = 0 and, first, a transition
+moves ``y_r`` from where the old reference was to the new one's start at
+``RP_SLEW_NM_S`` (the new reference's time stands still meanwhile).
 """
 
 from __future__ import annotations
@@ -24,16 +32,25 @@ MAX_FREQS = 8
 RP_KIND, RP_OFFSET_NM, RP_AMPLITUDE_NM, RP_PHASE_RAD, RP_PERIOD_S, RP_SLEW_NM_S, \
     RP_STEP_TIME_S, RP_SAMPLE_RATE_HZ, RP_NFREQ, RP_STEP_SLEWED = range(10)
 RP_FREQ0 = 10
-RP_SIZE = RP_FREQ0 + MAX_FREQS
+#: kind file: the active trajectory is samples[start : start + n] (n = 0: the whole vector)
+RP_SAMPLES_START = RP_FREQ0 + MAX_FREQS
+RP_SAMPLES_N = RP_SAMPLES_START + 1
+#: a value other than the state's restarts the reference through a transition (reference_apply)
+RP_GENERATION = RP_SAMPLES_N + 1
+RP_SIZE = 24
 # rs layout
 RS_T_S, RS_AMPLITUDE_NM, RS_OFFSET_NM, RS_INDEX, RS_STEP_NM = range(5)
 RS_PHASE0 = 5
 RS_K = RS_PHASE0 + MAX_FREQS     # sample counter: t = k T, not a sum of T (no drift)
-RS_SIZE = RS_K + 1
+RS_GENERATION = RS_K + 1         #: the rp generation this state belongs to
+RS_TRANSITION = RS_K + 2         #: 1 while y_r moves from the previous reference to this one's start
+RS_TRANSITION_NM = RS_K + 3      #: y_r of the transition, nm
+RS_SIZE = RS_K + 4
 
 
 def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
-                slew_nm_s=np.inf, step_time_s=0.0, sample_rate_hz=0.0, step_slewed=False):
+                slew_nm_s=np.inf, step_time_s=0.0, sample_rate_hz=0.0, step_slewed=False,
+                samples_start=0, samples_n=0, generation=0):
     """Pack a reference into its parameter vector ``rp``.
 
     Parameters
@@ -55,6 +72,11 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
         Rate of the samples (kind 'file').
     step_slewed : bool
         Kind 'step': move at ``slew_nm_s`` instead of jumping.
+    samples_start, samples_n : int
+        Kind 'file': the trajectory is ``samples[samples_start : samples_start + samples_n]``
+        (``samples_n = 0``: the whole samples vector).
+    generation : int
+        A change of it between two parameter sets restarts the reference (:func:`reference_apply`).
     """
     rp = np.zeros(RP_SIZE)
     rp[RP_KIND] = KINDS[kind]
@@ -66,6 +88,9 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     rp[RP_STEP_TIME_S] = step_time_s
     rp[RP_SAMPLE_RATE_HZ] = sample_rate_hz
     rp[RP_STEP_SLEWED] = 1.0 if step_slewed else 0.0
+    rp[RP_SAMPLES_START] = samples_start
+    rp[RP_SAMPLES_N] = samples_n
+    rp[RP_GENERATION] = generation
     freqs = list(freqs_hz)
     if len(freqs) > MAX_FREQS:
         raise ValueError(f"at most {MAX_FREQS} frequencies, got {len(freqs)}")
@@ -74,17 +99,29 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     return rp
 
 
+def params(rcfg, period_s, samples_start=0, samples_n=0, generation=0):
+    """``rp`` of a :class:`~piezo_rt.config.ReferenceConfig` at the sample period (no file is read)."""
+    return make_params(rcfg.kind, rcfg.offset_nm, rcfg.amplitude_nm, rcfg.freqs_hz, rcfg.phase_rad,
+                       period_s, slew_nm_s=rcfg.slew_nm_s, step_time_s=rcfg.step_time_s,
+                       sample_rate_hz=rcfg.file_rate_hz, step_slewed=rcfg.step_slewed,
+                       samples_start=samples_start, samples_n=samples_n, generation=generation)
+
+
+def read_samples(path):
+    """The samples of a trajectory file: one value per line (``np.loadtxt``), as a float vector."""
+    return np.ascontiguousarray(np.loadtxt(path, dtype=float, ndmin=1), dtype=float)
+
+
 def arrays(rcfg, period_s, samples=None):
     """``(rp, rs, samples)`` for a :class:`~piezo_rt.config.ReferenceConfig` at the sample period.
 
     ``samples`` (kind ``file``) replaces reading ``reference.file``.
     """
-    rp = make_params(rcfg.kind, rcfg.offset_nm, rcfg.amplitude_nm, rcfg.freqs_hz, rcfg.phase_rad,
-                     period_s, slew_nm_s=rcfg.slew_nm_s, step_time_s=rcfg.step_time_s,
-                     sample_rate_hz=rcfg.file_rate_hz, step_slewed=rcfg.step_slewed)
     if samples is None:
-        samples = np.loadtxt(rcfg.file, dtype=float, ndmin=1) if rcfg.kind == "file" else np.zeros(1)
-    return rp, make_state(rp), np.ascontiguousarray(samples, dtype=float)
+        samples = read_samples(rcfg.file) if rcfg.kind == "file" else np.zeros(1)
+    samples = np.ascontiguousarray(samples, dtype=float)
+    rp = params(rcfg, period_s, samples_n=samples.shape[0] if rcfg.kind == "file" else 0)
+    return rp, make_state(rp), samples
 
 
 def period_s(rcfg):
@@ -115,6 +152,7 @@ def make_state(rp):
     rs[RS_OFFSET_NM] = rp[RP_OFFSET_NM]
     n = int(rp[RP_NFREQ])
     rs[RS_PHASE0:RS_PHASE0 + n] = rp[RP_PHASE_RAD]
+    rs[RS_GENERATION] = rp[RP_GENERATION]
     return rs
 
 
@@ -128,8 +166,23 @@ def _slew(now, target, step):
 
 
 @kernel
-def reference_ahead(rp, rs, samples, ahead_s):
-    """``y_r`` at ``ahead_s`` after the current state, nm (does not advance; the feedforward's preview)."""
+def sample_at(rp, samples, i):
+    """Sample ``i`` (repeated: modulo the length) of the active trajectory window of ``samples``.
+
+    A window that does not fit ``samples`` (or ``RP_SAMPLES_N = 0``) means the whole vector: the loop
+    never reads out of bounds whatever ``rp`` says.
+    """
+    n = int(rp[RP_SAMPLES_N])
+    start = int(rp[RP_SAMPLES_START])
+    if n <= 0 or start < 0 or start + n > samples.shape[0]:
+        start = 0
+        n = samples.shape[0]
+    return samples[start + i % n]
+
+
+@kernel
+def _shape_ahead(rp, rs, samples, ahead_s):
+    """``y_r`` of the reference itself at ``ahead_s`` after its state (no transition), nm."""
     kind = int(rp[RP_KIND])
     amp = rs[RS_AMPLITUDE_NM]
     off = rs[RS_OFFSET_NM]
@@ -150,9 +203,22 @@ def reference_ahead(rp, rs, samples, ahead_s):
         tri = 4.0 * ph - 1.0 if ph < 0.5 else 3.0 - 4.0 * ph
         return off + amp * tri
     # SAMPLES, played at their own rate, held between samples, repeated
-    n = samples.shape[0]
     i = int(rs[RS_INDEX]) if ahead_s == 0.0 else int(np.floor((rs[RS_T_S] + ahead_s) * rp[RP_SAMPLE_RATE_HZ] + 1e-9))
-    return off + amp * samples[i % n]
+    return off + amp * sample_at(rp, samples, i)
+
+
+@kernel
+def reference_ahead(rp, rs, samples, ahead_s):
+    """``y_r`` at ``ahead_s`` after the current state, nm (does not advance; the feedforward's preview).
+
+    During a transition: where the transition will be by then.
+    """
+    if rs[RS_TRANSITION] != 0.0:
+        if ahead_s <= 0.0:
+            return rs[RS_TRANSITION_NM]
+        target = _shape_ahead(rp, rs, samples, 0.0)
+        return _slew(rs[RS_TRANSITION_NM], target, rp[RP_SLEW_NM_S] * ahead_s)
+    return _shape_ahead(rp, rs, samples, ahead_s)
 
 
 @kernel
@@ -162,12 +228,23 @@ def reference_value(rp, rs, samples):
 
 
 @kernel
-def reference_advance(rp, rs):
-    """Advance the reference state by one sample period (phase, slewed amplitude/offset, time)."""
+def reference_advance(rp, rs, samples):
+    """Advance the reference state by one sample period (phase, slewed amplitude/offset, time).
+
+    During a transition only the transition moves (toward the reference's start, at ``RP_SLEW_NM_S``);
+    once it is there, the reference runs from t = 0.
+    """
     T = rp[RP_PERIOD_S]
     step = rp[RP_SLEW_NM_S] * T
     rs[RS_AMPLITUDE_NM] = _slew(rs[RS_AMPLITUDE_NM], rp[RP_AMPLITUDE_NM], step)
     rs[RS_OFFSET_NM] = _slew(rs[RS_OFFSET_NM], rp[RP_OFFSET_NM], step)
+    if rs[RS_TRANSITION] != 0.0:
+        target = _shape_ahead(rp, rs, samples, 0.0)
+        v = _slew(rs[RS_TRANSITION_NM], target, step)
+        rs[RS_TRANSITION_NM] = v
+        if v == target:
+            rs[RS_TRANSITION] = 0.0
+        return
     two_pi = 2.0 * np.pi
     for i in range(int(rp[RP_NFREQ])):
         ph = rs[RS_PHASE0 + i] + two_pi * rp[RP_FREQ0 + i] * T
@@ -185,8 +262,40 @@ def reference_advance(rp, rs):
 
 
 @kernel
+def reference_restart(rp, rs, y_from_nm):
+    """Start the reference of ``rp`` from t = 0, first moving ``y_r`` from ``y_from_nm`` to its start."""
+    for i in range(RS_SIZE):
+        rs[i] = 0.0
+    rs[RS_AMPLITUDE_NM] = rp[RP_AMPLITUDE_NM]
+    rs[RS_OFFSET_NM] = rp[RP_OFFSET_NM]
+    for i in range(int(rp[RP_NFREQ])):
+        rs[RS_PHASE0 + i] = rp[RP_PHASE_RAD]
+    rs[RS_GENERATION] = rp[RP_GENERATION]
+    rs[RS_TRANSITION] = 1.0
+    rs[RS_TRANSITION_NM] = y_from_nm
+
+
+@kernel
+def reference_apply(rp, new_rp, rs, samples):
+    """Take the parameters ``new_rp`` between two samples (the loop's double buffer), bumplessly.
+
+    The same generation: the values are copied (frequency changes keep the phase, amplitude and offset
+    slew). A new generation (another kind, a new trajectory): the reference restarts from where the old
+    one is at this sample (:func:`reference_restart`). Never allocates.
+    """
+    restart = new_rp[RP_GENERATION] != rp[RP_GENERATION]
+    y_from = 0.0
+    if restart:
+        y_from = reference_value(rp, rs, samples)
+    for i in range(rp.shape[0]):
+        rp[i] = new_rp[i]
+    if restart:
+        reference_restart(rp, rs, y_from)
+
+
+@kernel
 def reference_step(rp, rs, samples):
     """Return ``y_r`` for this sample, nm, then advance the state by one period."""
     y = reference_value(rp, rs, samples)
-    reference_advance(rp, rs)
+    reference_advance(rp, rs, samples)
     return y

@@ -2,7 +2,9 @@
 
 ``ctl`` (int64, ``C_*``)
     stop request, state, counters, trip reason, heartbeat, and the sequence
-    numbers of the parameter double buffer.
+    numbers of the parameter double buffer. ``C_BUSY_NS``: the loop's own work, the sum
+    over samples of the time from the clock wait's return to the written command (ns; no
+    clock read of its own: the two the latency already takes).
 ``st`` (float64, ``T_*``)
     the last sample's values for ``status``.
 ``bi``/``bf`` (int64/float64)
@@ -24,7 +26,7 @@ IO_RESERVED = 4
 # ---- ctl: int64 control and counters
 (C_STOP, C_STATE, C_SAMPLES, C_LATE, C_MISSED, C_TRIP, C_TRIP_STATUS, C_HEARTBEAT, C_PARAM_SEQ,
  C_PARAM_APPLIED, C_MAX_SAMPLES, C_WARNINGS, C_LAST_WARNING, C_TELEMETRY, C_DAQ_ERRORS, C_RAMP_START,
- C_BACKPRESSURE, C_EDGES, C_LAST_WRITE_OK, C_SETTLE_EDGES, C_TRACK_N, C_SLEW_N, C_RESUMES) = range(23)
+ C_BACKPRESSURE, C_EDGES, C_LAST_WRITE_OK, C_SETTLE_EDGES, C_TRACK_N, C_SLEW_N, C_RESUMES, C_BUSY_NS) = range(24)
 C_SIZE = 24
 STATE_INIT, STATE_RUNNING, STATE_RAMPING, STATE_STOPPED = range(4)
 STATE_NAMES = {STATE_INIT: "starting", STATE_RUNNING: "running", STATE_RAMPING: "ramping to 0 V",

@@ -11,7 +11,11 @@ chosen by an integer, so both backends run this one cached machine code and no
 Python runs between two samples. Python and the loop talk through preallocated
 arrays only (:mod:`piezo_rt.runtime.layout`): Python writes the pending
 parameters ``pend_lp`` / ``pend_rp`` and then increments ``ctl[C_PARAM_SEQ]``;
-the loop applies them between two samples and publishes ``C_PARAM_APPLIED``.
+the loop applies them between two samples and publishes ``C_PARAM_APPLIED``
+(:func:`~piezo_rt.control.controller.bumpless_apply`,
+:func:`~piezo_rt.control.reference.reference_apply`: a new reference generation, e.g. a
+trajectory in the other bank of ``samples``, starts through a transition at the
+reference's slew rate).
 The latency histogram ``hist`` has 1 µs bins, the last one for overflow; the
 telemetry ring is drained by :mod:`piezo_rt.runtime.telemetry`.
 
@@ -33,7 +37,7 @@ from ..jit import kernel
 from . import atomic, clock
 from . import telemetry as tl
 from .daqmx import DaqmxBackend, daqmx_read, daqmx_wait, daqmx_write
-from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_DAQ_ERRORS, C_EDGES, C_HEARTBEAT, C_LAST_WARNING,
+from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_BUSY_NS, C_DAQ_ERRORS, C_EDGES, C_HEARTBEAT, C_LAST_WARNING,
                      C_LAST_WRITE_OK, C_LATE, C_MAX_SAMPLES, C_MISSED, C_PARAM_APPLIED, C_PARAM_SEQ,
                      C_RAMP_START, C_RESUMES, C_SAMPLES, C_SETTLE_EDGES, C_SIZE, C_SLEW_N, C_STATE, C_STOP,
                      C_TELEMETRY, C_TRACK_N, C_TRIP, C_TRIP_STATUS, C_WARNINGS, HIST_BINS, IO_EDGE_NS, IO_LATE,
@@ -123,7 +127,6 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
     edge = ctl[C_EDGES] - 1                 # sample-clock edges (telemetry t_s = edge T)
     T = lp[cl.LP_T_S]
     nlp = lp.shape[0]
-    nrp = rp.shape[0]
     ctl[C_STATE] = STATE_RUNNING
     while True:
         # ---- clock edge and sensor
@@ -133,7 +136,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         skipped = late - 1 if late > 1 else 0   # edges that passed without a loop sample (HWTSP)
         edge += 1 + skipped
         for _ in range(skipped):                # the reference keeps time with the clock
-            ref.reference_advance(rp, rs)
+            ref.reference_advance(rp, rs, samples)
         ai_v = np.nan
         if status >= 0:
             ai_v = io_read(kind, bi, bf)
@@ -146,8 +149,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         seq = atomic.load_acquire(ctl, C_PARAM_SEQ)
         if seq != ctl[C_PARAM_APPLIED] and not ramping:
             ctl_.bumpless_apply(lp, pend_lp, cs, nlp)
-            for i in range(nrp):
-                rp[i] = pend_rp[i]
+            ref.reference_apply(rp, pend_rp, rs, samples)
             atomic.store_release(ctl, C_PARAM_APPLIED, seq)
         # ---- stop requests
         if not ramping:
@@ -209,6 +211,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         t_done = _now_ns(tbuf)
         t_ref = bi[IO_EDGE_NS] if bi[IO_EDGE_NS] > 0 else t_edge   # the clock edge, where the backend knows it
         lat_ns = t_done - t_ref
+        ctl[C_BUSY_NS] += t_done - t_edge       # the loop's own work (piezo-rt bench: with/without a subscriber)
         b = lat_ns // 1000
         if b < 0:
             b = 0
@@ -245,7 +248,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         st[T_SIGMA] = cs[cl.CS_SIGMA]
         st[T_T_S] = t_s
         u_prev = u
-        ref.reference_advance(rp, rs)
+        ref.reference_advance(rp, rs, samples)
         k += 1
         ctl[C_SAMPLES] = k
         ctl[C_EDGES] = edge + 1
@@ -290,6 +293,10 @@ def run(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, pend_rp
     if not (isinstance(bi, np.ndarray) and bi.dtype == np.int64 and isinstance(bf, np.ndarray)
             and bf.dtype == np.float64):
         raise ValueError("hard loop: the backend's bi/bf must be int64/float64 vectors (Backend.open)")
+    start, n = int(rp[ref.RP_SAMPLES_START]), int(rp[ref.RP_SAMPLES_N])
+    if start < 0 or n < 0 or start + n > samples.shape[0]:
+        raise ValueError(f"hard loop: the trajectory window [{start}, {start + n}) does not fit samples "
+                         f"({samples.shape[0]} entries)")
     return hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, pend_rp, ring, ring_idx,
                      hist, tbuf)
 

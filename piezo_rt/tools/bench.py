@@ -233,7 +233,7 @@ def bench_loop_step(cfg, n, repeats):
             sim_write(bi, bf, u)
             tl.ring_push(ring.data, ring.idx, k, k * c.period_s, y, yr, e, u, cs[cl.CS_SIGMA], 0.0, 0.0, 0.0,
                          0.0, 0.0, 0.0)
-            ref.reference_advance(rp, rs)
+            ref.reference_advance(rp, rs, smp)
 
     ring.idx[:] = 0
     py_loop()
