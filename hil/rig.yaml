@@ -127,6 +127,10 @@ daemon:
   client_idle_timeout_s: 10.0   # s, a connection without a request in progress is closed
   request_timeout_s: 10.0       # s, a request queued behind a busy handler is answered busy
   max_requests_per_s: 50.0      # 1/s per connection
+  stream_block_s: 0.02          # s, a telemetry stream subscriber gets a block this often
+  stream_queue_blocks: 64       # blocks queued per subscriber; a slower one loses the oldest (and is told)
+  trip_capture_s: 0.5           # s before a trip (and the ramp) kept in a file of its own; <= ring_seconds
+  max_trajectory_samples: 262144  # longest trajectory loaded at run time (two banks preallocated, 16 B/sample)
 
 experiment:
   settle_s: 1.0                 # s discarded before the e_rms window

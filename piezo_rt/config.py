@@ -356,6 +356,14 @@ class DaemonConfig:
                                   "busy (above the slowest call: set waits up to 5 s for the loop)", lo=0.01, hi=600.0)
     max_requests_per_s: float = _f(50.0, "1/s", "requests per control connection per second (token bucket, burst "
                                    "as many); more are answered with an error", lo=1.0, hi=100000.0)
+    stream_block_s: float = _f(0.02, "s", "a telemetry stream subscriber gets a block this often (docs/stream.md)",
+                               lo=0.001, hi=1.0)
+    stream_queue_blocks: int = _f(64, "blocks", "blocks queued per stream subscriber; a slower one loses the oldest "
+                                  "and is told how many", lo=1, hi=10000)
+    trip_capture_s: float = _f(0.5, "s", "each trip leaves the last this long before it (and the ramp to 0 V) in a "
+                               "file of its own in telemetry_dir; at most ring_seconds; 0: no file", lo=0.0, hi=600.0)
+    max_trajectory_samples: int = _f(262144, "samples", "longest trajectory loaded at run time (two banks of it "
+                                     "are preallocated, 16 bytes per sample)", lo=1, hi=2 ** 24)
 
 
 @dataclass(frozen=True)
@@ -611,6 +619,9 @@ def _cross_checks(cfg):
     if dm.telemetry_max_total_mb < 2 * dm.telemetry_file_mb:
         raise ConfigError(f"daemon.telemetry_max_total_mb: {dm.telemetry_max_total_mb} is not allowed: must be >= "
                           f"2 * daemon.telemetry_file_mb ({2 * dm.telemetry_file_mb:g}) MiB")
+    if dm.trip_capture_s > dm.ring_seconds:
+        raise ConfigError(f"daemon.trip_capture_s: {dm.trip_capture_s} is not allowed: must be <= daemon.ring_seconds "
+                          f"({dm.ring_seconds:g} s): the capture comes from the telemetry ring")
     for i, uid in enumerate(cfg.daemon.allowed_uids):
         if uid < 0 or not float(uid).is_integer():
             raise ConfigError(f"daemon.allowed_uids[{i}]: {uid} is not allowed: must be an integer >= 0")

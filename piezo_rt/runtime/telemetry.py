@@ -249,6 +249,56 @@ def ring_tail(data, idx, out):
     return m - skip
 
 
+@njit(nogil=True, cache=True)
+def ring_read(data, idx, start, out):
+    """Copy records from number ``start`` on (a reader's cursor: another monitor, it consumes nothing).
+
+    Parameters
+    ----------
+    data : ndarray of float64, shape (capacity, N_FIELDS)
+    idx : ndarray of int64, shape (4,)
+    start : int
+        Number of the first record wanted (records are numbered from 0 as ``idx[0]`` counts them).
+    out : ndarray of float64, shape (m, N_FIELDS)
+        Destination: at most ``m`` records.
+
+    Returns
+    -------
+    first : int
+        Number of the record in ``out[0]``: larger than ``start`` when the records from ``start`` on were
+        overwritten already (the reader fell more than a ring behind); the next call's ``start`` is
+        ``first + n``.
+    n : int
+        Records copied, oldest first. As :func:`ring_tail`: rows the producer may have overwritten during
+        the copy are discarded (seqlock re-check of ``idx[0]``).
+    """
+    cap = data.shape[0]
+    nf = data.shape[1]
+    w = load_acquire(idx, 0)
+    first = start
+    if first < w - (cap - 1):
+        first = w - (cap - 1)
+    if first < 0:
+        first = 0
+    m = w - first
+    if m > out.shape[0]:
+        m = out.shape[0]
+    if m <= 0:
+        return first, 0
+    _copy_rows(data, first, m, out)
+    fence_acquire()
+    w2 = load_acquire(idx, 0)
+    skip = (w2 - cap + 1) - first
+    if skip <= 0:
+        return first, m
+    if skip >= m:
+        return first + m, 0
+    for j in range(m - skip):
+        for c in range(nf):
+            out[j, c] = out[j + skip, c]
+    return first + skip, m - skip
+
+
 class Ring:
     """Single-producer single-consumer telemetry ring buffer.
 
@@ -1201,6 +1251,37 @@ class TelemetryReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def write_capture(path, rows, metadata=None) -> int:
+    """Write records (``float64[n, N_FIELDS]`` ring rows or :data:`RECORD_DTYPE`) as a telemetry file of its own.
+
+    The file is the writer's format (``np.load`` reads it), created exclusively with
+    :func:`piezo_rt.paths.open_file` (0640, no symlink), with a JSON sidecar naming it: it counts as
+    piezo-rt telemetry for ``daemon.telemetry_max_total_mb`` (retention may delete it, oldest first).
+    Used for the trip capture (``daemon.trip_capture_s``). Returns the records written; raises ``OSError``
+    or :class:`~piezo_rt.errors.UsageError`.
+    """
+    path = os.fspath(path)
+    rows = np.ascontiguousarray(rows)
+    if rows.dtype.names is None:
+        rows = np.ascontiguousarray(rows, dtype=np.float64).reshape(-1, N_FIELDS).view(RECORD_DTYPE).reshape(-1)
+    rows = np.ascontiguousarray(rows, dtype=RECORD_DTYPE)
+    side = {"format": "npy-1.0 structured array (complete)", "writer": "piezo_rt.runtime.telemetry.write_capture",
+            "file": os.path.basename(path), "fields": list(FIELDS), "dtype": RECORD_DTYPE.descr, "units": UNITS,
+            "flag_bits": FLAG_NAMES, "created_unix_s": time.time(), "pid": os.getpid(), "metadata": metadata or {}}
+    fd = paths.open_file(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL)
+    try:
+        _pwrite_or_raise(fd, _header_bytes(len(rows)), 0)
+        _pwrite_or_raise(fd, rows, _HEADER_LEN)
+        os.fsync(fd)
+        _write_atomic(sidecar_path(path), (json.dumps(side, indent=2, default=str) + "\n").encode("utf-8"))
+    except BaseException:
+        os.close(fd)
+        _unlink_quietly(path)
+        raise
+    os.close(fd)
+    return len(rows)
 
 
 class RecordFile:
