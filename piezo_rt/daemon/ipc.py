@@ -22,6 +22,17 @@ per connection (token bucket), more are answered with an error; a request still
 queued for the handler after ``request_timeout_s`` is answered ``busy``. Per idle
 connection the server keeps a socket and a few hundred bytes.
 
+Subscriptions
+-------------
+A handler may return :class:`Subscribe` ``(reply, subscription)``: the server sends the
+reply line, and from then on the connection carries the :class:`Subscription`'s binary
+frames only (the telemetry stream, ``docs/stream.md``). Anything the client sends then is
+read and discarded; its EOF ends the subscription. A subscription counts as a client
+(``max_clients``), is never idle-closed, and holds a bounded queue: its producer pushes
+frames from any thread, a full queue drops the oldest frame (counted, see
+:meth:`Subscription.dropped`), and the io thread sends them as the socket takes them. After
+:meth:`Subscription.end` and its last frame the server closes the connection.
+
 Threads (three, whatever the number of connections)
 ---------------------------------------------------
 ``control-io``: one ``selectors`` loop over non-blocking sockets: accepts, checks
@@ -37,7 +48,8 @@ The server: socket file ``mode`` (0660) and ``group``, in a checked directory
 (:func:`piezo_rt.paths.check_dir`), and ``SO_PEERCRED``/``SO_PEERGROUPS`` of every
 connection (:func:`peer_allowed`). The client (:func:`request`) believes a server
 only if its ``SO_PEERCRED`` uid is root, ours or trusted (:func:`daemon_trusted`),
-and checks that before it sends anything.
+and checks that before it sends anything; :class:`Connection` keeps one checked
+connection for several requests or a subscription.
 """
 
 from __future__ import annotations
@@ -65,9 +77,9 @@ from ..errors import ConfigError, UsageError
 
 __all__ = [
     "MAX_LINE", "MAX_DEPTH", "MAX_DISCARD", "RequestError", "ClientError", "DaemonNotRunning",
-    "SocketPermissionError", "SocketBusy", "UntrustedDaemon", "NoReply", "Deferred", "ControlServer",
-    "PeerCred", "peer_allowed", "daemon_trusted", "get_peer_cred", "parse_request", "request",
-    "resolve_users", "resolve_groups",
+    "SocketPermissionError", "SocketBusy", "UntrustedDaemon", "NoReply", "Deferred", "Subscribe", "Subscription",
+    "ControlServer", "Connection", "PeerCred", "peer_allowed", "daemon_trusted", "get_peer_cred", "parse_request",
+    "request", "resolve_users", "resolve_groups", "refusal",
 ]
 
 log = logging.getLogger(__name__)
@@ -90,12 +102,26 @@ _SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)   # Linux >= 4.13
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\[\s\S])*(?:"|\\?\Z)')   # always matches at a quote: linear
 _NOT_BRACKET = bytes(b for b in range(256) if b not in b"[]{}")
 _LEADING_WS = re.compile(rb"[ \t\r\n]*")
+_SUB_CHUNK = 1 << 18          # bytes of a subscription's frames moved into its output at a time
 _IO_STACK = 1 << 20            # the io thread (no handler code) needs little stack; mlockall locks all of it
 _stack_lock = threading.Lock()
 
 
 class RequestError(UsageError):
-    """A request the daemon refuses: a handler raises it to reply ``{"ok": false, "error": str(exc)}``."""
+    """A request the daemon refuses: a handler raises it to reply ``{"ok": false, "error": str(exc)}``.
+
+    ``key`` (the dotted config key refused) and ``allowed`` (what it must be, e.g. ``"must be in [0, 20]
+    (V)"``) go into the reply too when given; :func:`refusal` rebuilds the exception on the client side.
+    """
+
+    def __init__(self, message, key: str | None = None, allowed: str | None = None):
+        super().__init__(message)
+        self.key, self.allowed = key, allowed
+
+
+def refusal(reply: dict) -> RequestError:
+    """The :class:`RequestError` of an ``{"ok": false, ...}`` reply (its ``error``, ``key`` and ``allowed``)."""
+    return RequestError(str(reply.get("error", "request failed")), key=reply.get("key"), allowed=reply.get("allowed"))
 
 
 class ClientError(UsageError):
@@ -133,6 +159,86 @@ class Deferred:
 
     def __init__(self, fn: Callable[[], dict | None]):
         self.fn = fn
+
+
+class Subscription:
+    """A bounded queue of binary frames the server sends on a subscribed connection (see the module docstring).
+
+    Producer side (any thread): :meth:`push`, :meth:`end`. The io thread: :meth:`pop`. Subclasses may
+    override :meth:`encode` (the bytes of an item, built when it is sent: e.g. a header carrying the
+    drop count so far) and :meth:`on_drop` (called, under the lock, for each item dropped from a full queue).
+
+    Parameters
+    ----------
+    max_items : int
+        Items queued at most; pushing one more drops the oldest.
+    """
+
+    def __init__(self, max_items: int):
+        self.max_items = max(1, int(max_items))
+        self._q: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+        self._wake: Callable[[], None] | None = None
+        self.dropped = 0                  # items dropped from a full queue
+        self.closed = False               # the connection is gone (the producer may stop)
+        self.ended = False                # no more items will come: close after the last one
+
+    def attach(self, wake: Callable[[], None]) -> None:
+        """Called by the server once the reply is out: ``wake()`` makes its io thread look at the queue."""
+        self._wake = wake
+        wake()
+
+    def push(self, item) -> bool:
+        """Queue ``item`` (dropping the oldest if full); False once the connection is gone."""
+        with self._lock:
+            if self.closed:
+                return False
+            if len(self._q) >= self.max_items:
+                self.on_drop(self._q.popleft())
+                self.dropped += 1
+            self._q.append(item)
+            first = len(self._q) == 1
+        if first and self._wake is not None:
+            self._wake()
+        return True
+
+    def end(self) -> None:
+        """No more items: the server closes the connection once the queue is sent."""
+        self.ended = True
+        if self._wake is not None:
+            self._wake()
+
+    def pending(self) -> bool:
+        return bool(self._q)
+
+    def pop(self) -> bytes | None:
+        """The next frame's bytes, or None (io thread)."""
+        with self._lock:
+            if not self._q:
+                return None
+            item = self._q.popleft()
+            return self.encode(item)
+
+    def encode(self, item) -> bytes:
+        return bytes(item)
+
+    def on_drop(self, item) -> None:
+        pass
+
+    def close(self) -> None:
+        """The connection is gone (server side); the queue is released."""
+        with self._lock:
+            self.closed = True
+            self._q.clear()
+
+
+class Subscribe:
+    """A handler's reply that turns the connection into a subscription: ``return Subscribe(reply, sub)``."""
+
+    __slots__ = ("reply", "subscription")
+
+    def __init__(self, reply: dict, subscription: Subscription):
+        self.reply, self.subscription = reply, subscription
 
 
 class PeerCred(tuple):
@@ -397,7 +503,7 @@ class _Conn:
     """One client connection; touched by the io thread only."""
 
     __slots__ = ("sock", "cred", "inbuf", "out", "busy", "eof", "closing", "closed", "discarded",
-                 "t_idle", "tokens", "t_tokens", "events")
+                 "t_idle", "tokens", "t_tokens", "events", "sub")
 
     def __init__(self, sock, cred, now, burst):
         self.sock, self.cred = sock, cred
@@ -407,6 +513,7 @@ class _Conn:
         self.t_idle = self.t_tokens = now
         self.tokens = burst
         self.events = 0
+        self.sub: Subscription | None = None       # a subscribed connection sends only its frames
 
     def take_token(self, now, rate):
         self.tokens = min(rate, self.tokens + (now - self.t_tokens) * rate)
@@ -469,6 +576,7 @@ class ControlServer:
         self.request_timeout_s = float(request_timeout_s)
         self.rate = float(max_requests_per_s)
         self._conns: set[_Conn] = set()
+        self._subs: set[_Conn] = set()          # the subscribed ones among them
         self._done: collections.deque = collections.deque()      # (job, reply bytes) from the lanes
         self._handler_lane = _Lane("control-handler", self._run_handler)
         self._wait_lane = _Lane("control-wait", self._run_deferred)     # daemon code: the default stack
@@ -542,8 +650,17 @@ class ControlServer:
 
     @property
     def clients(self) -> int:
-        """Connections currently open."""
+        """Connections currently open (subscriptions included)."""
         return len(self._conns)
+
+    @property
+    def subscribers(self) -> int:
+        """Subscribed connections currently open."""
+        return len(self._subs)
+
+    def wake(self) -> None:
+        """Make the io thread look at the subscriptions' queues (any thread)."""
+        self._wake()
 
     def start(self) -> "ControlServer":
         """Start the io, handler and wait threads. Returns ``self``."""
@@ -604,7 +721,8 @@ class ControlServer:
                 if self._closed and not self._closing:
                     self._begin_drain()
                 if self._closing and (now >= self._drain_deadline or
-                                      not any(c.busy or c.out for c in self._conns)):
+                                      not any(c.busy or c.out or (c.sub is not None and c.sub.pending())
+                                              for c in self._conns)):
                     return
                 for key, mask in self._sel.select(self._timeout(now)):
                     if key.data == "listen":
@@ -614,6 +732,8 @@ class ControlServer:
                             self._wake_r.recv(4096)
                         except OSError:
                             pass
+                        for conn in list(self._subs):      # a producer queued frames, or ended
+                            self._after_io(conn)
                     else:
                         conn = key.data
                         if mask & selectors.EVENT_WRITE:
@@ -646,7 +766,7 @@ class ControlServer:
         t = now + 1.0
         if self.idle_timeout_s is not None:
             for c in self._conns:
-                if not c.busy:
+                if not c.busy and c.sub is None:
                     t = min(t, c.t_idle + self.idle_timeout_s)
         oldest = self._handler_lane.oldest()
         if oldest is not None:
@@ -709,6 +829,8 @@ class ControlServer:
         if n == 0:
             conn.eof = True
             return
+        if conn.sub is not None:
+            return                              # a subscriber has nothing to say: read and discarded
         if conn.discarded is None:
             conn.inbuf += self._rview[:n]
             return
@@ -726,6 +848,13 @@ class ControlServer:
 
     def _process(self, conn: _Conn) -> None:
         """Dispatch or answer the complete lines of the buffer while nothing is in progress."""
+        if conn.sub is not None:
+            sub = conn.sub
+            if conn.eof or conn.closing or (sub.ended and not sub.pending() and not conn.out):
+                self._drop(conn)                # unsubscribed (EOF), or the stream is over and sent
+            elif self._closing and not sub.pending() and not conn.out:
+                self._drop(conn)
+            return
         while not (conn.closed or conn.busy or conn.out):
             if conn.closing or self._closing:
                 self._drop(conn)
@@ -765,19 +894,33 @@ class ControlServer:
         self._flush(conn)
 
     def _flush(self, conn: _Conn) -> None:
-        if conn.closed or not conn.out:
-            return
-        try:
-            n = conn.sock.send(conn.out)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            self._drop(conn)
-            return
-        del conn.out[:n]
-        if not conn.out:
-            conn.out = bytearray()
-            conn.t_idle = time.monotonic()
+        while not conn.closed:
+            if conn.sub is not None and len(conn.out) < _SUB_CHUNK:
+                self._refill(conn)
+            if not conn.out:
+                return
+            try:
+                n = conn.sock.send(conn.out)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self._drop(conn)
+                return
+            del conn.out[:n]
+            if not conn.out:
+                conn.out = bytearray()
+                conn.t_idle = time.monotonic()
+            if conn.sub is None or n == 0:
+                return
+
+    @staticmethod
+    def _refill(conn: _Conn) -> None:
+        """Move a subscription's frames into the connection's output, up to about _SUB_CHUNK bytes."""
+        while len(conn.out) < _SUB_CHUNK:
+            frame = conn.sub.pop()
+            if frame is None:
+                return
+            conn.out += frame
 
     def _after_io(self, conn: _Conn) -> None:
         if not conn.closed and not conn.out:
@@ -786,9 +929,14 @@ class ControlServer:
             self._update(conn)
 
     def _update(self, conn: _Conn) -> None:
-        reading = not (conn.eof or conn.closing or self._closing) and \
-            (conn.discarded is not None or len(conn.inbuf) <= MAX_LINE)
-        events = (selectors.EVENT_READ if reading else 0) | (selectors.EVENT_WRITE if conn.out else 0)
+        if conn.sub is not None:
+            reading = not conn.eof
+            writing = bool(conn.out) or conn.sub.pending()
+        else:
+            reading = not (conn.eof or conn.closing or self._closing) and \
+                (conn.discarded is not None or len(conn.inbuf) <= MAX_LINE)
+            writing = bool(conn.out)
+        events = (selectors.EVENT_READ if reading else 0) | (selectors.EVENT_WRITE if writing else 0)
         if events == conn.events:
             return
         if not conn.events:
@@ -808,14 +956,28 @@ class ControlServer:
             conn.events = 0
         conn.sock.close()
         self._conns.discard(conn)
+        if conn.sub is not None:
+            self._subs.discard(conn)
+            conn.sub.close()
 
     def _collect(self) -> None:
         while self._done:
-            job, data = self._done.popleft()
+            job, data, sub = self._done.popleft()
             conn = job.conn
             conn.busy = False
+            if conn.closed or self._closing:
+                if sub is not None:
+                    sub.close()
+                if conn.closed:
+                    continue
+            elif sub is not None:
+                conn.sub = sub
+                conn.inbuf = bytearray()
+                self._subs.add(conn)
+            self._reply_now(conn, data)
+            if conn.sub is not None and not conn.closed:
+                conn.sub.attach(self._wake)
             if not conn.closed:
-                self._reply_now(conn, data)
                 self._after_io(conn)
 
     def _expire(self, now: float) -> None:
@@ -827,7 +989,8 @@ class ControlServer:
                                              f"the handler{what}; try again"))
             self._after_io(job.conn)
         if self.idle_timeout_s is not None:
-            for conn in [c for c in self._conns if not c.busy and now - c.t_idle >= self.idle_timeout_s]:
+            for conn in [c for c in self._conns
+                         if not c.busy and c.sub is None and now - c.t_idle >= self.idle_timeout_s]:
                 self._drop(conn)
         if self._accept_paused_until is not None and now >= self._accept_paused_until and not self._closing:
             self._accept_paused_until = None
@@ -835,8 +998,8 @@ class ControlServer:
 
     # -- the handler and wait threads --------------------------------------
 
-    def _post(self, job: _Job, data: bytes) -> None:
-        self._done.append((job, data))
+    def _post(self, job: _Job, data: bytes, sub: Subscription | None = None) -> None:
+        self._done.append((job, data, sub))
         self._wake()
 
     def _run_handler(self, job: _Job) -> None:
@@ -848,6 +1011,13 @@ class ControlServer:
         if isinstance(reply, Deferred):
             job.fn = reply.fn
             self._wait_lane.submit(job)
+            return
+        if isinstance(reply, Subscribe):
+            data = self._finish(job, {"ok": True, **(reply.reply or {})})
+            ok = data.startswith(b'{"ok":true')
+            self._post(job, data, reply.subscription if ok else None)
+            if not ok:
+                reply.subscription.close()
             return
         self._post(job, self._finish(job, reply))
 
@@ -874,7 +1044,12 @@ class ControlServer:
     @staticmethod
     def _failure(job: _Job, exc: Exception) -> bytes:
         if isinstance(exc, RequestError):
-            return _error(str(exc))
+            out = {"ok": False, "error": str(exc)}
+            if exc.key is not None:
+                out["key"] = exc.key
+            if exc.allowed is not None:
+                out["allowed"] = exc.allowed
+            return _encode(out)
         log.error("control handler failed on cmd %r", job.req.get("cmd"), exc_info=exc)
         return _error(f"internal error: {type(exc).__name__}: {exc}")
 
@@ -912,27 +1087,112 @@ def _connect(path: str, deadline: float) -> socket.socket:
                      "the daemon is overloaded or hung")
 
 
-def _read_line(s: socket.socket, path: str, deadline: float, timeout_s: float) -> bytes:
-    buf = bytearray()
-    while True:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0:
-            raise NoReply(f"no reply from the piezo-rt daemon on {path} within {timeout_s:g} s")
-        s.settimeout(remaining)
+class Connection:
+    """One connection to the daemon, its server's credentials checked once: several requests, or a subscription.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Control socket path.
+    timeout_s : float, optional
+        Bound on connecting.
+    trusted_uids : iterable of int, optional
+        Uids of a daemon we believe besides root and our own (as :func:`request`).
+
+    Raises
+    ------
+    ClientError
+        As :func:`request`: :class:`DaemonNotRunning`, :class:`SocketPermissionError`, :class:`SocketBusy`,
+        :class:`UntrustedDaemon` (nothing is sent), :class:`NoReply`.
+    """
+
+    def __init__(self, path, timeout_s: float = 5.0, trusted_uids: Iterable[int] = ()):
+        self.path = os.fspath(path)
+        self.sock = _connect(self.path, time.monotonic() + timeout_s)
         try:
-            chunk = s.recv(65536)
+            cred = get_peer_cred(self.sock)
+            if not daemon_trusted(cred.uid, trusted_uids):
+                raise UntrustedDaemon(f"refusing the control socket {self.path}: it is served by uid {cred.uid} (pid "
+                                      f"{cred.pid}), not by root, by us (uid {os.geteuid()}) or by "
+                                      "daemon.allowed_uids/allowed_users")
+        except BaseException:
+            self.sock.close()
+            raise
+        self.peer = cred
+        self._buf = bytearray()
+
+    def call(self, obj: dict, timeout_s: float = 5.0) -> dict:
+        """Send one request and return its reply object (check ``reply["ok"]``); ``timeout_s`` bounds both."""
+        deadline = time.monotonic() + timeout_s
+        try:
+            self.sock.settimeout(max(deadline - time.monotonic(), 0.001))
+            self.sock.sendall(_encode(obj))
         except TimeoutError:
-            continue
-        except ConnectionResetError:
-            chunk = b""
-        if not chunk:
-            raise NoReply(f"the piezo-rt daemon on {path} closed the connection without replying")
-        nl = chunk.find(b"\n")
-        if nl >= 0:
-            return bytes(buf + chunk[:nl])
-        buf += chunk
-        if len(buf) > MAX_REPLY:
-            raise NoReply(f"the reply of the piezo-rt daemon on {path} exceeds {MAX_REPLY} bytes")
+            raise NoReply(f"the piezo-rt daemon on {self.path} did not take the request within {timeout_s:g} s") \
+                from None
+        except OSError:
+            pass                         # it may have answered and closed (a refusal): read that
+        line = self._line(deadline, timeout_s)
+        try:
+            reply = json.loads(line.decode("utf-8"))
+        except ValueError:
+            raise NoReply(f"the piezo-rt daemon on {self.path} sent an invalid reply") from None
+        if not isinstance(reply, dict):
+            raise NoReply(f"the piezo-rt daemon on {self.path} sent a reply that is not an object")
+        return reply
+
+    def _recv(self, deadline: float, what: str, timeout_s: float) -> bytes:
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise NoReply(f"no {what} from the piezo-rt daemon on {self.path} within {timeout_s:g} s")
+            self.sock.settimeout(remaining)
+            try:
+                return self.sock.recv(1 << 18)
+            except TimeoutError:
+                continue
+            except ConnectionResetError:
+                return b""
+
+    def _line(self, deadline: float, timeout_s: float) -> bytes:
+        while True:
+            nl = self._buf.find(b"\n")
+            if nl >= 0:
+                line = bytes(self._buf[:nl])
+                del self._buf[:nl + 1]
+                return line
+            if len(self._buf) > MAX_REPLY:
+                raise NoReply(f"the reply of the piezo-rt daemon on {self.path} exceeds {MAX_REPLY} bytes")
+            chunk = self._recv(deadline, "reply", timeout_s)
+            if not chunk:
+                raise NoReply(f"the piezo-rt daemon on {self.path} closed the connection without replying")
+            self._buf += chunk
+
+    def read_exact(self, n: int, timeout_s: float = 5.0) -> bytes | None:
+        """The next ``n`` bytes of a subscription; None if the daemon closed the connection before the first.
+
+        Raises :class:`NoReply` on a timeout or a connection closed within the ``n`` bytes.
+        """
+        deadline = time.monotonic() + timeout_s
+        while len(self._buf) < n:
+            chunk = self._recv(deadline, "data", timeout_s)
+            if not chunk:
+                if not self._buf:
+                    return None
+                raise NoReply(f"the piezo-rt daemon on {self.path} closed the connection within a frame")
+            self._buf += chunk
+        out = bytes(self._buf[:n])
+        del self._buf[:n]
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self) -> "Connection":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def request(path, obj: dict, timeout_s: float = 5.0, trusted_uids: Iterable[int] = ()) -> dict:
@@ -964,28 +1224,7 @@ def request(path, obj: dict, timeout_s: float = 5.0, trusted_uids: Iterable[int]
         :class:`UntrustedDaemon` (``SO_PEERCRED`` uid not trusted: nothing is
         sent), :class:`NoReply` (timeout, closed, invalid reply).
     """
-    path = os.fspath(path)
-    data = _encode(obj)
     deadline = time.monotonic() + timeout_s
-    with _connect(path, deadline) as s:
-        cred = get_peer_cred(s)
-        if not daemon_trusted(cred.uid, trusted_uids):
-            raise UntrustedDaemon(f"refusing the control socket {path}: it is served by uid {cred.uid} (pid "
-                                  f"{cred.pid}), not by root, by us (uid {os.geteuid()}) or by "
-                                  "daemon.allowed_uids/allowed_users")
-        try:
-            s.settimeout(max(deadline - time.monotonic(), 0.001))
-            s.sendall(data)
-        except TimeoutError:
-            raise NoReply(f"the piezo-rt daemon on {path} did not take the request within {timeout_s:g} s") \
-                from None
-        except OSError:
-            pass                         # it may have answered and closed (a refusal): read that
-        line = _read_line(s, path, deadline, timeout_s)
-    try:
-        reply = json.loads(line.decode("utf-8"))
-    except ValueError:
-        raise NoReply(f"the piezo-rt daemon on {path} sent an invalid reply") from None
-    if not isinstance(reply, dict):
-        raise NoReply(f"the piezo-rt daemon on {path} sent a reply that is not an object")
+    with Connection(path, timeout_s, trusted_uids) as conn:
+        reply = conn.call(obj, timeout_s=max(deadline - time.monotonic(), 0.001))
     return reply
