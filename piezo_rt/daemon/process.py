@@ -8,8 +8,11 @@ preallocated arrays):
     compiled :func:`piezo_rt.runtime.loop.hard_loop`, which holds no GIL.
 ``telemetry``
     drains the ring into the telemetry file (:mod:`piezo_rt.runtime.telemetry`).
+``telemetry-stream``
+    reads the ring with a cursor per subscriber and queues their blocks (:mod:`piezo_rt.daemon.stream`);
+    it never writes the ring nor touches the loop.
 ``control-io``, ``control-handler``, ``control-wait``
-    the Unix-socket server (:mod:`piezo_rt.daemon.ipc`): status, set, stop, record
+    the Unix-socket server (:mod:`piezo_rt.daemon.ipc`): status, set, stop, record, stream, trajectory
     (one selector thread, one thread calling :meth:`Daemon.handle`, one for the wait of ``stop``).
 ``watchdog``
     feeds systemd's watchdog while the loop's heartbeat advances.
@@ -19,8 +22,12 @@ main
 
 from __future__ import annotations
 
+import base64
+import binascii
 import logging
+import math
 import os
+import secrets
 import signal
 import stat
 import threading
@@ -40,15 +47,17 @@ from ..runtime import loop as L
 from ..runtime import telemetry as tl
 from . import sched, sdnotify
 from . import ipc
-from .ipc import ControlServer, Deferred, RequestError
+from .ipc import ControlServer, Deferred, RequestError, Subscribe
 from .lock import DeviceLock
+from .stream import StreamHub
 
 log = logging.getLogger("piezo_rt.daemon")
 
 #: keys ``piezo-rt set`` may change while running (all applied bumplessly)
 SETTABLE = {
     "reference.freqs_hz": "reference", "reference.amplitude_nm": "reference", "reference.offset_nm": "reference",
-    "reference.slew_nm_s": "reference",
+    "reference.slew_nm_s": "reference", "reference.kind": "reference", "reference.file": "reference",
+    "reference.file_rate_hz": "reference",
     "controller.rho1": "loop", "controller.rho2": "loop", "controller.eps": "loop",
     "controller.ki_v_per_nm_s": "loop", "controller.feedforward.enabled": "loop",
     "controller.pi.kp_v_per_nm": "loop", "controller.pi.ki_v_per_nm_s": "loop", "controller.law": "loop",
@@ -61,6 +70,12 @@ SAFETY_STRICTER = {
     "safety.max_error_nm": +1, "safety.max_error_s": +1, "safety.max_u_hf_rms_v": +1,
 }
 SETTABLE.update({k: "loop" for k in SAFETY_STRICTER})
+#: samples per ``trajectory`` data request (base64 of float64: about 53 kB, under the 64 KiB line limit)
+TRAJECTORY_CHUNK = 5000
+#: a started upload not committed within this long may be replaced by anyone's
+UPLOAD_STALE_S = 60.0
+#: the reference.file of a trajectory sent by a client (Client.load_trajectory)
+UPLOADED = "<uploaded>"
 #: signals that would end the process and can be caught: each ramps to 0 V, flushes and prints the summary
 STOP_SIGNALS = tuple(getattr(signal, n) for n in (
     "SIGHUP", "SIGINT", "SIGQUIT", "SIGABRT", "SIGUSR1", "SIGUSR2", "SIGALRM", "SIGTERM", "SIGVTALRM", "SIGPROF",
@@ -110,6 +125,11 @@ class Daemon:
         self.zero_error = None
         self.stop_errors = []           # what failed on the way out (the summary names each)
         self.cfg_started = cfg          # safety limits may get stricter than this, never looser
+        self.hub = None
+        self.trip_capture = None        # the file of the trip capture (daemon.trip_capture_s)
+        self.trajectory = None          # the sampled trajectory playing (kind file), reported in status
+        self._upload = None             # the trajectory being uploaded (into the bank not playing)
+        self._ref_gen = 0               # the reference's generation (rp RP_GENERATION): a new one restarts it
 
     # ---------------------------------------------------------------- setup
     def prepare(self):
@@ -121,7 +141,14 @@ class Daemon:
         self.od = ctl.design_vector(cfg, self.design)
         self._socket_access()                            # unknown users/groups fail here, before any I/O
         self.lp = ctl.loop_params(cfg)
-        self.rp, self.rs, self.samples = ref.arrays(cfg.reference, cfg.period_s)
+        # two banks of daemon.max_trajectory_samples: one plays, the next trajectory is written into the other
+        self.bank_len = cfg.daemon.max_trajectory_samples
+        self.samples = np.zeros(2 * self.bank_len)
+        n = 0
+        if cfg.reference.kind == "file":
+            n = self._load_start_file(cfg)
+        self.rp = ref.params(cfg.reference, cfg.period_s, samples_start=0, samples_n=n, generation=0)
+        self.rs = ref.make_state(self.rp)
         self.cs = ctl.new_state()
         self.ss = safety.new_state(self.lp)
         self.pend_lp = self.lp.copy()
@@ -129,6 +156,8 @@ class Daemon:
         self.ctl, self.st, self.hist, self.tbuf = L.new_control()
         cap = max(1024, int(cfg.daemon.ring_seconds * cfg.daq.sample_rate_hz))
         self.ring = tl.Ring(cap)
+        self.hub = StreamHub(self.ring, cfg.daq.sample_rate_hz, cfg.daemon.stream_block_s,
+                             cfg.daemon.stream_queue_blocks)
         self.ctl[rl.C_TELEMETRY] = 1 if cfg.daemon.telemetry else 0
         self.ctl[rl.C_SETTLE_EDGES] = int(round(cfg.experiment.settle_s * cfg.daq.sample_rate_hz))
         # a virtual clock has no deadline to miss: it waits for the telemetry writer instead of dropping
@@ -158,6 +187,25 @@ class Daemon:
                                     max_clients=d.max_clients, idle_timeout_s=d.client_idle_timeout_s,
                                     request_timeout_s=d.request_timeout_s, max_requests_per_s=d.max_requests_per_s)
 
+    def _load_start_file(self, cfg):
+        """The config's ``reference.file`` into bank 0, checked as a trajectory set at run time; its length."""
+        r = cfg.reference
+        try:
+            smp = ref.read_samples(r.file)
+        except (OSError, ValueError) as exc:
+            raise C.ConfigError(f"reference.file: {r.file!r} is not allowed: cannot read its samples: "
+                                f"{getattr(exc, 'strerror', None) or exc}") from None
+        if not 1 <= len(smp) <= self.bank_len:
+            raise C.ConfigError(f"reference.file: {len(smp)} samples is not allowed: must be 1 to "
+                                f"daemon.max_trajectory_samples ({self.bank_len})")
+        try:
+            info = self._check_trajectory(cfg, smp)
+        except RequestError as exc:
+            raise C.ConfigError(str(exc)) from None
+        self.samples[:len(smp)] = smp
+        self.trajectory = dict(info, source=r.file, bank=0, loaded_k=0)
+        return len(smp)
+
     def _socket_access(self):
         """Resolve ``daemon.allowed_users``/``allowed_groups``; create the socket's directory (of its group)."""
         d = self.cfg.daemon
@@ -182,6 +230,7 @@ class Daemon:
             self.ctl[rl.C_MAX_SAMPLES] = int(round(duration_s * self.cfg.daq.sample_rate_hz))
         if self.writer:
             self.writer.start()
+        self.hub.start()
         self.server.start()
         self.started_at = time.time()
         self.thread = threading.Thread(target=self._loop_thread, name="piezo-rt-loop", daemon=True)
@@ -249,8 +298,11 @@ class Daemon:
             except BaseException as exc:  # noqa: BLE001
                 self.zero_error = str(exc)
                 log.critical("could not write 0 V: %s", exc)
+        self._step("trip capture", self._write_trip_capture)
         if self.writer:
             self._step("telemetry", self.writer.stop)   # never raises for I/O: its status says what failed
+        if self.hub:
+            self._step("telemetry stream", self.hub.stop)   # the last blocks and the end of every stream
         if self.backend:
             self._step("closing the DAQ", self.backend.close)
         summary = self._step("summary", lambda: self._summary(final_output_v=u_last))
@@ -267,6 +319,7 @@ class Daemon:
         c = self.ctl
         return {"state": "stopped", "samples": int(c[rl.C_SAMPLES]), "late": int(c[rl.C_LATE]),
                 "missed": int(c[rl.C_MISSED]), "trip": self._step("trip reason", self.trip_reason),
+                "trip_capture": self.trip_capture,
                 "e_rms_nm": self._run_e_rms(), "final_output_v": final_output_v, "zero_error": self.zero_error,
                 "stop_errors": list(self.stop_errors)}
 
@@ -320,6 +373,9 @@ class Daemon:
         return out
 
     def _reference_period_s(self):
+        if self.cfg.reference.kind == "file":
+            t = self.trajectory
+            return t["samples"] / t["rate_hz"] if t else None
         try:
             return ref.period_s(self.cfg.reference)
         except (OSError, ValueError):
@@ -356,17 +412,39 @@ class Daemon:
             "run_u_hf_rms_max_v": float(self.st[rl.T_UHF_MAX_V]),
             "output_v": float(self.st[rl.T_U_V]), "y_nm": float(self.st[rl.T_Y_NM]),
             "yr_nm": float(self.st[rl.T_YR_NM]),
-            "trip": self.trip_reason(), "telemetry": self.writer.path if self.writer else None,
+            "trip": self.trip_reason(), "trip_capture": self.trip_capture,
+            "telemetry": self.writer.path if self.writer else None,
             "telemetry_overruns": int(self.ring.idx[tl.I_OVERRUNS]),
             "telemetry_writer": self.writer.status() if self.writer else None,
             "latency_us": latency_percentiles(self.hist), "rt_warnings": self.rt_warnings,
             "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
+            "reference": self._reference_status(), "trajectory": self._trajectory_status(),
+            "streams": self.hub.subscribers if self.hub else 0,
+            "loop_busy_ns": int(c[rl.C_BUSY_NS]),
+            "loop_busy_ns_per_sample": float(c[rl.C_BUSY_NS]) / int(c[rl.C_SAMPLES]) if c[rl.C_SAMPLES] else None,
         }
+
+    def _reference_status(self):
+        r = self.cfg.reference
+        return {"kind": r.kind, "offset_nm": r.offset_nm, "amplitude_nm": r.amplitude_nm,
+                "freqs_hz": list(r.freqs_hz), "slew_nm_s": r.slew_nm_s,
+                "transition": bool(self.rs[ref.RS_TRANSITION] != 0.0)}
+
+    def _trajectory_status(self):
+        """The trajectory playing (kind file): what was loaded, and where it is now; None for other kinds."""
+        t = self.trajectory
+        if t is None or self.cfg.reference.kind != "file":
+            return None
+        out = dict(t)
+        out["state"] = "transition" if self.rs[ref.RS_TRANSITION] != 0.0 else "playing"
+        out["index"] = int(self.rs[ref.RS_INDEX]) % t["samples"] if out["state"] == "playing" else 0
+        return out
 
     def _summary(self, final_output_v):
         """The final summary: the status, the run's e_rms from the loop's sums, the last window's figures."""
         s = self.status()
         s.update(state="stopped", final_output_v=final_output_v, e_rms_nm=self._run_e_rms(),
+                 trip_capture=self.trip_capture,
                  slew_limited_fraction=s["run_slew_limited_fraction"], zero_error=self.zero_error,
                  stop_errors=list(self.stop_errors),
                  e_rms_window="t >= experiment.settle_s, ramp excluded (the loop's sums); spectral figures: "
@@ -381,7 +459,11 @@ class Daemon:
         if cmd == "status":
             return self.status()
         if cmd == "set":
-            return self.set_values(req.get("values"))
+            return self.set_values(req.get("values"), trajectory=req.get("trajectory"))
+        if cmd == "trajectory":
+            return self.trajectory_upload(req)
+        if cmd == "stream":
+            return self.subscribe(req)
         if cmd == "stop":
             self.request_stop()
             return Deferred(self._stopped)      # waits on the server's wait thread: status still answers
@@ -391,7 +473,7 @@ class Daemon:
                     "records_written": self.writer.records_written if self.writer else 0,
                     "sample_rate_hz": self.cfg.daq.sample_rate_hz,
                     "telemetry_writer": self.writer.status() if self.writer else None}
-        raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record")
+        raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record, stream, trajectory")
 
     def _stopped(self):
         """The reply of ``stop``: the summary, once the loop has ramped to 0 V and the main thread wrote it."""
@@ -403,26 +485,193 @@ class Daemon:
             time.sleep(0.01)
         return dict(self.summary or self.status())
 
-    def set_values(self, values):
-        """Validate ``{key: value}`` and hand the new parameters to the loop (bumpless)."""
-        if not isinstance(values, dict) or not values:
+    # ---------------------------------------------------------------- streams
+    def subscribe(self, req):
+        """``stream``: the connection becomes a subscription to telemetry blocks (docs/stream.md)."""
+        if not self.cfg.daemon.telemetry or self.ctl[rl.C_TELEMETRY] == 0:
+            raise RequestError("stream: the daemon records no telemetry (daemon.telemetry: false): the ring it "
+                               "streams from is empty")
+        if self.ctl[rl.C_STATE] == rl.STATE_STOPPED or self._done.is_set():
+            raise RequestError("stream: the daemon is stopping")
+        sub, reply = self.hub.subscribe(req.get("channels"), req.get("decimate", 1), req.get("backlog_s", 0.0),
+                                        req.get("queue_blocks"))
+        return Subscribe(reply, sub)
+
+    # ---------------------------------------------------------------- trajectories
+    def _active_window(self):
+        return int(self.rp[ref.RP_SAMPLES_START]), int(self.rp[ref.RP_SAMPLES_N])
+
+    def trajectory_upload(self, req):
+        """``trajectory``: samples for the bank not playing, in chunks; ``set`` with ``trajectory`` switches to it.
+
+        ``{"op": "begin", "samples": N}`` → ``{"upload": ID, "chunk_samples": C}``;
+        ``{"op": "data", "upload": ID, "offset": I, "data": BASE64}`` (little-endian float64, in order);
+        ``{"op": "abort", "upload": ID}``. One upload at a time: a new one replaces the last.
+        """
+        op = req.get("op")
+        if op == "begin":
+            n = req.get("samples")
+            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= self.bank_len:
+                raise RequestError(f"trajectory: {n!r} samples is not allowed: must be 1 to "
+                                   f"daemon.max_trajectory_samples ({self.bank_len})", key="reference.file",
+                                   allowed=f"1 to {self.bank_len} samples")
+            start, _ = self._active_window()
+            bank = 1 if start == 0 else 0
+            self._upload = {"id": secrets.token_hex(8), "bank": bank, "samples": n, "received": 0,
+                            "t": time.monotonic()}
+            return {"upload": self._upload["id"], "chunk_samples": TRAJECTORY_CHUNK, "bank": bank}
+        up = self._upload
+        if up is None or req.get("upload") != up["id"]:
+            raise RequestError("trajectory: no such upload (another one replaced it, or it was committed): begin "
+                               "again")
+        if op == "abort":
+            self._upload = None
+            return {"aborted": up["id"]}
+        if op != "data":
+            raise RequestError(f"trajectory: op {op!r} is not allowed: begin, data, abort (commit: set with "
+                               "\"trajectory\": ID)")
+        if req.get("offset") != up["received"]:
+            raise RequestError(f"trajectory: offset {req.get('offset')!r} is not allowed: the next is "
+                               f"{up['received']} (chunks in order)")
+        try:
+            raw = base64.b64decode(req.get("data") or "", validate=True)
+        except (binascii.Error, TypeError, ValueError):
+            raise RequestError("trajectory: data is not valid base64") from None
+        if len(raw) % 8:
+            raise RequestError("trajectory: data must be little-endian float64 (a multiple of 8 bytes)")
+        chunk = np.frombuffer(raw, dtype="<f8")
+        if len(chunk) > up["samples"] - up["received"]:
+            raise RequestError(f"trajectory: {len(chunk)} more samples is not allowed: the upload announced "
+                               f"{up['samples']} and has {up['received']}")
+        if not np.all(np.isfinite(chunk)):
+            raise RequestError("trajectory: the samples must be finite (no NaN or inf)", key="reference.file",
+                               allowed="finite samples")
+        at = up["bank"] * self.bank_len + up["received"]
+        self.samples[at:at + len(chunk)] = chunk          # the bank not playing: the loop does not read it
+        up["received"] += len(chunk)
+        up["t"] = time.monotonic()
+        return {"received": up["received"], "samples": up["samples"]}
+
+    def _check_trajectory(self, cfg, samples):
+        """Check a sampled trajectory against the stroke and the slew limits of ``cfg``; its figures.
+
+        ``y_r = reference.offset_nm + reference.amplitude_nm · sample``, played at ``reference.file_rate_hz``
+        and repeated (the jump from the last sample back to the first counts). Raises RequestError naming
+        the key and what is allowed.
+        """
+        r, s, sen = cfg.reference, cfg.safety, cfg.sensor
+        rate = r.file_rate_hz
+        if not 0 < rate <= cfg.daq.sample_rate_hz:
+            raise RequestError(f"reference.file_rate_hz: {rate!r} is not allowed: must be in (0, "
+                               f"{cfg.daq.sample_rate_hz:g}] Hz (daq.sample_rate_hz: every sample is played)",
+                               key="reference.file_rate_hz", allowed=f"in (0, {cfg.daq.sample_rate_hz:g}] Hz")
+        y = r.offset_nm + r.amplitude_nm * np.asarray(samples, dtype=float)
+        if not np.all(np.isfinite(y)):
+            raise RequestError("reference.file: the samples must be finite", key="reference.file",
+                               allowed="finite samples")
+        lo, hi = sorted((sen.offset_nm + s.sensor_min_v * sen.nm_per_v, sen.offset_nm + s.sensor_max_v * sen.nm_per_v))
+        y_min, y_max = float(y.min()), float(y.max())
+        if y_min < lo or y_max > hi:
+            allowed = f"within the stroke [{lo:g}, {hi:g}] nm"
+            raise RequestError(f"reference.file: the trajectory spans [{y_min:g}, {y_max:g}] nm, is not allowed: must "
+                               f"lie {allowed} (safety.sensor_min_v..sensor_max_v through sensor.nm_per_v and "
+                               "offset_nm)", key="reference.file", allowed=allowed)
+        steps = np.abs(np.diff(np.append(y, y[0]))) if len(y) > 1 else np.zeros(1)
+        max_rate = float(steps.max()) * rate
+        if max_rate > r.slew_nm_s:
+            allowed = f"a rate of change <= reference.slew_nm_s ({r.slew_nm_s:g} nm/s)"
+            raise RequestError(f"reference.file: the trajectory changes at up to {max_rate:g} nm/s, is not allowed: "
+                               f"must have {allowed}", key="reference.file", allowed=allowed)
+        gain = cfg.controller.feedforward.gain_nm_per_v
+        v_rate = max_rate / gain
+        if v_rate > s.slew_v_per_s:
+            allowed = (f"a rate of change <= safety.slew_v_per_s ({s.slew_v_per_s:g} V/s) x "
+                       f"controller.feedforward.gain_nm_per_v ({gain:g} nm/V) = {s.slew_v_per_s * gain:g} nm/s")
+            raise RequestError(f"reference.file: the trajectory needs the command to change at up to {v_rate:g} V/s "
+                               f"({max_rate:g} nm/s), is not allowed: must have {allowed}", key="reference.file",
+                               allowed=allowed)
+        return {"samples": int(len(y)), "rate_hz": float(rate), "period_s": len(y) / rate, "min_nm": y_min,
+                "max_nm": y_max, "max_rate_nm_s": max_rate, "command_slew_v_per_s": v_rate}
+
+    def _take_upload(self, upload_id):
+        up = self._upload
+        if up is None or upload_id != up["id"]:
+            raise RequestError("set: trajectory: no such upload (another one replaced it): upload it again",
+                               key="reference.file")
+        if up["received"] != up["samples"]:
+            raise RequestError(f"set: trajectory: {up['received']} of {up['samples']} samples uploaded",
+                               key="reference.file")
+        start, _ = self._active_window()
+        if up["bank"] * self.bank_len == start:
+            raise RequestError("set: trajectory: its bank started playing meanwhile: upload it again",
+                               key="reference.file")
+        return up
+
+    # ---------------------------------------------------------------- trip capture
+    def _write_trip_capture(self):
+        """After a trip: the last ``daemon.trip_capture_s`` before it, and the ramp, in a file of its own."""
+        code = int(self.ctl[rl.C_TRIP])
+        d = self.cfg.daemon
+        if code in cl.TRIPS_NORMAL or d.trip_capture_s <= 0 or not d.telemetry or getattr(self, "ring", None) is None:
+            return
+        k_trip = int(self.ctl[rl.C_RAMP_START])
+        rows = self.ring.tail(self.ring.capacity - 1)
+        rows = rows[rows[:, tl.F_K] >= k_trip - int(round(d.trip_capture_s * self.cfg.daq.sample_rate_hz))]
+        if not len(rows):
+            return
+        tdir = paths.secure_dir(paths.telemetry_dir(d))
+        stem = os.path.basename(self.telemetry_path)[:-len(".npy")] if self.telemetry_path else \
+            f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
+        path = str(tdir / f"{stem}-trip-k{k_trip}.npy")
+        tl.write_capture(path, rows, metadata={
+            "trip": self.trip_reason(), "trip_k": k_trip, "trip_capture_s": d.trip_capture_s,
+            "sample_rate_hz": self.cfg.daq.sample_rate_hz, "config_path": self.config_path})
+        self.trip_capture = path
+        log.info("trip capture: %d samples (k %d..%d, the trip at %d) in %s", len(rows), int(rows[0, tl.F_K]),
+                 int(rows[-1, tl.F_K]), k_trip, path)
+
+    # ---------------------------------------------------------------- set
+    def set_values(self, values, trajectory=None):
+        """Validate ``{key: value}`` and hand the new parameters to the loop (bumpless).
+
+        ``trajectory``: the id of a complete upload (:meth:`trajectory_upload`); the reference becomes that
+        trajectory (kind file), checked against the stroke and the slew limits, and starts through a
+        transition from where the reference is. A change of ``reference.kind`` restarts the same way.
+        """
+        if not isinstance(values, dict) or (not values and trajectory is None):
             raise RequestError("set needs values: {\"key\": value, ...}")
+        values = dict(values)
         for key in values:
             if key not in SETTABLE:
-                raise RequestError(f"{key}: cannot be set while running; allowed: {', '.join(sorted(SETTABLE))}")
+                raise RequestError(f"{key}: cannot be set while running; allowed: {', '.join(sorted(SETTABLE))}",
+                                   key=key, allowed=", ".join(sorted(SETTABLE)))
         if values.get("controller.law") == "open_loop":
-            raise RequestError("controller.law: 'open_loop' is not allowed while running: piezo-rt identify runs it")
+            raise RequestError("controller.law: 'open_loop' is not allowed while running: piezo-rt identify runs it",
+                               key="controller.law")
         if "reference.freqs_hz" in values and isinstance(values["reference.freqs_hz"], (list, tuple)):
             if len(values["reference.freqs_hz"]) != len(self.cfg.reference.freqs_hz):
                 raise RequestError(f"reference.freqs_hz: {values['reference.freqs_hz']} is not allowed: must keep "
-                                   f"{len(self.cfg.reference.freqs_hz)} frequencies")
+                                   f"{len(self.cfg.reference.freqs_hz)} frequencies", key="reference.freqs_hz",
+                                   allowed=f"{len(self.cfg.reference.freqs_hz)} frequencies")
         if "reference.freqs_hz" in values and not isinstance(values["reference.freqs_hz"], (list, tuple)):
             if len(self.cfg.reference.freqs_hz) != 1:
-                raise RequestError("reference.freqs_hz: give a list for a multi-sine")
+                raise RequestError("reference.freqs_hz: give a list for a multi-sine", key="reference.freqs_hz")
+        up = self._take_upload(trajectory) if trajectory is not None else None
+        if up is None and ("reference.file" in values or
+                           (values.get("reference.kind") == "file" and self.cfg.reference.kind != "file")):
+            raise RequestError("reference.file: the daemon reads no files for a client: send the samples with it "
+                               "(piezo-rt set reference.file=PATH reads PATH and uploads it; "
+                               "Client.load_trajectory)", key="reference.file", allowed="an uploaded trajectory")
+        if up is not None:
+            values.setdefault("reference.file", UPLOADED)
+            values["reference.kind"] = "file"
         try:
             new = C.replace(self.cfg, **values)
         except C.ConfigError as exc:
-            raise RequestError(str(exc)) from None
+            key = next((k for k in values if str(exc).startswith(k)), None)
+            text = str(exc)
+            raise RequestError(text, key=key, allowed=text.split("is not allowed: ", 1)[1]
+                               if "is not allowed: " in text else None) from None
         for key, direction in SAFETY_STRICTER.items():
             if key in values:
                 sec, name = key.split(".")
@@ -430,22 +679,41 @@ class Daemon:
                 if direction * (now - start) > 0:
                     bound = "<=" if direction > 0 else ">="
                     raise RequestError(f"{key}: {now!r} is not allowed: safety limits may only get stricter at run "
-                                       f"time: must be {bound} {start!r}, the value the daemon started with")
+                                       f"time: must be {bound} {start!r}, the value the daemon started with",
+                                       key=key, allowed=f"{bound} {start!r}")
+        start, n = self._active_window()
+        if up is not None:
+            start, n = up["bank"] * self.bank_len, up["samples"]
+        info = None
+        if new.reference.kind == "file":
+            info = self._check_trajectory(new, self.samples[start:start + n])
+        restart = up is not None or new.reference.kind != self.cfg.reference.kind
+        gen = self._ref_gen + 1 if restart else self._ref_gen
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
             raise RequestError(f"not running ({rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]))})")
         with self._stop_lock:
             seq = int(self.ctl[rl.C_PARAM_SEQ])
             self.pend_lp[:] = ctl.loop_params(new)
-            rp, _, _ = ref.arrays(new.reference, new.period_s)
-            self.pend_rp[:] = rp
+            self.pend_rp[:] = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen)
             self.ctl[rl.C_PARAM_SEQ] = seq + 1       # publish after the buffers are written
             deadline = time.monotonic() + 5.0
             while self.ctl[rl.C_PARAM_APPLIED] != seq + 1:
                 if time.monotonic() > deadline or self._done.is_set():
                     raise RequestError("the loop did not pick up the parameters")
                 time.sleep(0.0005)
-        self.cfg = new
-        return {"applied": values, "sample": int(self.ctl[rl.C_SAMPLES])}
+        k = int(self.ctl[rl.C_SAMPLES])
+        self.cfg, self._ref_gen = new, gen
+        if up is not None:
+            self._upload = None
+            self.trajectory = dict(info, source=new.reference.file, bank=up["bank"], loaded_k=k)
+        elif info is not None and self.trajectory is not None:
+            self.trajectory.update(info)
+        out = {"applied": values if up is None else {**values, "trajectory": trajectory}, "sample": k}
+        if restart:
+            out["restart"] = True
+        if new.reference.kind == "file":
+            out["trajectory"] = self._trajectory_status()
+        return out
 
 
 def _notify_status(st):
