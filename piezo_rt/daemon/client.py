@@ -1,0 +1,667 @@
+"""The Python client of a running piezo-rt daemon: ``from piezo_rt import Client``.
+
+Everything ``piezo-rt status/set/record/stop`` does, from a notebook, plus the telemetry
+stream (``docs/stream.md``), triggered captures and trajectories uploaded at run time::
+
+    from piezo_rt import Client
+    with Client("configs/sim.yaml") as c:        # or Client(socket="/run/piezo-rt/control.sock")
+        print(c.status().e_rms_nm)
+        c.set({"reference.freqs_hz": 10, "controller.pi.kp_v_per_nm": 1e-6})
+        d = c.record(2.0)                         # numpy structured array, telemetry dtype
+        for block in c.stream(["y_nm", "yr_nm"], decimate=20):
+            ...
+
+The client finds the daemon as the CLI does (the config's ``daemon.socket_path``, else the
+default runtime directory) and believes it only if its ``SO_PEERCRED`` uid is root, ours or
+the config's ``daemon.allowed_uids``/``allowed_users`` (:func:`piezo_rt.daemon.ipc.daemon_trusted`).
+Every error is a :class:`piezo_rt.errors.PiezoRtError`: a refused request is a
+:class:`piezo_rt.daemon.ipc.RequestError` carrying ``key`` and ``allowed``; no daemon, an
+untrusted one or no reply are :class:`piezo_rt.daemon.ipc.ClientError` subclasses.
+"""
+
+from __future__ import annotations
+
+import base64
+import collections
+import dataclasses
+import math
+import operator
+import os
+import re
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Optional
+
+import numpy as np
+
+from ..control.layout import FLAG_LATE, FLAG_TRIP
+from ..errors import UsageError
+from ..runtime import telemetry as tl
+from . import ipc
+from .stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, VERSION
+
+__all__ = ["Client", "Status", "Summary", "Capture", "Stream", "Recording", "Trigger", "NoEvent", "trusted_uids"]
+
+
+class NoEvent(UsageError):
+    """:meth:`Client.capture`: the trigger's event did not come within the timeout (exit 2)."""
+
+
+def trusted_uids(daemon_cfg) -> tuple:
+    """Uids whose daemon we believe besides root and ourselves: ``daemon.allowed_uids`` and ``allowed_users``."""
+    return tuple(int(u) for u in daemon_cfg.allowed_uids) + ipc.resolve_users(daemon_cfg.allowed_users, strict=False)
+
+
+# --------------------------------------------------------------------------- replies as objects
+@dataclass(frozen=True)
+class Status:
+    """What ``piezo-rt status --json`` prints, as a frozen dataclass (``s.e_rms_nm``, or ``s["e_rms_nm"]``).
+
+    Units are in the names. Figures over the last ``daemon.metrics_window_s`` of tracking (the ring):
+    ``e_rms_nm``, ``e_percent`` (e_rms / 625 nm, %), ``slew_limited_fraction``, ``u_hf_rms_v`` (command
+    rms above 1 kHz), ``error_peak_hz``/``error_peak_nm``, ``oscillation_hz``/``oscillation_nm``,
+    ``limit_cycle``; over the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
+    ``run_slew_limited_fraction``, ``run_u_hf_rms_max_v``. Counters: ``samples``, ``late``, ``missed``
+    (clock edges), ``resumes``, ``warnings`` (DAQmx). Last sample: ``output_v``, ``y_nm``, ``yr_nm``.
+    ``latency_us``: p50/p99/p99_9/max (µs, clock edge to written command). ``loop_busy_ns``: the loop's
+    own work summed over the run (ns; ``loop_busy_ns_per_sample`` its mean). ``telemetry``: the current
+    file; ``telemetry_writer``: its writer's state (README, Telemetry). ``trip``: the reason or None;
+    ``trip_capture``: the file a trip left. ``reference``: kind, offset, amplitude, frequencies, slew and
+    whether a transition runs; ``trajectory``: the sampled trajectory playing (or None). ``streams``:
+    telemetry subscribers now. Keys a newer daemon sends that this class does not know are in ``extra``.
+    """
+
+    state: Optional[str] = None
+    pid: Optional[int] = None
+    backend: Optional[str] = None
+    clock: Optional[str] = None
+    config: Optional[str] = None
+    law: Optional[str] = None
+    sample_rate_hz: Optional[float] = None
+    samples: Optional[int] = None
+    late: Optional[int] = None
+    missed: Optional[int] = None
+    resumes: Optional[int] = None
+    warnings: Optional[int] = None
+    e_rms_nm: Optional[float] = None
+    e_percent: Optional[float] = None
+    slew_limited_fraction: Optional[float] = None
+    u_hf_rms_v: Optional[float] = None
+    error_peak_hz: Optional[float] = None
+    error_peak_nm: Optional[float] = None
+    oscillation_hz: Optional[float] = None
+    oscillation_nm: Optional[float] = None
+    limit_cycle: Optional[bool] = None
+    window_s: Optional[float] = None
+    run_e_rms_nm: Optional[float] = None
+    run_slew_limited_fraction: Optional[float] = None
+    run_u_hf_rms_max_v: Optional[float] = None
+    output_v: Optional[float] = None
+    y_nm: Optional[float] = None
+    yr_nm: Optional[float] = None
+    trip: Optional[str] = None
+    trip_capture: Optional[str] = None
+    telemetry: Optional[str] = None
+    telemetry_overruns: Optional[int] = None
+    telemetry_writer: Optional[dict] = None
+    latency_us: Optional[dict] = None
+    rt_warnings: Optional[list] = None
+    uptime_s: Optional[float] = None
+    reference: Optional[dict] = None
+    trajectory: Optional[dict] = None
+    streams: Optional[int] = None
+    loop_busy_ns: Optional[int] = None
+    loop_busy_ns_per_sample: Optional[float] = None
+    extra: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @classmethod
+    def from_reply(cls, reply: dict):
+        """Build from a daemon reply (its ``ok`` dropped; keys this class does not name go to ``extra``)."""
+        names = {f.name for f in dataclasses.fields(cls)} - {"extra"}
+        return cls(**{k: reply.get(k) for k in names},
+                   extra={k: v for k, v in reply.items() if k not in names and k != "ok"})
+
+    def as_dict(self) -> dict:
+        """The reply as a plain dict, as ``piezo-rt status --json`` prints it."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
+        out.update(self.extra)
+        return out
+
+    def __getitem__(self, key: str) -> Any:
+        if key != "extra" and key in {f.name for f in dataclasses.fields(self)}:
+            return getattr(self, key)
+        return self.extra[key]
+
+
+@dataclass(frozen=True)
+class Summary(Status):
+    """The final summary (``stop()``, ``piezo-rt stop --json``): the :class:`Status` fields plus
+
+    ``final_output_v`` (V, 0 after the ramp), ``zero_error`` (why 0 V could not be written, or None),
+    ``stop_errors`` (what failed on the way out), ``e_rms_window`` (what ``e_rms_nm`` covers: the run
+    after ``experiment.settle_s``), ``duration_s`` (clock time run, s), ``telemetry_records`` (written).
+    """
+
+    final_output_v: Optional[float] = None
+    zero_error: Optional[str] = None
+    stop_errors: Optional[list] = None
+    e_rms_window: Optional[str] = None
+    duration_s: Optional[float] = None
+    telemetry_records: Optional[int] = None
+
+
+@dataclass(frozen=True)
+class Capture:
+    """A triggered capture (:meth:`Client.capture`).
+
+    ``data``: the records around the event (structured array of the telemetry dtype, ``k`` ascending);
+    ``trigger_k``: the sample that met the condition (None if none did before the stream ended);
+    ``trigger``: the condition; ``pre_s``/``post_s``: what was asked (s); ``lost_samples``: samples the
+    stream lost meanwhile (see ``docs/stream.md``); ``complete``: both windows are full; ``reason``: why
+    not (e.g. the daemon stopped after a trip).
+    """
+
+    data: np.ndarray
+    trigger_k: Optional[int]
+    trigger: str
+    pre_s: float
+    post_s: float
+    lost_samples: int
+    complete: bool
+    reason: Optional[str] = None
+
+
+# --------------------------------------------------------------------------- triggers
+_OPS = {"<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge, "==": operator.eq,
+        "!=": operator.ne}
+_CONDITION = re.compile(r"\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=|==|!=|<|>)\s*"
+                        r"([-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?)\s*\Z")
+
+
+class Trigger:
+    """A capture's event, parsed without ``eval``: ``trip``, ``late``, or ``FIELD OP NUMBER``.
+
+    ``trip``: the first sample with the trip flag (16); ``late``: the first late sample (flag 1);
+    ``e_nm>50``: a telemetry field (:data:`piezo_rt.runtime.telemetry.FIELDS`), one of
+    ``< <= > >= == !=`` and a finite number (in the field's unit). Raises :class:`UsageError` otherwise.
+    """
+
+    def __init__(self, text: str):
+        if not isinstance(text, str):
+            raise UsageError(f"trigger {text!r}: must be trip, late or FIELD<OP>NUMBER (e.g. e_nm>50)")
+        self.text = text.strip()
+        if self.text in ("trip", "late"):
+            self.field, self.op, self.value = "flags", self.text, FLAG_TRIP if self.text == "trip" else FLAG_LATE
+            return
+        m = _CONDITION.match(text)
+        if not m:
+            raise UsageError(f"trigger {text!r} is not allowed: must be trip, late or FIELD<OP>NUMBER with one of "
+                             f"{' '.join(_OPS)} (e.g. e_nm>50)")
+        name, op, num = m.groups()
+        if name not in tl.FIELDS:
+            raise UsageError(f"trigger {text!r}: field {name!r} is not allowed: must be one of {', '.join(tl.FIELDS)}")
+        value = float(num)
+        if not math.isfinite(value):
+            raise UsageError(f"trigger {text!r}: the number must be finite")
+        self.field, self.op, self.value = name, op, value
+
+    def mask(self, rows) -> np.ndarray:
+        """Which records of a structured array meet the condition."""
+        x = np.asarray(rows[self.field])
+        if self.op in ("trip", "late"):
+            return (x.astype(np.int64) & int(self.value)) != 0
+        return _OPS[self.op](x, self.value)
+
+    def first(self, rows) -> Optional[int]:
+        """Index of the first record that meets it, or None."""
+        hit = np.flatnonzero(self.mask(rows))
+        return int(hit[0]) if len(hit) else None
+
+    def __repr__(self):
+        return f"Trigger({self.text!r})"
+
+
+# --------------------------------------------------------------------------- the stream
+class Stream:
+    """A telemetry subscription (:meth:`Client.stream`): iterate it for numpy blocks while the daemon runs.
+
+    Each block is a structured array of float64 fields ``fields`` (``k`` first, then the channels asked
+    for), every ``decimate``-th sample (``k % decimate == 0``), oldest first; the iteration ends when the
+    daemon ends the stream (it stopped) or closes the connection. A subscriber that does not keep up loses
+    the oldest blocks in the daemon: ``lost_blocks``/``lost_samples`` say how many so far, ``skipped`` the
+    ring records the daemon could not read in time (docs/stream.md). ``header`` is the last block's header.
+
+    Attributes: ``fields``, ``dtype``, ``decimate``, ``sample_rate_hz`` (Hz, the loop's), ``now_k`` (the
+    newest sample when subscribing), ``backlog_s`` (s of history sent first), ``block_s`` (s between
+    blocks), ``queue_blocks``, ``blocks`` (received), ``samples`` (received).
+    """
+
+    def __init__(self, conn: ipc.Connection, info: dict):
+        self._conn = conn
+        self.fields = tuple(info["fields"])
+        self.dtype = np.dtype([(f, "<f8") for f in self.fields])
+        self.decimate = int(info["decimate"])
+        self.sample_rate_hz = float(info["sample_rate_hz"])
+        self.now_k = info.get("now_k")
+        self.backlog_s = float(info.get("backlog_s") or 0.0)
+        self.block_s = float(info.get("block_s") or 0.02)
+        self.queue_blocks = info.get("queue_blocks")
+        self.header: Optional[dict] = None
+        self.lost_blocks = self.lost_samples = self.skipped = 0
+        self.blocks = self.samples = 0
+        self.ended = False
+        self.timeout_s = max(30.0, 10.0 * self.decimate / self.sample_rate_hz)
+
+    def read(self, timeout_s: Optional[float] = None) -> Optional[np.ndarray]:
+        """The next block (waits up to ``timeout_s``, default ``timeout_s`` attribute: 30 s); None at the end."""
+        if self.ended:
+            return None
+        t = self.timeout_s if timeout_s is None else timeout_s
+        raw = self._conn.read_exact(HEADER.size, t)
+        if raw is None:
+            self.ended = True
+            return None
+        h = dict(zip(HEADER_FIELDS, HEADER.unpack(raw)))
+        if h["magic"] != MAGIC or h["version"] != VERSION or h["header_bytes"] != HEADER.size or \
+                h["n_fields"] != len(self.fields) or h["payload_bytes"] != h["count"] * 8 * len(self.fields):
+            self.close()
+            raise ipc.NoReply(f"the piezo-rt daemon on {self._conn.path} sent a stream block this client cannot read "
+                              f"(magic {h['magic']!r}, version {h['version']})")
+        payload = self._conn.read_exact(h["payload_bytes"], t) if h["payload_bytes"] else b""
+        if payload is None:
+            self.ended = True
+            return None
+        self.header = h
+        self.lost_blocks, self.lost_samples, self.skipped = h["lost_blocks"], h["lost_samples"], h["skipped"]
+        if h["flags"] & FLAG_END:
+            self.ended = True
+            self.close()
+            return None
+        block = np.frombuffer(payload, dtype=self.dtype).copy()
+        self.blocks += 1
+        self.samples += len(block)
+        return block
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        while True:
+            b = self.read()
+            if b is None:
+                return
+            yield b
+
+    def close(self) -> None:
+        """Unsubscribe (closes the connection)."""
+        self._conn.close()
+
+    def __enter__(self) -> "Stream":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- record from the files
+def _stopped_text(w):
+    return f"telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}"
+
+
+class Recording:
+    """The next ``seconds`` of telemetry read from the daemon's files (:meth:`Client.recording`).
+
+    Iterate for chunks (structured arrays of the telemetry dtype, ``k`` in ``[k0, k1)``); it follows
+    rotation and reads only new records (:class:`piezo_rt.runtime.telemetry.TelemetryReader`). After the
+    iteration ``count`` is the records returned and ``why`` the reason for any missing (or None).
+    Attributes: ``path`` (the telemetry file it started from), ``k0``, ``k1``, ``sample_rate_hz``.
+    """
+
+    def __init__(self, client: "Client", seconds: float):
+        if not seconds > 0:
+            raise UsageError(f"--seconds {seconds:g}: must be > 0")
+        self._client = client
+        first = client.telemetry_info()
+        self.path, w = first.get("telemetry"), first.get("telemetry_writer") or {}
+        if w.get("state") == tl.STOPPED:
+            raise UsageError(_stopped_text(w) + "; nothing to record")
+        if not self.path:
+            raise UsageError(_stopped_text(w) if w else "the daemon records no telemetry (daemon.telemetry: false)")
+        self.sample_rate_hz = float(first["sample_rate_hz"])
+        self.k0 = int(first["sample"])
+        self.k1 = self.k0 + int(round(seconds * self.sample_rate_hz))
+        self.seconds = seconds
+        self.count = 0
+        self.why = None
+        try:
+            self._reader = tl.TelemetryReader(self.path)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"{self.path}: cannot read the telemetry: {getattr(exc, 'strerror', None) or exc}") \
+                from None
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        k0, k1 = self.k0, self.k1
+        deadline = time.monotonic() + self.seconds + 10.0
+        with self._reader as reader:
+            reader.seek_k(k0)
+            done, daemon_gone = False, False
+            while not done:
+                rows = reader.read()
+                if len(rows):
+                    out = rows[(rows["k"] >= k0) & (rows["k"] < k1)]
+                    self.count += len(out)
+                    done = rows["k"][-1] >= k1 - 1
+                    if len(out):
+                        yield out
+                    continue
+                if daemon_gone:
+                    break                       # drained what it wrote before it stopped
+                s = self._client._poll_status()
+                if s is None:
+                    daemon_gone, self.why = True, "the daemon stopped"
+                elif s:
+                    tw = s.get("telemetry_writer") or {}
+                    if tw.get("state") == tl.STOPPED:
+                        self.why = _stopped_text(tw)
+                        break
+                    daemon_gone = s.get("state") != "running"
+                    self.why = f"the daemon is {s.get('state')}" if daemon_gone else None
+                if daemon_gone:
+                    continue                    # one more pass over what it flushed
+                if time.monotonic() > deadline:
+                    self.why = "timed out waiting for the telemetry"
+                    break
+                time.sleep(0.1)
+
+
+# --------------------------------------------------------------------------- the client
+class Client:
+    """A running piezo-rt daemon, from Python: status, set, record, stream, capture, trajectories, stop.
+
+    Parameters
+    ----------
+    config : str, os.PathLike or piezo_rt.config.Config, optional
+        The daemon's config: its ``daemon.socket_path`` (empty: the default runtime directory,
+        :mod:`piezo_rt.paths`) and whose daemon to believe (``daemon.allowed_uids``/``allowed_users``).
+        Default: the packaged preset ``sim.yaml``, as ``piezo-rt status`` without ``--config``.
+    socket : str or os.PathLike, optional
+        The control socket, overriding the config's. With ``socket`` alone only a daemon of root or of
+        our own uid is believed.
+    timeout_s : float, optional
+        Bound on each request (s); ``stop`` and ``set`` wait longer where the daemon does.
+
+    The client keeps no connection between calls (the daemon closes idle ones); streams hold one each
+    and count as the daemon's clients (``daemon.max_clients``). As a context manager it closes the
+    streams it opened; it never stops the daemon (:meth:`stop` does).
+    """
+
+    def __init__(self, config=None, socket=None, timeout_s: float = 10.0):
+        from .. import config as C
+        from .. import paths
+        self.timeout_s = float(timeout_s)
+        if socket is not None and config is None:
+            self.socket_path, self.trusted_uids, self.config = os.fspath(socket), (), None
+        else:
+            cfg = config if isinstance(config, C.Config) else C.load(config or C.default_config())
+            self.config = cfg
+            self.socket_path = os.fspath(socket) if socket is not None else str(paths.socket_path(cfg.daemon))
+            self.trusted_uids = trusted_uids(cfg.daemon)
+        self._streams: list[Stream] = []
+
+    def __repr__(self):
+        return f"Client(socket={self.socket_path!r})"
+
+    # -- plumbing -------------------------------------------------------------
+    def _call(self, obj: dict, timeout_s: Optional[float] = None) -> dict:
+        reply = ipc.request(self.socket_path, obj, timeout_s=timeout_s or self.timeout_s,
+                            trusted_uids=self.trusted_uids)
+        if not reply.get("ok", False):
+            raise ipc.refusal(reply)
+        return reply
+
+    def _connect(self, timeout_s: Optional[float] = None) -> ipc.Connection:
+        return ipc.Connection(self.socket_path, timeout_s or self.timeout_s, self.trusted_uids)
+
+    def _poll_status(self) -> Optional[dict]:
+        """The status reply; None once the daemon is gone; {} for a failed or refused request (try again)."""
+        try:
+            reply = ipc.request(self.socket_path, {"cmd": "status"}, timeout_s=self.timeout_s,
+                                trusted_uids=self.trusted_uids)
+        except (ipc.DaemonNotRunning, ConnectionError):
+            return None
+        except (OSError, ValueError, ipc.ClientError):
+            return {}
+        return reply if reply.get("ok") else {}
+
+    # -- the daemon's state ----------------------------------------------------
+    def status(self) -> Status:
+        """The daemon's state, counters and figures now: a :class:`Status` (the fields of ``status --json``).
+
+        Raises :class:`~piezo_rt.daemon.ipc.DaemonNotRunning` if no daemon listens on the socket.
+        """
+        return Status.from_reply(self._call({"cmd": "status"}))
+
+    def set(self, changes: Optional[dict] = None, /, **kw) -> dict:
+        """Change parameters while running, validated and applied between two samples (bumpless).
+
+        ``set({"reference.freqs_hz": 10, "controller.rho2": 0.8})``, ``set(**{"reference.amplitude_nm": 200})``
+        or, without dots, ``set(reference__amplitude_nm=200)`` (``__`` stands for ``.``). Values in the keys'
+        units (nm, Hz, V, V/nm, ...; ``piezo-rt check`` documents each). The settable keys are
+        :data:`piezo_rt.daemon.process.SETTABLE`; safety limits may only get stricter. A change of
+        ``reference.kind`` restarts the reference through a transition at ``reference.slew_nm_s``.
+        ``"reference.file": PATH`` reads PATH here (one value per line, scaled by ``reference.amplitude_nm``
+        plus ``reference.offset_nm``, played at ``reference.file_rate_hz``) and uploads it as
+        :meth:`load_trajectory` does.
+
+        Returns the daemon's reply: ``applied`` (the values), ``sample`` (the loop sample by which they
+        applied), ``trajectory`` (when one plays). Raises :class:`~piezo_rt.daemon.ipc.RequestError` with
+        ``key`` and ``allowed`` (e.g. ``"must be in [0, 20] (V)"``); nothing changes then.
+        """
+        values = dict(changes or {})
+        values.update({k.replace("__", "."): v for k, v in kw.items()})
+        if not values:
+            raise UsageError("set needs at least one KEY=VALUE")
+        if "reference.file" in values:
+            from ..control import reference as ref
+            path = values["reference.file"]
+            try:
+                samples = ref.read_samples(path)
+            except (OSError, ValueError) as exc:
+                raise ipc.RequestError(f"reference.file: {path!r} is not allowed: cannot read its samples: "
+                                       f"{getattr(exc, 'strerror', None) or exc}", key="reference.file",
+                                       allowed="a file of one number per line") from None
+            return self._set_trajectory(samples, {**values, "reference.file": os.fspath(path)})
+        return self._call({"cmd": "set", "values": values}, timeout_s=max(self.timeout_s, 10.0))
+
+    def load_trajectory(self, samples_nm, rate_hz: float, **changes) -> dict:
+        """Play a sampled trajectory from now on: ``samples_nm`` (nm, absolute positions) at ``rate_hz`` (Hz).
+
+        Checked by the daemon before it is accepted: every sample within the stroke (the safety sensor
+        range ``safety.sensor_min_v..sensor_max_v`` through the calibration ``sensor.nm_per_v``,
+        ``offset_nm``); its rate of change, ``max |Δy| · rate_hz`` including the jump from the last sample
+        back to the first (it repeats), at most ``reference.slew_nm_s`` and at most
+        ``safety.slew_v_per_s · controller.feedforward.gain_nm_per_v``; at most
+        ``daemon.max_trajectory_samples`` samples, ``rate_hz`` at most the loop rate. Each sample is held
+        for ``1 / rate_hz``. It starts bumplessly: ``y_r`` moves from where the reference is to the first
+        sample at ``reference.slew_nm_s``, then the trajectory plays from its start (``status().trajectory``:
+        ``state`` transition or playing, ``index``). ``changes``: other settable keys applied with it
+        (dotted keys via ``**{...}``, or ``__`` for ``.``).
+
+        Returns the daemon's reply (as :meth:`set`); raises :class:`~piezo_rt.daemon.ipc.RequestError`.
+        """
+        samples = np.ascontiguousarray(samples_nm, dtype="<f8").reshape(-1)
+        values = {k.replace("__", "."): v for k, v in changes.items()}
+        values = {"reference.amplitude_nm": 1.0, "reference.offset_nm": 0.0, **values,
+                  "reference.file_rate_hz": float(rate_hz)}
+        return self._set_trajectory(samples, values)
+
+    def _set_trajectory(self, samples, values: dict) -> dict:
+        samples = np.ascontiguousarray(samples, dtype="<f8").reshape(-1)
+        if not len(samples):
+            raise ipc.RequestError("reference.file: the trajectory has no samples", key="reference.file",
+                                   allowed="at least one sample")
+        with self._connect() as conn:
+            begin = self._upload_call(conn, {"cmd": "trajectory", "op": "begin", "samples": int(len(samples))})
+            uid, chunk = begin["upload"], int(begin["chunk_samples"])
+            for i in range(0, len(samples), chunk):
+                data = base64.b64encode(samples[i:i + chunk].tobytes()).decode("ascii")
+                self._upload_call(conn, {"cmd": "trajectory", "op": "data", "upload": uid, "offset": i, "data": data})
+            return self._upload_call(conn, {"cmd": "set", "values": values, "trajectory": uid},
+                                     timeout_s=max(self.timeout_s, 10.0))
+
+    def _upload_call(self, conn: ipc.Connection, obj: dict, timeout_s: Optional[float] = None) -> dict:
+        for _ in range(200):
+            reply = conn.call(obj, timeout_s=timeout_s or self.timeout_s)
+            if reply.get("ok"):
+                return reply
+            if not str(reply.get("error", "")).startswith("too many requests"):
+                raise ipc.refusal(reply)
+            time.sleep(0.05)                # the connection's request rate (daemon.max_requests_per_s)
+        raise ipc.refusal(reply)
+
+    def stop(self, timeout_s: float = 60.0) -> Summary:
+        """Stop the daemon: it ramps the output to 0 V, flushes telemetry and exits; returns its :class:`Summary`."""
+        return Summary.from_reply(self._call({"cmd": "stop"}, timeout_s=timeout_s))
+
+    # -- telemetry ---------------------------------------------------------------
+    def telemetry_info(self) -> dict:
+        """Where the telemetry goes now: ``telemetry`` (the file), ``sample`` (the loop's sample now),
+        ``records_written``, ``sample_rate_hz`` (Hz), ``telemetry_writer`` (its state)."""
+        return self._call({"cmd": "record"})
+
+    def recording(self, seconds: float) -> Recording:
+        """The next ``seconds`` (s) of telemetry from the daemon's files, as an iterable of chunks (lossless)."""
+        return Recording(self, seconds)
+
+    def record(self, seconds: float) -> np.ndarray:
+        """The next ``seconds`` (s) of telemetry: a structured array of the telemetry dtype (``RECORD_DTYPE``).
+
+        Fields (``piezo_rt.runtime.telemetry.FIELDS``): ``k`` (loop sample), ``t_s`` (s, sample clock),
+        ``y_nm``, ``yr_nm``, ``e_nm`` (nm), ``u_v`` (V, the amplifier command), ``sigma_hat``,
+        ``e_hat0..3`` (nm/τ^k), ``flags`` (1 late, 2 clamped, 4 slew-limited, 8 ramp, 16 tripped, 32
+        resumed), ``latency_us`` (µs). Read from the telemetry files the daemon writes (nothing is lost
+        that reached the disk); fewer samples than asked (the daemon stopped, telemetry stopped) come
+        with a warning saying why.
+        """
+        rec = self.recording(seconds)
+        chunks = list(rec)
+        data = np.concatenate(chunks) if chunks else np.empty(0, tl.RECORD_DTYPE)
+        n = rec.k1 - rec.k0
+        if len(data) < n:
+            warnings.warn(f"record: {n - len(data)} of {n} samples missing"
+                          f"{': ' + rec.why if rec.why else ' (dropped by the daemon: see status telemetry_writer)'}",
+                          stacklevel=2)
+        return data
+
+    def stream(self, channels=None, decimate: int = 1, backlog_s: float = 0.0,
+               queue_blocks: Optional[int] = None) -> Stream:
+        """Subscribe to the live telemetry: a :class:`Stream` of numpy blocks while the daemon runs.
+
+        ``channels``: telemetry field names (default all; ``k`` always comes first); ``decimate``: keep the
+        samples with ``k % decimate == 0`` (no filtering: a scope's sample mode); ``backlog_s``: start that
+        many seconds back (s, at most the daemon's telemetry ring, ``daemon.ring_seconds``);
+        ``queue_blocks``: the daemon's queue for this subscriber (default and at most
+        ``daemon.stream_queue_blocks``; a subscriber that falls behind loses the oldest blocks and is told).
+        Blocks come every ``daemon.stream_block_s``. Wire format: ``docs/stream.md``.
+        """
+        req = {"cmd": "stream", "decimate": decimate, "backlog_s": backlog_s}
+        if channels is not None:
+            req["channels"] = [channels] if isinstance(channels, str) else list(channels)
+        if queue_blocks is not None:
+            req["queue_blocks"] = queue_blocks
+        conn = self._connect()
+        try:
+            reply = conn.call(req, timeout_s=self.timeout_s)
+            if not reply.get("ok"):
+                raise ipc.refusal(reply)
+        except BaseException:
+            conn.close()
+            raise
+        s = Stream(conn, reply["stream"])
+        self._streams = [x for x in self._streams if not x.ended] + [s]
+        return s
+
+    def capture(self, trigger: str, pre_s: float = 0.5, post_s: float = 0.5,
+                timeout_s: Optional[float] = None) -> Capture:
+        """Wait for the next event and keep the samples around it: a :class:`Capture`.
+
+        ``trigger``: ``"trip"``, ``"late"`` or ``"FIELD OP NUMBER"`` (:class:`Trigger`, e.g. ``"e_nm>50"``,
+        ``"latency_us>=100"``). ``pre_s``/``post_s``: seconds before and after the event (s); the stream
+        starts ``pre_s`` back (at most the ring), so the pre-window is there at once. Only samples after
+        the call can trigger. Every sample at full rate comes over the telemetry stream; if the stream
+        loses blocks, ``lost_samples`` says so. ``timeout_s``: how long to wait for the event (s; None:
+        as long as the daemon runs); raises :class:`NoEvent` when it passes.
+        """
+        cond = Trigger(trigger)
+        if not (pre_s >= 0 and post_s >= 0 and math.isfinite(pre_s) and math.isfinite(post_s)):
+            raise UsageError(f"capture: --pre {pre_s} / --post {post_s}: must be >= 0 s")
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        with self.stream(None, decimate=1, backlog_s=pre_s) as st:
+            rate = st.sample_rate_hz
+            n_pre, n_post = int(round(pre_s * rate)), int(round(post_s * rate))
+            arm_k = -math.inf if st.now_k is None else st.now_k + 1
+            pre: collections.deque = collections.deque()
+            kept = 0
+            trig_k, after, reason = None, [], None
+            while True:
+                wait = st.timeout_s
+                if trig_k is None and deadline is not None:
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise NoEvent(f"capture: no {cond.text!r} event within {timeout_s:g} s")
+                    wait = min(wait, remaining)
+                try:
+                    block = st.read(timeout_s=wait)
+                except ipc.NoReply:
+                    if trig_k is None and deadline is not None and time.monotonic() >= deadline:
+                        raise NoEvent(f"capture: no {cond.text!r} event within {timeout_s:g} s") from None
+                    raise
+                if block is None:
+                    reason = "the daemon stopped"
+                    break
+                if trig_k is None:
+                    armed = block["k"] >= arm_k
+                    i = cond.first(block[armed]) if armed.any() else None
+                    if i is None:
+                        pre.append(block)
+                        kept += len(block)
+                        while pre and kept - len(pre[0]) >= n_pre:
+                            kept -= len(pre.popleft())
+                        continue
+                    j = int(np.flatnonzero(armed)[i])
+                    trig_k = int(block["k"][j])
+                    pre.append(block[:j])
+                    after.append(block[j:])
+                else:
+                    after.append(block)
+                if after and after[-1]["k"][-1] >= trig_k + n_post:
+                    break
+            lost = st.lost_samples + st.skipped
+        if trig_k is None:
+            data = np.concatenate(list(pre)) if pre else np.empty(0, st.dtype)
+            data = data[-n_pre:] if n_pre else data[:0]
+        else:
+            data = np.concatenate(list(pre) + after)
+            data = data[(data["k"] >= trig_k - n_pre) & (data["k"] <= trig_k + n_post)]
+        out = np.zeros(len(data), tl.RECORD_DTYPE)
+        for f in tl.FIELDS:
+            out[f] = data[f]
+        complete = trig_k is not None and len(out) > 0 and out["k"][0] <= trig_k - n_pre and \
+            out["k"][-1] >= trig_k + n_post
+        if trig_k is not None and not complete and reason is None:
+            reason = "the stream ended early"
+        if trig_k is not None and out["k"][0] > trig_k - n_pre and reason is None:
+            reason = "less history than --pre (the ring)"
+        return Capture(data=out, trigger_k=trig_k, trigger=cond.text, pre_s=float(pre_s), post_s=float(post_s),
+                       lost_samples=int(lost), complete=bool(complete), reason=None if complete else reason)
+
+    # -- context manager -------------------------------------------------------
+    def close(self) -> None:
+        """Close the streams this client opened (the daemon keeps running)."""
+        for s in self._streams:
+            s.close()
+        self._streams = []
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
