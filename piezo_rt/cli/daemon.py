@@ -1,4 +1,7 @@
-"""The daemon commands of ``piezo-rt``: run, start, stop, status, set, record."""
+"""The daemon commands of ``piezo-rt``: run, start, stop, status, set, record, scope.
+
+Everything but ``run`` talks to the daemon through :class:`piezo_rt.daemon.client.Client`.
+"""
 
 from __future__ import annotations
 
@@ -12,35 +15,26 @@ from ..errors import EXIT_DAQ, EXIT_OK, UsageError
 from .common import load_config, print_json
 
 
-def _trusted_uids(daemon_cfg):
-    """Uids whose daemon the CLI believes besides root and itself: ``allowed_uids`` and ``allowed_users``."""
-    from ..daemon.ipc import resolve_users
-    return tuple(int(u) for u in daemon_cfg.allowed_uids) + resolve_users(daemon_cfg.allowed_users, strict=False)
+def _client(args, timeout_s=10.0):
+    """The :class:`~piezo_rt.daemon.client.Client` of ``--socket``/``--config`` (default: the packaged sim.yaml).
 
-
-def _target(args):
-    """The control socket (``--socket``, else the config's) and the uids trusted to serve it.
-
-    Trusted besides root and us: the ``--config``'s ``allowed_uids``/``allowed_users``
-    (with ``--socket`` alone: nobody else).
+    Trusted besides root and us: the ``--config``'s ``allowed_uids``/``allowed_users`` (with ``--socket``
+    alone: nobody else).
     """
+    from ..daemon.client import Client
     config, sock = getattr(args, "config", None), getattr(args, "socket", None)
     if sock and not config:
-        return sock, ()
-    cfg = load_config(config)
-    return sock or str(paths.socket_path(cfg.daemon)), _trusted_uids(cfg.daemon)
+        return Client(socket=sock, timeout_s=timeout_s)
+    return Client(load_config(config), socket=sock, timeout_s=timeout_s)
 
 
-def _request(args, obj, timeout_s=10.0):
-    from ..daemon.ipc import DaemonNotRunning, request
-    path, trusted = _target(args)
+def _calling(fn):
+    """Run a client call; no daemon is a one-line error with the way to start one."""
+    from ..daemon.ipc import DaemonNotRunning
     try:
-        reply = request(path, obj, timeout_s=timeout_s, trusted_uids=trusted)
+        return fn()
     except DaemonNotRunning as exc:
         raise UsageError(f"{exc} (start one with: piezo-rt start CONFIG)") from None
-    if not reply.get("ok", False):
-        raise UsageError(reply.get("error", "request failed"))
-    return reply
 
 
 def _print_summary(s, as_json, title="summary"):
@@ -59,8 +53,16 @@ def _print_summary(s, as_json, title="summary"):
               f"{1000 * (s.get('u_hf_rms_v') or 0.0):.2f} mV rms, error peak {s['error_peak_nm']:.2f} nm at "
               f"{s['error_peak_hz']:.1f} Hz, limit cycle: {'yes' if s.get('limit_cycle') else 'no'}")
     print(f"  latency µs: p50 {lat.get('p50')}, p99 {lat.get('p99')}, max {lat.get('max')}")
+    t = s.get("trajectory")
+    if t:
+        print(f"  trajectory: {t.get('samples')} samples at {t.get('rate_hz'):g} Hz from {t.get('source')} "
+              f"({t.get('min_nm'):.1f}..{t.get('max_nm'):.1f} nm), {t.get('state')}, sample {t.get('index')}")
+    if s.get("streams"):
+        print(f"  telemetry streams: {s['streams']}")
     if s.get("telemetry"):
         print(f"  telemetry: {s['telemetry']}")
+    if s.get("trip_capture"):
+        print(f"  trip capture: {s['trip_capture']}")
     w = s.get("telemetry_writer") or {}
     if w.get("state") == "stopped":
         print(f"  telemetry stopped at sample {w.get('since_k')}: {w.get('reason')}")
@@ -89,13 +91,15 @@ def cmd_run(args):
 def cmd_start(args):
     """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error."""
     cfg = load_config(args.config)      # a bad config fails here, before anything starts
-    from ..daemon.ipc import DaemonNotRunning, request
+    from ..daemon.client import Client
+    from ..daemon.ipc import DaemonNotRunning
     sock = paths.socket_path(cfg.daemon)
     if os.path.lexists(sock.parent):    # a directory someone else prepared is refused before we talk to it
         paths.secure_dir(sock.parent)   # (a missing one is the daemon's to create, of the socket's group)
-    sock, trusted = str(sock), _trusted_uids(cfg.daemon)
+    client = Client(cfg, timeout_s=2.0)
+    sock = client.socket_path
     try:
-        request(sock, {"cmd": "status"}, timeout_s=2.0, trusted_uids=trusted)
+        client.status()
         raise UsageError(f"a piezo-rt daemon is already listening on {sock}")
     except DaemonNotRunning:
         pass
@@ -106,7 +110,7 @@ def cmd_start(args):
         cmd += ["--duration", str(args.duration)]
     log_fd = paths.open_file(log_path, os.O_RDWR | os.O_APPEND | os.O_CREAT)   # no symlink, ours, 0640
     try:
-        return _wait_ready(args, cmd, sock, trusted, log_fd, log_path)
+        return _wait_ready(args, cmd, Client(cfg, timeout_s=1.0), log_fd, log_path)
     finally:
         os.close(log_fd)
 
@@ -117,8 +121,8 @@ def _log_tail(fd, lines=5):
     return text.strip().splitlines()[-lines:]
 
 
-def _wait_ready(args, cmd, sock, trusted, log_fd, log_path):
-    from ..daemon.ipc import DaemonNotRunning, request
+def _wait_ready(args, cmd, client, log_fd, log_path):
+    from ..daemon.ipc import DaemonNotRunning
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_fd, stderr=log_fd, start_new_session=True)
     deadline = time.monotonic() + args.timeout
     while time.monotonic() < deadline:
@@ -129,13 +133,13 @@ def _wait_ready(args, cmd, sock, trusted, log_fd, log_path):
                 print(f"  {line}", file=sys.stderr)
             return rc or EXIT_DAQ
         try:
-            s = request(sock, {"cmd": "status"}, timeout_s=1.0, trusted_uids=trusted)
-            if s.get("state") in ("running", "ramping to 0 V", "stopped"):
+            s = client.status()
+            if s.state in ("running", "ramping to 0 V", "stopped"):
                 if args.json:
-                    print_json(s)
+                    print_json(s.as_dict())
                 else:
-                    print(f"piezo-rt started: pid {s['pid']}, {s['backend']} backend, socket "
-                          f"{sock}, telemetry {s['telemetry']}, log {log_path}")
+                    print(f"piezo-rt started: pid {s.pid}, {s.backend} backend, socket "
+                          f"{client.socket_path}, telemetry {s.telemetry}, log {log_path}")
                 return EXIT_OK
         except (DaemonNotRunning, OSError):
             pass
@@ -146,14 +150,14 @@ def _wait_ready(args, cmd, sock, trusted, log_fd, log_path):
 
 
 def cmd_stop(args):
-    reply = _request(args, {"cmd": "stop"}, timeout_s=60.0)
-    _print_summary(reply, args.json, title="stopped")
+    summary = _calling(lambda: _client(args).stop())
+    _print_summary(summary.as_dict(), args.json, title="stopped")
     return EXIT_OK
 
 
 def cmd_status(args):
-    reply = _request(args, {"cmd": "status"})
-    _print_summary(reply, args.json, title="status")
+    status = _calling(lambda: _client(args).status())
+    _print_summary(status.as_dict(), args.json, title="status")
     return EXIT_OK
 
 
@@ -164,15 +168,23 @@ def cmd_set(args):
         if "=" not in item:
             raise UsageError(f"{item!r}: expected KEY=VALUE, e.g. reference.freqs_hz=10")
         k, v = item.split("=", 1)
+        k = k.strip()
+        if k == "reference.file":
+            values[k] = v.strip()                      # a path: read here and uploaded (Client.set)
+            continue
         try:
-            values[k.strip()] = parse_value(v.strip())
+            values[k] = parse_value(v.strip())
         except ValueError as exc:                      # e.g. an integer beyond int_max_str_digits
-            raise UsageError(f"{k.strip()}: the value is not allowed: {str(exc).split(';')[0]}") from None
-    reply = _request(args, {"cmd": "set", "values": values})
+            raise UsageError(f"{k}: the value is not allowed: {str(exc).split(';')[0]}") from None
+    reply = _calling(lambda: _client(args).set(values))
     if args.json:
         print_json(reply)
     else:
         print(f"applied at sample {reply['sample']}: " + ", ".join(f"{k}={v}" for k, v in values.items()))
+        t = reply.get("trajectory")
+        if t:
+            print(f"  trajectory: {t['samples']} samples at {t['rate_hz']:g} Hz ({t['min_nm']:.1f}..{t['max_nm']:.1f} "
+                  f"nm, up to {t['max_rate_nm_s']:.4g} nm/s), from sample {t['loaded_k']}: {t['state']}")
     return EXIT_OK
 
 
@@ -204,92 +216,94 @@ def _to_out(fn, arg, target):
         raise UsageError(f"--out {target}: {exc.strerror or exc}") from None
 
 
-def _poll_status(args):
-    """The daemon's status; None once it is gone; {} for a failed or refused request (try again)."""
-    from ..daemon.ipc import DaemonNotRunning, request
-    path, trusted = _target(args)
-    try:
-        reply = request(path, {"cmd": "status"}, timeout_s=10.0, trusted_uids=trusted)
-    except (DaemonNotRunning, ConnectionError):
-        return None
-    except (OSError, ValueError):
-        return {}
-    return reply if reply.get("ok") else {}
-
-
-def _stopped_text(w):
-    return f"telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}"
+def _stem(path):
+    name = os.path.basename(path or "capture")
+    return name[:-len(".npy")] if name.endswith(".npy") else name
 
 
 def cmd_record(args):
-    """Print the telemetry file, or copy the next ``--seconds`` of telemetry into ``--out`` (``np.load`` reads it).
+    """Print the telemetry file, copy the next ``--seconds`` into ``--out`` (``np.load`` reads it), or with
+    ``--trigger`` keep the samples around the next event.
 
-    Reads only the records it needs (:class:`~piezo_rt.runtime.telemetry.TelemetryReader`: the header count,
-    a binary search for the first sample, then only new records), following rotated files.
+    Without a trigger it reads only the records it needs (:class:`~piezo_rt.daemon.client.Recording`: the
+    header count, a binary search for the first sample, then only new records), following rotated files.
     """
     from ..runtime import telemetry as tl
+    if args.trigger is not None:
+        return _record_trigger(args)
     if args.seconds <= 0:
         raise UsageError(f"--seconds {args.seconds:g}: must be > 0")
     sink, target = _record_out(args.out) if args.out else (None, None)
     try:
-        first = _request(args, {"cmd": "record"})
-        path, w = first.get("telemetry"), first.get("telemetry_writer") or {}
-        if sink is not None and w.get("state") == tl.STOPPED:
-            raise UsageError(_stopped_text(w) + "; nothing to record")
-        if not path:
-            raise UsageError(_stopped_text(w) if w else "the daemon records no telemetry (daemon.telemetry: false)")
+        client = _client(args)
         if sink is None:
+            first = _calling(client.telemetry_info)
+            path, w = first.get("telemetry"), first.get("telemetry_writer") or {}
+            if not path:
+                raise UsageError(f"telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}" if w else
+                                 "the daemon records no telemetry (daemon.telemetry: false)")
             print(path)
             if w.get("state") == tl.STOPPED:
-                print(f"piezo-rt: note: {_stopped_text(w)}", file=sys.stderr)
+                print(f"piezo-rt: note: telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}",
+                      file=sys.stderr)
             return EXIT_OK
-        k0 = int(first["sample"])
-        k1 = k0 + int(round(args.seconds * first["sample_rate_hz"]))
+        rec = _calling(lambda: client.recording(args.seconds))
         if target is None:
-            stem = os.path.basename(path)[:-len(".npy")] if path.endswith(".npy") else os.path.basename(path)
-            target = os.path.join(args.out, f"{stem}-k{k0}.npy")
-        why = None
-        try:
-            reader = tl.TelemetryReader(path)
-        except (OSError, ValueError) as exc:
-            raise UsageError(f"{path}: cannot read the telemetry: {getattr(exc, 'strerror', None) or exc}") from None
-        deadline = time.monotonic() + args.seconds + 10.0
-        with reader:
-            reader.seek_k(k0)
-            done, daemon_gone = False, False
-            while not done:
-                rows = reader.read()
-                if len(rows):
-                    _to_out(sink.append, rows[(rows["k"] >= k0) & (rows["k"] < k1)], target)
-                    done = rows["k"][-1] >= k1 - 1
-                    continue
-                if daemon_gone:
-                    break                       # drained what it wrote before it stopped
-                s = _poll_status(args)
-                if s is None:
-                    daemon_gone, why = True, "the daemon stopped"
-                elif s:
-                    tw = s.get("telemetry_writer") or {}
-                    if tw.get("state") == tl.STOPPED:
-                        why = _stopped_text(tw)
-                        break
-                    daemon_gone = s.get("state") != "running"
-                    why = f"the daemon is {s.get('state')}" if daemon_gone else None
-                if daemon_gone:
-                    continue                    # one more pass over what it flushed
-                if time.monotonic() > deadline:
-                    why = "timed out waiting for the telemetry"
-                    break
-                time.sleep(0.1)
+            target = os.path.join(args.out, f"{_stem(rec.path)}-k{rec.k0}.npy")
+        for rows in rec:
+            _to_out(sink.append, rows, target)
         _to_out(sink.commit, target, target)
     finally:
         if sink is not None:
             sink.discard()                      # nothing left after commit
-    n = k1 - k0
-    print(f"wrote {sink.count} samples (k {k0}..{k1 - 1}) to {target} (np.load it)")
+    n = rec.k1 - rec.k0
+    print(f"wrote {sink.count} samples (k {rec.k0}..{rec.k1 - 1}) to {target} (np.load it)")
     if sink.count < n:
         print(f"piezo-rt: note: {n - sink.count} of {n} samples missing"
-              f"{': ' + why if why else ' (dropped by the daemon: see status telemetry_writer)'}", file=sys.stderr)
+              f"{': ' + rec.why if rec.why else ' (dropped by the daemon: see status telemetry_writer)'}",
+              file=sys.stderr)
+    return EXIT_OK
+
+
+def _record_trigger(args):
+    """``record --trigger COND --pre S --post S --out FILE``: the samples around the next event."""
+    from ..daemon.client import Trigger
+    Trigger(args.trigger)                       # a bad condition fails before anything waits
+    if not args.out:
+        raise UsageError("record --trigger needs --out FILE (or DIR)")
+    sink, target = _record_out(args.out)
+    try:
+        client = _client(args)
+        print(f"waiting for {args.trigger!r} (--pre {args.pre:g} s, --post {args.post:g} s)", file=sys.stderr)
+        cap = _calling(lambda: client.capture(args.trigger, pre_s=args.pre, post_s=args.post, timeout_s=args.timeout))
+        if cap.trigger_k is None:
+            raise UsageError(f"no {args.trigger!r} event before {cap.reason or 'the stream ended'}")
+        if target is None:
+            target = os.path.join(args.out, f"capture-k{cap.trigger_k}.npy")
+        _to_out(sink.append, cap.data, target)
+        _to_out(sink.commit, target, target)
+    finally:
+        sink.discard()
+    k = cap.data["k"]
+    print(f"trigger {cap.trigger!r} at sample {cap.trigger_k}: wrote {len(k)} samples (k {int(k[0])}..{int(k[-1])}) "
+          f"to {target} (np.load it)")
+    if not cap.complete:
+        print(f"piezo-rt: note: the capture is shorter than --pre/--post: {cap.reason}", file=sys.stderr)
+    if cap.lost_samples:
+        print(f"piezo-rt: note: the stream lost {cap.lost_samples} samples meanwhile", file=sys.stderr)
+    return EXIT_OK
+
+
+def cmd_scope(args):
+    """``piezo-rt scope``: a live view of the stream, or with ``--png`` one snapshot without a display."""
+    from ..tools import scope
+    client = _client(args)
+    if args.png:
+        res = _calling(lambda: scope.snapshot(client, args.png, seconds=args.seconds, decimate=args.decimate))
+        print(f"wrote {args.png}: {res['samples']} samples (k {res['k'][0]}..{res['k'][1]}, decimate "
+              f"{res['decimate']}) of y, y_r, e, u and latency")
+        return EXIT_OK
+    _calling(lambda: scope.live(client, window_s=args.window, decimate=args.decimate))
     return EXIT_OK
 
 
@@ -325,10 +339,29 @@ def add_commands(sub, epilog):
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_set)
 
-    s = sub.add_parser("record", help="print the telemetry file, or copy the next --seconds into --out", epilog=epilog)
+    s = sub.add_parser("record", help="print the telemetry file, copy the next --seconds into --out, or keep the "
+                       "samples around the next --trigger event", epilog=epilog)
     s.add_argument("--seconds", type=float, default=1.0)
     s.add_argument("--out", metavar="FILE|DIR", help="output .npy; a directory gets DIR/<telemetry file stem>-k<first "
-                   "sample>.npy (checked before waiting)")
+                   "sample>.npy, or DIR/capture-k<trigger sample>.npy (checked before waiting)")
+    s.add_argument("--trigger", metavar="COND", help="trip, late, or FIELD<OP>NUMBER on a telemetry field, e.g. "
+                   "'e_nm>50' (one of < <= > >= == !=)")
+    s.add_argument("--pre", type=float, default=0.5, metavar="S", help="--trigger: seconds before the event "
+                   "(at most daemon.ring_seconds come at once)")
+    s.add_argument("--post", type=float, default=0.5, metavar="S", help="--trigger: seconds after the event")
+    s.add_argument("--timeout", type=float, metavar="S", help="--trigger: give up after S s without the event (exit 2)")
     s.add_argument("--config")
     s.add_argument("--socket")
     s.set_defaults(fn=cmd_record)
+
+    s = sub.add_parser("scope", help="live plot of y and y_r, e, u and latency from the telemetry stream "
+                       "(space: pause, a: autoscale); --png FILE --seconds S: one snapshot, no display",
+                       epilog=epilog)
+    s.add_argument("--png", metavar="FILE", help="write one snapshot of the last --seconds to FILE (Agg) and exit")
+    s.add_argument("--seconds", type=float, default=2.0, metavar="S", help="--png: seconds shown")
+    s.add_argument("--window", type=float, default=5.0, metavar="S", help="live: the rolling window (s)")
+    s.add_argument("--decimate", type=int, metavar="N", help="every N-th sample (default: at most 20000 points a "
+                   "trace)")
+    s.add_argument("--config")
+    s.add_argument("--socket")
+    s.set_defaults(fn=cmd_scope)
