@@ -229,7 +229,7 @@ def cmd_record(args):
     header count, a binary search for the first sample, then only new records), following rotated files.
     """
     from ..runtime import telemetry as tl
-    if args.trigger is not None:
+    if getattr(args, "trigger", None) is not None:
         return _record_trigger(args)
     if args.seconds <= 0:
         raise UsageError(f"--seconds {args.seconds:g}: must be > 0")
