@@ -17,12 +17,12 @@ def test_bench_quick_reports_every_entry():
         assert key in res["machine"]
     by_name = {e["name"]: e for e in res["results"]}
     for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing_10khz",
-                 "pacing_20khz"):
+                 "pacing_20khz", "loop_step_subscriber"):
         assert name in by_name, name
         e = by_name[name]
         assert set(("name", "value", "unit", "baseline", "baseline_value", "ratio")) <= set(e)
         assert isinstance(e["value"], (int, float))
-    for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup"):
+    for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "loop_step_subscriber"):
         e = by_name[name]
         assert e["baseline"] and e["baseline_value"] > 0 and e["ratio"] > 0
     assert by_name["step"]["max_abs_diff_v"] <= 1e-12          # checked inside the benchmark too
@@ -35,3 +35,5 @@ def test_bench_quick_reports_every_entry():
     assert mem["records_lost"] == mem["records_dropped"] + mem["ring_overruns"]
     for k in ("p50_us", "p99_us", "p99_9_us", "max_us", "missed"):
         assert k in by_name["pacing_20khz"]
+    sub = by_name["loop_step_subscriber"]                       # reported, not judged: only that it measured
+    assert sub["streamed_samples"] > 0 and sub["samples_with"] > 0 and sub["samples_without"] > 0

@@ -466,13 +466,78 @@ def bench_pacing(cfg, seconds):
     return rows
 
 
+def bench_subscriber(cfg, seconds, rounds, warmup_s=3.0):
+    """loop_step measured on the daemon, with and without one full-rate telemetry subscriber: reported, not judged.
+
+    A daemon on the simulated backend, paced in real time at the config's rate (``wait_mode: poll``, the PI
+    law, no late-sample trips); its loop counts its own work, the time from the clock wait's return to the
+    written command (``status`` ``loop_busy_ns``, from the two clock reads the loop takes anyway). Windows of
+    ``seconds`` alternate (ABBA: nothing subscribed, one subscriber of every field at decimation 1 reading
+    as fast as it can, then the other way round), after a warm-up; the figure is the median busy time per
+    sample of each kind of window.
+    """
+    from ..daemon.client import Client
+    with tempfile.TemporaryDirectory() as tmp:
+        path = _daemon_cfg(cfg, tmp, **{"daq.clock": "realtime", "daq.wait_mode": "poll", "controller.law": "pi",
+                                         "safety.max_late_in_row": 10**9, "safety.max_late_per_s": 10**9})
+        duration = warmup_s + 2 * rounds * seconds + 60.0
+        r = _cli("start", str(path), "--duration", str(duration), "--json")
+        if r.returncode != 0:
+            raise RuntimeError(f"subscriber bench: start failed: {r.stderr[-500:]}")
+        client = Client(path)
+        try:
+            time.sleep(warmup_s)                # past the start: caches, page faults, the writer's first flushes
+
+            def window(fn):
+                s0 = client.status()
+                extra = fn() or {}
+                s1 = client.status()
+                n = s1.samples - s0.samples
+                return dict(extra, ns=(s1.loop_busy_ns - s0.loop_busy_ns) / max(n, 1), samples=n,
+                            late=s1.late - s0.late)
+
+            def subscribed():
+                with client.stream(None, decimate=1) as st:
+                    end = time.monotonic() + seconds
+                    while time.monotonic() < end:
+                        if st.read() is None:
+                            break
+                    return {"streamed": st.samples, "lost_blocks": st.lost_blocks, "skipped": st.skipped}
+
+            without, with_sub = [], []
+            for i in range(rounds):
+                for sub in ((False, True) if i % 2 == 0 else (True, False)):
+                    if sub:
+                        with_sub.append(window(subscribed))
+                    else:
+                        without.append(window(lambda: time.sleep(seconds)))
+        finally:
+            client.stop()
+    ns_with = statistics.median(w["ns"] for w in with_sub)
+    ns_without = statistics.median(w["ns"] for w in without)
+    return _entry("loop_step_subscriber", round(ns_with, 1), "ns/sample", "no subscriber", round(ns_without, 1),
+                  round(ns_without / ns_with, 3), rounds=rounds, window_s=seconds, warmup_s=warmup_s,
+                  sample_rate_hz=cfg.daq.sample_rate_hz,
+                  streamed_samples=sum(w["streamed"] for w in with_sub),
+                  lost_blocks=sum(w["lost_blocks"] for w in with_sub),
+                  skipped_records=sum(w["skipped"] for w in with_sub),
+                  late_with=sum(w["late"] for w in with_sub), late_without=sum(w["late"] for w in without),
+                  samples_with=sum(w["samples"] for w in with_sub),
+                  samples_without=sum(w["samples"] for w in without),
+                  windows_with_ns=[round(w["ns"], 1) for w in with_sub],
+                  windows_without_ns=[round(w["ns"], 1) for w in without],
+                  note="the daemon's loop_busy_ns per sample (clock wait's return to the written command) on the "
+                       "simulated backend paced in real time (poll), with one subscriber of every field at full "
+                       "rate and without; reported, not judged")
+
+
 # ------------------------------------------------------------------ driver
 def run(quick=False, soak_s=5.0, config=None, only=None):
     """Run every benchmark; returns ``{"machine": ..., "results": [...]}``."""
     cfg = C.load(config or C.default_config())
     reps = 3 if quick else 7
     res = []
-    todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing")
+    todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
     if "step" in todo:
         res.append(bench_step(cfg, 20000 if quick else 2_000_000, reps))
     if "sim_closed_loop" in todo:
@@ -487,6 +552,8 @@ def run(quick=False, soak_s=5.0, config=None, only=None):
         res.append(bench_memory(cfg, 1.0 if quick else soak_s))
     if "pacing" in todo:
         res.extend(bench_pacing(cfg, 0.2 if quick else 3.0))
+    if "subscriber" in todo:
+        res.append(bench_subscriber(cfg, 0.5 if quick else 3.0, 1 if quick else 4, warmup_s=1.0 if quick else 3.0))
     return {"machine": machine_info(), "quick": quick, "repeats": reps,
             "command": "piezo-rt bench --json" + (" --quick" if quick else f" --soak {soak_s:g}"), "results": res}
 
@@ -519,6 +586,10 @@ def markdown(res):
                           f"{r['telemetry_cap_bytes'] / tl.MIB:g} MiB, {r['telemetry_files_seen']} files, "
                           f"{r['records_lost']} records lost")
             extra += ")"
+        if r["name"] == "loop_step_subscriber":
+            extra = (f" ({r['streamed_samples']} samples streamed, {r['lost_blocks']} blocks lost; late "
+                     f"{r['late_with']} / {r['samples_with']} with, {r['late_without']} / {r['samples_without']} "
+                     "without)")
         if r["name"].startswith("pacing"):
             mx = r["max_us"]
             mx = f"≥ {mx:g}" if mx is not None and mx >= rl.HIST_BINS - 1 else f"{mx}"   # the overflow bin
@@ -540,7 +611,8 @@ def print_table(res):
         print(f"{r['name']:>16}: {_fmt(r['value'])} {r['unit']}{base}")
         for k in ("cold_s", "rss_growth_kib", "telemetry_max_dir_bytes", "telemetry_cap_bytes", "telemetry_files_seen",
                   "records_lost", "records_dropped", "ring_overruns", "p50_us", "p99_9_us", "max_us", "late", "missed",
-                  "skipped"):
+                  "skipped", "streamed_samples", "lost_blocks", "late_with", "late_without", "windows_with_ns",
+                  "windows_without_ns"):
             if k in r:
                 print(f"{'':>18}{k} = {r[k]}")
 
