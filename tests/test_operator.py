@@ -15,22 +15,19 @@ import os
 import pydoc
 import subprocess
 import sys
-import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 import piezo_rt
 from piezo_rt import config as C
 from piezo_rt.daemon.client import Capture, Client, NoEvent, Status, Summary
 from piezo_rt.daemon.ipc import RequestError
-from piezo_rt.errors import EXIT_USAGE, UsageError
+from piezo_rt.errors import EXIT_USAGE
 from piezo_rt.runtime import telemetry as tl
 
-from test_daemon import (RT_RATE_HZ, Daemons, assert_contiguous, base_cfg, cli, cli_json, daemons,  # noqa: F401
+from test_daemon import (RT_RATE_HZ, assert_contiguous, base_cfg, cli, cli_json, daemons,  # noqa: F401
                          load_telemetry, make_cfg, realtime_overrides, sockdir, wait_dead, wait_samples)
 from piezo_rt.control.layout import FLAG_RAMP, FLAG_TRIP  # noqa: E402
 

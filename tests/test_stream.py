@@ -13,7 +13,7 @@ import pytest
 
 from piezo_rt.daemon import ipc
 from piezo_rt.daemon.client import Stream, Trigger
-from piezo_rt.daemon.stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, StreamHub
+from piezo_rt.daemon.stream import FLAG_END, HEADER_FIELDS, MAGIC, StreamHub
 from piezo_rt.errors import UsageError
 from piezo_rt.runtime import telemetry as tl
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 import base64
 import binascii
 import logging
-import math
 import os
 import secrets
 import signal
@@ -72,8 +71,6 @@ SAFETY_STRICTER = {
 SETTABLE.update({k: "loop" for k in SAFETY_STRICTER})
 #: samples per ``trajectory`` data request (base64 of float64: about 53 kB, under the 64 KiB line limit)
 TRAJECTORY_CHUNK = 5000
-#: a started upload not committed within this long may be replaced by anyone's
-UPLOAD_STALE_S = 60.0
 #: the reference.file of a trajectory sent by a client (Client.load_trajectory)
 UPLOADED = "<uploaded>"
 #: signals that would end the process and can be caught: each ramps to 0 V, flushes and prints the summary
@@ -517,8 +514,7 @@ class Daemon:
                                    allowed=f"1 to {self.bank_len} samples")
             start, _ = self._active_window()
             bank = 1 if start == 0 else 0
-            self._upload = {"id": secrets.token_hex(8), "bank": bank, "samples": n, "received": 0,
-                            "t": time.monotonic()}
+            self._upload = {"id": secrets.token_hex(8), "bank": bank, "samples": n, "received": 0}
             return {"upload": self._upload["id"], "chunk_samples": TRAJECTORY_CHUNK, "bank": bank}
         up = self._upload
         if up is None or req.get("upload") != up["id"]:
@@ -549,7 +545,6 @@ class Daemon:
         at = up["bank"] * self.bank_len + up["received"]
         self.samples[at:at + len(chunk)] = chunk          # the bank not playing: the loop does not read it
         up["received"] += len(chunk)
-        up["t"] = time.monotonic()
         return {"received": up["received"], "samples": up["samples"]}
 
     def _check_trajectory(self, cfg, samples):
