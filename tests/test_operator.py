@@ -15,6 +15,7 @@ import os
 import pydoc
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -337,3 +338,30 @@ def test_client_without_a_daemon_is_a_one_line_error(tmp_path):
         Client(socket=tmp_path / "none.sock").status()
     p = cli("status", "--socket", tmp_path / "none.sock")
     assert p.returncode == 2 and "no piezo-rt daemon" in p.stderr and "piezo-rt start" in p.stderr
+
+
+def test_the_readmes_notebook_example_records_and_plots(make_cfg, daemons):
+    """The README's example, as written, against a daemon (its config path swapped in; Agg: no display)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    code = text.split("**From Python**", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    assert 'Client("configs/sim.yaml")' in code and "c.record(2.0)" in code
+    cfg = make_cfg("readme", **realtime_overrides())
+    sock, _ = daemons.start(cfg)
+    wait_samples(sock, 100)
+    ns = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # Agg's "non-interactive" notice from plt.show()
+        exec(compile(code.replace('"configs/sim.yaml"', repr(str(cfg))), "README.md", "exec"), ns)
+    d, ax = ns["d"], ns["ax"]
+    assert d.dtype == tl.RECORD_DTYPE and len(d) == 2 * RT_RATE_HZ
+    plotted = {line.get_label(): line.get_ydata() for a in ax for line in a.get_lines()}
+    np.testing.assert_array_equal(plotted["y"], d["y_nm"])
+    np.testing.assert_array_equal(plotted["y_r"], d["yr_nm"])
+    assert [len(a.get_lines()) for a in ax] == [2, 1, 1]
+    np.testing.assert_array_equal(ax[1].get_lines()[0].get_ydata(), d["e_nm"])
+    np.testing.assert_array_equal(ax[2].get_lines()[0].get_ydata(), d["u_v"])
+    plt.close("all")
+
