@@ -260,3 +260,48 @@ def test_trigger_finds_the_first_sample():
     assert Trigger("e_nm>50").first(d) == 2
     assert Trigger("trip").first(d) == 5 and Trigger("late").first(d) == 5
     assert Trigger("e_nm<-1").first(d) is None
+
+
+# ----------------------------------------------------------------------------- the live scope, without a display
+def test_live_scope_rolls_pauses_and_autoscales(rig):
+    from matplotlib.figure import Figure
+    from piezo_rt.daemon.client import Client
+    from piezo_rt.tools import scope
+
+    r = rig(capacity=1 << 15)
+    handle = r.handle
+    r.server.handler = lambda req: {"sample_rate_hz": RATE, "state": "running"} if req["cmd"] == "status" \
+        else handle(req)
+    sc = scope.LiveScope(Client(socket=r.path), Figure(), window_s=2.0, decimate=1)
+    try:
+        _push(r.ring, 0, 1000)
+        r.hub.poll()
+        _wait(lambda: len(sc.data()) == 1000, "the first second")
+        sc.update()
+        x, y = sc.lines["y_nm"].get_data()
+        np.testing.assert_array_equal(y, 2.0 * np.arange(1000))
+        lim = sc.axes[0].get_ylim()
+        sc.on_key(" ")                                   # pause: the view stays, the stream goes on
+        _push(r.ring, 1000, 4000)
+        r.hub.poll()
+        _wait(lambda: sc.data()["k"][-1] == 4999, "the rest")
+        sc.update()
+        assert len(sc.lines["y_nm"].get_data()[1]) == 1000
+        sc.on_key(" ")                                   # resume: the rolling window, 2 s = 2000 samples
+        sc.update()
+        k = sc.data()["k"]
+        assert k[-1] == 4999 and 2000 <= len(k) <= 2000 + 4096
+        x, y = sc.lines["y_nm"].get_data()
+        assert y[-1] == 2.0 * 4999 and sc.axes[0].get_xlim()[1] == pytest.approx(4.999)
+        assert sc.axes[0].get_ylim() != lim               # autoscaled to the new data
+        sc.on_key("a")                                   # autoscale off: the limits stay
+        lim = sc.axes[0].get_ylim()
+        _push(r.ring, 5000, 3000)
+        r.hub.poll()
+        _wait(lambda: sc.data()["k"][-1] == 7999, "more")
+        sc.update()
+        assert sc.axes[0].get_ylim() == lim and sc.lines["y_nm"].get_data()[1][-1] == 2.0 * 7999
+        late = sc.lines["late"].get_data()[0]
+        assert len(late) > 0                             # flags bit 1 on every 7th sample: marked
+    finally:
+        sc.close()

@@ -122,59 +122,83 @@ def snapshot(client, path, seconds=2.0, decimate=None):
             "decimate": st.decimate, "data": data, "figure": fig, "lines": lines}
 
 
+class LiveScope:
+    """The live scope's state: the stream, a rolling buffer of ``window_s`` (s), the figure and its keys.
+
+    A thread reads the stream into the buffer; :meth:`update` (matplotlib's timer calls it every
+    ``refresh_s``) puts the buffer on the lines unless paused; :meth:`on_key`: space pauses and resumes
+    the view (the stream goes on), ``a`` toggles autoscale (on at start). Works with any backend (Agg too).
+    """
+
+    def __init__(self, client, fig, window_s=5.0, decimate=None):
+        rate = client.status().sample_rate_hz
+        self.window_s = float(window_s)
+        self.stream = client.stream(CHANNELS, decimate=decimate or auto_decimate(rate, window_s),
+                                    backlog_s=window_s)
+        self.rate = rate
+        self.n_keep = int(round(window_s * rate))
+        self.buf: collections.deque = collections.deque()
+        self.lock = threading.Lock()
+        self.paused, self.autoscale, self.ended = False, True, False
+        self.fig = fig
+        self.axes, self.lines = _figure(fig)
+        self.thread = threading.Thread(target=self._read, name="scope-stream", daemon=True)
+        self.thread.start()
+
+    def _read(self):
+        try:
+            for b in self.stream:
+                with self.lock:
+                    self.buf.append(b)
+                    while len(self.buf) > 1 and self.buf[-1]["k"][-1] - self.buf[1]["k"][0] >= self.n_keep:
+                        self.buf.popleft()
+        except Exception:  # noqa: BLE001 - the window says the stream ended
+            pass
+        self.ended = True
+
+    def data(self):
+        """What the buffer holds now (a structured array of :data:`CHANNELS` and ``k``)."""
+        with self.lock:
+            return np.concatenate(list(self.buf)) if self.buf else np.empty(0, self.stream.dtype)
+
+    def on_key(self, event):
+        key = getattr(event, "key", event)
+        if key == " ":
+            self.paused = not self.paused
+        elif key == "a":
+            self.autoscale = not self.autoscale
+
+    def update(self, _frame=None):
+        if self.paused:
+            self.fig.suptitle("paused (space: resume)")
+            return []
+        data = self.data()
+        if len(data):
+            _show(self.axes, self.lines, data, autoscale=self.autoscale, window_s=self.window_s)
+        st = self.stream
+        lost = f", lost {st.lost_blocks} blocks" if st.lost_blocks else ""
+        self.fig.suptitle(f"piezo-rt scope: decimate {st.decimate}, loop at {self.rate:g} Hz{lost}"
+                          f"{' (autoscale off: a)' if not self.autoscale else ''}"
+                          f"{' - the stream ended' if self.ended else ''}")
+        return []
+
+    def close(self):
+        self.stream.close()
+
+
 def live(client, window_s=5.0, decimate=None, refresh_s=0.1):
-    """The live scope: a rolling ``window_s`` (s) window, redrawn every ``refresh_s``; until the window closes.
+    """The live scope: a rolling ``window_s`` (s) window, redrawn every ``refresh_s`` (s); until the window closes.
 
     Keys: space pauses/resumes the view, ``a`` toggles autoscale (on at start).
     """
     import matplotlib.pyplot as plt
     from matplotlib.animation import FuncAnimation
-    rate = client.status().sample_rate_hz
-    st = client.stream(CHANNELS, decimate=decimate or auto_decimate(rate, window_s), backlog_s=window_s)
-    n_keep = int(round(window_s * rate))
-    buf: collections.deque = collections.deque()
-    lock = threading.Lock()
-    state = {"paused": False, "autoscale": True, "ended": False}
-
-    def reader():
-        try:
-            for b in st:
-                with lock:
-                    buf.append(b)
-                    while len(buf) > 1 and buf[-1]["k"][-1] - buf[1]["k"][0] >= n_keep:
-                        buf.popleft()
-        except Exception:  # noqa: BLE001 - the window says the stream ended
-            pass
-        state["ended"] = True
-
-    threading.Thread(target=reader, name="scope-stream", daemon=True).start()
     fig = plt.figure(figsize=(10, 8))
-    axes, lines = _figure(fig)
-
-    def on_key(event):
-        if event.key == " ":
-            state["paused"] = not state["paused"]
-        elif event.key == "a":
-            state["autoscale"] = not state["autoscale"]
-
-    def update(_frame):
-        if state["paused"]:
-            fig.suptitle("paused (space: resume)")
-            return []
-        with lock:
-            data = np.concatenate(list(buf)) if buf else None
-        if data is not None and len(data):
-            _show(axes, lines, data, autoscale=state["autoscale"], window_s=window_s)
-        lost = f", lost {st.lost_blocks} blocks" if st.lost_blocks else ""
-        fig.suptitle(f"piezo-rt scope: decimate {st.decimate}, loop at {rate:g} Hz{lost}"
-                     f"{' (autoscale off)' if not state['autoscale'] else ''}"
-                     f"{' - the stream ended' if state['ended'] else ''}")
-        return []
-
-    fig.canvas.mpl_connect("key_press_event", on_key)
-    anim = FuncAnimation(fig, update, interval=int(refresh_s * 1000), cache_frame_data=False)
+    sc = LiveScope(client, fig, window_s=window_s, decimate=decimate)
+    fig.canvas.mpl_connect("key_press_event", sc.on_key)
+    anim = FuncAnimation(fig, sc.update, interval=int(refresh_s * 1000), cache_frame_data=False)
     try:
         plt.show()
     finally:
-        st.close()
+        sc.close()
     return anim
