@@ -94,16 +94,21 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
     cap = c.capture("yr_nm>500", pre_s=0.1, post_s=0.05, timeout_s=TIMEOUT_S)
     assert isinstance(cap, Capture) and cap.complete and cap.reason is None
     assert cap.data.dtype == tl.RECORD_DTYPE
-    np.testing.assert_array_equal(cap.data["k"], np.arange(cap.trigger_k - 500, cap.trigger_k + 251, dtype=float))
-    assert cap.data["yr_nm"][500] > 500.0
+    i_trig = int(np.searchsorted(cap.data["k"], cap.trigger_k))
+    assert cap.data["yr_nm"][i_trig] > 500.0
+    if cap.lost_samples == 0:                           # the stream kept up (it does, unless the VM stalls)
+        np.testing.assert_array_equal(cap.data["k"], np.arange(cap.trigger_k - 500, cap.trigger_k + 251, dtype=float))
     with pytest.raises(NoEvent):
         c.capture("yr_nm>1e6", pre_s=0.0, post_s=0.0, timeout_s=0.5)
     cli_cap = tmp_path / "cap.npy"
     p = cli("record", "--config", cfg, "--trigger", "yr_nm<100", "--pre", 0.05, "--post", 0.02, "--out", cli_cap,
             "--timeout", TIMEOUT_S, check=0)
     cd = np.load(cli_cap)
-    assert f"to {cli_cap}" in p.stdout and cd.dtype == tl.RECORD_DTYPE and len(cd) == 250 + 100 + 1
-    assert cd["yr_nm"][250] < 100.0 and (cli_cap.stat().st_mode & 0o777) == 0o640
+    assert f"to {cli_cap}" in p.stdout and cd.dtype == tl.RECORD_DTYPE and (cli_cap.stat().st_mode & 0o777) == 0o640
+    k_trig = int(p.stdout.split(" at sample ")[1].split(":")[0])
+    assert cd["yr_nm"][cd["k"] == k_trig][0] < 100.0
+    if "lost" not in p.stderr:
+        assert len(cd) == 250 + 100 + 1 and cd["k"][250] == k_trig
     bad = cli("record", "--config", cfg, "--trigger", "__import__('os')>1", "--out", tmp_path / "x.npy")
     assert bad.returncode == 2 and "not allowed" in bad.stderr and not (tmp_path / "x.npy").exists()
 
@@ -193,8 +198,14 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
     # after its transition the trajectory plays from its first sample, each held 10 clock edges (its time is
     # the sample clock's: t_s, which jumps over missed edges)
     def played(start, stop, values, edges_per_sample):
+        """yr[start:stop] is the trajectory from its first sample on the sample clock: its index is
+        (edges since it started) // edges_per_sample; `o` edges may have passed before `start` (missed edges
+        right after the transition are spent there first)."""
         e = np.round((tel["t_s"][start:stop] - tel["t_s"][start]) * RT_RATE_HZ).astype(np.int64)
-        np.testing.assert_array_equal(yr[start:stop], values[(e // edges_per_sample) % len(values)])
+        fits = [o for o in range(edges_per_sample)
+                if np.array_equal(yr[start:stop], values[((e + o) // edges_per_sample) % len(values)])]
+        assert fits, (start, stop)
+        assert stop - start > 1000
 
     start = int(np.argmax((tel["k"] >= k1 - 200) & (yr == traj[0])))
     assert start <= k1 + 2 * 1500 / slew_step

@@ -333,7 +333,8 @@ def add_commands(sub, epilog):
 
     s = sub.add_parser("set", help="change parameters while running (validated, bumpless)", epilog=epilog)
     s.add_argument("assignments", nargs="+", metavar="KEY=VALUE",
-                   help="e.g. reference.freqs_hz=10 reference.amplitude_nm=200 controller.rho2=0.8")
+                   help="e.g. reference.freqs_hz=10 reference.amplitude_nm=200 controller.rho2=0.8; "
+                   "reference.file=PATH reads PATH here and uploads it as a trajectory (with reference.file_rate_hz)")
     s.add_argument("--config")
     s.add_argument("--socket")
     s.add_argument("--json", action="store_true")
