@@ -1,4 +1,5 @@
-"""Shared fixtures: the fake NI-DAQmx driver (built once per session, see conftest_fake_daqmx.py)."""
+"""Shared fixtures: the fake NI-DAQmx driver (built once per session, see conftest_fake_daqmx.py) and the
+daemon harness's configs and daemons (tests/harness.py)."""
 
 import os
 import sys
@@ -6,3 +7,4 @@ import sys
 sys.path.insert(0, os.path.dirname(__file__))
 
 from conftest_fake_daqmx import fake_daqmx, fake_daqmx_env, fake_daqmx_lib  # noqa: E402,F401  (fixtures)
+from harness import base_cfg, daemons, make_cfg, sockdir  # noqa: E402,F401  (fixtures)

@@ -28,9 +28,10 @@ from piezo_rt.daemon.ipc import RequestError
 from piezo_rt.errors import EXIT_USAGE
 from piezo_rt.runtime import telemetry as tl
 
-from test_daemon import (RT_RATE_HZ, assert_contiguous, base_cfg, cli, cli_json, daemons,  # noqa: F401
-                         load_telemetry, make_cfg, realtime_overrides, sockdir, wait_dead, wait_samples)
-from piezo_rt.control.layout import FLAG_RAMP, FLAG_TRIP  # noqa: E402
+from piezo_rt.control.layout import FLAG_RAMP, FLAG_TRIP
+
+from harness import (RT_RATE_HZ, assert_contiguous, cli, cli_json, load_telemetry, realtime_overrides, wait_dead,
+                     wait_samples)
 
 TIMEOUT_S = 60.0
 

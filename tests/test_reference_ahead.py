@@ -18,7 +18,7 @@ def _later(rp, rs, samples, n):
     """The reference's value n samples on (a copy of the state advanced)."""
     rs = rs.copy()
     for _ in range(n):
-        ref.reference_advance(rp, rs)
+        ref.reference_advance(rp, rs, samples)
     return ref.reference_value(rp, rs, samples)
 
 
@@ -40,7 +40,7 @@ def test_reference_ahead_is_the_value_that_much_later(kind, kw, samples, ahead_n
     for k in range(400):                           # across the step, several file samples, a triangle's turn
         ahead = ref.reference_ahead(rp, rs, samples, ahead_n * T)
         assert ahead == pytest.approx(_later(rp, rs, samples, ahead_n), abs=1e-7), k
-        ref.reference_advance(rp, rs)
+        ref.reference_advance(rp, rs, samples)
     assert ref.reference_ahead(rp, rs, samples, 0.0) == ref.reference_value(rp, rs, samples)
 
 
@@ -59,7 +59,7 @@ def test_reference_ahead_of_a_slewed_step_looks_ahead():
     rp = ref.make_params("step", 100.0, 500.0, [], 0.0, T, slew_nm_s=2e5, step_time_s=0.01, step_slewed=True)
     rs = ref.make_state(rp)
     for _ in range(201):
-        ref.reference_advance(rp, rs)
+        ref.reference_advance(rp, rs, NOSAMP)
     assert ref.reference_value(rp, rs, NOSAMP) == pytest.approx(120.0) and _later(rp, rs, NOSAMP, 5) == 170.0
     assert ref.reference_ahead(rp, rs, NOSAMP, 5 * T) == pytest.approx(_later(rp, rs, NOSAMP, 5))
 
@@ -72,7 +72,7 @@ def test_period_s_is_the_common_period(freqs, period):
     # and the reference does repeat over it
     rp = ref.make_params(rc.kind, 0.0, 1.0, freqs, 0.3, 1e-3)
     rs = ref.make_state(rp)
-    ref.reference_advance(rp, rs)
+    ref.reference_advance(rp, rs, NOSAMP)
     assert ref.reference_ahead(rp, rs, NOSAMP, period) == pytest.approx(ref.reference_value(rp, rs, NOSAMP), abs=1e-9)
 
 
