@@ -47,7 +47,7 @@ controller:
     enabled: false              # paper: none
   pi:                           # PI baseline (Table 2): the gains of configs/sim.yaml, tuned there
     kp_v_per_nm: 9.999999999999996e-11  # V/nm (tuned; paper 2.7 in unstated units)
-    ki_v_per_nm_s: 0.15617476446187306  # V/(nm·s) (tuned; paper 0.42 in unstated units)
+    ki_v_per_nm_s: 0.05681298150661348  # V/(nm·s) (tuned; paper 0.42 in unstated units)
 
 filters:                        # paper: none
   notch_hz: []

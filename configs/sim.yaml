@@ -4,11 +4,12 @@
 #       resonance 699.2 Hz, ζ 0.0533, static gain 10005 nm/V,
 #       fit 0.23 dB rms (truth: 700 Hz, 0.05, 10000 nm/V)
 #   piezo-rt tune configs/sim.yaml --stage model.yaml --keep-stage --out configs/sim.yaml
-#       tracking_smc: gain margin 9.3 dB, phase margin 40.0 deg, crossover 319 Hz on the model;
-#       worst multi-sine e_rms over the family 99.1 nm; 120 s on 2 cores
+#       tracking_smc: gain margin 9.2 dB, phase margin 72.8 deg, crossover 202 Hz on the model;
+#       worst multi-sine e_rms over the family 124.5 nm (gain x0.5); steps and full-stroke triangle
+#       passed on every member; 86 s on 2 cores
 #   piezo-rt tune pi configs/sim.yaml --stage model.yaml --keep-stage --fixed-filters --out configs/sim.yaml
-#       the PI baseline: gain margin 8.1 dB, phase margin 50.7 deg, crossover 247 Hz on the model;
-#       worst multi-sine e_rms over the family 253.9 nm
+#       the PI baseline: gain margin 11.3 dB, phase margin 81.5 deg, crossover 92 Hz on the model;
+#       worst multi-sine e_rms over the family 317.2 nm (gain x0.5); 42 s on 2 cores
 # so the stage: section below is the simulated truth, and the controller knows only the identified model.
 # Units are in the key names; each value says where it comes from:
 #   paper     = Yeh, Pan & Shen, Machines 2023, 11, 152
@@ -43,36 +44,36 @@ sensor:                         # controller-side E-509 calibration: the one pla
 
 controller:
   law: tracking_smc             # tracking_smc (eq. 27 + feedforward + integral: the product) | boundary_layer (eq. 27) | sgn (eq. 20) | pi
-  time_unit_s: 0.0007539444627018473  # s, time unit τ of λ, δ, μ, ξ, α, ε (tuned; paper: not stated, NOTES §2)
+  time_unit_s: 0.0007849494395232124  # s, time unit τ of λ, δ, μ, ξ, α, ε (tuned; paper: not stated, NOTES §2)
   r: 4                          # relative degree (paper)
   lambdas: [12.0, 48.0, 64.0]   # λ2, λ1, λ0 in 1/τ^k: (s+4)^3 (paper)
   rho1: 0.0                     # V per nm/τ^3 (paper: 0)
   rho2: 2.0                     # V: the feedback's authority (the feedforward and the integral carry the stroke)
-  eps: 18286289.944763996       # nm/τ^3, boundary layer ε (tuned as the law's gain ρ2/ε; paper 10): the law is linear inside
-  ki_v_per_nm_s: 0.22321018763338177  # V/(nm·s), integral action outside the saturating law (tuned)
+  eps: 28212088.810423966       # nm/τ^3, boundary layer ε (tuned as the law's gain ρ2/ε; paper 10): the law is linear inside
+  ki_v_per_nm_s: 0.12284019548917402  # V/(nm·s), integral action outside the saturating law (tuned)
   bump_time_s: 0.01             # s, an output step from a parameter change fades with this time constant
   resume_time_s: 0.003          # s, after missed samples the command blends from its held value (no ringing)
   feedforward:                  # equivalent control from the identified model (piezo-rt tune copies it)
     enabled: true
     gain_nm_per_v: 10005.239920991864  # sensor nm per AO volt, the identified static gain
-    preview_s: 0.00045493219047348503  # s, the reference ahead by the stage's and the notch's delay
+    preview_s: 0.00028022145310278  # s, the reference ahead by the stage's and the notch's delay
     linear_weight: 0.39353115253768084  # the identified hysteresis, normalised (Σ weights = 1), thresholds in AO volts
     thresholds_v: [0.005193818699694695, 0.05449987789546823, 0.13955937848763553, 0.22332676521496317, 0.5718791629741609, 0.9151368037381689, 1.464427144365026, 2.3434166917918895, 3.75, 5.625]
     weights: [0.15461798581532293, 0.09148186633395208, 0.0009986600014532535, 0.058160160671805655, 0.08364989234578996, 0.04068865965678125, 0.051385961912157066, 0.0849329309314727, 0.03932294982296305, 0.0012297799706213475]
   pi:                           # PI baseline (Table 2), tuned by the same robust rule: `piezo-rt tune pi --fixed-filters`
     kp_v_per_nm: 9.999999999999996e-11  # V/nm (tuned; paper 2.7 in unstated units)
-    ki_v_per_nm_s: 0.15617476446187306  # V/(nm·s) (tuned; paper 0.42 in unstated units)
+    ki_v_per_nm_s: 0.05681298150661348  # V/(nm·s) (tuned; paper 0.42 in unstated units)
 
 filters:                        # notch on the command at the identified resonance (tuned width)
   notch_hz: [699.23268641502]   # Hz
   notch_depth_db: [20.0]        # dB
-  notch_width_hz: [969.7823993374051]  # Hz
+  notch_width_hz: [370.9826007135388]  # Hz
 
 observer:
   delta: 1.0                    # 1/τ, δ of eq. 17 (paper)
   mu: 1.0                       # μ of eq. 17 (paper)
-  xi: 40928.93681855162         # ξ of eq. 17 (tuned; paper 1e7)
-  alpha: 0.5508983512203253     # (nm/τ^4)/V, α·u term of eq. 16 (tuned; paper: model-free, not stated)
+  xi: 36548.158701842454         # ξ of eq. 17 (tuned; paper 1e7)
+  alpha: 0.5561025997525075     # (nm/τ^4)/V, α·u term of eq. 16 (tuned; paper: model-free, not stated)
   method: bilinear              # discretisation, chosen by measurement (tests/test_observer.py, NOTES §2)
 
 reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5π)

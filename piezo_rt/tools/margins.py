@@ -39,8 +39,10 @@ def margins(L, f_hz):
     dict
         ``gain_margin_db`` (the smallest ``-20 log10 |L|`` at a phase crossover
         below unity gain; inf without one), ``phase_crossover_hz``,
-        ``phase_margin_deg`` (the smallest ``180° + ∠L`` at a unity-gain
-        crossover; inf without one), ``crossover_hz``.
+        ``phase_margin_deg`` (the smallest angle between ``L`` and -1 at a
+        unity-gain crossover, ``180° - |∠L|`` with ``∠L`` in (-180°, 180°],
+        so 0 to 180°; inf without one: whether the loop is stable is the
+        closed loop's poles' answer, not this sign), ``crossover_hz``.
     """
     L = np.asarray(L)
     f = np.asarray(f_hz)
@@ -56,8 +58,7 @@ def margins(L, f_hz):
     for i in np.nonzero(np.sign(a[:-1]) != np.sign(a[1:]))[0]:
         t = a[i] / (a[i] - a[i + 1])
         z = L[i] + t * (L[i + 1] - L[i])
-        p = 180.0 + np.degrees(np.angle(z))
-        p = (p + 180.0) % 360.0 - 180.0
+        p = 180.0 - abs(np.degrees(np.angle(z)))          # the angle from -1 along the unit circle
         if p < pm:
             pm, f_pm = p, float(f[i] + t * (f[i + 1] - f[i]))
     return {"gain_margin_db": float(gm), "phase_crossover_hz": f_gm, "phase_margin_deg": float(pm),
