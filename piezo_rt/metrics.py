@@ -105,34 +105,47 @@ def peak_line(x, period_s, f_min_hz=0.0, peak_ratio=0.0):
     return float(f[i]), float(a[i])
 
 
-def non_synchronous(e, period_s, reference_period_s):
+def non_synchronous(e, period_s, reference_period_s, edge=None):
     """The part of the error that does not repeat with the reference.
 
     The error minus its average over the window's whole reference periods (the
     tracking error, hysteresis harmonics included), linear trend removed; for
     a reference without a period or fewer than two periods in the window, the
-    error minus its mean and trend.
+    error minus its mean and trend. ``edge``: the sample-clock edge of each
+    sample (integers; missed edges leave gaps): the periods are folded on the
+    clock, and the result lies on the clock's grid with 0 at the missed edges.
     """
     e = np.asarray(e, dtype=float)
+    if edge is not None and e.size:
+        edge = np.asarray(edge, dtype=np.int64) - int(edge[0])
+        grid = np.full(int(edge[-1]) + 1, np.nan)
+        grid[edge] = e
+        e = grid
     seg = e
     if reference_period_s:
         n_per = int(round(reference_period_s / period_s))
         m = e.size // n_per if n_per > 0 else 0
         if m >= 2:
             seg = e[e.size - m * n_per:].reshape(m, n_per)
-            seg = (seg - seg.mean(axis=0)).ravel()
+            with np.errstate(invalid="ignore"):
+                mean = np.nanmean(seg, axis=0) if np.isnan(seg).any() else seg.mean(axis=0)
+            seg = (seg - mean).ravel()
+    seg = np.where(np.isfinite(seg), seg, np.nan)
+    ok = np.isfinite(seg)
     t = np.arange(seg.size)
-    if seg.size >= 2:
-        seg = seg - np.polyval(np.polyfit(t, seg, 1), t)
-    return seg
+    if ok.sum() >= 2:
+        seg = seg - np.polyval(np.polyfit(t[ok], seg[ok], 1), t)
+    return np.where(ok, seg, 0.0)
 
 
-def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, span_nm=0.0):
+def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, span_nm=0.0, t_s=None):
     """The figures a loop is judged by over a steady-state window (every experiment row and run summary).
 
     ``disturbed`` marks samples that follow missed clock edges (:func:`after`):
     the verdict leaves them out, the other figures do not. ``span_nm``: the
-    reference's peak-to-peak span over the window.
+    reference's peak-to-peak span over the window. ``t_s``: the sample-clock
+    time of each sample; with it the reference's periods are folded on the
+    clock, so missed edges do not shift them (:func:`non_synchronous`).
 
     Returns
     -------
@@ -151,8 +164,13 @@ def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, 
     quiet = np.ones(e.size, dtype=bool) if disturbed is None else ~np.asarray(disturbed, dtype=bool)
     slew = slew_limited_fraction(slewed)
     f_pk, a_pk = peak_line(e, period_s)
-    rem = non_synchronous(e, period_s, reference_period_s)
-    rem = rem * quiet[e.size - rem.size:]
+    edge = None if t_s is None or len(t_s) == 0 else np.rint((np.asarray(t_s, dtype=float) - t_s[0]) / period_s).astype(np.int64)
+    rem = non_synchronous(e, period_s, reference_period_s, edge)
+    on_grid = quiet
+    if edge is not None and edge.size:            # on the clock's grid: the missed edges are disturbed too
+        on_grid = np.zeros(int(edge[-1] - edge[0]) + 1, dtype=bool)
+        on_grid[edge - edge[0]] = quiet
+    rem = rem * on_grid[on_grid.size - rem.size:]
     f_os, a_os = peak_line(rem, period_s, LC_MIN_HZ, LC_PEAK_RATIO)
     slew_quiet = slew_limited_fraction(slewed[quiet])
     return {"e_rms_nm": e_rms(e), "e_mean_nm": float(np.mean(e)) if e.size else float("nan"),

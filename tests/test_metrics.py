@@ -67,6 +67,25 @@ def test_a_10nm_line_at_1300hz_is_flagged_on_the_papers_references(f_ref):
     assert j["limit_cycle"], (j["oscillation_hz"], j["oscillation_nm"])
 
 
+@pytest.mark.parametrize("gap", [20, 160])
+def test_missed_edges_do_not_shift_the_reference_periods(gap):
+    """Samples missed mid-window (a stall): folded on the clock's time, the tracking error is still synchronous;
+    folded on the sample index it would not be (the samples after the gap are ``gap`` edges late)."""
+    f_ref = 50.0
+    keep = np.ones(N, bool)
+    keep[15000:15000 + gap] = False
+    e, ts = _tracking_error(f_ref)[keep], t[keep]
+    n = e.size
+    j = m.judge(e, np.zeros(n), np.zeros(n, bool), T, 1 / f_ref, t_s=ts)
+    assert not j["limit_cycle"] and j["oscillation_nm"] < 0.5, j
+    shifted = m.judge(e, np.zeros(n), np.zeros(n, bool), T, 1 / f_ref)
+    assert shifted["limit_cycle"] and shifted["oscillation_hz"] == pytest.approx(f_ref, abs=1.0), shifted
+    # and a line that does not repeat with the reference (1310 Hz: not a harmonic of 50 Hz) is found across the gap
+    line = 10.0 * np.sin(2 * np.pi * 1310.0 * ts + 0.7)
+    jl = m.judge(e + line, np.zeros(n), np.zeros(n, bool), T, 1 / f_ref, t_s=ts)
+    assert jl["limit_cycle"] and jl["oscillation_hz"] == pytest.approx(1310.0, abs=1.0)
+
+
 def test_limit_cycle_by_slew_fraction():
     e = _tracking_error(7.0)
     slewed = np.zeros(N, bool)

@@ -197,7 +197,7 @@ def cmd_tune(args):
     if args.out and os.path.isdir(args.out):
         raise UsageError(f"--out {args.out}: is a directory; name the file to write")
     log = (lambda s: print(s, file=sys.stderr, flush=True))
-    budget = dict(n_screen=48, maxiter=15, n_score=3) if args.quick else {}
+    budget = dict(n_screen=64, maxiter=15, n_score=3) if args.quick else {}
     try:
         best, report = tuning.tune(cfg, log=log, workers=args.workers, fixed_filters=args.fixed_filters, **budget)
     except RuntimeError as exc:
@@ -220,9 +220,15 @@ def cmd_tune(args):
                 f"# worst multi-sine e_rms over the family {report['family_worst_e_rms_nm']:.2f} nm; "
                 f"no trip or limit cycle on the family's steps and full-stroke triangle; {report['wall_s']:g} s on "
                 f"{report['workers']} cores\n")
-        with open(args.out, "w", encoding="utf-8") as f:
-            f.write(head + text)
-        C.load(args.out)                      # what was written is a valid config
+        tmp = f"{args.out}.tmp-{os.getpid()}"
+        try:
+            with open(tmp, "x", encoding="utf-8") as f:
+                f.write(head + text)
+            C.load(tmp)                       # what is written is a valid config, or nothing is
+            os.replace(tmp, args.out)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
         report["out"] = args.out
     if args.json:
         print_json(report)

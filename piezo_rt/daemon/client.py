@@ -59,8 +59,8 @@ class Status:
     """What ``piezo-rt status --json`` prints, as a frozen dataclass (``s.e_rms_nm``, or ``s["e_rms_nm"]``).
 
     Units are in the names. Figures over the last ``daemon.metrics_window_s`` of tracking (the ring):
-    ``e_rms_nm``, ``e_percent`` (e_rms / 625 nm, %), ``slew_limited_fraction``, ``u_hf_rms_v`` (command
-    rms above 1 kHz), ``error_peak_hz``/``error_peak_nm``, ``oscillation_hz``/``oscillation_nm``,
+    ``e_rms_nm``, ``e_percent`` (e_rms over ``reference_span_nm``, the reference's peak-to-peak span in the
+    window, %; None for a constant reference), ``slew_limited_fraction``, ``u_hf_rms_v`` (command rms above 1 kHz), ``error_peak_hz``/``error_peak_nm``, ``oscillation_hz``/``oscillation_nm``,
     ``limit_cycle``; over the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
     ``run_slew_limited_fraction``, ``run_u_hf_rms_max_v``. Counters: ``samples``, ``late``, ``missed``
     (clock edges), ``resumes``, ``warnings`` (DAQmx). Last sample: ``output_v``, ``y_nm``, ``yr_nm``.
@@ -86,6 +86,7 @@ class Status:
     warnings: Optional[int] = None
     e_rms_nm: Optional[float] = None
     e_percent: Optional[float] = None
+    reference_span_nm: Optional[float] = None
     slew_limited_fraction: Optional[float] = None
     u_hf_rms_v: Optional[float] = None
     error_peak_hz: Optional[float] = None

@@ -360,15 +360,19 @@ class Daemon:
         rows = self._tracking_rows(min(n, self.ring.data.shape[0] - 1))
         if len(rows) == 0:
             return None
-        out = tl.window_metrics(rows).as_dict()
         e = rows[:, tl.F_E_NM]
         ok = np.isfinite(e)
+        span = float(np.ptp(rows[ok, tl.F_YR_NM])) if ok.any() else 0.0   # the reference's, over the window
+        out = tl.window_metrics(rows, span_nm=span if span > 0 else np.nan).as_dict()
+        if not np.isfinite(out["e_percent"]):
+            out["e_percent"] = None                  # a constant reference has no span
+        out["reference_span_nm"] = span
         flags = rows[ok, tl.F_FLAGS].astype(np.int64)
         judged = metrics.judge(e[ok], rows[ok, tl.F_U_V], (flags & cl.FLAG_SLEW) != 0, self.cfg.period_s,
                                self._reference_period_s(),
                                disturbed=metrics.after((flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0,
                                                        self.cfg.period_s),
-                               span_nm=float(np.ptp(rows[ok, tl.F_YR_NM])) if ok.any() else 0.0)
+                               span_nm=span, t_s=rows[ok, tl.F_T_S])
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
                                            "oscillation_hz", "oscillation_nm", "limit_cycle")})
         return out
@@ -398,7 +402,7 @@ class Daemon:
         c = self.ctl
         m = self.metrics()
         n = int(c[rl.C_TRACK_N])
-        figures = ("e_rms_nm", "e_percent", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
+        figures = ("e_rms_nm", "e_percent", "reference_span_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
                    "oscillation_hz", "oscillation_nm", "limit_cycle")
         return {
             "state": rl.STATE_NAMES.get(int(c[rl.C_STATE]), "?"), "pid": os.getpid(),
@@ -444,12 +448,16 @@ class Daemon:
     def _summary(self, final_output_v):
         """The final summary: the status, the run's e_rms from the loop's sums, the last window's figures."""
         s = self.status()
-        s.update(state="stopped", final_output_v=final_output_v, e_rms_nm=self._run_e_rms(),
+        run_e = self._run_e_rms()
+        span = s.get("reference_span_nm")
+        s.update(state="stopped", final_output_v=final_output_v, e_rms_nm=run_e,
+                 e_percent=metrics.e_percent(run_e, span) if run_e is not None and span else None,
                  trip_capture=self.trip_capture,
                  slew_limited_fraction=s["run_slew_limited_fraction"], zero_error=self.zero_error,
                  stop_errors=list(self.stop_errors),
-                 e_rms_window="t >= experiment.settle_s, ramp excluded (the loop's sums); spectral figures: "
-                              "the last daemon.metrics_window_s of tracking",
+                 e_rms_window="t >= experiment.settle_s, ramp excluded (the loop's sums; e_percent of the "
+                              "reference's span in the last window); spectral figures: the last "
+                              "daemon.metrics_window_s of tracking",
                  duration_s=int(self.ctl[rl.C_EDGES]) / self.cfg.daq.sample_rate_hz,
                  telemetry_records=self.writer.records_written if self.writer else 0)
         return s

@@ -82,7 +82,7 @@ class Record:
         yr = self.yr_nm[m]
         out = metrics.judge(self.e_nm[m], self.u_v[m], (self.flags[m] & cl.FLAG_SLEW) != 0, self.cfg.period_s,
                             ref.period_s(self.cfg.reference), disturbed=late[m],
-                            span_nm=float(np.ptp(yr)) if yr.size else 0.0)
+                            span_nm=float(np.ptp(yr)) if yr.size else 0.0, t_s=self.t_s[m])
         out["trip"] = cl.TRIP_NAMES[self.trip] if self.tripped else None
         if self.tripped:
             out["e_rms_nm"] = math.inf

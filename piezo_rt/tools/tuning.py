@@ -319,7 +319,8 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed
     members = screen.members
     lo = np.log([p.lo for p in params])
     hi = np.log([p.hi for p in params])
-    pts = lo + qmc.Sobol(len(params), seed=seed).random(n_screen) * (hi - lo)
+    m = max(0, int(np.ceil(np.log2(n_screen))))                # Sobol' points come in powers of two
+    pts = lo + qmc.Sobol(len(params), seed=seed).random_base2(m)[:n_screen] * (hi - lo)
     admitted = []
     for x in pts:
         cand = candidate(base, params, x)

@@ -1,9 +1,11 @@
 """Replace values in a YAML config's text, keeping its comments and layout (``piezo-rt tune --out``).
 
-Handles the block-mapping style of the presets: ``key: value  # comment``
-lines, nested by two-space indentation, lists in flow style. A key the text
-lacks is added at the end of its section (the section at the end of the file
-when it lacks that too).
+Handles block mappings (``key: value  # comment`` lines, nested by
+indentation) with lists in flow style, as the presets write them, or in block
+style (``- item`` lines, as ``yaml.safe_dump`` writes them: a replaced list
+is written in flow style). A key the text lacks is added at the end of its
+section (the section at the end of the file when it lacks that too). The
+result is parsed back and checked to hold the values asked for.
 """
 
 from __future__ import annotations
@@ -13,6 +15,28 @@ import re
 import yaml
 
 _LINE = re.compile(r"^(?P<indent> *)(?P<key>[A-Za-z_][A-Za-z0-9_]*):(?P<rest>.*)$")
+_ITEM = re.compile(r"^(?P<indent> *)- ")
+
+
+def _block_sequence(lines, i, indent):
+    """Index past the ``- item`` lines of a block sequence that starts after line ``i`` (``i + 1`` if none)."""
+    j = i + 1
+    while j < len(lines) and (not lines[j].strip() or lines[j].lstrip().startswith("#")):
+        j += 1
+    m = _ITEM.match(lines[j]) if j < len(lines) else None
+    if not m or len(m["indent"]) < indent:
+        return i + 1
+    item_indent = len(m["indent"])
+    end = j
+    while j < len(lines):
+        line = lines[j]
+        if line.strip() and not line.lstrip().startswith("#"):
+            lead = len(line) - len(line.lstrip(" "))
+            if not (lead > item_indent or (lead == item_indent and _ITEM.match(line))):
+                break
+            end = j + 1
+        j += 1
+    return end
 
 
 def _scalar(value):
@@ -53,9 +77,12 @@ def replace_values(text, values):
     todo = dict(values)
     stack = []                                   # (indent, key) of the open mappings
     ends = {}                                    # dotted section -> index of its last line
-    for i, line in enumerate(lines):
+    i = 0
+    while i < len(lines):
+        line = lines[i]
         m = _LINE.match(line)
         if not m:
+            i += 1
             continue
         indent = len(m["indent"])
         while stack and stack[-1][0] >= indent:
@@ -64,16 +91,29 @@ def replace_values(text, values):
         for j in range(len(stack)):
             ends[".".join(k for _, k in stack[:j + 1])] = i
         value, comment = _split_comment(m["rest"])
+        end = i + 1
         if value.strip() == "":
-            stack.append((indent, m["key"]))
-            ends[path] = i
-            continue
+            end = _block_sequence(lines, i, indent)
+            if end == i + 1:                       # a mapping opens here
+                stack.append((indent, m["key"]))
+                ends[path] = i
+                i += 1
+                continue
+            for j in range(len(stack)):
+                ends[".".join(k for _, k in stack[:j + 1])] = end - 1
         if path in todo:
             new = f"{m['indent']}{m['key']}: {_scalar(todo.pop(path))}"
             if comment:
                 column = len(line) - len(comment)          # keep the comment where it was, if the value fits
                 new = (new.ljust(column) if len(new) < column else new + "  ") + comment
-            lines[i] = new
+            lines[i:end] = [new]
+            for k, v in list(ends.items()):
+                if v >= end:
+                    ends[k] = v - (end - i - 1)
+                elif v > i:
+                    ends[k] = i
+            end = i + 1
+        i = end
     # keys the text lacks: at the end of their deepest existing section
     for key, value in sorted(todo.items()):
         parts = key.split(".")
@@ -95,4 +135,21 @@ def replace_values(text, values):
                 ends[".".join(parts[:d + 1])] = at + d - depth
             for d in range(depth):
                 ends[".".join(parts[:d + 1])] = max(ends[".".join(parts[:d + 1])], at + len(block) - 1)
-    return "\n".join(lines) + "\n"
+    out = "\n".join(lines) + "\n"
+    _check(out, values)
+    return out
+
+
+def _check(text, values):
+    """Raise ``ValueError`` unless ``text`` parses and holds every dotted value of ``values``."""
+    data = yaml.safe_load(text)
+    for key, want in values.items():
+        node = data
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                raise ValueError(f"yamledit: {key} missing after the edit")
+            node = node[part]
+        if isinstance(want, tuple):
+            want = list(want)
+        if node != want:
+            raise ValueError(f"yamledit: {key} is {node!r} after the edit, not {want!r}")
