@@ -142,7 +142,7 @@ daemon:
   telemetry_dir: ""             # telemetry; "": $XDG_STATE_HOME/piezo-rt/telemetry (root: /var/lib/piezo-rt/telemetry)
   telemetry: true               # record every sample
   flush_interval_s: 0.2         # s; a SIGKILL loses at most this much telemetry
-  ring_seconds: 2.0             # s of samples the telemetry ring holds
+  ring_seconds: 4.0             # s of samples the telemetry ring holds (status judges limit cycles over two reference periods)
   telemetry_file_mb: 256.0      # MiB; rotate telemetry files at this size (about 2 min at 20 kHz)
   telemetry_max_total_mb: 16384.0  # MiB of telemetry kept in telemetry_dir, oldest deleted first (2.3 h at 20 kHz)
   telemetry_min_free_mb: 1024.0 # MiB; stop writing telemetry below this free space (status says since when)

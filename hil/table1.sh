@@ -12,7 +12,7 @@ c["reference"].update(kind="sine", freqs_hz=[float(sys.argv[3])], offset_nm=312.
 yaml.safe_dump(c, open(sys.argv[2], "w"))
 PY
   out=$(piezo-rt run "$tmp" --duration 5 --json)
-  python3 -c "import json,sys; s=json.loads(sys.argv[1]); print(f'f = $f Hz: e_rms {s[\"e_rms_nm\"]:.2f} nm ({100*s[\"e_rms_nm\"]/625:.2f} %), late {s[\"late\"]}, trip {s[\"trip\"]}')" "$out"
+  python3 -c "import json,sys; s=json.loads(sys.argv[1]); print(f'f = $f Hz: e_rms {s[\"e_rms_nm\"]:.2f} nm ({100*s[\"e_rms_nm\"]/625:.2f} %), slew-limited {100*(s[\"slew_limited_fraction\"] or 0):.2f} %, u above 1 kHz {1e3*(s[\"u_hf_rms_v\"] or 0):.1f} mV, limit cycle {s[\"limit_cycle\"]}, late {s[\"late\"]}, trip {s[\"trip\"]}')" "$out"
   rm -f "$tmp"
 done
 echo "(e_rms over t >= ${settle} s of each 5 s run)"

@@ -17,12 +17,13 @@ def test_bench_quick_reports_every_entry():
         assert key in res["machine"]
     by_name = {e["name"]: e for e in res["results"]}
     for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing_10khz",
-                 "pacing_20khz", "loop_step_subscriber"):
+                 "pacing_20khz", "loop_step_subscriber", "loop_step_notch_ff"):
         assert name in by_name, name
         e = by_name[name]
         assert set(("name", "value", "unit", "baseline", "baseline_value", "ratio")) <= set(e)
         assert isinstance(e["value"], (int, float))
-    for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "loop_step_subscriber"):
+    for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "loop_step_subscriber",
+                 "loop_step_notch_ff"):
         e = by_name[name]
         assert e["baseline"] and e["baseline_value"] > 0 and e["ratio"] > 0
     assert by_name["step"]["max_abs_diff_v"] <= 1e-12          # checked inside the benchmark too

@@ -75,6 +75,14 @@ def test_cli_lifecycle_start_status_set_stop(make_cfg, daemons, base_cfg):
     unknown = cli("set", "--socket", sock, "controller.nope=1")
     assert unknown.returncode == 2, unknown
     assert "controller.nope" in unknown.stderr
+    # safety limits: tightened at run time, never loosened (not even back toward the config's)
+    tight = cli_json("set", "--socket", sock, "safety.u_max_v=5", "safety.u_min_v=-0.5", "--json")
+    assert tight["ok"] and tight["applied"] == {"safety.u_max_v": 5, "safety.u_min_v": -0.5}
+    for loose, allowed in (("safety.u_max_v=8", "<= 5"), ("safety.u_max_v=10", "<= 5"),
+                           ("safety.u_min_v=-1", ">= -0.5")):
+        p = cli("set", "--socket", sock, loose)
+        assert p.returncode == 2 and loose.split("=")[0] in p.stderr and "stricter" in p.stderr, p
+        assert allowed in p.stderr, p.stderr
     s = status(sock)
     assert s["state"] == "running" and s["trip"] is None
     k_bad = s["samples"]            # the rejected sets happened before this sample

@@ -287,8 +287,8 @@ def test_no_trip_capture_when_disabled_or_after_a_normal_stop(make_cfg):
 
 # ----------------------------------------------------------------------------- config and start-up checks
 def test_trip_capture_is_at_most_the_ring(tmp_path):
-    with pytest.raises(C.ConfigError, match="daemon.trip_capture_s: 3.0 is not allowed: must be <= daemon.ring_seconds"):
-        C.replace(C.load(C.default_config()), **{"daemon.trip_capture_s": 3.0})
+    with pytest.raises(C.ConfigError, match="daemon.trip_capture_s: 5.0 is not allowed: must be <= daemon.ring_seconds"):
+        C.replace(C.load(C.default_config()), **{"daemon.trip_capture_s": 5.0})
 
 
 def test_a_start_file_is_checked_like_an_upload(make_cfg, tmp_path):

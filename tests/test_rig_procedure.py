@@ -1,70 +1,36 @@
 """The rig procedure end to end on a stage that is not in the repository, through the NI-DAQmx backend on the
-fake driver: ``piezo-rt identify`` (open loop, the whole safety chain) -> ``piezo-rt tune --stage MODEL.yaml``
-(on the identified model; the truth stays in the config for the fake driver to simulate) -> ``piezo-rt run``:
-no trip, no limit cycle, Table 1's e_percent at or below the paper's at 312.5 nm, 5 um and 40 um, 0 V at the end.
+fake driver (tests/rig_procedure.py): ``piezo-rt identify`` (open loop, the whole safety chain) -> ``piezo-rt
+tune --stage MODEL.yaml`` (on the identified model; the truth stays in the config for the fake driver to
+simulate) -> ``piezo-rt run``: no trip, no limit cycle, Table 1's e_percent at or below the paper's at 312.5 nm,
+5 um and 40 um, 0 V at the end.
 """
-
-import json
-import subprocess
 
 import pytest
 import yaml
 
-from harness import PIEZO_RT, REPO, SIM_YAML
+from rig_procedure import PAPER_E_PERCENT, procedure
 
 #: not a preset's stage: stiffer, better damped, more gain, Bouc-Wen hysteresis, other amplifier and sensor
-STAGE = {"mechanics.resonance_hz": 900.0, "mechanics.damping_ratio": 0.15, "piezo.nm_per_v": 1200.0,
-         "amplifier.bandwidth_hz": 2500.0, "sensor.bandwidth_hz": 6000.0, "piezo.hysteresis.model": "bouc_wen"}
-PAPER_E_PERCENT = {1.0: 2.35, 10.0: 4.11, 50.0: 9.09, 100.0: 14.85}
-
-
-def _set(cfg, dotted):
-    for key, value in dotted.items():
-        node = cfg
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node[p]
-        assert leaf in node, key
-        node[leaf] = value
-    return cfg
-
-
-def _cli(env, *args):
-    p = subprocess.run(PIEZO_RT + [str(a) for a in args], capture_output=True, text=True, env=env, cwd=str(REPO),
-                       timeout=900)
-    assert p.returncode == 0, f"piezo-rt {' '.join(map(str, args))}: exit {p.returncode}\n{p.stderr[-4000:]}"
-    return json.loads(p.stdout)
+STAGE = {"stage.mechanics.resonance_hz": 900.0, "stage.mechanics.damping_ratio": 0.15, "stage.piezo.nm_per_v": 1200.0,
+         "stage.amplifier.bandwidth_hz": 2500.0, "stage.sensor.bandwidth_hz": 6000.0,
+         "stage.piezo.hysteresis.model": "bouc_wen"}
 
 
 @pytest.mark.slow
 def test_identify_tune_track_on_an_unseen_stage_through_daqmx(tmp_path, fake_daqmx_env):
-    env = fake_daqmx_env()
-    cfg = yaml.safe_load(SIM_YAML.read_text())
-    _set(cfg, {"daq.backend": "daqmx", "daq.clock": "virtual", "daq.wait_mode": "wait_for_interrupt",
-               "daemon.lock_dir": str(tmp_path / "lock"), "daemon.telemetry_dir": str(tmp_path / "tel"),
-               "daemon.socket_path": str(tmp_path / "s.sock"), **{f"stage.{k}": v for k, v in STAGE.items()}})
-    rig = tmp_path / "rig.yaml"
-    rig.write_text(yaml.safe_dump(cfg, sort_keys=False))
-
-    ident = _cli(env, "identify", rig, "--out", tmp_path / "model.yaml", "--json")
+    ident, rep, runs = procedure(tmp_path, STAGE, fake_daqmx_env(), quick=True,
+                                 references=[(312.5, 100.0), (5000.0, 10.0), (40000.0, 1.0)])
     assert ident["backend"] == "daqmx" and ident["trip"] is None
     assert ident["resonance_hz"] == pytest.approx(900.0, rel=0.05)
     assert ident["dc_gain_nm_per_v"] == pytest.approx(10 * 1200.0, rel=0.10)     # E-503 gain 10 x piezo nm/V
 
-    rep = _cli(env, "tune", rig, "--stage", tmp_path / "model.yaml", "--keep-stage", "--quick",
-               "--out", tmp_path / "tuned.yaml", "--json")
     assert rep["gain_margin_db"] >= 6.0 and rep["phase_margin_deg"] >= 40.0, rep
     assert all(r["trip"] is None and not r["limit_cycle"] for r in rep["family"] + rep["verification"])
     tuned = yaml.safe_load((tmp_path / "tuned.yaml").read_text())
     assert tuned["stage"]["mechanics"]["resonance_hz"] == 900.0            # the truth, for the fake driver
     assert tuned["filters"]["notch_hz"][0] == pytest.approx(ident["resonance_hz"])
 
-    for amplitude_nm, f_hz in [(312.5, 100.0), (5000.0, 10.0), (40000.0, 1.0)]:
-        _set(tuned, {"reference.kind": "sine", "reference.offset_nm": amplitude_nm,
-                     "reference.amplitude_nm": amplitude_nm, "reference.freqs_hz": [f_hz]})
-        track = tmp_path / "track.yaml"
-        track.write_text(yaml.safe_dump(tuned, sort_keys=False))
-        s = _cli(env, "run", track, "--duration", 3, "--json")
+    for amplitude_nm, f_hz, s in runs:
         where = (amplitude_nm, f_hz, {k: s.get(k) for k in ("trip", "e_rms_nm", "e_percent", "limit_cycle",
                                                             "slew_limited_fraction", "u_hf_rms_v")})
         assert s["backend"] == "daqmx" and s["trip"] is None and s["limit_cycle"] is False, where

@@ -62,7 +62,8 @@ SETTABLE = {
     "controller.pi.kp_v_per_nm": "loop", "controller.pi.ki_v_per_nm_s": "loop", "controller.law": "loop",
 }
 #: safety limits ``set`` may change, and which way is stricter: +1 a smaller value, -1 a larger one.
-#: A value is refused when it is looser than the config the daemon started with.
+#: A value is refused when it is looser than the limit in force: once tightened, a limit is loosened only by
+#: restarting with a config (whose limits are checked before any hardware is touched).
 SAFETY_STRICTER = {
     "safety.u_max_v": +1, "safety.u_min_v": -1, "safety.slew_v_per_s": +1, "safety.sensor_max_v": +1,
     "safety.sensor_min_v": -1, "safety.max_late_in_row": +1, "safety.max_late_per_s": +1,
@@ -121,7 +122,6 @@ class Daemon:
         self.telemetry_path = None
         self.zero_error = None
         self.stop_errors = []           # what failed on the way out (the summary names each)
-        self.cfg_started = cfg          # safety limits may get stricter than this, never looser
         self.hub = None
         self.trip_capture = None        # the file of the trip capture (daemon.trip_capture_s)
         self.trajectory = None          # the sampled trajectory playing (kind file), reported in status
@@ -348,16 +348,27 @@ class Daemon:
         return text
 
     def _tracking_rows(self, n):
-        rows = self.ring.tail(n)
+        """The last ``n`` rows of the ring before the ramp to 0 V (fewer if the ring holds fewer)."""
+        extra = int(self.cfg.safety.ramp_down_s * self.cfg.daq.sample_rate_hz) + 4     # the ramp and its hold
+        rows = self.ring.tail(min(n + extra, self.ring.data.shape[0] - 1))
         if len(rows) == 0:
             return rows
         flags = rows[:, tl.F_FLAGS].astype(np.int64)
-        return rows[(flags & cl.FLAG_RAMP) == 0]
+        return rows[(flags & cl.FLAG_RAMP) == 0][-n:]
 
     def metrics(self):
-        """The figures of the last ``daemon.metrics_window_s`` of tracking (ring), or None before any."""
-        n = int(self.cfg.daemon.metrics_window_s * self.cfg.daq.sample_rate_hz)
-        rows = self._tracking_rows(min(n, self.ring.data.shape[0] - 1))
+        """The figures of the last ``daemon.metrics_window_s`` of tracking (ring), or None before any.
+
+        e_rms, e_percent and the latency are the window's. The spectral figures and the limit-cycle
+        verdict (:func:`piezo_rt.metrics.judge`) need whole periods of the reference to tell its own error
+        from an oscillation: they are taken over at least two of them (``limit_cycle_window_s``), and
+        ``limit_cycle`` is None while the ring holds fewer (early in a run, or a period longer than half of
+        ``daemon.ring_seconds``).
+        """
+        rate = self.cfg.daq.sample_rate_hz
+        cap = self.ring.data.shape[0] - 1
+        n = int(self.cfg.daemon.metrics_window_s * rate)
+        rows = self._tracking_rows(min(n, cap))
         if len(rows) == 0:
             return None
         e = rows[:, tl.F_E_NM]
@@ -367,14 +378,27 @@ class Daemon:
         if not np.isfinite(out["e_percent"]):
             out["e_percent"] = None                  # a constant reference has no span
         out["reference_span_nm"] = span
-        flags = rows[ok, tl.F_FLAGS].astype(np.int64)
-        judged = metrics.judge(e[ok], rows[ok, tl.F_U_V], (flags & cl.FLAG_SLEW) != 0, self.cfg.period_s,
-                               self._reference_period_s(),
-                               disturbed=metrics.after((flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0,
-                                                       self.cfg.period_s),
-                               span_nm=span, t_s=rows[ok, tl.F_T_S])
+        period = self._reference_period_s()
+        n_lc = max(n, int(np.ceil(2 * period * rate))) if period else n
+        wide = self._tracking_rows(min(n_lc, cap)) if n_lc > n else rows
+        wide = wide[wide[:, tl.F_T_S] >= self.cfg.experiment.settle_s]     # as the experiments: no start-up
+        if len(wide) < 4:
+            wide = rows
+        e = wide[:, tl.F_E_NM]
+        ok = np.isfinite(e)
+        flags = wide[ok, tl.F_FLAGS].astype(np.int64)
+        judged = metrics.judge(e[ok], wide[ok, tl.F_U_V], (flags & cl.FLAG_SLEW) != 0, self.cfg.period_s,
+                               period, disturbed=metrics.after((flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0,
+                                                               self.cfg.period_s),
+                               span_nm=float(np.ptp(wide[ok, tl.F_YR_NM])) if ok.any() else 0.0,
+                               t_s=wide[ok, tl.F_T_S])
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
                                            "oscillation_hz", "oscillation_nm", "limit_cycle")})
+        t = wide[:, tl.F_T_S]
+        judged_s = float(t[-1] - t[0]) + self.cfg.period_s
+        if period and judged_s < 2 * period - 0.5 * self.cfg.period_s:
+            out.update(oscillation_hz=None, oscillation_nm=None, limit_cycle=None)
+        out["limit_cycle_window_s"] = judged_s
         return out
 
     def _reference_period_s(self):
@@ -402,8 +426,8 @@ class Daemon:
         c = self.ctl
         m = self.metrics()
         n = int(c[rl.C_TRACK_N])
-        figures = ("e_rms_nm", "e_percent", "reference_span_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
-                   "oscillation_hz", "oscillation_nm", "limit_cycle")
+        figures = ("e_rms_nm", "e_percent", "reference_span_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz",
+                   "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_window_s")
         return {
             "state": rl.STATE_NAMES.get(int(c[rl.C_STATE]), "?"), "pid": os.getpid(),
             "backend": self.cfg.daq.backend, "clock": self.cfg.daq.clock, "config": self.config_path,
@@ -682,12 +706,12 @@ class Daemon:
         for key, direction in SAFETY_STRICTER.items():
             if key in values:
                 sec, name = key.split(".")
-                start, now = getattr(self.cfg_started.safety, name), getattr(new.safety, name)
-                if direction * (now - start) > 0:
+                limit, now = getattr(self.cfg.safety, name), getattr(new.safety, name)
+                if direction * (now - limit) > 0:
                     bound = "<=" if direction > 0 else ">="
                     raise RequestError(f"{key}: {now!r} is not allowed: safety limits may only get stricter at run "
-                                       f"time: must be {bound} {start!r}, the value the daemon started with",
-                                       key=key, allowed=f"{bound} {start!r}")
+                                       f"time: must be {bound} {limit!r}, the limit in force (restart with a "
+                                       f"config to loosen it)", key=key, allowed=f"{bound} {limit!r}")
         start, n = self._active_window()
         if up is not None:
             start, n = up["bank"] * self.bank_len, up["samples"]

@@ -543,7 +543,13 @@ def run(quick=False, soak_s=5.0, config=None, only=None):
     if "sim_closed_loop" in todo:
         res.append(bench_sim(cfg, 0.5 if quick else 20.0, reps))
     if "loop_step" in todo:
-        res.append(bench_loop_step(cfg, 20000 if quick else 2_000_000, reps))
+        product = bench_loop_step(cfg, 20000 if quick else 2_000_000, reps)
+        paper = bench_loop_step(_eq27_config(cfg), 20000 if quick else 2_000_000, reps)
+        res.append(product)
+        res.append(_entry("loop_step_notch_ff", product["value"], "ns/sample",
+                          "eq. (27) alone: no notch, no feedforward, no integral", paper["value"],
+                          round(product["value"] / paper["value"], 2),
+                          note="the config's law against the paper's on the same hard loop; ratio = cost ratio"))
     if "daqmx_loop" in todo:
         res.append(bench_daqmx(20000 if quick else 200_000))
     if "startup" in todo:
