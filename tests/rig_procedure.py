@@ -38,11 +38,11 @@ def set_dotted(cfg, dotted):
     return cfg
 
 
-def cli(env, *args):
-    """``piezo-rt ARGS --json`` -> the parsed JSON; raises with the stderr on a non-zero exit."""
+def cli(env, *args, ok=(0,)):
+    """``piezo-rt ARGS --json`` -> the parsed JSON; raises with the stderr on an exit code not in ``ok``."""
     p = subprocess.run(PIEZO_RT + [str(a) for a in args], capture_output=True, text=True, env=env, cwd=str(REPO),
                        timeout=1800)
-    if p.returncode != 0:
+    if p.returncode not in ok:
         raise RuntimeError(f"piezo-rt {' '.join(map(str, args))}: exit {p.returncode}\n{p.stderr[-4000:]}")
     return json.loads(p.stdout)
 
@@ -70,7 +70,7 @@ def procedure(workdir, stage, env, quick=False, references=()):
                            "reference.amplitude_nm": amplitude_nm, "reference.freqs_hz": [f_hz]})
         track = w / "track.yaml"
         track.write_text(yaml.safe_dump(tuned, sort_keys=False))
-        runs.append((amplitude_nm, f_hz, cli(env, "run", track, "--duration", 3, "--json")))
+        runs.append((amplitude_nm, f_hz, cli(env, "run", track, "--duration", 3, "--json", ok=(0, 4))))  # 4: a trip
     return ident, tune, runs
 
 
