@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import lti
 from . import filters
 from .controller import design_observer, surface_lambdas
 
@@ -31,12 +32,7 @@ class ControllerModel:
 
     def frequency_response(self, f_hz):
         """``U/E`` at ``f_hz`` (complex, V/nm)."""
-        f = np.asarray(f_hz, dtype=float)
-        z = np.exp(2j * np.pi * f.ravel() * self.period_s)
-        n = self.A.shape[0]
-        M = z[:, None, None] * np.eye(n) - self.A            # one (zI - A) per frequency, solved together
-        x = np.linalg.solve(M, np.broadcast_to(self.B.astype(complex), (z.size, n, 1)))
-        return ((self.C @ x)[:, 0, 0] + self.D[0, 0]).reshape(f.shape)
+        return lti.frequency_response(self.A, self.B, self.C, self.D[0, 0], self.period_s, f_hz)
 
 
 def linear_controller(cfg, observer_design=None):

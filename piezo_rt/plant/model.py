@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
+from .. import lti
+
 
 def hysteresis_gain(h, small_signal=False):
     """The slope of the piezo's hysteresis: large-signal (every operator moving) or small-signal (none moving).
@@ -46,12 +48,7 @@ class DiscreteModel:
 
     def frequency_response(self, f_hz):
         """``Y/U`` at ``f_hz`` (complex, nm/V)."""
-        f = np.asarray(f_hz, dtype=float)
-        z = np.exp(2j * np.pi * f.ravel() * self.period_s)
-        n = self.A.shape[0]
-        M = z[:, None, None] * np.eye(n) - self.A            # one (zI - A) per frequency, solved together
-        x = np.linalg.solve(M, np.broadcast_to(self.B.astype(complex), (z.size, n, 1)))
-        return ((self.C @ x)[:, 0, 0]).reshape(f.shape)
+        return lti.frequency_response(self.A, self.B, self.C, 0.0, self.period_s, f_hz)
 
 
 def linear_model(cfg, gain_scale=1.0, small_signal=False):

@@ -695,35 +695,16 @@ def _plays(v, thresholds, out):
 
 
 @kernel
-def _bouc_wen(v, alpha, b, g, gamma, decays, out):
-    """``(1 + γ S)[v - h']`` of Bouc-Wen, ``dh' = α dv - B |dv| h' - Γ dv |h'|`` (``h' = h / d_p``,
-    ``α = A / d_p``), then the creep lags ``S`` (:func:`_lags`), from rest."""
+def _bouc_wen(v, alpha, b, g, out):
+    """``v - h'`` of Bouc-Wen, ``dh' = α dv - B |dv| h' - Γ dv |h'|`` (``h' = h / d_p``, ``α = A / d_p``), from
+    rest (the creep is applied after, :func:`_lags`)."""
     h = 0.0
     prev = 0.0
-    n = decays.shape[0]
-    c0 = 0.0
-    c1 = 0.0
-    c2 = 0.0
-    c3 = 0.0
     for k in range(v.shape[0]):
         dv = v[k] - prev
         prev = v[k]
         h += alpha * dv - b * abs(dv) * h - g * dv * abs(h)
-        x = v[k] - h
-        acc = 0.0
-        if n > 0:
-            c0 = decays[0] * c0 + (1.0 - decays[0]) * x
-            acc += c0
-        if n > 1:
-            c1 = decays[1] * c1 + (1.0 - decays[1]) * x
-            acc += c1
-        if n > 2:
-            c2 = decays[2] * c2 + (1.0 - decays[2]) * x
-            acc += c2
-        if n > 3:
-            c3 = decays[3] * c3 + (1.0 - decays[3]) * x
-            acc += c3
-        out[k] = x + gamma * acc
+        out[k] = v[k] - h
 
 
 def threshold_grid(v_minor_span, v_large_span, n=PLAY_OPERATORS):
@@ -788,11 +769,14 @@ def fit_bouc_wen(cfg, v, y_nm, weights, gamma, every=FIT_EVERY):
     decays = np.exp(-cfg.period_s / taus)
     w = weights[::every]
     yd = y_nm[::every]
-    out = np.zeros(len(v))
+    x = np.zeros(len(v))
+    lags = np.zeros(len(v))
 
     def shape(p):
-        _bouc_wen(v, float(p[0]), float(p[1]), float(p[2]), float(gamma), decays, out)
-        return out
+        """``(1 + γ S)[v - h']``: Bouc-Wen, then the creep lags ``S``."""
+        _bouc_wen(v, float(p[0]), float(p[1]), float(p[2]), x)
+        _lags(x, decays, lags)
+        return x + gamma * lags
 
     def scaled(p):
         s = shape(p)[::every]
