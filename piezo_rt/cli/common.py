@@ -36,3 +36,12 @@ def load_config(path):
     """The validated config at ``path`` (default: the packaged preset, :func:`piezo_rt.config.default_config`)."""
     from .. import config as C
     return C.load(path or C.default_config())
+
+
+def require_matplotlib(option="--plot"):
+    """Fail early, with the install command, when ``option`` needs matplotlib and it is missing."""
+    from ..errors import UsageError
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise UsageError(f"{option} needs matplotlib: pip install 'piezo_rt[plot]'") from None

@@ -12,7 +12,7 @@ import time
 
 from .. import paths
 from ..errors import EXIT_DAQ, EXIT_OK, UsageError
-from .common import load_config, print_json
+from .common import load_config, print_json, require_matplotlib
 
 
 def _client(args, timeout_s=10.0):
@@ -296,6 +296,7 @@ def _record_trigger(args):
 
 def cmd_scope(args):
     """``piezo-rt scope``: a live view of the stream, or with ``--png`` one snapshot without a display."""
+    require_matplotlib("piezo-rt scope")
     from ..tools import scope
     client = _client(args)
     if args.png:

@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import metrics
 from ..errors import EXIT_DAQ, EXIT_OK, UsageError
-from .common import load_config, print_json
+from .common import load_config, print_json, require_matplotlib
 
 
 # ------------------------------------------------------------------ design
@@ -132,10 +132,7 @@ def cmd_experiment(args):
     from ..tools import experiments as E
     cfg = load_config(args.config)
     if args.plot:
-        try:
-            import matplotlib  # noqa: F401  (only to fail early with a clear message)
-        except ImportError:
-            raise UsageError("--plot needs matplotlib: pip install 'piezo_rt[plot]'") from None
+        require_matplotlib()
     if args.amplitude_nm is not None and args.name != "table1":
         raise UsageError("--amplitude-nm goes with table1")
     if args.name == "table1":
@@ -270,10 +267,7 @@ def cmd_identify(args):
     from ..tools import identify as I
     cfg = load_config(args.config)
     if args.plot:
-        try:
-            import matplotlib  # noqa: F401  (only to fail early with a clear message)
-        except ImportError:
-            raise UsageError("--plot needs matplotlib: pip install 'piezo_rt[plot]'") from None
+        require_matplotlib()
     out = Path(args.out)
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: no such directory {out.parent}")
