@@ -669,6 +669,19 @@ class _Loader(yaml.SafeLoader):
         return super().construct_mapping(node, deep=deep)
 
 
+    def construct_yaml_int(self, node):
+        digits = sum(ch.isdigit() for ch in str(node.value))
+        if digits > MAX_INT_DIGITS:
+            path = self.key_paths.get(id(node), "a value")
+            raise ConfigError(f"line {node.start_mark.line + 1}: {path}: an integer of {digits} digits is not "
+                              f"allowed: at most {MAX_INT_DIGITS}")
+        return super().construct_yaml_int(node)
+
+
+#: an integer in a config has at most this many digits (Python refuses to convert more than 4300)
+MAX_INT_DIGITS = 30
+_Loader.add_constructor("tag:yaml.org,2002:int", _Loader.construct_yaml_int)
+
 _Loader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?

@@ -260,6 +260,14 @@ def test_from_dict_refuses_a_non_mapping():
         C.from_dict(["daq"])
 
 
+def test_a_huge_integer_is_a_config_error_naming_the_key(tmp_path):
+    """Python refuses to convert an integer of more than 4300 digits (ValueError): the loader says which key."""
+    text = SIM + "controller:\n  rho2: " + "1" * 5000 + "\n"
+    with pytest.raises(C.ConfigError, match=r"controller\.rho2: an integer of 5000 digits is not allowed: at most 30"):
+        C.load(_write(tmp_path, text))
+    assert C.load(_write(tmp_path, SIM + "controller:\n  r: " + "0" * 29 + "4\n")).controller.r == 4
+
+
 def test_merge_keys_are_not_duplicates(tmp_path):
     """``<<: *base`` then an own key is YAML's override, said in the file: allowed."""
     cfg = C.load(_write(tmp_path, SIM + "observer: &o\n  xi: 1e6\n  mu: 2.0\n"

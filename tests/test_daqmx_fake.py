@@ -472,6 +472,7 @@ RESCUED = {
     "duplicate_section": lambda t: t + "controller:\n  law: sgn\n",
     "invalid_utf8_in_a_comment": lambda t: t.replace("# test config", "# test config \udcff"),
     "two_documents": lambda t: t + "---\nsafety: {}\n",
+    "huge_integer_elsewhere": lambda t: t + "controller:\n  rho2: " + "7" * 5000 + "\n",
     "merge_conflict": lambda t: t.replace("safety:", "<<<<<<< HEAD\nsafety:") + "=======\n>>>>>>> x\n",
 }
 

@@ -149,11 +149,11 @@ def _daq_sections(text: str) -> list:
     for block in _top_level_blocks(text, "daq"):          # in file order, each alone: robust to errors elsewhere
         try:
             docs.append(yaml.safe_load(block))
-        except (yaml.YAMLError, RecursionError):
+        except (yaml.YAMLError, RecursionError, ValueError):   # ValueError: a >4300-digit int
             pass
     try:                                                  # and what a whole-file parse sees (flow style, aliases)
         docs += list(yaml.safe_load_all(text))
-    except (yaml.YAMLError, RecursionError):
+    except (yaml.YAMLError, RecursionError, ValueError):   # ValueError: a >4300-digit int
         pass
     return [d["daq"] for d in docs if isinstance(d, dict) and isinstance(d.get("daq"), dict)]
 
