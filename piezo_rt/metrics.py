@@ -164,7 +164,9 @@ def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, 
     quiet = np.ones(e.size, dtype=bool) if disturbed is None else ~np.asarray(disturbed, dtype=bool)
     slew = slew_limited_fraction(slewed)
     f_pk, a_pk = peak_line(e, period_s)
-    edge = None if t_s is None or len(t_s) == 0 else np.rint((np.asarray(t_s, dtype=float) - t_s[0]) / period_s).astype(np.int64)
+    edge = None
+    if t_s is not None and len(t_s):
+        edge = np.rint((np.asarray(t_s, dtype=float) - t_s[0]) / period_s).astype(np.int64)
     rem = non_synchronous(e, period_s, reference_period_s, edge)
     on_grid = quiet
     if edge is not None and edge.size:            # on the clock's grid: the missed edges are disturbed too

@@ -59,10 +59,12 @@ class Status:
     """What ``piezo-rt status --json`` prints, as a frozen dataclass (``s.e_rms_nm``, or ``s["e_rms_nm"]``).
 
     Units are in the names. Figures over the last ``daemon.metrics_window_s`` of tracking (the ring):
-    ``e_rms_nm``, ``e_percent`` (e_rms over ``reference_span_nm``, the reference's peak-to-peak span in the
-    window, %; None for a constant reference), ``slew_limited_fraction``, ``u_hf_rms_v`` (command rms above 1 kHz), ``error_peak_hz``/``error_peak_nm``, ``oscillation_hz``/``oscillation_nm``,
-    ``limit_cycle`` (over ``limit_cycle_window_s``: at least two periods of the reference after
-    ``experiment.settle_s``; None until the ring holds them); over the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
+    ``e_rms_nm``, ``e_percent`` (e_rms over ``reference_span_nm``, the reference's peak-to-peak span in
+    the window, %; None for a constant reference). Over ``limit_cycle_window_s`` (that window or two
+    periods of the reference after ``experiment.settle_s``, whichever is longer): ``slew_limited_fraction``,
+    ``u_hf_rms_v`` (command rms above 1 kHz), ``error_peak_hz``/``error_peak_nm``,
+    ``oscillation_hz``/``oscillation_nm``, ``limit_cycle`` (None until the ring holds two periods). Over
+    the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
     ``run_slew_limited_fraction``, ``run_u_hf_rms_max_v``. Counters: ``samples``, ``late``, ``missed``
     (clock edges), ``resumes``, ``warnings`` (DAQmx). Last sample: ``output_v``, ``y_nm``, ``yr_nm``.
     ``latency_us``: p50/p99/p99_9/max (µs, clock edge to written command). ``loop_busy_ns``: the loop's

@@ -480,8 +480,8 @@ class Daemon:
                  slew_limited_fraction=s["run_slew_limited_fraction"], zero_error=self.zero_error,
                  stop_errors=list(self.stop_errors),
                  e_rms_window="t >= experiment.settle_s, ramp excluded (the loop's sums; e_percent of the "
-                              "reference's span in the last window); spectral figures: the last "
-                              "daemon.metrics_window_s of tracking",
+                              "reference's span in the last window); slew, spectral figures and limit_cycle: "
+                              "the last limit_cycle_window_s of tracking (at least two reference periods)",
                  duration_s=int(self.ctl[rl.C_EDGES]) / self.cfg.daq.sample_rate_hz,
                  telemetry_records=self.writer.records_written if self.writer else 0)
         return s
