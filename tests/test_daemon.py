@@ -75,6 +75,10 @@ def test_cli_lifecycle_start_status_set_stop(make_cfg, daemons, base_cfg):
     unknown = cli("set", "--socket", sock, "controller.nope=1")
     assert unknown.returncode == 2, unknown
     assert "controller.nope" in unknown.stderr
+    # a reference beyond the stroke is refused, naming the key and the stroke
+    far = cli("set", "--socket", sock, "reference.amplitude_nm=60000", "reference.offset_nm=60000")
+    assert far.returncode == 2 and "reference.amplitude_nm" in far.stderr, far
+    assert "within the stroke [-10000, 99900] nm" in far.stderr, far.stderr
     # safety limits: tightened at run time, never loosened (not even back toward the config's)
     tight = cli_json("set", "--socket", sock, "safety.u_max_v=5", "safety.u_min_v=-0.5", "--json")
     assert tight["ok"] and tight["applied"] == {"safety.u_max_v": 5, "safety.u_min_v": -0.5}
@@ -146,6 +150,16 @@ def test_run_virtual_one_second(make_cfg, base_cfg):
     assert len(d) == s["samples"] == s["telemetry_records"]
     r0 = assert_ends_in_ramp_to_zero(d)
     assert r0 == rate, "the ramp starts right after the duration"
+
+
+def test_a_reference_beyond_the_stroke_is_refused_before_anything_runs(make_cfg, tmp_path):
+    cfg = make_cfg("far", **{"reference.offset_nm": 60000.0, "reference.amplitude_nm": 60000.0})
+    for cmd in (("check", cfg), ("run", cfg, "--duration", 1)):
+        p = cli(*cmd)
+        assert p.returncode == 2 and "Traceback" not in p.stderr, p
+        assert "reference.offset_nm: the reference spans [0, 120000] nm" in p.stderr, p.stderr
+        assert "within the stroke [-10000, 99900] nm" in p.stderr
+    assert not (tmp_path / "tel-far").exists() or not os.listdir(tmp_path / "tel-far")   # no telemetry: nothing ran
 
 
 # ----------------------------------------------------------------------------- 3. fault drills

@@ -200,20 +200,27 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
     # the sample clock's: t_s, which jumps over missed edges)
     def played(start, stop, values, edges_per_sample):
         """yr[start:stop] is the trajectory from its first sample on the sample clock: its index is
-        (edges since it started) // edges_per_sample; `o` edges may have passed before `start` (missed edges
-        right after the transition are spent there first)."""
-        e = np.round((tel["t_s"][start:stop] - tel["t_s"][start]) * RT_RATE_HZ).astype(np.int64)
-        fits = [o for o in range(edges_per_sample)
+        (edges since it started) // edges_per_sample; the edges missed just before `start` (a stall across the
+        transition's end) may already have been spent on it, so the first sample may have been skipped."""
+        t = tel["t_s"]
+        e = np.round((t[start:stop] - t[start]) * RT_RATE_HZ).astype(np.int64)
+        missed = max(int(round((t[start] - t[start - 1]) * RT_RATE_HZ)) - 1, 0)
+        fits = [o for o in range(edges_per_sample + missed)
                 if np.array_equal(yr[start:stop], values[((e + o) // edges_per_sample) % len(values)])]
-        assert fits, (start, stop)
+        assert fits, (start, stop, missed)
         assert stop - start > 1000
 
-    start = int(np.argmax((tel["k"] >= k1 - 200) & (yr == traj[0])))
+    def transition_end(k_from, values):
+        """The first row from k_from on whose y_r is one of the trajectory's samples."""
+        return int(np.flatnonzero((tel["k"] >= k_from) & np.isin(yr, values))[0])
+
+    start = transition_end(k1 - 200, traj)
     assert start <= k1 + 2 * 1500 / slew_step
     played(start, k2 - 200, traj, 10)
-    start2 = int(np.argmax((tel["k"] >= k2 - 200) & (yr == 2100.0)))     # the file's: 4 samples at 250 Hz
+    file_values = np.array([2100.0, 2104.0, 2108.0, 2104.0])     # the file's: 4 samples at 250 Hz
+    start2 = transition_end(k2 - 200, file_values)
     assert start2 <= k2 + 100
-    played(start2, k3 - 200, np.array([2100.0, 2104.0, 2108.0, 2104.0]), 20)
+    played(start2, k3 - 200, file_values, 20)
     return summary
 
 

@@ -135,3 +135,38 @@ def test_step_fires_at_its_sample():
     rp = ref.make_params("step", 100.0, 50.0, [], 0.0, T, step_time_s=0.01)
     y, _ = _run(rp, 400)
     assert int(np.argmax(y > 100.0)) == 200
+
+
+# ----------------------------------------------------------------------------- extent and the stroke
+@pytest.mark.parametrize("kind, kw, lo, hi", [
+    ("sine", dict(freqs_hz=(10.0,)), 0.0, 625.0),
+    ("triangle", dict(freqs_hz=(25.0,)), 0.0, 625.0),
+    ("step", dict(freqs_hz=()), 312.5, 625.0),
+])
+def test_extent_of_the_simple_kinds_is_offset_and_amplitude(kind, kw, lo, hi):
+    from piezo_rt.config import ReferenceConfig
+    r = ReferenceConfig(kind=kind, offset_nm=312.5, amplitude_nm=312.5, **kw)
+    assert ref.extent_nm(r) == pytest.approx((lo, hi), abs=1e-6)
+
+
+def test_extent_of_a_multisine_is_its_sampled_peak():
+    """Two lines in phase: y = A (sin(φ + ωt) + sin(φ + 2ωt)); its extremes from a fine grid (independent)."""
+    from piezo_rt.config import ReferenceConfig
+    r = ReferenceConfig(kind="multisine", offset_nm=1000.0, amplitude_nm=100.0, freqs_hz=(1.0, 2.0), phase_rad=0.3)
+    t = np.linspace(0.0, 1.0, 1_000_001)
+    y = 1000.0 + 100.0 * (np.sin(0.3 + 2 * np.pi * t) + np.sin(0.3 + 4 * np.pi * t))
+    lo, hi = ref.extent_nm(r)
+    assert lo == pytest.approx(y.min(), abs=0.05) and hi == pytest.approx(y.max(), abs=0.05)
+    assert hi - lo < 400.0                            # less than the sum of the amplitudes' spans
+
+
+def test_check_reach_names_the_key_and_the_stroke():
+    from piezo_rt import config as C
+    from piezo_rt.errors import ConfigError
+    cfg = C.load(C.default_config())
+    assert ref.check_reach(cfg) == pytest.approx((0.0, 625.0), abs=1e-6)
+    far = C.replace(cfg, **{"reference.offset_nm": 60000.0, "reference.amplitude_nm": 60000.0})
+    with pytest.raises(ConfigError, match=r"reference.amplitude_nm: the reference spans \[0, 120000\] nm, is not "
+                                          r"allowed: it must lie within the stroke \[-10000, 99900\] nm"):
+        ref.check_reach(far, key="reference.amplitude_nm")
+    assert ref.check_reach(C.replace(far, **{"controller.law": "open_loop"})) is None

@@ -145,6 +145,59 @@ def period_s(rcfg):
     return float(den / num)
 
 
+def extent_nm(rcfg, samples=None, points_per_cycle=100, max_points=2_000_000):
+    """``(lowest, highest)`` value of the reference once it runs (nm): what the daemon checks against the stroke.
+
+    A step: its offset and offset + amplitude; a sine, multi-sine or triangle: over one common period
+    (:func:`period_s`), ``points_per_cycle`` points per cycle of the fastest line (the peak of a sine read
+    within 0.05 %); a file: its ``samples`` (read from ``reference.file`` when None), scaled.
+    """
+    o, a = rcfg.offset_nm, rcfg.amplitude_nm
+    if rcfg.kind == "step":
+        return min(o, o + a), max(o, o + a)
+    if rcfg.kind == "file":
+        y = o + a * (read_samples(rcfg.file) if samples is None else np.asarray(samples, dtype=float))
+        return float(y.min()), float(y.max())
+    if rcfg.kind == "triangle":
+        return o - abs(a), o + abs(a)
+    freqs = np.asarray(rcfg.freqs_hz, dtype=float)
+    period = period_s(rcfg)
+    if period is None or freqs.size == 0:
+        y = np.array([o + a * freqs.size * np.sin(rcfg.phase_rad)])
+    else:
+        n = int(min(max(period * freqs.max() * points_per_cycle, points_per_cycle), max_points))
+        t = np.arange(n) * (period / n)
+        y = o + a * np.sin(rcfg.phase_rad + 2.0 * np.pi * np.outer(t, freqs)).sum(axis=1)
+    return float(y.min()), float(y.max())
+
+
+def stroke_nm(cfg):
+    """``(lo, hi)``: the positions the sensor reads (``safety.sensor_min_v..sensor_max_v`` through the calibration), nm."""
+    s, sen = cfg.safety, cfg.sensor
+    return tuple(sorted((sen.offset_nm + s.sensor_min_v * sen.nm_per_v, sen.offset_nm + s.sensor_max_v * sen.nm_per_v)))
+
+
+def check_reach(cfg, key="reference.offset_nm", samples=None):
+    """Refuse a reference of ``cfg`` that leaves the stroke (:func:`stroke_nm`); ``(lowest, highest)`` if it stays.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``, the reference's extent and the stroke. Not checked for ``open_loop``
+        (identification: the reference is the command, in volts).
+    """
+    from ..errors import ConfigError
+    if cfg.controller.law == "open_loop":
+        return None
+    lo, hi = stroke_nm(cfg)
+    y_min, y_max = extent_nm(cfg.reference, samples)
+    if y_min < lo or y_max > hi:
+        raise ConfigError(f"{key}: the reference spans [{y_min:g}, {y_max:g}] nm, is not allowed: it must lie within "
+                          f"the stroke [{lo:g}, {hi:g}] nm (safety.sensor_min_v..sensor_max_v through sensor.nm_per_v "
+                          "and offset_nm)")
+    return y_min, y_max
+
+
 def make_state(rp):
     """Initial reference state for ``rp`` (t = 0, amplitude and offset at target)."""
     rs = np.zeros(RS_SIZE)

@@ -144,6 +144,8 @@ class Daemon:
         n = 0
         if cfg.reference.kind == "file":
             n = self._load_start_file(cfg)
+        else:
+            ref.check_reach(cfg)                         # a ConfigError before any hardware is touched
         self.rp = ref.params(cfg.reference, cfg.period_s, samples_start=0, samples_n=n, generation=0)
         self.rs = ref.make_state(self.rp)
         self.cs = ctl.new_state()
@@ -590,7 +592,7 @@ class Daemon:
         and repeated (the jump from the last sample back to the first counts). Raises RequestError naming
         the key and what is allowed.
         """
-        r, s, sen = cfg.reference, cfg.safety, cfg.sensor
+        r, s = cfg.reference, cfg.safety
         rate = r.file_rate_hz
         if not 0 < rate <= cfg.daq.sample_rate_hz:
             raise RequestError(f"reference.file_rate_hz: {rate!r} is not allowed: must be in (0, "
@@ -600,7 +602,7 @@ class Daemon:
         if not np.all(np.isfinite(y)):
             raise RequestError("reference.file: the samples must be finite", key="reference.file",
                                allowed="finite samples")
-        lo, hi = sorted((sen.offset_nm + s.sensor_min_v * sen.nm_per_v, sen.offset_nm + s.sensor_max_v * sen.nm_per_v))
+        lo, hi = ref.stroke_nm(cfg)
         y_min, y_max = float(y.min()), float(y.max())
         if y_min < lo or y_max > hi:
             allowed = f"within the stroke [{lo:g}, {hi:g}] nm"
@@ -718,6 +720,13 @@ class Daemon:
         info = None
         if new.reference.kind == "file":
             info = self._check_trajectory(new, self.samples[start:start + n])
+        elif any(k.startswith("reference.") for k in values):
+            key = next(k for k in values if k.startswith("reference."))
+            try:
+                ref.check_reach(new, key=key)
+            except C.ConfigError as exc:
+                lo, hi = ref.stroke_nm(new)
+                raise RequestError(str(exc), key=key, allowed=f"within the stroke [{lo:g}, {hi:g}] nm") from None
         restart = up is not None or new.reference.kind != self.cfg.reference.kind
         gen = self._ref_gen + 1 if restart else self._ref_gen
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
