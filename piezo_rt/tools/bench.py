@@ -442,8 +442,10 @@ def bench_memory(cfg, soak_s):
                   telemetry_files_seen=len(seen["paths"]), telemetry_files_left=w.get("files"),
                   telemetry_state=w.get("state"), telemetry_reason=w.get("reason"),
                   records_lost=lost, records_dropped=w.get("dropped"), ring_overruns=w.get("overruns"),
+                  late_samples=summary.get("late"), missed_edges=summary.get("missed"),
                   note="RSS includes everything mlockall locked (numba/LLVM); records_lost = samples - records "
-                       "written, reported by the writer as dropped (while stopped) plus ring overruns")
+                       "written, reported by the writer as dropped (while stopped) plus ring overruns; "
+                       "late_samples/missed_edges: this machine's scheduling, counted by the loop (no trip)")
 
 
 def bench_pacing(cfg, seconds):
@@ -591,6 +593,8 @@ def markdown(res):
                 extra += (f"; telemetry at most {r['telemetry_max_dir_bytes'] / tl.MIB:.1f} of "
                           f"{r['telemetry_cap_bytes'] / tl.MIB:g} MiB, {r['telemetry_files_seen']} files, "
                           f"{r['records_lost']} records lost")
+            if r.get("missed_edges") is not None:
+                extra += f"; {r['late_samples']} late, {r['missed_edges']} edges missed"
             extra += ")"
         if r["name"] == "loop_step_subscriber":
             extra = (f" ({r['streamed_samples']} samples streamed, {r['lost_blocks']} blocks lost; late "
