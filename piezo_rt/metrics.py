@@ -6,6 +6,8 @@ the daemon's ``status`` all use these functions.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 #: the paper's span: e_percent = e_rms / 625 nm (eq. 25: 312.5 ± 312.5 nm)
@@ -127,7 +129,8 @@ def non_synchronous(e, period_s, reference_period_s, edge=None):
         m = e.size // n_per if n_per > 0 else 0
         if m >= 2:
             seg = e[e.size - m * n_per:].reshape(m, n_per)
-            with np.errstate(invalid="ignore"):
+            with warnings.catch_warnings():      # a phase missed in every period: its mean is NaN, left out below
+                warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(seg, axis=0) if np.isnan(seg).any() else seg.mean(axis=0)
             seg = (seg - mean).ravel()
     seg = np.where(np.isfinite(seg), seg, np.nan)

@@ -158,3 +158,20 @@ def test_non_synchronous_removes_the_periodic_part_and_a_trend():
     e = _tracking_error(10.0) + 0.5 * t / t[-1] * 100
     r = m.non_synchronous(e, T, 0.1)
     assert r.size == N and np.std(r) == pytest.approx(2.0, rel=0.05)      # the noise is left
+
+
+def test_non_synchronous_on_the_clock_with_a_phase_missed_in_every_period():
+    """An edge missed at the same phase of every period (a NaN column when folded): no warning, that phase is 0,
+    and the rest is the error minus its periodic part, as without the gap."""
+    import warnings
+    n_per, periods = 50, 6
+    edge = np.arange(n_per * periods)
+    keep = edge % n_per != 7
+    periodic = np.sin(2 * np.pi * edge / n_per)
+    noise = np.random.default_rng(3).normal(0.0, 1.0, edge.size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r = m.non_synchronous((periodic + noise)[keep], 1.0, float(n_per), edge=edge[keep])
+    assert r.size == edge.size and np.all(r[~keep] == 0.0) and np.all(np.isfinite(r))
+    full = m.non_synchronous(periodic + noise, 1.0, float(n_per))
+    assert np.corrcoef(r[keep], full[keep])[0, 1] > 0.99
