@@ -78,6 +78,7 @@ def test_absolute_nanosleep_into_the_future_returns_after_its_deadline():
     for _ in range(3):
         deadline = time.monotonic_ns() + 2_000_000             # 2 ms ahead
         assert _sleep_until(fn, ts, deadline) == 0
+        # an order, not a duration: jitter only wakes it later; a sleep that returned early would fail
         assert time.monotonic_ns() >= deadline
 
 

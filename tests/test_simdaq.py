@@ -152,7 +152,7 @@ def test_realtime_late_cycle_counts_the_edges_that_passed(wait_mode):
     # the next edge was 9.5 periods ago, 9 more passed since: late, 9 missed, the deadline on the last edge
     assert bi[IO_LATE] == 10 and bi[sd.BI_MISSED] == 9
     assert bi[sd.BI_DEADLINE_NS] == start + 10 * P == bi[IO_EDGE_NS]
-    assert bi[IO_EDGE_NS] <= time.monotonic_ns()
+    assert bi[IO_EDGE_NS] <= time.monotonic_ns()     # an order, not a duration: the edge is not in the future
     assert _stage(bf)[stg.S_T_S] == pytest.approx(10 * T, rel=1e-12)    # the stage went through every edge
 
 
