@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import metrics
-from ..errors import EXIT_DAQ, EXIT_OK, ConfigError, UsageError
+from ..errors import EXIT_DAQ, EXIT_OK, UsageError
 from .common import load_config, print_json, require_matplotlib
 
 
@@ -161,13 +161,7 @@ def cmd_check(args):
     cfg = load_config(args.config)
     from ..control import controller as ctl
     from ..control import reference as ref
-    try:
-        ref.check_reach(cfg)                    # what the daemon refuses at start
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, ConfigError):
-            raise
-        raise ConfigError(f"reference.file: {cfg.reference.file!r} is not allowed: cannot read its samples: "
-                            f"{getattr(exc, 'strerror', None) or exc}") from None
+    ref.check_reach(cfg)                        # what the daemon refuses at start
     d = ctl.design_observer(cfg)
     for w in d.warnings:
         print(f"warning: {w}", file=sys.stderr)

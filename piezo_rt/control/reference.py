@@ -20,7 +20,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..config import REFERENCE_KINDS
+from ..errors import ConfigError
 from ..jit import kernel
+from . import sensor
 
 SINE, STEP, TRIANGLE, SAMPLES = 0, 1, 2, 3
 #: the config's reference kinds (piezo_rt.config.REFERENCE_KINDS) and the shape each one is
@@ -108,8 +110,18 @@ def params(rcfg, period_s, samples_start=0, samples_n=0, generation=0):
 
 
 def read_samples(path):
-    """The samples of a trajectory file: one value per line (``np.loadtxt``), as a float vector."""
-    return np.ascontiguousarray(np.loadtxt(path, dtype=float, ndmin=1), dtype=float)
+    """The samples of a trajectory file: one value per line (``np.loadtxt``), as a float vector.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``reference.file`` when the file cannot be read or parsed.
+    """
+    try:
+        return np.ascontiguousarray(np.loadtxt(path, dtype=float, ndmin=1), dtype=float)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"reference.file: {str(path)!r} is not allowed: cannot read its samples: "
+                          f"{getattr(exc, 'strerror', None) or exc}") from None
 
 
 def arrays(rcfg, period_s, samples=None):
@@ -131,8 +143,7 @@ def period_s(rcfg):
     if rcfg.kind == "step":
         return None
     if rcfg.kind == "file":
-        n = len(np.loadtxt(rcfg.file, dtype=float, ndmin=1))
-        return n / rcfg.file_rate_hz
+        return len(read_samples(rcfg.file)) / rcfg.file_rate_hz
     fr = [Fraction(f).limit_denominator(1000) for f in rcfg.freqs_hz if f > 0]
     if not fr:
         return None
@@ -173,28 +184,33 @@ def extent_nm(rcfg, samples=None, points_per_cycle=100, max_points=2_000_000):
 
 def stroke_nm(cfg):
     """``(lo, hi)``: the positions the sensor reads (``safety.sensor_min_v..sensor_max_v`` through the calibration), nm."""
-    s, sen = cfg.safety, cfg.sensor
-    return tuple(sorted((sen.offset_nm + s.sensor_min_v * sen.nm_per_v, sen.offset_nm + s.sensor_max_v * sen.nm_per_v)))
+    to_nm = sensor.volts_to_nm.py_func                  # the conversion itself, without compiling it here
+    return tuple(sorted(to_nm(v, *sensor.calibration(cfg)) for v in (cfg.safety.sensor_min_v, cfg.safety.sensor_max_v)))
 
 
-def check_reach(cfg, key="reference.offset_nm", samples=None):
-    """Refuse a reference of ``cfg`` that leaves the stroke (:func:`stroke_nm`); ``(lowest, highest)`` if it stays.
+def check_within_stroke(cfg, y_min_nm, y_max_nm, key):
+    """Refuse positions ``[y_min_nm, y_max_nm]`` that leave the stroke of ``cfg`` (:func:`stroke_nm`).
 
     Raises
     ------
     ConfigError
-        Naming ``key``, the reference's extent and the stroke. Not checked for ``open_loop``
-        (identification: the reference is the command, in volts).
+        Naming ``key``, the extent and the stroke.
     """
-    from ..errors import ConfigError
+    lo, hi = stroke_nm(cfg)
+    if y_min_nm < lo or y_max_nm > hi:
+        raise ConfigError(f"{key}: the reference spans [{y_min_nm:g}, {y_max_nm:g}] nm, is not allowed: it must lie "
+                          f"within the stroke [{lo:g}, {hi:g}] nm (safety.sensor_min_v..sensor_max_v through "
+                          "sensor.nm_per_v and offset_nm)")
+
+
+def check_reach(cfg, key="reference.offset_nm", samples=None):
+    """Refuse a reference of ``cfg`` that leaves the stroke (:func:`check_within_stroke`); ``(lowest, highest)`` if
+    it stays. Not checked for ``open_loop`` (identification: the reference is the command, in volts).
+    """
     if cfg.controller.law == "open_loop":
         return None
-    lo, hi = stroke_nm(cfg)
     y_min, y_max = extent_nm(cfg.reference, samples)
-    if y_min < lo or y_max > hi:
-        raise ConfigError(f"{key}: the reference spans [{y_min:g}, {y_max:g}] nm, is not allowed: it must lie within "
-                          f"the stroke [{lo:g}, {hi:g}] nm (safety.sensor_min_v..sensor_max_v through sensor.nm_per_v "
-                          "and offset_nm)")
+    check_within_stroke(cfg, y_min, y_max, key)
     return y_min, y_max
 
 

@@ -36,7 +36,7 @@ from typing import Any, Iterator, Optional
 import numpy as np
 
 from ..control.layout import FLAG_LATE, FLAG_TRIP
-from ..errors import UsageError
+from ..errors import ConfigError, UsageError
 from ..runtime import telemetry as tl
 from . import ipc
 from .stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, VERSION
@@ -469,10 +469,8 @@ class Client:
             path = values["reference.file"]
             try:
                 samples = ref.read_samples(path)
-            except (OSError, ValueError) as exc:
-                raise ipc.RequestError(f"reference.file: {path!r} is not allowed: cannot read its samples: "
-                                       f"{getattr(exc, 'strerror', None) or exc}", key="reference.file",
-                                       allowed="a file of one number per line") from None
+            except ConfigError as exc:
+                raise ipc.RequestError(str(exc), key="reference.file", allowed="a file of one number per line") from None
             return self._set_trajectory(samples, {**values, "reference.file": os.fspath(path)})
         return self._call({"cmd": "set", "values": values}, timeout_s=max(self.timeout_s, 10.0))
 

@@ -189,11 +189,7 @@ class Daemon:
     def _load_start_file(self, cfg):
         """The config's ``reference.file`` into bank 0, checked as a trajectory set at run time; its length."""
         r = cfg.reference
-        try:
-            smp = ref.read_samples(r.file)
-        except (OSError, ValueError) as exc:
-            raise C.ConfigError(f"reference.file: {r.file!r} is not allowed: cannot read its samples: "
-                                f"{getattr(exc, 'strerror', None) or exc}") from None
+        smp = ref.read_samples(r.file)
         if not 1 <= len(smp) <= self.bank_len:
             raise C.ConfigError(f"reference.file: {len(smp)} samples is not allowed: must be 1 to "
                                 f"daemon.max_trajectory_samples ({self.bank_len})")
@@ -602,13 +598,8 @@ class Daemon:
         if not np.all(np.isfinite(y)):
             raise RequestError("reference.file: the samples must be finite", key="reference.file",
                                allowed="finite samples")
-        lo, hi = ref.stroke_nm(cfg)
         y_min, y_max = float(y.min()), float(y.max())
-        if y_min < lo or y_max > hi:
-            allowed = f"within the stroke [{lo:g}, {hi:g}] nm"
-            raise RequestError(f"reference.file: the trajectory spans [{y_min:g}, {y_max:g}] nm, is not allowed: must "
-                               f"lie {allowed} (safety.sensor_min_v..sensor_max_v through sensor.nm_per_v and "
-                               "offset_nm)", key="reference.file", allowed=allowed)
+        self._check_within_stroke(cfg, y_min, y_max, "reference.file")
         steps = np.abs(np.diff(np.append(y, y[0]))) if len(y) > 1 else np.zeros(1)
         max_rate = float(steps.max()) * rate
         if max_rate > r.slew_nm_s:
@@ -625,6 +616,15 @@ class Daemon:
                                allowed=allowed)
         return {"samples": int(len(y)), "rate_hz": float(rate), "period_s": len(y) / rate, "min_nm": y_min,
                 "max_nm": y_max, "max_rate_nm_s": max_rate, "command_slew_v_per_s": v_rate}
+
+    @staticmethod
+    def _check_within_stroke(cfg, y_min_nm, y_max_nm, key):
+        """:func:`~piezo_rt.control.reference.check_within_stroke`, refused as a request naming ``key`` and the stroke."""
+        try:
+            ref.check_within_stroke(cfg, y_min_nm, y_max_nm, key)
+        except C.ConfigError as exc:
+            lo, hi = ref.stroke_nm(cfg)
+            raise RequestError(str(exc), key=key, allowed=f"within the stroke [{lo:g}, {hi:g}] nm") from None
 
     def _take_upload(self, upload_id):
         up = self._upload
@@ -722,11 +722,8 @@ class Daemon:
             info = self._check_trajectory(new, self.samples[start:start + n])
         elif any(k.startswith("reference.") for k in values):
             key = next(k for k in values if k.startswith("reference."))
-            try:
-                ref.check_reach(new, key=key)
-            except C.ConfigError as exc:
-                lo, hi = ref.stroke_nm(new)
-                raise RequestError(str(exc), key=key, allowed=f"within the stroke [{lo:g}, {hi:g}] nm") from None
+            if new.controller.law != "open_loop":               # as ref.check_reach
+                self._check_within_stroke(new, *ref.extent_nm(new.reference), key)
         restart = up is not None or new.reference.kind != self.cfg.reference.kind
         gen = self._ref_gen + 1 if restart else self._ref_gen
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
