@@ -337,8 +337,15 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed
     admitted.sort(key=lambda t: t[0])
     runner = Runner(workers)
     seen = []
+    scored = {}                # the runs are seeded: a point is scored once (Nelder-Mead starts on scored points)
     try:
         def objective(x):
+            key = tuple(x)
+            if key not in scored:
+                scored[key] = _objective(x)
+            return scored[key]
+
+        def _objective(x):
             cand = candidate(base, params, x)
             if cand is None:
                 return 1e12
@@ -357,9 +364,8 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed
         starts = [s[1] for s in sorted(seen, key=lambda s: s[0])[:n_starts] if math.isfinite(s[0])]
         for i, start in enumerate(starts):       # Nelder-Mead is local: from the best few scored points
             log(f"Nelder-Mead {i + 1} of {len(starts)}")
-            res = optimize.minimize(objective, np.array(start), method="Nelder-Mead",
-                                    options=dict(maxiter=maxiter, xatol=0.02, fatol=0.1))
-            objective(res.x)
+            optimize.minimize(objective, np.array(start), method="Nelder-Mead",
+                              options=dict(maxiter=maxiter, xatol=0.02, fatol=0.1))
         for v, x, info, rows in sorted(seen, key=lambda s: s[0]):
             if not math.isfinite(v):
                 break
