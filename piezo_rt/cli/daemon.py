@@ -15,17 +15,14 @@ from ..errors import EXIT_DAQ, EXIT_OK, UsageError
 from .common import load_config, print_json, require_matplotlib
 
 
-def _client(args, timeout_s=10.0):
+def _client(args):
     """The :class:`~piezo_rt.daemon.client.Client` of ``--socket``/``--config`` (default: the packaged sim.yaml).
 
     Trusted besides root and us: the ``--config``'s ``allowed_uids``/``allowed_users`` (with ``--socket``
     alone: nobody else).
     """
     from ..daemon.client import Client
-    config, sock = getattr(args, "config", None), getattr(args, "socket", None)
-    if sock and not config:
-        return Client(socket=sock, timeout_s=timeout_s)
-    return Client(load_config(config), socket=sock, timeout_s=timeout_s)
+    return Client(getattr(args, "config", None), socket=getattr(args, "socket", None))
 
 
 def _calling(fn):
@@ -93,11 +90,11 @@ def cmd_start(args):
     cfg = load_config(args.config)      # a bad config fails here, before anything starts
     from ..daemon.client import Client
     from ..daemon.ipc import DaemonNotRunning
-    sock = paths.socket_path(cfg.daemon)
-    if os.path.lexists(sock.parent):    # a directory someone else prepared is refused before we talk to it
-        paths.secure_dir(sock.parent)   # (a missing one is the daemon's to create, of the socket's group)
     client = Client(cfg, timeout_s=2.0)
     sock = client.socket_path
+    parent = os.path.dirname(sock)
+    if os.path.lexists(parent):         # a directory someone else prepared is refused before we talk to it
+        paths.secure_dir(parent)        # (a missing one is the daemon's to create, of the socket's group)
     try:
         client.status()
         raise UsageError(f"a piezo-rt daemon is already listening on {sock}")
@@ -110,7 +107,8 @@ def cmd_start(args):
         cmd += ["--duration", str(args.duration)]
     log_fd = paths.open_file(log_path, os.O_RDWR | os.O_APPEND | os.O_CREAT)   # no symlink, ours, 0640
     try:
-        return _wait_ready(args, cmd, Client(cfg, timeout_s=1.0), log_fd, log_path)
+        client.timeout_s = 1.0          # short polls while it starts
+        return _wait_ready(args, cmd, client, log_fd, log_path)
     finally:
         os.close(log_fd)
 

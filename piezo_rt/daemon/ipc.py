@@ -658,10 +658,6 @@ class ControlServer:
         """Subscribed connections currently open."""
         return len(self._subs)
 
-    def wake(self) -> None:
-        """Make the io thread look at the subscriptions' queues (any thread)."""
-        self._wake()
-
     def start(self) -> "ControlServer":
         """Start the io, handler and wait threads. Returns ``self``."""
         if self._thread is not None:
