@@ -133,7 +133,6 @@ def non_synchronous(e, period_s, reference_period_s, edge=None):
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(seg, axis=0) if np.isnan(seg).any() else seg.mean(axis=0)
             seg = (seg - mean).ravel()
-    seg = np.where(np.isfinite(seg), seg, np.nan)
     ok = np.isfinite(seg)
     t = np.arange(seg.size)
     if ok.sum() >= 2:

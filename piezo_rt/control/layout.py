@@ -16,7 +16,6 @@ Numba reads these module-level integers as compile-time constants. Names
 """
 
 from ..config import LAW_NAMES, MAX_NOTCHES
-from ..metrics import U_HF_HZ  # noqa: F401 (the oscillation trip's band, re-exported for the kernels)
 
 #: law codes, in the order of the config's names
 LAWS = {name: code for code, name in enumerate(LAW_NAMES)}

@@ -286,28 +286,6 @@ def stage_tick(p, s):
     return stage_clock_edge(p, s)
 
 
-@kernel
-def clean_position_derivatives(p, s, out):
-    """Noise-free sensed position and its first three time derivatives (nm/s^k).
-
-    From the model's state: ``p_s' = ω_s (x - p_s)``, ``p_s'' = ω_s (x' - p_s')``,
-    ``p_s''' = ω_s (x'' - p_s'')`` with ``x'' = ω_n² (y_h - x) - 2ζω_n x'``.
-    """
-    ws = p[P_OMEGA_S]
-    wn = p[P_OMEGA_N]
-    x = s[S_X_NM]
-    xd = s[S_XDOT_NM_S]
-    xdd = wn * wn * (s[S_YH_NM] - x) - 2.0 * p[P_ZETA] * wn * xd
-    ps = s[S_PS_NM]
-    d1 = ws * (x - ps)
-    d2 = ws * (xd - d1)
-    d3 = ws * (xdd - d2)
-    out[0] = ps
-    out[1] = d1
-    out[2] = d2
-    out[3] = d3
-
-
 # ---- the stage as a C callback, for the fake NI-DAQmx driver of CI --------------
 def _stage_callback(p_ptr, s_ptr, ao_v):
     """``double cb(double *p, double *s, double ao_v)``: one sample period with the AO held at ``ao_v``,

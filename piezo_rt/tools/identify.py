@@ -519,11 +519,12 @@ def fit_creep(cfg, y_nm, hold):
     y0 = np.asarray(y_nm, dtype=float)[:b]
     y = y0.copy()
     for _ in range(4):
-        x = creep_lags(cfg, y0)[a:b]
+        lag = creep_lags(cfg, y0)
+        x = lag[a:b]
         xm, ym = x.mean(), y[a:b].mean()
         gamma = float(np.sum((x - xm) * (y[a:b] - ym)) / np.sum((x - xm) ** 2))
         y_hold = ym - gamma * xm
-        y0 = y - gamma * creep_lags(cfg, y0)
+        y0 = y - gamma * lag
     res = y[a:b] - y_hold - gamma * x
     rms = float(np.sqrt(np.mean(res ** 2)))
     d = cfg.daq
