@@ -384,12 +384,8 @@ class Daemon:
             wide = rows
         e = wide[:, tl.F_E_NM]
         ok = np.isfinite(e)
-        flags = wide[ok, tl.F_FLAGS].astype(np.int64)
-        judged = metrics.judge(e[ok], wide[ok, tl.F_U_V], (flags & cl.FLAG_SLEW) != 0, self.cfg.period_s,
-                               period, disturbed=metrics.after((flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0,
-                                                               self.cfg.period_s),
-                               span_nm=float(np.ptp(wide[ok, tl.F_YR_NM])) if ok.any() else 0.0,
-                               t_s=wide[ok, tl.F_T_S])
+        judged = tl.judge_records(e[ok], wide[ok, tl.F_U_V], wide[ok, tl.F_YR_NM], wide[ok, tl.F_FLAGS],
+                                  wide[ok, tl.F_T_S], self.cfg.period_s, period)
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
                                            "oscillation_hz", "oscillation_nm", "limit_cycle")})
         t = wide[:, tl.F_T_S]

@@ -79,10 +79,8 @@ class Record:
         if self.tripped:
             m = self.window(min(t0_s, 0.5 * self.trip_t_s), self.trip_t_s)
         late = metrics.after((self.flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0, self.cfg.period_s)
-        yr = self.yr_nm[m]
-        out = metrics.judge(self.e_nm[m], self.u_v[m], (self.flags[m] & cl.FLAG_SLEW) != 0, self.cfg.period_s,
-                            ref.period_s(self.cfg.reference), disturbed=late[m],
-                            span_nm=float(np.ptp(yr)) if yr.size else 0.0, t_s=self.t_s[m])
+        out = tl.judge_records(self.e_nm[m], self.u_v[m], self.yr_nm[m], self.flags[m], self.t_s[m], self.cfg.period_s,
+                               ref.period_s(self.cfg.reference), disturbed=late[m])
         out["trip"] = cl.TRIP_NAMES[self.trip] if self.tripped else None
         if self.tripped:
             out["e_rms_nm"] = math.inf

@@ -32,7 +32,7 @@ from numba import njit
 
 from .. import metrics, paths
 from ..errors import UsageError
-from ..control.layout import FLAG_CLAMPED, FLAG_LATE, FLAG_NAMES, FLAG_SLEW, FLAG_TRIP
+from ..control.layout import FLAG_CLAMPED, FLAG_LATE, FLAG_NAMES, FLAG_RESUME, FLAG_SLEW, FLAG_TRIP
 from ..jit import kernel
 from .atomic import fence_acquire, load_acquire, store_release
 
@@ -1370,6 +1370,20 @@ class WindowMetrics:
     def as_dict(self) -> dict:
         """Plain dict (JSON-serialisable, e.g. for a control-socket reply)."""
         return dict(self.__dict__)
+
+
+def judge_records(e_nm, u_v, yr_nm, flags, t_s, period_s, reference_period_s, disturbed=None):
+    """:func:`piezo_rt.metrics.judge` of recorded samples (the daemon's status, the offline runs).
+
+    Slew-limited from their ``flags``; ``disturbed`` (default: within
+    :func:`~piezo_rt.metrics.after` a late or resumed sample) left out of the verdict; the span of
+    ``yr_nm`` (nm); the reference's periods folded on ``t_s`` (s).
+    """
+    flags = np.asarray(flags).astype(np.int64)
+    if disturbed is None:
+        disturbed = metrics.after((flags & (FLAG_LATE | FLAG_RESUME)) != 0, period_s)
+    return metrics.judge(e_nm, u_v, (flags & FLAG_SLEW) != 0, period_s, reference_period_s, disturbed=disturbed,
+                         span_nm=float(np.ptp(yr_nm)) if len(yr_nm) else 0.0, t_s=t_s)
 
 
 def window_metrics(rows, span_nm: float = metrics.SPAN_NM) -> WindowMetrics:
