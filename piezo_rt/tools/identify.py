@@ -469,27 +469,14 @@ def _run_daqmx(c, n, samples, ring):
 @kernel
 def _lags(x, decays, out):
     """``out = Σ_j L_j[x]``: the creep's first-order lags (``c_j ← a_j c_j + (1 - a_j) x``), from rest."""
-    n = decays.shape[0]
-    c0 = 0.0
-    c1 = 0.0
-    c2 = 0.0
-    c3 = 0.0
     for k in range(x.shape[0]):
-        v = x[k]
-        acc = 0.0
-        if n > 0:
-            c0 = decays[0] * c0 + (1.0 - decays[0]) * v
-            acc += c0
-        if n > 1:
-            c1 = decays[1] * c1 + (1.0 - decays[1]) * v
-            acc += c1
-        if n > 2:
-            c2 = decays[2] * c2 + (1.0 - decays[2]) * v
-            acc += c2
-        if n > 3:
-            c3 = decays[3] * c3 + (1.0 - decays[3]) * v
-            acc += c3
-        out[k] = acc
+        out[k] = 0.0
+    for j in range(decays.shape[0]):        # lag by lag: out[k] sums them in the same order, for any number
+        a = decays[j]
+        c = 0.0
+        for k in range(x.shape[0]):
+            c = a * c + (1.0 - a) * x[k]
+            out[k] += c
 
 
 def creep_lags(cfg, x):
