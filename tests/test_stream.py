@@ -236,6 +236,20 @@ def test_ring_read_matches_ring_tail_and_never_reads_overwritten_rows():
     assert tl.ring_read(ring.data, ring.idx, 250, out) == (250, 0)
 
 
+
+def test_the_seqlock_check_drops_rows_the_producer_overwrote_during_the_copy():
+    """The copy both readers share: rows copied while the producer moved on past them are dropped, the rest
+    shifted to the front (a producer 3 records further than at the copy's start overwrote records 2 and 3)."""
+    ring = tl.Ring(8)
+    _push(ring, 0, 10)                          # records 3..9 are in the ring (capacity - 1 readable)
+    out = np.empty((8, tl.N_FIELDS))
+    first, n = tl.copy_checked(ring.data, ring.idx, 3, 5, out)
+    assert (first, n) == (3, 5) and out[:n, tl.F_K].tolist() == [3, 4, 5, 6, 7]
+    _push(ring, 10, 3)                          # now at 13: records <= 5 are no longer trustworthy
+    first, n = tl.copy_checked(ring.data, ring.idx, 3, 5, out)
+    assert (first, n) == (6, 2) and out[:n, tl.F_K].tolist() == [6, 7]
+    assert tl.copy_checked(ring.data, ring.idx, 3, 2, out) == (5, 0)      # all of it overwritten
+
 # ----------------------------------------------------------------------------- triggers (no eval)
 @pytest.mark.parametrize("text, field, op, value", [("trip", "flags", "trip", 16), ("late", "flags", "late", 1),
                                                     ("e_nm>50", "e_nm", ">", 50.0), (" y_nm <= -1.5e3 ", "y_nm", "<=", -1500.0),

@@ -166,6 +166,28 @@ def _copy_rows(data, first, n, out):
 
 
 @njit(nogil=True, cache=True)
+def copy_checked(data, idx, first, m, out):
+    """Copy records ``first .. first + m - 1`` into ``out``, then drop the rows the producer may have
+    overwritten meanwhile (seqlock re-check of ``idx[0]``). Returns ``(first, n)``: ``out[:n]`` holds
+    records from number ``first`` on, oldest first."""
+    cap = data.shape[0]
+    _copy_rows(data, first, m, out)
+    fence_acquire()
+    w2 = load_acquire(idx, 0)
+    # The producer may be writing record w2 (row w2 % cap), which overwrites
+    # record w2 - cap: records <= w2 - cap are unreliable.
+    skip = (w2 - cap + 1) - first
+    if skip <= 0:
+        return first, m
+    if skip >= m:
+        return first + m, 0
+    for j in range(m - skip):
+        for c in range(data.shape[1]):
+            out[j, c] = out[j + skip, c]
+    return first + skip, m - skip
+
+
+@njit(nogil=True, cache=True)
 def ring_copy(data, idx, out):
     """Copy pending records, oldest first, into ``out`` without releasing them.
 
@@ -224,29 +246,14 @@ def ring_tail(data, idx, out):
         ``idx[0]``) are discarded, so ``n`` can be smaller than requested.
     """
     cap = data.shape[0]
-    nf = data.shape[1]
     w = load_acquire(idx, 0)
     m = out.shape[0]
     if m > cap - 1:
         m = cap - 1
     if m > w:
         m = w
-    start = w - m
-    _copy_rows(data, start, m, out)
-    fence_acquire()
-    w2 = load_acquire(idx, 0)
-    # The producer may be writing record w2 (row w2 % cap), which overwrites
-    # record w2 - cap: records <= w2 - cap are unreliable.
-    first_ok = w2 - cap + 1
-    skip = first_ok - start
-    if skip <= 0:
-        return m
-    if skip >= m:
-        return 0
-    for j in range(m - skip):
-        for c in range(nf):
-            out[j, c] = out[j + skip, c]
-    return m - skip
+    _, n = copy_checked(data, idx, w - m, m, out)
+    return n
 
 
 @njit(nogil=True, cache=True)
@@ -273,7 +280,6 @@ def ring_read(data, idx, start, out):
         the copy are discarded (seqlock re-check of ``idx[0]``).
     """
     cap = data.shape[0]
-    nf = data.shape[1]
     w = load_acquire(idx, 0)
     first = start
     if first < w - (cap - 1):
@@ -285,18 +291,7 @@ def ring_read(data, idx, start, out):
         m = out.shape[0]
     if m <= 0:
         return first, 0
-    _copy_rows(data, first, m, out)
-    fence_acquire()
-    w2 = load_acquire(idx, 0)
-    skip = (w2 - cap + 1) - first
-    if skip <= 0:
-        return first, m
-    if skip >= m:
-        return first + m, 0
-    for j in range(m - skip):
-        for c in range(nf):
-            out[j, c] = out[j + skip, c]
-    return first + skip, m - skip
+    return copy_checked(data, idx, first, m, out)
 
 
 class Ring:
