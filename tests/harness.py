@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from piezo_rt import config as C
-from piezo_rt.runtime import telemetry as tl
+from piezo_rt.runtime import layout as rl
 from piezo_rt.control.layout import FLAG_RAMP
 from piezo_rt.daemon.ipc import request
 
@@ -115,7 +115,7 @@ def wait_samples(sock, n, timeout_s=POLL_TIMEOUT_S):
 
 def load_telemetry(path):
     d = np.load(path)
-    assert d.dtype.names == tl.FIELDS
+    assert d.dtype.names == rl.FIELDS
     return d
 
 

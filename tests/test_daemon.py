@@ -39,7 +39,8 @@ import yaml
 from piezo_rt import config as C
 from piezo_rt.control.layout import FLAG_LATE, FLAG_SLEW, FLAG_TRIP
 from piezo_rt.daemon.ipc import DaemonNotRunning, request
-from piezo_rt.runtime import telemetry as tl
+from piezo_rt.runtime import reader as trd
+from piezo_rt.runtime import writer as twr
 
 from harness import (RT_RATE_HZ, alive, assert_contiguous, assert_ends_in_ramp_to_zero, cli, cli_json, flags_of,
                      load_telemetry, realtime_overrides, status, wait_dead, wait_samples)
@@ -304,7 +305,7 @@ def test_run_rotates_telemetry_and_keeps_the_directory_under_the_cap(make_cfg, b
     assert w["records_written"] == s["samples"] == s["telemetry_records"]
     assert w["dropped"] == 0 and w["overruns"] == 0
     tdir = Path(s["telemetry"]).parent
-    files = tl.telemetry_files(tdir)
+    files = twr.telemetry_files(tdir)
     assert w["dir_bytes"] == sum(f["bytes"] for f in files) <= cap_mb * 2**20
     names = [Path(f["path"]).name for f in files]
     stem = names[-1].split(".")[0]
@@ -377,8 +378,8 @@ def test_record_follows_rotation_on_a_running_daemon(make_cfg, daemons, tmp_path
     if lost == 0:
         np.testing.assert_array_equal(d["k"], np.arange(k0, k0 + 3 * RT_RATE_HZ, dtype=float))
     # the 3 s spanned a rotation: the samples are in at least two telemetry files
-    firsts = [float(np.load(f["path"], mmap_mode="r")["k"][0]) for f in tl.telemetry_files(Path(st["telemetry"]).parent)
-              if tl.read_header_count(f["path"]) > 0]
+    firsts = [float(np.load(f["path"], mmap_mode="r")["k"][0]) for f in twr.telemetry_files(Path(st["telemetry"]).parent)
+              if trd.read_header_count(f["path"]) > 0]
     assert any(d["k"][0] < k <= d["k"][-1] for k in firsts), (firsts, d["k"][[0, -1]])
 
 

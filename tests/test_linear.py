@@ -18,7 +18,8 @@ from piezo_rt.control import linear, safety
 from piezo_rt.plant import model
 from piezo_rt.runtime import loop
 from piezo_rt.runtime import simdaq as sd
-from piezo_rt.runtime import telemetry as tl
+from piezo_rt.runtime import layout as rl
+from piezo_rt.runtime import ring as tring
 from plain import PLAIN  # noqa: E402 (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -179,9 +180,9 @@ def test_closed_loop_poles_predict_the_simulated_loop():
                                 "safety.max_u_hf_rms_v": 20.0})
         p = linear.closed_loop_poles(model.linear_model(cfg), linear.linear_controller(cfg))
         worst = p[np.argmax(np.abs(p))]
-        r = loop.SimulatedRun(cfg, 12000, ring=tl.Ring(14000))
+        r = loop.SimulatedRun(cfg, 12000, ring=tring.Ring(14000))
         r()
-        u = r.ring.tail(14000)[4000:12000, tl.F_U_V]
+        u = r.ring.tail(14000)[4000:12000, rl.F_U_V]
         f_line, a_line = metrics.peak_line(u, T, metrics.U_HF_HZ)
         results.append((abs(worst), abs(np.angle(worst)) / (2 * np.pi * T), metrics.u_hf_rms(u, T), f_line))
     (rad0, f0, uhf0, fl0), (rad1, _, uhf1, _) = results

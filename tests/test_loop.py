@@ -25,7 +25,7 @@ from piezo_rt.control import safety
 from piezo_rt.runtime import clock, daqmx
 from piezo_rt.runtime import layout as rl
 from piezo_rt.runtime import loop
-from piezo_rt.runtime import telemetry as tl
+from piezo_rt.runtime import ring as tring
 from plain import PLAIN  # noqa: E402 (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,7 +35,7 @@ RAMP_N = 40                                # 2 ms at 20 kHz
 
 
 def _run(n_edges, faults="", cfg=BASE, settle_s=0.0, cap=None):
-    r = loop.SimulatedRun(cfg, n_edges, ring=tl.Ring(cap or n_edges + 4 * RAMP_N + 64), faults=faults,
+    r = loop.SimulatedRun(cfg, n_edges, ring=tring.Ring(cap or n_edges + 4 * RAMP_N + 64), faults=faults,
                           settle_s=settle_s)
     k = r()
     d = r.ring.tail(r.ring.capacity)
@@ -48,7 +48,7 @@ def _yr(t_s, cfg=BASE):
     return rc.offset_nm + rc.amplitude_nm * np.sin(2 * np.pi * rc.freqs_hz[0] * t_s + rc.phase_rad)
 
 
-F = {name: getattr(tl, "F_" + name.upper()) for name in tl.FIELDS}
+F = {name: getattr(rl, "F_" + name.upper()) for name in rl.FIELDS}
 
 
 def _flags(d):
@@ -236,7 +236,7 @@ class Scripted:
         self.ctl, self.st, self.hist, self.tbuf = loop.new_control()
         self.ctl[rl.C_MAX_SAMPLES] = n_edges
         self.ctl[rl.C_TELEMETRY] = 1
-        self.ring = tl.Ring(NMAX)
+        self.ring = tring.Ring(NMAX)
 
     def at(self, cycle, wait=0, late=0, read=0, write=0):
         self.script[ROW + ROWLEN * cycle:ROW + ROWLEN * (cycle + 1)] = (wait, late, read, write)
@@ -324,7 +324,7 @@ class Gated:
 
     def __init__(self, cap, cfg=BASE):
         loop.SimulatedRun(cfg, 10)()                     # compiled before the thread starts
-        self.r = r = loop.SimulatedRun(cfg, 10 ** 9, ring=tl.Ring(cap))
+        self.r = r = loop.SimulatedRun(cfg, 10 ** 9, ring=tring.Ring(cap))
         r.ctl[rl.C_BACKPRESSURE] = 1
         self.pend_lp, self.pend_rp = r.lp.copy(), r.rp.copy()
         self.cap = cap

@@ -26,7 +26,8 @@ from piezo_rt import config as C
 from piezo_rt.daemon.client import Capture, Client, NoEvent, Status, Summary
 from piezo_rt.daemon.ipc import RequestError
 from piezo_rt.errors import EXIT_USAGE
-from piezo_rt.runtime import telemetry as tl
+from piezo_rt.runtime import recfile as trf
+from piezo_rt.runtime import writer as twr
 
 from piezo_rt.control.layout import FLAG_RAMP, FLAG_TRIP
 
@@ -88,13 +89,13 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
 
     # record: the next 0.5 s, lossless from the files
     d = c.record(0.5)
-    assert d.dtype == tl.RECORD_DTYPE and len(d) == RT_RATE_HZ // 2
+    assert d.dtype == trf.RECORD_DTYPE and len(d) == RT_RATE_HZ // 2
     np.testing.assert_array_equal(d["k"], np.arange(d["k"][0], d["k"][0] + len(d)))
 
     # a triggered capture of the next sample with yr > 500 nm, 0.1 s before and 0.05 s after
     cap = c.capture("yr_nm>500", pre_s=0.1, post_s=0.05, timeout_s=TIMEOUT_S)
     assert isinstance(cap, Capture) and cap.complete and cap.reason is None
-    assert cap.data.dtype == tl.RECORD_DTYPE
+    assert cap.data.dtype == trf.RECORD_DTYPE
     i_trig = int(np.searchsorted(cap.data["k"], cap.trigger_k))
     assert cap.data["yr_nm"][i_trig] > 500.0
     if cap.lost_samples == 0:                           # the stream kept up (it does, unless the VM stalls)
@@ -105,7 +106,7 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
     p = cli("record", "--config", cfg, "--trigger", "yr_nm<100", "--pre", 0.05, "--post", 0.02, "--out", cli_cap,
             "--timeout", TIMEOUT_S, check=0)
     cd = np.load(cli_cap)
-    assert f"to {cli_cap}" in p.stdout and cd.dtype == tl.RECORD_DTYPE and (cli_cap.stat().st_mode & 0o777) == 0o640
+    assert f"to {cli_cap}" in p.stdout and cd.dtype == trf.RECORD_DTYPE and (cli_cap.stat().st_mode & 0o777) == 0o640
     k_trig = int(p.stdout.split(" at sample ")[1].split(":")[0])
     assert cd["yr_nm"][cd["k"] == k_trig][0] < 100.0
     if "lost" not in p.stderr:
@@ -250,7 +251,7 @@ def _check_trip_capture(summary, at, rate, pre_s=0.5):
     assert Path(path).name == Path(summary["telemetry"]).name[:-4] + f"-trip-k{at}.npy"
     assert os.stat(path).st_mode & 0o777 == 0o640 and os.stat(path + ".json").st_mode & 0o777 == 0o640
     d = np.load(path)
-    assert d.dtype == tl.RECORD_DTYPE
+    assert d.dtype == trf.RECORD_DTYPE
     np.testing.assert_array_equal(d["k"], np.arange(at - int(pre_s * rate), summary["samples"], dtype=float))
     f = d["flags"].astype(np.int64)
     i = int(np.searchsorted(d["k"], at))
@@ -258,7 +259,7 @@ def _check_trip_capture(summary, at, rate, pre_s=0.5):
     np.testing.assert_array_equal(d.view("<f8"), load_telemetry(summary["telemetry"])[-len(d):].view("<f8"))
     side = json.loads(Path(path + ".json").read_text())
     assert side["file"] == Path(path).name and side["metadata"]["trip_k"] == at
-    assert path in [x["path"] for x in tl.telemetry_files(Path(path).parent)]    # retention counts it
+    assert path in [x["path"] for x in twr.telemetry_files(Path(path).parent)]    # retention counts it
 
 
 def test_a_trip_leaves_its_last_half_second_in_a_file(make_cfg, base_cfg):
@@ -375,7 +376,7 @@ def test_the_readmes_notebook_example_records_and_plots(make_cfg, daemons):
         warnings.simplefilter("ignore")          # Agg's "non-interactive" notice from plt.show()
         exec(compile(code.replace('"configs/sim.yaml"', repr(str(cfg))), "README.md", "exec"), ns)
     d, ax = ns["d"], ns["ax"]
-    assert d.dtype == tl.RECORD_DTYPE and len(d) == 2 * RT_RATE_HZ
+    assert d.dtype == trf.RECORD_DTYPE and len(d) == 2 * RT_RATE_HZ
     plotted = {line.get_label(): line.get_ydata() for a in ax for line in a.get_lines()}
     np.testing.assert_array_equal(plotted["y"], d["y_nm"])
     np.testing.assert_array_equal(plotted["y_r"], d["yr_nm"])

@@ -15,7 +15,9 @@ from piezo_rt.daemon import ipc
 from piezo_rt.daemon.client import Stream, Trigger
 from piezo_rt.daemon.stream import FLAG_END, HEADER_FIELDS, MAGIC, StreamHub
 from piezo_rt.errors import UsageError
-from piezo_rt.runtime import telemetry as tl
+from piezo_rt.runtime import layout as rl
+from piezo_rt.runtime import recfile as trf
+from piezo_rt.runtime import ring as tring
 
 RATE = 1000.0
 TIMEOUT_S = 30.0
@@ -31,16 +33,16 @@ def sockdir():
 def _push(ring, k0, n):
     """n records k0.. with y_nm = 2k, yr_nm = 3k, flags = 1 on every 7th (as the loop would push them)."""
     for k in range(k0, k0 + n):
-        tl.ring_push(ring.data, ring.idx, float(k), k / RATE, 2.0 * k, 3.0 * k, -1.0 * k, 0.001 * k, 0.0,
+        tring.ring_push(ring.data, ring.idx, float(k), k / RATE, 2.0 * k, 3.0 * k, -1.0 * k, 0.001 * k, 0.0,
                      0.0, 0.0, 0.0, 0.0, 1.0 if k % 7 == 0 else 0.0, 5.0)
-        ring.idx[tl.I_CONSUMED] = ring.idx[tl.I_WRITTEN]    # as if the writer kept up
+        ring.idx[rl.I_CONSUMED] = ring.idx[rl.I_WRITTEN]    # as if the writer kept up
 
 
 class Rig:
     """A ControlServer whose handler subscribes to a StreamHub on a ring the test fills (poll by hand)."""
 
     def __init__(self, path, capacity=4096, max_blocks=8, max_clients=16, idle_timeout_s=10.0):
-        self.ring = tl.Ring(capacity)
+        self.ring = tring.Ring(capacity)
         self.hub = StreamHub(self.ring, RATE, block_s=0.01, max_blocks=max_blocks)
         self.server = ipc.ControlServer(path, self.handle, max_clients=max_clients,
                                         idle_timeout_s=idle_timeout_s).start()
@@ -225,30 +227,30 @@ def test_backlog_starts_in_the_past(rig):
 
 
 def test_ring_read_matches_ring_tail_and_never_reads_overwritten_rows():
-    ring = tl.Ring(100)
+    ring = tring.Ring(100)
     _push(ring, 0, 250)
-    out = np.empty((500, tl.N_FIELDS))
-    first, n = tl.ring_read(ring.data, ring.idx, 0, out)
+    out = np.empty((500, rl.N_FIELDS))
+    first, n = tring.ring_read(ring.data, ring.idx, 0, out)
     assert (first, n) == (151, 99)
     np.testing.assert_array_equal(out[:n], ring.tail(99))
-    first, n = tl.ring_read(ring.data, ring.idx, 240, out)
-    assert (first, n) == (240, 10) and out[0, tl.F_K] == 240
-    assert tl.ring_read(ring.data, ring.idx, 250, out) == (250, 0)
+    first, n = tring.ring_read(ring.data, ring.idx, 240, out)
+    assert (first, n) == (240, 10) and out[0, rl.F_K] == 240
+    assert tring.ring_read(ring.data, ring.idx, 250, out) == (250, 0)
 
 
 
 def test_the_seqlock_check_drops_rows_the_producer_overwrote_during_the_copy():
     """The copy both readers share: rows copied while the producer moved on past them are dropped, the rest
     shifted to the front (a producer 3 records further than at the copy's start overwrote records 2 and 3)."""
-    ring = tl.Ring(8)
+    ring = tring.Ring(8)
     _push(ring, 0, 10)                          # records 3..9 are in the ring (capacity - 1 readable)
-    out = np.empty((8, tl.N_FIELDS))
-    first, n = tl.copy_checked(ring.data, ring.idx, 3, 5, out)
-    assert (first, n) == (3, 5) and out[:n, tl.F_K].tolist() == [3, 4, 5, 6, 7]
+    out = np.empty((8, rl.N_FIELDS))
+    first, n = tring.copy_checked(ring.data, ring.idx, 3, 5, out)
+    assert (first, n) == (3, 5) and out[:n, rl.F_K].tolist() == [3, 4, 5, 6, 7]
     _push(ring, 10, 3)                          # now at 13: records <= 5 are no longer trustworthy
-    first, n = tl.copy_checked(ring.data, ring.idx, 3, 5, out)
-    assert (first, n) == (6, 2) and out[:n, tl.F_K].tolist() == [6, 7]
-    assert tl.copy_checked(ring.data, ring.idx, 3, 2, out) == (5, 0)      # all of it overwritten
+    first, n = tring.copy_checked(ring.data, ring.idx, 3, 5, out)
+    assert (first, n) == (6, 2) and out[:n, rl.F_K].tolist() == [6, 7]
+    assert tring.copy_checked(ring.data, ring.idx, 3, 2, out) == (5, 0)      # all of it overwritten
 
 # ----------------------------------------------------------------------------- triggers (no eval)
 @pytest.mark.parametrize("text, field, op, value", [("trip", "flags", "trip", 16), ("late", "flags", "late", 1),
@@ -268,7 +270,7 @@ def test_trigger_refuses_anything_else(text):
 
 
 def test_trigger_finds_the_first_sample():
-    d = np.zeros(10, tl.RECORD_DTYPE)
+    d = np.zeros(10, trf.RECORD_DTYPE)
     d["e_nm"] = [0, 1, 60, 2, 70, 0, 0, 0, 0, 0]
     d["flags"][5] = 16 | 1
     assert Trigger("e_nm>50").first(d) == 2

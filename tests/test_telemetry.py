@@ -1,4 +1,5 @@
-"""Tests of piezo_rt.runtime.telemetry: ring buffer, crash-safe .npy writer, metrics."""
+"""Tests of the telemetry modules (piezo_rt.runtime ring, recfile, writer, reader, summary): ring buffer, crash-safe
+.npy writer, reader, metrics."""
 
 import errno
 import json
@@ -18,12 +19,17 @@ from numba import njit
 
 from piezo_rt.control import layout as FL
 from piezo_rt.errors import UsageError
-from piezo_rt.runtime import telemetry as T
+from piezo_rt.daemon import client as DC
+from piezo_rt.runtime import layout as RL
+from piezo_rt.runtime import reader as RD
+from piezo_rt.runtime import recfile as RF
+from piezo_rt.runtime import summary as SM
+from piezo_rt.runtime import writer as W
 from piezo_rt.runtime.atomic import load_acquire
-from piezo_rt.runtime.telemetry import (
-    FIELDS, I_CONSUMED, I_HIGH_WATER, I_WRITTEN, N_FIELDS, RECORD_DTYPE, Ring, TelemetryWriter,
-    ring_copy, ring_push, ring_release,
-)
+from piezo_rt.runtime.layout import FIELDS, I_CONSUMED, I_HIGH_WATER, I_WRITTEN, N_FIELDS
+from piezo_rt.runtime.recfile import RECORD_DTYPE
+from piezo_rt.runtime.ring import Ring, ring_copy, ring_push, ring_release
+from piezo_rt.runtime.writer import TelemetryWriter
 
 
 @njit(nogil=True)
@@ -34,7 +40,7 @@ def ring_free(data, idx):
 
 def _push_k(ring, k, **kw):
     vals = [0.0] * N_FIELDS
-    vals[T.F_K] = k
+    vals[RL.F_K] = k
     for name, v in kw.items():
         vals[FIELDS.index(name)] = v
     return bool(ring_push(ring.data, ring.idx, *vals))
@@ -62,10 +68,10 @@ def test_layout_constants():
     assert RECORD_DTYPE.names == FIELDS
     assert all(RECORD_DTYPE[n] == np.dtype("<f8") for n in FIELDS)
     for i, name in enumerate(FIELDS):
-        assert getattr(T, "F_" + name.upper()) == i
+        assert getattr(RL, "F_" + name.upper()) == i
     assert (FL.FLAG_LATE, FL.FLAG_CLAMPED, FL.FLAG_SLEW, FL.FLAG_RAMP, FL.FLAG_TRIP) == \
         (1, 2, 4, 8, 16)
-    assert set(T.UNITS) == set(FIELDS)
+    assert set(RL.UNITS) == set(FIELDS)
 
 
 def test_ring_wraparound_in_order():
@@ -79,7 +85,7 @@ def test_ring_wraparound_in_order():
             k += 1
         n = ring_copy(ring.data, ring.idx, out)
         assert n == 3
-        got.extend(out[:n, T.F_K])
+        got.extend(out[:n, RL.F_K])
         ring_release(ring.idx, n)
     assert got == list(range(60))
     assert int(ring.idx[I_WRITTEN]) == 60 and int(ring.idx[I_CONSUMED]) == 60 and ring.overruns == 0
@@ -97,7 +103,7 @@ def test_ring_copy_partial_and_wrap():
         assert _push_k(ring, k)
     out = np.empty((8, N_FIELDS))
     n = ring_copy(ring.data, ring.idx, out)
-    assert list(out[:n, T.F_K]) == [2, 3, 4, 5]
+    assert list(out[:n, RL.F_K]) == [2, 3, 4, 5]
 
 
 def test_overrun_accounting_drops_newest():
@@ -114,7 +120,7 @@ def test_overrun_accounting_drops_newest():
     out = np.empty((4, N_FIELDS))
     n = ring_copy(ring.data, ring.idx, out)
     # unconsumed records are never overwritten: oldest kept, newest dropped
-    assert list(out[:n, T.F_K]) == [2, 3, 10, 11]
+    assert list(out[:n, RL.F_K]) == [2, 3, 10, 11]
 
 
 def test_ring_tail():
@@ -122,14 +128,14 @@ def test_ring_tail():
     assert ring.tail(5).shape == (0, N_FIELDS)
     for k in range(3):
         _push_k(ring, k)
-    assert list(ring.tail(5)[:, T.F_K]) == [0, 1, 2]
+    assert list(ring.tail(5)[:, RL.F_K]) == [0, 1, 2]
     out = np.empty((8, N_FIELDS))
     for k in range(3, 30):              # keep consuming so the ring wraps
         ring_release(ring.idx, ring_copy(ring.data, ring.idx, out))
         _push_k(ring, k)
-    assert list(ring.tail(4)[:, T.F_K]) == [26, 27, 28, 29]
+    assert list(ring.tail(4)[:, RL.F_K]) == [26, 27, 28, 29]
     # at most capacity - 1 rows (the slot being written next is excluded)
-    assert list(ring.tail(100)[:, T.F_K]) == list(range(23, 30))
+    assert list(ring.tail(100)[:, RL.F_K]) == list(range(23, 30))
 
 
 def test_ring_rejects_bad_capacity():
@@ -166,7 +172,7 @@ def test_writer_with_numba_producer_records_every_sample(tmp_path):
     np.testing.assert_array_equal(a["flags"], k % 32)
     m = np.load(path, mmap_mode="r")
     np.testing.assert_array_equal(m["k"], k)
-    np.testing.assert_array_equal(T.read(path)["k"], k)
+    np.testing.assert_array_equal(RD.read(path)["k"], k)
 
 
 def test_writer_without_backpressure_counts_drops(tmp_path):
@@ -191,7 +197,7 @@ def test_flush_and_stop_drain_everything(tmp_path):
     for k in range(10):
         _push_k(ring, k)
     assert w.flush() == 10
-    assert T.read_header_count(path) == 10 and w.records_written == 10
+    assert RD.read_header_count(path) == 10 and w.records_written == 10
     for k in range(10, 16):
         _push_k(ring, k)
     w.stop()                                            # drains the rest
@@ -239,7 +245,7 @@ def test_trailing_bytes_beyond_header_count_ignored(tmp_path):
     assert a.shape == (100,) and m.shape == (100,)
     np.testing.assert_array_equal(a, ref)
     np.testing.assert_array_equal(m, ref)
-    np.testing.assert_array_equal(T.read(path, mmap=True), ref)
+    np.testing.assert_array_equal(RD.read(path, mmap=True), ref)
 
 
 def test_header_overclaim_is_recovered_by_read(tmp_path):
@@ -255,9 +261,9 @@ def test_header_overclaim_is_recovered_by_read(tmp_path):
         f.truncate(size - 10 * RECORD_DTYPE.itemsize - 4)
     with pytest.raises(ValueError):
         np.load(path)
-    a = T.read(path)
+    a = RD.read(path)
     assert list(a["k"]) == list(range(29))
-    assert list(T.read(path, mmap=True)["k"]) == list(range(29))
+    assert list(RD.read(path, mmap=True)["k"]) == list(range(29))
 
 
 def test_sidecar_json(tmp_path):
@@ -271,7 +277,7 @@ def test_sidecar_json(tmp_path):
     assert side["sample_rate_hz"] == 10_000.0
     assert side["metadata"] == meta
     assert side["flag_bits"]["late"] == 1
-    assert T.sidecar_path(path) == str(path) + ".json"
+    assert RF.sidecar_path(path) == str(path) + ".json"
 
 
 def test_existing_file_refused_unless_overwrite(tmp_path):
@@ -300,7 +306,8 @@ _CHILD = textwrap.dedent("""
     import sys, time
     from numba import njit
     from piezo_rt.runtime.atomic import load_acquire
-    from piezo_rt.runtime.telemetry import Ring, TelemetryWriter, ring_push
+    from piezo_rt.runtime.ring import Ring, ring_push
+    from piezo_rt.runtime.writer import TelemetryWriter
 
     @njit(nogil=True, cache=True)
     def ring_free(data, idx):
@@ -326,9 +333,9 @@ _CHILD = textwrap.dedent("""
 
 def _stable_count(path):
     """Header count read twice alike (the live writer may be updating it)."""
-    prev = T.read_header_count(path)
+    prev = RD.read_header_count(path)
     while True:
-        cur = T.read_header_count(path)
+        cur = RD.read_header_count(path)
         if cur == prev:
             return cur
         prev = cur
@@ -362,7 +369,7 @@ def test_sigkill_mid_run_leaves_loadable_file(tmp_path, kill_after):
     assert proc.returncode == -signal.SIGKILL
     a = np.load(path)                                 # loads in one line
     m = np.load(path, mmap_mode="r")
-    assert len(a) == len(m) == T.read_header_count(path)
+    assert len(a) == len(m) == RD.read_header_count(path)
     # every flush committed before the kill is there, contiguous from k = 0
     assert len(a) >= committed_before_kill >= kill_after
     np.testing.assert_array_equal(a["k"], np.arange(len(a), dtype=np.float64))
@@ -374,10 +381,10 @@ def test_sigkill_mid_run_leaves_loadable_file(tmp_path, kill_after):
 
 def test_window_metrics_values():
     rows = np.zeros((4, N_FIELDS))
-    rows[:, T.F_E_NM] = [3.0, -3.0, 3.0, -3.0]
-    rows[:, T.F_FLAGS] = [0, FL.FLAG_LATE, FL.FLAG_LATE | FL.FLAG_CLAMPED, FL.FLAG_TRIP]
-    rows[:, T.F_LATENCY_US] = [10.0, 20.0, 30.0, 100.0]
-    m = T.window_metrics(rows, span_nm=600.0)
+    rows[:, RL.F_E_NM] = [3.0, -3.0, 3.0, -3.0]
+    rows[:, RL.F_FLAGS] = [0, FL.FLAG_LATE, FL.FLAG_LATE | FL.FLAG_CLAMPED, FL.FLAG_TRIP]
+    rows[:, RL.F_LATENCY_US] = [10.0, 20.0, 30.0, 100.0]
+    m = SM.window_metrics(rows, span_nm=600.0)
     assert m.n == 4
     assert m.e_rms_nm == pytest.approx(3.0) and m.e_max_nm == pytest.approx(3.0)
     assert m.e_percent == pytest.approx(0.5)
@@ -389,7 +396,7 @@ def test_window_metrics_values():
     s = np.zeros(4, RECORD_DTYPE)
     for name in FIELDS:
         s[name] = rows[:, FIELDS.index(name)]
-    m2 = T.window_metrics(s)
+    m2 = SM.window_metrics(s)
     assert m2.e_percent == pytest.approx(100 * 3.0 / 625.0)
     assert m2.late == 2
     json.dumps(m2.as_dict())
@@ -400,18 +407,18 @@ def test_window_metrics_from_ring_tail_and_empty():
     for k in range(10):
         _push_k(ring, k, e_nm=2.0, latency_us=5.0,
                 flags=FL.FLAG_LATE if k % 5 == 0 else 0)
-    m = T.window_metrics(ring.tail(10))
+    m = SM.window_metrics(ring.tail(10))
     assert m.n == 10 and m.late == 2 and m.e_rms_nm == pytest.approx(2.0)
     assert int(ring.idx[I_CONSUMED]) == 0                          # tail does not consume
-    e = T.window_metrics(ring.tail(0))
+    e = SM.window_metrics(ring.tail(0))
     assert e.n == 0 and np.isnan(e.e_rms_nm) and e.late == 0
     with pytest.raises(ValueError):
-        T.window_metrics(np.zeros((3, 4)))
+        SM.window_metrics(np.zeros((3, 4)))
 
 
 # ----------------------------------------------------------------------------- rotation, retention, disk full
 ITEM = RECORD_DTYPE.itemsize
-HDR = T._HEADER_LEN
+HDR = RF.HEADER_LEN
 
 
 def _push_range(ring, k0, n):
@@ -420,11 +427,11 @@ def _push_range(ring, k0, n):
 
 
 def _ours(directory):
-    return [os.path.basename(f["path"]) for f in T.telemetry_files(directory)]
+    return [os.path.basename(f["path"]) for f in W.telemetry_files(directory)]
 
 
 def _dir_bytes(directory):
-    return sum(f["bytes"] for f in T.telemetry_files(directory))
+    return sum(f["bytes"] for f in W.telemetry_files(directory))
 
 
 def test_rotation_by_size_and_cap_deletes_oldest_only_ours(tmp_path):
@@ -479,25 +486,25 @@ def test_rotation_by_size_and_cap_deletes_oldest_only_ours(tmp_path):
 
 
 def test_min_free_stops_and_resumes_into_a_new_file(tmp_path, monkeypatch, caplog):
-    free = {"bytes": 10 * T.MIB}
-    monkeypatch.setattr(T, "free_bytes", lambda path: free["bytes"])
+    free = {"bytes": 10 * RF.MIB}
+    monkeypatch.setattr(W, "free_bytes", lambda path: free["bytes"])
     ring = Ring(256)
-    w = TelemetryWriter(ring, tmp_path / "run.npy", file_bytes=HDR + 1000 * ITEM, max_total_bytes=10 * T.MIB,
-                        min_free_bytes=2 * T.MIB, resume_margin_bytes=T.MIB, retry_interval_s=0.0)
+    w = TelemetryWriter(ring, tmp_path / "run.npy", file_bytes=HDR + 1000 * ITEM, max_total_bytes=10 * RF.MIB,
+                        min_free_bytes=2 * RF.MIB, resume_margin_bytes=RF.MIB, retry_interval_s=0.0)
     _push_range(ring, 0, 10)
     assert w.flush() == 10
-    free["bytes"] = T.MIB                                 # below the minimum
-    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.telemetry"):
+    free["bytes"] = RF.MIB                                 # below the minimum
+    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.writer"):
         _push_range(ring, 10, 5)
         assert w.flush() == 0
         st = w.status()
         assert st["state"] == "stopped" and st["since_k"] == 10 and "low free space" in st["reason"]
-        free["bytes"] = int(2.5 * T.MIB)                  # above the minimum, not above it plus the margin
+        free["bytes"] = int(2.5 * RF.MIB)                  # above the minimum, not above it plus the margin
         for j in range(3):
             _push_range(ring, 15 + 5 * j, 5)
             assert w.flush() == 0
         assert w.status()["state"] == "stopped" and w.status()["dropped"] == 20
-        free["bytes"] = 4 * T.MIB                         # back above minimum + margin
+        free["bytes"] = 4 * RF.MIB                         # back above minimum + margin
         _push_range(ring, 30, 5)
         assert w.flush() == 5
     st = w.status()
@@ -508,7 +515,7 @@ def test_min_free_stops_and_resumes_into_a_new_file(tmp_path, monkeypatch, caplo
     w.stop()
     assert list(np.load(tmp_path / "run.npy")["k"]) == list(range(10))
     assert list(np.load(tmp_path / "run.1.npy")["k"]) == list(range(30, 35))
-    msgs = [r.getMessage() for r in caplog.records if r.name == "piezo_rt.runtime.telemetry"]
+    msgs = [r.getMessage() for r in caplog.records if r.name == "piezo_rt.runtime.writer"]
     assert sum("telemetry stopped" in m for m in msgs) == 1       # one line per state change
     assert sum("telemetry resumed" in m for m in msgs) == 1
 
@@ -540,7 +547,7 @@ def test_enospc_mid_block_keeps_every_complete_record(tmp_path, monkeypatch, cap
     _push_range(ring, 0, 100)
     assert w.flush() == 100
     _enospc_after(monkeypatch, int(37.5 * ITEM))          # 37 whole records and half of one fit
-    with caplog.at_level(logging.WARNING, logger="piezo_rt.runtime.telemetry"):
+    with caplog.at_level(logging.WARNING, logger="piezo_rt.runtime.writer"):
         _push_range(ring, 100, 100)
         assert w.flush() == 37                            # no exception
         for j in range(5):                                # the loop keeps running: the ring keeps draining
@@ -548,7 +555,7 @@ def test_enospc_mid_block_keeps_every_complete_record(tmp_path, monkeypatch, cap
             assert w.flush() == 0
         w.stop()                                          # no exception either
     a = np.load(path)                                     # np.load reads exactly the complete records
-    assert T.read_header_count(path) == len(a) == 137
+    assert RD.read_header_count(path) == len(a) == 137
     np.testing.assert_array_equal(a["k"], np.arange(137, dtype=float))
     np.testing.assert_array_equal(a["y_nm"], 2.0 * np.arange(137))
     assert os.path.getsize(path) == HDR + 137 * ITEM      # the partial record is gone
@@ -566,7 +573,7 @@ def test_background_thread_on_enospc_logs_once_and_keeps_draining(tmp_path, monk
     ring = Ring(64)
     w = TelemetryWriter(ring, tmp_path / "run.npy", flush_interval_s=0.001)
     _enospc_after(monkeypatch, 10 * ITEM)
-    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.telemetry"):
+    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.writer"):
         w.start()
         dropped = _produce(ring.data, ring.idx, 0, 20_000, True)   # back-pressure: hangs if nobody drains
         w.stop()
@@ -583,7 +590,7 @@ def test_a_persistent_write_error_does_not_flap(tmp_path, monkeypatch, caplog):
     _push_range(ring, 0, 5)
     w.flush()
     _enospc_after(monkeypatch, 0)
-    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.telemetry"):
+    with caplog.at_level(logging.INFO, logger="piezo_rt.runtime.writer"):
         for j in range(10):                               # each flush tries a new file, and fails writing it
             _push_range(ring, 5 + 10 * j, 10)
             assert w.flush() == 0
@@ -634,8 +641,8 @@ def test_errors_at_close_and_start(tmp_path, monkeypatch):
     monkeypatch.setattr(os, "pwrite", real_pwrite)
 
     # below the minimum free space at start: stopped too
-    monkeypatch.setattr(T, "free_bytes", lambda path: T.MIB)
-    w = TelemetryWriter(Ring(8), tmp_path / "c.npy", min_free_bytes=2 * T.MIB)
+    monkeypatch.setattr(W, "free_bytes", lambda path: RF.MIB)
+    w = TelemetryWriter(Ring(8), tmp_path / "c.npy", min_free_bytes=2 * RF.MIB)
     assert w.status()["state"] == "stopped" and "low free space" in w.status()["reason"]
     w.stop()
 
@@ -643,7 +650,7 @@ def test_errors_at_close_and_start(tmp_path, monkeypatch):
     def refuse(path, flags, mode=0o640):
         raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(path))
 
-    monkeypatch.setattr(T.paths, "open_file", refuse)
+    monkeypatch.setattr(W.paths, "open_file", refuse)
     with pytest.raises(UsageError, match=r"d\.npy: cannot write telemetry: Permission denied"):
         TelemetryWriter(Ring(8), tmp_path / "d.npy")
 
@@ -674,8 +681,8 @@ def _write_file(path, n, ring_cap=8192):
     while k < n:
         m = min(ring_cap, n - k)
         out = np.zeros((m, N_FIELDS))
-        out[:, T.F_K] = np.arange(k, k + m)
-        out[:, T.F_Y_NM] = 2.0 * out[:, T.F_K]
+        out[:, RL.F_K] = np.arange(k, k + m)
+        out[:, RL.F_Y_NM] = 2.0 * out[:, RL.F_K]
         ring.data[:m] = out                               # fill the ring directly: fast
         ring.idx[I_WRITTEN] += m
         w.flush()
@@ -689,8 +696,8 @@ def test_reader_reads_only_the_tail_of_a_large_file(tmp_path, monkeypatch):
     n = 400_000                                           # 41.6 MB
     _write_file(path, n)
     monkeypatch.setattr(np, "load", lambda *a, **k: pytest.fail("np.load of the whole file"))
-    monkeypatch.setattr(T, "read", lambda *a, **k: pytest.fail("telemetry.read of the whole file"))
-    r = T.TelemetryReader(path)
+    monkeypatch.setattr(RD, "read", lambda *a, **k: pytest.fail("reader.read of the whole file"))
+    r = RD.TelemetryReader(path)
     r.seek_k(n - 1000)
     rows = r.read()
     np.testing.assert_array_equal(rows["k"], np.arange(n - 1000, n, dtype=float))
@@ -706,7 +713,7 @@ def test_reader_follows_rotation_even_into_deleted_files(tmp_path):
     w = TelemetryWriter(ring, tmp_path / "run.npy", file_bytes=HDR + 100 * ITEM, max_total_bytes=3 * (HDR + 100 * ITEM))
     _push_range(ring, 0, 50)
     w.flush()
-    r = T.TelemetryReader(tmp_path / "run.npy")
+    r = RD.TelemetryReader(tmp_path / "run.npy")
     r.seek_k(20)
     got = []
     k = 50
@@ -731,7 +738,7 @@ def test_reader_follows_rotation_even_into_deleted_files(tmp_path):
 
 
 def test_record_file_and_sink_checks(tmp_path):
-    rf = T.RecordFile(tmp_path)
+    rf = W.RecordFile(tmp_path)
     a = np.zeros(5, RECORD_DTYPE)
     a["k"] = range(5)
     rf.append(a)
@@ -803,7 +810,7 @@ def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypa
     def cannot(directory):
         raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
 
-    monkeypatch.setattr(T, "RecordFile", cannot)
+    monkeypatch.setattr(W, "RecordFile", cannot)
     with pytest.raises(UsageError, match="--out .*cannot write in .*Permission denied"):
         cd.cmd_record(_record_args(tmp_path / "x.npy"))
     # through the command line: one line, exit 2, no traceback
@@ -824,12 +831,12 @@ def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch,
     monkeypatch.setattr(np, "load", lambda *a, **k: pytest.fail("np.load of a telemetry file"))
     readers = []
 
-    class Reader(T.TelemetryReader):
+    class Reader(RD.TelemetryReader):
         def __init__(self, *a, **k):
             super().__init__(*a, **k)
             readers.append(self)
 
-    monkeypatch.setattr(T, "TelemetryReader", Reader)
+    monkeypatch.setattr(DC, "TelemetryReader", Reader)
     out = tmp_path / "out"
     out.mkdir()
     # 2000 samples from k0 = 19800: the first 100 are in the file before the current one (found backwards)

@@ -10,7 +10,7 @@ from piezo_rt import config as C
 from piezo_rt.control import reference as ref
 from piezo_rt.runtime import layout as rl
 from piezo_rt.runtime import loop as L
-from piezo_rt.runtime import telemetry as tl
+from piezo_rt.runtime import ring as tring
 
 T = 1 / 20000.0
 BANK = 64                      # samples per bank (the daemon's daemon.max_trajectory_samples)
@@ -114,7 +114,7 @@ def test_hard_loop_switches_banks_through_its_double_buffer():
     cfg = C.replace(C.load(C.default_config()), **{"daq.backend": "sim", "daq.clock": "virtual",
                                                     "controller.law": "pi", "reference.slew_nm_s": 2e5})
     n = 4000
-    ring = tl.Ring(n + 4000)
+    ring = tring.Ring(n + 4000)
     run = L.SimulatedRun(cfg, n, ring=ring)
     samples = np.zeros(2 * BANK)
     samples[BANK:BANK + 2] = [200.0, 250.0]
@@ -130,7 +130,7 @@ def test_hard_loop_switches_banks_through_its_double_buffer():
           run.lp.copy(), pend_rp, ring.data, ring.idx, run.hist, run.tbuf)
     assert run.ctl[rl.C_PARAM_APPLIED] == 1 and run.ctl[rl.C_TRIP] == 0
     assert run.ctl[rl.C_BUSY_NS] > 0
-    yr = ring.data[:int(ring.idx[0]), tl.F_YR_NM]
+    yr = ring.data[:int(ring.idx[0]), rl.F_YR_NM]
     step = 2e5 * cfg.period_s
     assert yr[0] == pytest.approx(0.0, abs=1e-9)           # eq. (25) at t = 0: the sine's bottom
     n_tr = int(np.argmax(yr == 200.0))

@@ -192,7 +192,7 @@ def _record_out(out):
     ``--out FILE`` writes FILE; ``--out DIR`` (an existing directory, or a path ending in ``/``) writes
     ``DIR/<telemetry file stem>-k<first sample>.npy`` (target None: named once the first sample is known).
     """
-    from ..runtime import telemetry as tl
+    from ..runtime.writer import RecordFile
     is_dir = out.endswith(os.sep) or os.path.isdir(out)
     directory = out if is_dir else (os.path.dirname(out) or ".")
     if not os.path.isdir(directory):
@@ -200,7 +200,7 @@ def _record_out(out):
     if not is_dir and os.path.lexists(out) and not os.path.isfile(out):
         raise UsageError(f"--out {out}: exists and is not a regular file")
     try:
-        return tl.RecordFile(directory), (None if is_dir else out)
+        return RecordFile(directory), (None if is_dir else out)
     except OSError as exc:
         raise UsageError(f"--out {out}: cannot write in {directory}: {exc.strerror}") from None
     except UsageError as exc:
@@ -226,7 +226,7 @@ def cmd_record(args):
     Without a trigger it reads only the records it needs (:class:`~piezo_rt.daemon.client.Recording`: the
     header count, a binary search for the first sample, then only new records), following rotated files.
     """
-    from ..runtime import telemetry as tl
+    from ..runtime.writer import STOPPED
     if getattr(args, "trigger", None) is not None:
         return _record_trigger(args)
     if args.seconds <= 0:
@@ -241,7 +241,7 @@ def cmd_record(args):
                 raise UsageError(f"telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}" if w else
                                  "the daemon records no telemetry (daemon.telemetry: false)")
             print(path)
-            if w.get("state") == tl.STOPPED:
+            if w.get("state") == STOPPED:
                 print(f"piezo-rt: note: telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}",
                       file=sys.stderr)
             return EXIT_OK

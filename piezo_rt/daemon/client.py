@@ -37,7 +37,10 @@ import numpy as np
 
 from ..control.layout import FLAG_LATE, FLAG_TRIP
 from ..errors import ConfigError, UsageError
-from ..runtime import telemetry as tl
+from ..runtime import layout as rl
+from ..runtime.reader import TelemetryReader
+from ..runtime.recfile import RECORD_DTYPE
+from ..runtime.writer import STOPPED
 from . import ipc
 from .stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, VERSION
 
@@ -188,7 +191,7 @@ class Trigger:
     """A capture's event, parsed without ``eval``: ``trip``, ``late``, or ``FIELD OP NUMBER``.
 
     ``trip``: the first sample with the trip flag (16); ``late``: the first late sample (flag 1);
-    ``e_nm>50``: a telemetry field (:data:`piezo_rt.runtime.telemetry.FIELDS`), one of
+    ``e_nm>50``: a telemetry field (:data:`piezo_rt.runtime.layout.FIELDS`), one of
     ``< <= > >= == !=`` and a finite number (in the field's unit). Raises :class:`UsageError` otherwise.
     """
 
@@ -204,8 +207,8 @@ class Trigger:
             raise UsageError(f"trigger {text!r} is not allowed: must be trip, late or FIELD<OP>NUMBER with one of "
                              f"{' '.join(_OPS)} (e.g. e_nm>50)")
         name, op, num = m.groups()
-        if name not in tl.FIELDS:
-            raise UsageError(f"trigger {text!r}: field {name!r} is not allowed: must be one of {', '.join(tl.FIELDS)}")
+        if name not in rl.FIELDS:
+            raise UsageError(f"trigger {text!r}: field {name!r} is not allowed: must be one of {', '.join(rl.FIELDS)}")
         value = float(num)
         if not math.isfinite(value):
             raise UsageError(f"trigger {text!r}: the number must be finite")
@@ -315,7 +318,7 @@ class Recording:
     """The next ``seconds`` of telemetry read from the daemon's files (:meth:`Client.recording`).
 
     Iterate for chunks (structured arrays of the telemetry dtype, ``k`` in ``[k0, k1)``); it follows
-    rotation and reads only new records (:class:`piezo_rt.runtime.telemetry.TelemetryReader`). After the
+    rotation and reads only new records (:class:`piezo_rt.runtime.reader.TelemetryReader`). After the
     iteration ``count`` is the records returned and ``why`` the reason for any missing (or None).
     Attributes: ``path`` (the telemetry file it started from), ``k0``, ``k1``, ``sample_rate_hz``.
     """
@@ -326,7 +329,7 @@ class Recording:
         self._client = client
         first = client.telemetry_info()
         self.path, w = first.get("telemetry"), first.get("telemetry_writer") or {}
-        if w.get("state") == tl.STOPPED:
+        if w.get("state") == STOPPED:
             raise UsageError(_stopped_text(w) + "; nothing to record")
         if not self.path:
             raise UsageError(_stopped_text(w) if w else "the daemon records no telemetry (daemon.telemetry: false)")
@@ -337,7 +340,7 @@ class Recording:
         self.count = 0
         self.why = None
         try:
-            self._reader = tl.TelemetryReader(self.path)
+            self._reader = TelemetryReader(self.path)
         except (OSError, ValueError) as exc:
             raise UsageError(f"{self.path}: cannot read the telemetry: {getattr(exc, 'strerror', None) or exc}") \
                 from None
@@ -364,7 +367,7 @@ class Recording:
                     daemon_gone, self.why = True, "the daemon stopped"
                 elif s:
                     tw = s.get("telemetry_writer") or {}
-                    if tw.get("state") == tl.STOPPED:
+                    if tw.get("state") == STOPPED:
                         self.why = _stopped_text(tw)
                         break
                     daemon_gone = s.get("state") != "running"
@@ -537,7 +540,7 @@ class Client:
     def record(self, seconds: float) -> np.ndarray:
         """The next ``seconds`` (s) of telemetry: a structured array of the telemetry dtype (``RECORD_DTYPE``).
 
-        Fields (``piezo_rt.runtime.telemetry.FIELDS``): ``k`` (loop sample), ``t_s`` (s, sample clock),
+        Fields (``piezo_rt.runtime.layout.FIELDS``): ``k`` (loop sample), ``t_s`` (s, sample clock),
         ``y_nm``, ``yr_nm``, ``e_nm`` (nm), ``u_v`` (V, the amplifier command), ``sigma_hat``,
         ``e_hat0..3`` (nm/τ^k), ``flags`` (1 late, 2 clamped, 4 slew-limited, 8 ramp, 16 tripped, 32
         resumed), ``latency_us`` (µs). Read from the telemetry files the daemon writes (nothing is lost
@@ -546,7 +549,7 @@ class Client:
         """
         rec = self.recording(seconds)
         chunks = list(rec)
-        data = np.concatenate(chunks) if chunks else np.empty(0, tl.RECORD_DTYPE)
+        data = np.concatenate(chunks) if chunks else np.empty(0, RECORD_DTYPE)
         n = rec.k1 - rec.k0
         if len(data) < n:
             warnings.warn(f"record: {n - len(data)} of {n} samples missing"
@@ -644,8 +647,8 @@ class Client:
         else:
             data = np.concatenate(list(pre) + after)
             data = data[(data["k"] >= trig_k - n_pre) & (data["k"] <= trig_k + n_post)]
-        out = np.zeros(len(data), tl.RECORD_DTYPE)
-        for f in tl.FIELDS:
+        out = np.zeros(len(data), RECORD_DTYPE)
+        for f in rl.FIELDS:
             out[f] = data[f]
         complete = trig_k is not None and len(out) > 0 and out["k"][0] <= trig_k - n_pre and \
             out["k"][-1] >= trig_k + n_post

@@ -7,7 +7,7 @@ preallocated arrays):
     real-time setup (SCHED_FIFO, affinity, mlockall, gc.freeze), then the
     compiled :func:`piezo_rt.runtime.loop.hard_loop`, which holds no GIL.
 ``telemetry``
-    drains the ring into the telemetry file (:mod:`piezo_rt.runtime.telemetry`).
+    drains the ring into the telemetry file (:mod:`piezo_rt.runtime.writer`).
 ``telemetry-stream``
     reads the ring with a cursor per subscriber and queues their blocks (:mod:`piezo_rt.daemon.stream`);
     it never writes the ring nor touches the loop.
@@ -43,7 +43,10 @@ from ..control import safety
 from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
 from ..runtime import layout as rl
 from ..runtime import loop as L
-from ..runtime import telemetry as tl
+from ..runtime.recfile import MIB
+from ..runtime.ring import Ring
+from ..runtime.summary import judge_records, window_metrics
+from ..runtime.writer import TelemetryWriter, write_capture
 from . import sched, sdnotify
 from . import ipc
 from .ipc import ControlServer, Deferred, RequestError, Subscribe
@@ -154,7 +157,7 @@ class Daemon:
         self.pend_rp = self.rp.copy()
         self.ctl, self.st, self.hist, self.tbuf = L.new_control()
         cap = max(1024, int(cfg.daemon.ring_seconds * cfg.daq.sample_rate_hz))
-        self.ring = tl.Ring(cap)
+        self.ring = Ring(cap)
         self.hub = StreamHub(self.ring, cfg.daq.sample_rate_hz, cfg.daemon.stream_block_s,
                              cfg.daemon.stream_queue_blocks)
         self.ctl[rl.C_TELEMETRY] = 1 if cfg.daemon.telemetry else 0
@@ -173,13 +176,13 @@ class Daemon:
             self.telemetry_path = str(tdir / f"{stamp}-{os.getpid()}.npy")
             d = cfg.daemon
             # raises UsageError (one line) on an unwritable directory; on a full one it starts stopped (status)
-            self.writer = tl.TelemetryWriter(self.ring, self.telemetry_path,
-                                             flush_interval_s=d.flush_interval_s,
-                                             sample_rate_hz=cfg.daq.sample_rate_hz,
-                                             metadata={"config": C.to_dict(cfg), "config_path": self.config_path},
-                                             file_bytes=int(d.telemetry_file_mb * tl.MIB),
-                                             max_total_bytes=int(d.telemetry_max_total_mb * tl.MIB),
-                                             min_free_bytes=int(d.telemetry_min_free_mb * tl.MIB))
+            self.writer = TelemetryWriter(self.ring, self.telemetry_path,
+                                          flush_interval_s=d.flush_interval_s,
+                                          sample_rate_hz=cfg.daq.sample_rate_hz,
+                                          metadata={"config": C.to_dict(cfg), "config_path": self.config_path},
+                                          file_bytes=int(d.telemetry_file_mb * MIB),
+                                          max_total_bytes=int(d.telemetry_max_total_mb * MIB),
+                                          min_free_bytes=int(d.telemetry_min_free_mb * MIB))
         d = cfg.daemon
         self.server = ControlServer(str(self.socket_path), self.handle, allowed_uids=self.allowed_uids,
                                     allowed_gids=self.allowed_gids, group=self.socket_group,
@@ -351,7 +354,7 @@ class Daemon:
         rows = self.ring.tail(min(n + extra, self.ring.data.shape[0] - 1))
         if len(rows) == 0:
             return rows
-        flags = rows[:, tl.F_FLAGS].astype(np.int64)
+        flags = rows[:, rl.F_FLAGS].astype(np.int64)
         return rows[(flags & cl.FLAG_RAMP) == 0][-n:]
 
     def metrics(self):
@@ -369,26 +372,26 @@ class Daemon:
         rows = self._tracking_rows(min(n, cap))
         if len(rows) == 0:
             return None
-        e = rows[:, tl.F_E_NM]
+        e = rows[:, rl.F_E_NM]
         ok = np.isfinite(e)
-        span = float(np.ptp(rows[ok, tl.F_YR_NM])) if ok.any() else 0.0   # the reference's, over the window
-        out = tl.window_metrics(rows, span_nm=span if span > 0 else np.nan).as_dict()
+        span = float(np.ptp(rows[ok, rl.F_YR_NM])) if ok.any() else 0.0   # the reference's, over the window
+        out = window_metrics(rows, span_nm=span if span > 0 else np.nan).as_dict()
         if not np.isfinite(out["e_percent"]):
             out["e_percent"] = None                  # a constant reference has no span
         out["reference_span_nm"] = span
         period = self._reference_period_s()
         n_lc = max(n, int(np.ceil(2 * period * rate))) if period else n
         wide = self._tracking_rows(min(n_lc, cap)) if n_lc > n else rows
-        wide = wide[wide[:, tl.F_T_S] >= self.cfg.experiment.settle_s]     # as the experiments: no start-up
+        wide = wide[wide[:, rl.F_T_S] >= self.cfg.experiment.settle_s]     # as the experiments: no start-up
         if len(wide) < 4:
             wide = rows
-        e = wide[:, tl.F_E_NM]
+        e = wide[:, rl.F_E_NM]
         ok = np.isfinite(e)
-        judged = tl.judge_records(e[ok], wide[ok, tl.F_U_V], wide[ok, tl.F_YR_NM], wide[ok, tl.F_FLAGS],
-                                  wide[ok, tl.F_T_S], self.cfg.period_s, period)
+        judged = judge_records(e[ok], wide[ok, rl.F_U_V], wide[ok, rl.F_YR_NM], wide[ok, rl.F_FLAGS],
+                               wide[ok, rl.F_T_S], self.cfg.period_s, period)
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
                                            "oscillation_hz", "oscillation_nm", "limit_cycle")})
-        t = wide[:, tl.F_T_S]
+        t = wide[:, rl.F_T_S]
         judged_s = float(t[-1] - t[0]) + self.cfg.period_s
         if period and judged_s < 2 * period - 0.5 * self.cfg.period_s:
             out.update(oscillation_hz=None, oscillation_nm=None, limit_cycle=None)
@@ -437,7 +440,7 @@ class Daemon:
             "yr_nm": float(self.st[rl.T_YR_NM]),
             "trip": self.trip_reason(), "trip_capture": self.trip_capture,
             "telemetry": self.writer.path if self.writer else None,
-            "telemetry_overruns": int(self.ring.idx[tl.I_OVERRUNS]),
+            "telemetry_overruns": int(self.ring.idx[rl.I_OVERRUNS]),
             "telemetry_writer": self.writer.status() if self.writer else None,
             "latency_us": latency_percentiles(self.hist), "rt_warnings": self.rt_warnings,
             "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
@@ -495,7 +498,7 @@ class Daemon:
             self.request_stop()
             return Deferred(self._stopped)      # waits on the server's wait thread: status still answers
         if cmd == "record":
-            # the reader follows rotation from the current file on (telemetry.TelemetryReader)
+            # the reader follows rotation from the current file on (reader.TelemetryReader)
             return {"telemetry": self.writer.path if self.writer else None, "sample": int(self.ctl[rl.C_SAMPLES]),
                     "records_written": self.writer.records_written if self.writer else 0,
                     "sample_rate_hz": self.cfg.daq.sample_rate_hz,
@@ -645,19 +648,19 @@ class Daemon:
             return
         k_trip = int(self.ctl[rl.C_RAMP_START])
         rows = self.ring.tail(self.ring.capacity - 1)
-        rows = rows[rows[:, tl.F_K] >= k_trip - int(round(d.trip_capture_s * self.cfg.daq.sample_rate_hz))]
+        rows = rows[rows[:, rl.F_K] >= k_trip - int(round(d.trip_capture_s * self.cfg.daq.sample_rate_hz))]
         if not len(rows):
             return
         tdir = paths.secure_dir(paths.telemetry_dir(d))
         stem = os.path.basename(self.telemetry_path)[:-len(".npy")] if self.telemetry_path else \
             f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
         path = str(tdir / f"{stem}-trip-k{k_trip}.npy")
-        tl.write_capture(path, rows, metadata={
+        write_capture(path, rows, metadata={
             "trip": self.trip_reason(), "trip_k": k_trip, "trip_capture_s": d.trip_capture_s,
             "sample_rate_hz": self.cfg.daq.sample_rate_hz, "config_path": self.config_path})
         self.trip_capture = path
-        log.info("trip capture: %d samples (k %d..%d, the trip at %d) in %s", len(rows), int(rows[0, tl.F_K]),
-                 int(rows[-1, tl.F_K]), k_trip, path)
+        log.info("trip capture: %d samples (k %d..%d, the trip at %d) in %s", len(rows), int(rows[0, rl.F_K]),
+                 int(rows[-1, rl.F_K]), k_trip, path)
 
     # ---------------------------------------------------------------- set
     def set_values(self, values, trajectory=None):

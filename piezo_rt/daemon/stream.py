@@ -2,7 +2,7 @@
 
 One daemon thread (``telemetry-stream``) wakes every ``daemon.stream_block_s``, reads
 each subscriber's new records straight from the telemetry ring with a cursor of its
-own (:func:`piezo_rt.runtime.telemetry.ring_read`: acquire loads and copies, like
+own (:func:`piezo_rt.runtime.ring.ring_read`: acquire loads and copies, like
 ``ring_tail``; it never writes the ring, never touches the loop, never reads a file),
 keeps every ``decimate``-th sample (``k % decimate == 0``) of the channels asked for,
 and queues one binary block per subscriber. The queue is bounded
@@ -22,7 +22,8 @@ import threading
 
 import numpy as np
 
-from ..runtime import telemetry as tl
+from ..runtime import layout as rl
+from ..runtime.ring import ring_read
 from .ipc import RequestError, Subscription
 
 log = logging.getLogger(__name__)
@@ -70,7 +71,7 @@ class StreamSubscription(Subscription):
 
     def push_block(self, rows) -> None:
         payload = np.ascontiguousarray(rows[:, self.cols], dtype="<f8").tobytes()
-        self.push((self.seq, int(rows[0, tl.F_K]), len(rows), 0, payload))
+        self.push((self.seq, int(rows[0, rl.F_K]), len(rows), 0, payload))
         self.seq += 1
 
     def push_end(self) -> None:
@@ -84,7 +85,7 @@ class StreamHub:
 
     Parameters
     ----------
-    ring : piezo_rt.runtime.telemetry.Ring
+    ring : piezo_rt.runtime.ring.Ring
         The loop's telemetry ring (read only).
     sample_rate_hz : float
     block_s : float
@@ -101,7 +102,7 @@ class StreamHub:
         self._subs: list[StreamSubscription] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
-        self._buf = np.empty((MAX_BLOCK_SAMPLES, tl.N_FIELDS))
+        self._buf = np.empty((MAX_BLOCK_SAMPLES, rl.N_FIELDS))
         self._thread = None
         self._ended = False
 
@@ -123,16 +124,16 @@ class StreamHub:
         if self._ended:
             raise RequestError("stream: the daemon is stopping")
         if channels is None:
-            channels = list(tl.FIELDS)
+            channels = list(rl.FIELDS)
         if isinstance(channels, str):
             channels = [channels]
         if not isinstance(channels, (list, tuple)) or not all(isinstance(c, str) for c in channels):
             raise RequestError("stream: channels must be a list of telemetry field names", key="channels",
-                               allowed=f"names from {', '.join(tl.FIELDS)}")
-        bad = [c for c in channels if c not in tl.FIELDS]
+                               allowed=f"names from {', '.join(rl.FIELDS)}")
+        bad = [c for c in channels if c not in rl.FIELDS]
         if bad:
-            raise RequestError(f"stream: channel {bad[0]!r} is not allowed: must be one of {', '.join(tl.FIELDS)}",
-                               key="channels", allowed=f"one of {', '.join(tl.FIELDS)}")
+            raise RequestError(f"stream: channel {bad[0]!r} is not allowed: must be one of {', '.join(rl.FIELDS)}",
+                               key="channels", allowed=f"one of {', '.join(rl.FIELDS)}")
         fields = ["k"] + [c for i, c in enumerate(channels) if c != "k" and c not in channels[:i]]
         if isinstance(decimate, bool) or not isinstance(decimate, int) or not 1 <= decimate <= MAX_DECIMATE:
             raise RequestError(f"stream: decimate {decimate!r} is not allowed: must be an integer in [1, {MAX_DECIMATE}]",
@@ -148,15 +149,15 @@ class StreamHub:
             raise RequestError(f"stream: queue_blocks {queue_blocks!r} is not allowed: must be an integer in [1, "
                                f"{self.max_blocks}] (daemon.stream_queue_blocks)", key="queue_blocks",
                                allowed=f"an integer in [1, {self.max_blocks}]")
-        written = int(self.ring.idx[tl.I_WRITTEN])
+        written = int(self.ring.idx[rl.I_WRITTEN])
         back = min(int(round(min(float(backlog_s), self.ring_s) * self.sample_rate_hz)), self.ring.capacity - 1)
         cursor = max(0, written - back)
-        cols = [tl.FIELDS.index(f) for f in fields]
+        cols = [rl.FIELDS.index(f) for f in fields]
         sub = StreamSubscription(fields, cols, decimate, cursor, queue_blocks)
         now_k = None
         if written:
             last = self.ring.tail(1)
-            now_k = int(last[0, tl.F_K]) if len(last) else None
+            now_k = int(last[0, rl.F_K]) if len(last) else None
         reply = {"stream": {
             "version": VERSION, "fields": fields, "dtype": "<f8", "decimate": decimate,
             "sample_rate_hz": self.sample_rate_hz, "block_s": self.block_s, "queue_blocks": queue_blocks,
@@ -195,7 +196,7 @@ class StreamHub:
     def _feed(self, sub: StreamSubscription) -> None:
         buf = self._buf
         while not sub.closed:
-            first, n = tl.ring_read(self.ring.data, self.ring.idx, sub.cursor, buf)
+            first, n = ring_read(self.ring.data, self.ring.idx, sub.cursor, buf)
             if first > sub.cursor:
                 sub.skipped += first - sub.cursor
             sub.cursor = first + n
@@ -203,7 +204,7 @@ class StreamHub:
                 return
             rows = buf[:n]
             if sub.decimate > 1:
-                rows = rows[np.fmod(rows[:, tl.F_K], sub.decimate) == 0]
+                rows = rows[np.fmod(rows[:, rl.F_K], sub.decimate) == 0]
             if len(rows):
                 sub.push_block(rows)
             if n < buf.shape[0]:

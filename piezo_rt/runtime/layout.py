@@ -12,6 +12,9 @@
     protocol's (``IO_*``), the rest belong to the backend.
 ``tbuf`` (int64, ``TB_*``)
     clock scratch of the loop.
+telemetry ring ``data`` (float64, ``F_*``) and ``idx`` (int64, ``I_*``)
+    one record per sample: column ``F_xxx`` holds field ``xxx`` of :data:`FIELDS`; the same
+    fields, in the same order, are a telemetry file's records (``docs/telemetry.md``).
 """
 
 #: backend kinds: the loop dispatches its I/O on this integer
@@ -43,3 +46,39 @@ TB_SIZE = 4
 
 HIST_BINS = 20001      #: latency histogram: 0 .. 20 ms in 1 µs bins, plus overflow
 MAX_DAQ_ERRORS = 3     #: consecutive I/O errors before the loop gives up on the clocked ramp
+
+# ---- telemetry record: ring data columns (float64) and the fields of a telemetry file's records
+#: Field names, in column order.
+FIELDS = (
+    "k", "t_s", "y_nm", "yr_nm", "e_nm", "u_v", "sigma_hat",
+    "e_hat0", "e_hat1", "e_hat2", "e_hat3", "flags", "latency_us",
+)
+#: Number of fields (columns of the ring's ``data``).
+N_FIELDS = len(FIELDS)
+
+#: Units of each field (written to the JSON sidecar).
+UNITS = {
+    "k": "sample",
+    "t_s": "s",
+    "y_nm": "nm",
+    "yr_nm": "nm",
+    "e_nm": "nm",
+    "u_v": "V",
+    "sigma_hat": "model units",
+    "e_hat0": "model units",
+    "e_hat1": "model units",
+    "e_hat2": "model units",
+    "e_hat3": "model units",
+    "flags": "bitmask",
+    "latency_us": "us",
+}
+
+# Column indices, usable as compile-time constants inside numba kernels:
+# ``ring[i, F_U_V] = u``.
+(F_K, F_T_S, F_Y_NM, F_YR_NM, F_E_NM, F_U_V, F_SIGMA_HAT, F_E_HAT0, F_E_HAT1, F_E_HAT2, F_E_HAT3, F_FLAGS,
+ F_LATENCY_US) = range(13)
+
+# ---- telemetry ring idx: int64 counters
+I_WRITTEN, I_CONSUMED, I_OVERRUNS, I_HIGH_WATER = range(4)
+
+assert [globals()["F_" + n.upper()] for n in FIELDS] == list(range(N_FIELDS)) and set(UNITS) == set(FIELDS)

@@ -17,7 +17,7 @@ the loop applies them between two samples and publishes ``C_PARAM_APPLIED``
 trajectory in the other bank of ``samples``, starts through a transition at the
 reference's slew rate).
 The latency histogram ``hist`` has 1 µs bins, the last one for overflow; the
-telemetry ring is drained by :mod:`piezo_rt.runtime.telemetry`.
+telemetry ring (:mod:`piezo_rt.runtime.ring`) is drained by :mod:`piezo_rt.runtime.writer`.
 
 Every way out of the loop — stop, end of duration, trip — ramps the output to
 0 V at the configured rate while the clock still runs, and holds 0 V for two
@@ -35,15 +35,15 @@ from ..control import reference as ref
 from ..control import safety
 from ..jit import kernel
 from . import atomic, clock
-from . import telemetry as tl
 from .daqmx import DaqmxBackend, daqmx_read, daqmx_wait, daqmx_write
 from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_BUSY_NS, C_DAQ_ERRORS, C_EDGES, C_HEARTBEAT, C_LAST_WARNING,
-                     C_LAST_WRITE_OK, C_LATE, C_MAX_SAMPLES, C_MISSED, C_PARAM_APPLIED, C_PARAM_SEQ,
-                     C_RAMP_START, C_RESUMES, C_SAMPLES, C_SETTLE_EDGES, C_SIZE, C_SLEW_N, C_STATE, C_STOP,
-                     C_TELEMETRY, C_TRACK_N, C_TRIP, C_TRIP_STATUS, C_WARNINGS, HIST_BINS, IO_EDGE_NS, IO_LATE,
-                     IO_STATUS, MAX_DAQ_ERRORS, STATE_RAMPING, STATE_RUNNING, STATE_STOPPED, T_E2_SUM, T_E_NM,
-                     T_E_SUM, T_LAT_MAX_US, T_SIGMA, T_SIZE, T_T_S, T_U_V, T_UHF_MAX_V, T_UHF_RMS_V, T_Y_NM,
-                     T_YR_NM, TB_FN, TB_NSEC, TB_SEC, TB_SIZE)
+                     C_LAST_WRITE_OK, C_LATE, C_MAX_SAMPLES, C_MISSED, C_PARAM_APPLIED, C_PARAM_SEQ, C_RAMP_START,
+                     C_RESUMES, C_SAMPLES, C_SETTLE_EDGES, C_SIZE, C_SLEW_N, C_STATE, C_STOP, C_TELEMETRY, C_TRACK_N,
+                     C_TRIP, C_TRIP_STATUS, C_WARNINGS, HIST_BINS, IO_EDGE_NS, IO_LATE, IO_STATUS, MAX_DAQ_ERRORS,
+                     N_FIELDS, STATE_RAMPING, STATE_RUNNING, STATE_STOPPED, T_E2_SUM, T_E_NM, T_E_SUM, T_LAT_MAX_US,
+                     T_SIGMA, T_SIZE, T_T_S, T_U_V, T_UHF_MAX_V, T_UHF_RMS_V, T_Y_NM, T_YR_NM, TB_FN, TB_NSEC,
+                     TB_SEC, TB_SIZE)
+from .ring import Ring, ring_push
 from .simdaq import SimBackend, sim_read, sim_wait, sim_write
 
 
@@ -226,8 +226,8 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
             if ctl[C_BACKPRESSURE] != 0:     # virtual clock: wait for the writer rather than drop samples
                 while ring_idx[0] - atomic.load_acquire(ring_idx, 1) >= cap and atomic.load_acquire(ctl, C_STOP) == 0:
                     atomic.fence_acquire()
-            tl.ring_push(ring, ring_idx, k, t_s, y, yr, e, u, cs[cl.CS_SIGMA], cs[cl.CS_EHAT],
-                         cs[cl.CS_EHAT + 1], cs[cl.CS_EHAT + 2], cs[cl.CS_EHAT + 3], flags, lat_us)
+            ring_push(ring, ring_idx, k, t_s, y, yr, e, u, cs[cl.CS_SIGMA], cs[cl.CS_EHAT],
+                      cs[cl.CS_EHAT + 1], cs[cl.CS_EHAT + 2], cs[cl.CS_EHAT + 3], flags, lat_us)
         if late > 0:
             ctl[C_LATE] += 1
             ctl[C_MISSED] += skipped            # clock edges that passed without a sample
@@ -288,8 +288,8 @@ def run(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, pend_rp
         if not (isinstance(a, np.ndarray) and a.dtype == twin.dtype and a.shape == twin.shape):
             raise ValueError(f"hard loop: {name} must have the shape and type of its twin {twin.shape}")
     if not (isinstance(ring, np.ndarray) and ring.dtype == np.float64 and ring.ndim == 2
-            and ring.shape[1] == tl.N_FIELDS and ring.shape[0] >= 2 and ring.flags.c_contiguous):
-        raise ValueError(f"hard loop: ring must be a contiguous float64 array of shape (n >= 2, {tl.N_FIELDS})")
+            and ring.shape[1] == N_FIELDS and ring.shape[0] >= 2 and ring.flags.c_contiguous):
+        raise ValueError(f"hard loop: ring must be a contiguous float64 array of shape (n >= 2, {N_FIELDS})")
     if not (isinstance(bi, np.ndarray) and bi.dtype == np.int64 and isinstance(bf, np.ndarray)
             and bf.dtype == np.float64):
         raise ValueError("hard loop: the backend's bi/bf must be int64/float64 vectors (Backend.open)")
@@ -314,7 +314,7 @@ class SimulatedRun:
         Run with ``daq.backend: sim`` and the config's ``daq.clock``.
     n_edges : int
         Sample-clock edges to run (then the ramp to 0 V).
-    ring : telemetry.Ring, optional
+    ring : piezo_rt.runtime.ring.Ring, optional
         Telemetry ring; default a small one, with telemetry off.
     od : ndarray, optional
         Design vector (default: :func:`~piezo_rt.control.controller.design_vector` of ``cfg``).
@@ -340,7 +340,7 @@ class SimulatedRun:
         self.ctl[C_MAX_SAMPLES] = n_edges
         self.ctl[C_SETTLE_EDGES] = int(round(settle_s / self.cfg.period_s))
         self.ctl[C_TELEMETRY] = 1 if ring is not None else 0
-        self.ring = ring if ring is not None else tl.Ring(64)
+        self.ring = ring if ring is not None else Ring(64)
 
     def __call__(self):
         """Run the loop to its end; returns the loop samples run."""

@@ -21,9 +21,10 @@ from ..control import reference as ref
 from ..jit import kernel
 from ..plant import stage as stg
 from . import layout as rl
-from . import telemetry as tl
 from .loop import SimulatedRun
+from .ring import Ring
 from .simdaq import BF_S, BF_SIZE, sim_read, sim_wait, sim_write
+from .summary import judge_records
 
 
 @dataclass
@@ -79,8 +80,8 @@ class Record:
         if self.tripped:
             m = self.window(min(t0_s, 0.5 * self.trip_t_s), self.trip_t_s)
         late = metrics.after((self.flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0, self.cfg.period_s)
-        out = tl.judge_records(self.e_nm[m], self.u_v[m], self.yr_nm[m], self.flags[m], self.t_s[m], self.cfg.period_s,
-                               ref.period_s(self.cfg.reference), disturbed=late[m])
+        out = judge_records(self.e_nm[m], self.u_v[m], self.yr_nm[m], self.flags[m], self.t_s[m], self.cfg.period_s,
+                            ref.period_s(self.cfg.reference), disturbed=late[m])
         out["trip"] = cl.TRIP_NAMES[self.trip] if self.tripped else None
         if self.tripped:
             out["e_rms_nm"] = math.inf
@@ -111,21 +112,21 @@ def simulate(cfg, duration_s, faults="", samples=None, seed=None, od=None):
     cfg = C.replace(cfg, **over)
     n = int(round(duration_s / cfg.period_s))
     extra = int(cfg.safety.ramp_down_s / cfg.period_s) + 64
-    ring = tl.Ring(n + extra)
+    ring = Ring(n + extra)
     run = SimulatedRun(cfg, n, ring=ring, od=od, faults=faults, samples=samples)
     run.ctl[rl.C_BACKPRESSURE] = 0
     run()
-    rows = ring.data[:int(ring.idx[tl.I_WRITTEN])]
+    rows = ring.data[:int(ring.idx[rl.I_WRITTEN])]
     trip = int(run.ctl[rl.C_TRIP])
     if trip not in cl.TRIPS_NORMAL:
-        trip_t = float(rows[int(run.ctl[rl.C_RAMP_START]), tl.F_T_S])
+        trip_t = float(rows[int(run.ctl[rl.C_RAMP_START]), rl.F_T_S])
     else:
         trip_t = math.nan
-    ehat = rows[:, tl.F_E_HAT0:tl.F_E_HAT3 + 1]
-    return Record(cfg=cfg, t_s=rows[:, tl.F_T_S].copy(), y_nm=rows[:, tl.F_Y_NM].copy(),
-                  yr_nm=rows[:, tl.F_YR_NM].copy(), e_nm=rows[:, tl.F_E_NM].copy(), u_v=rows[:, tl.F_U_V].copy(),
-                  sigma=rows[:, tl.F_SIGMA_HAT].copy(), e_hat=ehat.copy(),
-                  flags=rows[:, tl.F_FLAGS].astype(np.int64), trip=trip, trip_t_s=trip_t)
+    ehat = rows[:, rl.F_E_HAT0:rl.F_E_HAT3 + 1]
+    return Record(cfg=cfg, t_s=rows[:, rl.F_T_S].copy(), y_nm=rows[:, rl.F_Y_NM].copy(),
+                  yr_nm=rows[:, rl.F_YR_NM].copy(), e_nm=rows[:, rl.F_E_NM].copy(), u_v=rows[:, rl.F_U_V].copy(),
+                  sigma=rows[:, rl.F_SIGMA_HAT].copy(), e_hat=ehat.copy(),
+                  flags=rows[:, rl.F_FLAGS].astype(np.int64), trip=trip, trip_t_s=trip_t)
 
 
 class Simulation:

@@ -33,7 +33,9 @@ from ..jit import kernel
 from ..plant import stage as stg
 from ..runtime import layout as rl
 from ..runtime import loop as L
-from ..runtime import telemetry as tl
+from ..runtime.recfile import MIB
+from ..runtime.ring import Ring, ring_push
+from ..runtime.writer import telemetry_files
 from ..runtime.offline import Simulation
 from .experiments import sine_config
 
@@ -192,7 +194,7 @@ def bench_loop_step(cfg, n, repeats):
     # a ring of the daemon's size (2 s at 20 kHz = 40000 rows), touched as mlockall leaves it, and runs
     # short enough that it never fills (no consumer here)
     n = min(n, 60000)
-    ring = tl.Ring(65536)
+    ring = Ring(65536)
     ring.data[:] = 1.0
 
     def one():
@@ -231,8 +233,8 @@ def bench_loop_step(cfg, n, repeats):
             u = safety.limit_output(lp, ss, u_raw, u)
             safety.check_motion(lp, od, ss, e, u)
             sim_write(bi, bf, u)
-            tl.ring_push(ring.data, ring.idx, k, k * c.period_s, y, yr, e, u, cs[cl.CS_SIGMA], 0.0, 0.0, 0.0,
-                         0.0, 0.0, 0.0)
+            ring_push(ring.data, ring.idx, k, k * c.period_s, y, yr, e, u, cs[cl.CS_SIGMA], 0.0, 0.0, 0.0,
+                      0.0, 0.0, 0.0)
             ref.reference_advance(rp, rs, smp)
 
     ring.idx[:] = 0
@@ -391,7 +393,7 @@ def _watch_telemetry(tdir, seconds, seen):
     end = time.monotonic() + seconds
     while True:
         try:
-            files = tl.telemetry_files(tdir)
+            files = telemetry_files(tdir)
         except OSError:
             files = []
         seen["max_bytes"] = max(seen.get("max_bytes", 0), sum(f["bytes"] for f in files))
@@ -433,11 +435,11 @@ def bench_memory(cfg, soak_s):
     summary = json.loads(stop.stdout) if stop.returncode == 0 else {}
     w = summary.get("telemetry_writer") or {}
     growth = last["VmRSS"] - first["VmRSS"]
-    cap = int(SOAK_MAX_TOTAL_MB * tl.MIB)
+    cap = int(SOAK_MAX_TOTAL_MB * MIB)
     lost = summary["samples"] - w["records_written"] if w else None
     return _entry("memory", round(last["VmHWM"] / 1024, 1), "MiB peak RSS", None, None, None,
                   rss_growth_kib=growth, soak_s=soak_s, warmup_s=WARMUP_S, samples_during_soak=samples1 - samples0,
-                  telemetry_file_bytes=int(SOAK_FILE_MB * tl.MIB), telemetry_cap_bytes=cap,
+                  telemetry_file_bytes=int(SOAK_FILE_MB * MIB), telemetry_cap_bytes=cap,
                   telemetry_max_dir_bytes=seen["max_bytes"], telemetry_under_cap=seen["max_bytes"] <= cap,
                   telemetry_files_seen=len(seen["paths"]), telemetry_files_left=w.get("files"),
                   telemetry_state=w.get("state"), telemetry_reason=w.get("reason"),
@@ -590,8 +592,8 @@ def markdown(res):
         if r["name"] == "memory":
             extra = f" (growth {r['rss_growth_kib']} KiB over {r['soak_s']} s"
             if "telemetry_max_dir_bytes" in r:
-                extra += (f"; telemetry at most {r['telemetry_max_dir_bytes'] / tl.MIB:.1f} of "
-                          f"{r['telemetry_cap_bytes'] / tl.MIB:g} MiB, {r['telemetry_files_seen']} files, "
+                extra += (f"; telemetry at most {r['telemetry_max_dir_bytes'] / MIB:.1f} of "
+                          f"{r['telemetry_cap_bytes'] / MIB:g} MiB, {r['telemetry_files_seen']} files, "
                           f"{r['records_lost']} records lost")
             if r.get("missed_edges") is not None:
                 extra += f"; {r['late_samples']} late, {r['missed_edges']} edges missed"

@@ -43,7 +43,7 @@ from ..jit import kernel
 from ..plant import model as pm
 from ..runtime import layout as rl
 from ..runtime import loop as L
-from ..runtime import telemetry as tl
+from ..runtime.ring import Ring
 
 #: the excitation stays inside these fractions of the safety limits
 SLEW_FRACTION = 0.4             #: of safety.slew_v_per_s, the command's largest step per sample
@@ -308,14 +308,14 @@ class Recording:
 
 def _on_grid(rows, n, period_s):
     """Telemetry rows onto the clock's edge grid of ``n`` edges."""
-    edge = np.rint(rows[:, tl.F_T_S] / period_s).astype(np.int64)
+    edge = np.rint(rows[:, rl.F_T_S] / period_s).astype(np.int64)
     keep = (edge >= 0) & (edge < n)
     edge, rows = edge[keep], rows[keep]
     u = np.zeros(n)
     y = np.full(n, np.nan)
     flags = np.zeros(n, dtype=np.int64)
-    u[edge], y[edge] = rows[:, tl.F_U_V], rows[:, tl.F_Y_NM]
-    flags[edge] = rows[:, tl.F_FLAGS].astype(np.int64)
+    u[edge], y[edge] = rows[:, rl.F_U_V], rows[:, rl.F_Y_NM]
+    flags[edge] = rows[:, rl.F_FLAGS].astype(np.int64)
     have = np.zeros(n, dtype=bool)
     have[edge] = True
     if not have.all():
@@ -358,7 +358,7 @@ def play_sequence(cfg, u_v):
     n = len(u_v)
     samples = np.ascontiguousarray(u_v, dtype=float)
     cap = n + int(c.safety.ramp_down_s / T) + 1024
-    ring = tl.Ring(cap)
+    ring = Ring(cap)
     if c.daq.backend == "sim":
         run = L.SimulatedRun(C.replace(c, **{"daq.clock": "virtual"}), n, ring=ring, samples=samples)
         run.ctl[rl.C_BACKPRESSURE] = 0
@@ -366,7 +366,7 @@ def play_sequence(cfg, u_v):
         ctl, st = run.ctl, run.st
     else:
         ctl, st = _run_daqmx(c, n, samples, ring)
-    rows = ring.data[:int(ring.idx[tl.I_WRITTEN])]
+    rows = ring.data[:int(ring.idx[rl.I_WRITTEN])]
     u, y, flags = _on_grid(rows, n, T)
     fig = _figures(ctl, st, flags, T)
     if fig["trip"] is not None:
