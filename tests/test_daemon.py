@@ -373,10 +373,13 @@ def test_record_follows_rotation_on_a_running_daemon(make_cfg, daemons, tmp_path
     st = status(sock)
     assert len(d), (p.stdout, p.stderr, st)
     lost = st["telemetry_writer"]["dropped"] + st["telemetry_overruns"]
-    assert d["k"][0] >= k0 and d["k"][-1] <= k0 + 3 * RT_RATE_HZ - 1
-    assert len(d) >= 3 * RT_RATE_HZ - lost and np.all(np.diff(d["k"]) > 0)
-    if lost == 0:
-        np.testing.assert_array_equal(d["k"], np.arange(k0, k0 + 3 * RT_RATE_HZ, dtype=float))
+    edge = np.rint(d["t_s"] * RT_RATE_HZ).astype(np.int64)               # 3 s of sample-clock time
+    missed = int(np.sum(np.diff(edge)[np.diff(d["k"]) == 1] - 1))         # edges the loop took no sample at
+    assert d["k"][0] >= k0 and d["k"][-1] <= k0 + 3 * RT_RATE_HZ - 1 and edge[-1] - edge[0] < 3 * RT_RATE_HZ
+    assert len(d) >= 3 * RT_RATE_HZ - lost - missed - (3 * RT_RATE_HZ - 1 - (edge[-1] - edge[0]))
+    assert np.all(np.diff(d["k"]) > 0)
+    if lost == 0 and np.all(np.diff(edge) == 1):
+        np.testing.assert_array_equal(d["k"], np.arange(k0, k0 + len(d)))
     # the 3 s spanned a rotation: the samples are in at least two telemetry files
     firsts = [float(np.load(f["path"], mmap_mode="r")["k"][0]) for f in twr.telemetry_files(Path(st["telemetry"]).parent)
               if trd.read_header_count(f["path"]) > 0]

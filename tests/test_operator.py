@@ -87,10 +87,13 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
         np.testing.assert_array_equal(np.diff(early["k"]), 10.0)
     assert c.status().streams == 1
 
-    # record: the next 0.5 s, lossless from the files
+    # record: the next 0.5 s of sample-clock time, lossless from the files (fewer samples if the loop misses edges)
     d = c.record(0.5)
-    assert d.dtype == trf.RECORD_DTYPE and len(d) == RT_RATE_HZ // 2
+    edge = np.rint(d["t_s"] * RT_RATE_HZ).astype(np.int64)
+    assert d.dtype == trf.RECORD_DTYPE and edge[-1] - edge[0] < RT_RATE_HZ // 2
     np.testing.assert_array_equal(d["k"], np.arange(d["k"][0], d["k"][0] + len(d)))
+    if np.all(np.diff(edge) == 1):                      # no edge missed (the loop kept up)
+        assert len(d) == RT_RATE_HZ // 2
 
     # a triggered capture of the next sample with yr > 500 nm, 0.1 s before and 0.05 s after
     cap = c.capture("yr_nm>500", pre_s=0.1, post_s=0.05, timeout_s=TIMEOUT_S)
@@ -107,6 +110,8 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
             "--timeout", TIMEOUT_S, check=0)
     cd = np.load(cli_cap)
     assert f"to {cli_cap}" in p.stdout and cd.dtype == trf.RECORD_DTYPE and (cli_cap.stat().st_mode & 0o777) == 0o640
+    side = json.loads(Path(str(cli_cap) + ".json").read_text())          # every file record writes: a sidecar
+    assert side["kind"] == "record" and side["file"] == "cap.npy" and side["metadata"]["trigger"] == "yr_nm<100"
     k_trig = int(p.stdout.split(" at sample ")[1].split(":")[0])
     assert cd["yr_nm"][cd["k"] == k_trig][0] < 100.0
     if "lost" not in p.stderr:
@@ -256,7 +261,7 @@ def _check_trip_capture(summary, at, rate, pre_s=0.5):
     f = d["flags"].astype(np.int64)
     i = int(np.searchsorted(d["k"], at))
     assert not np.any(f[:i] & FLAG_TRIP) and np.all(f[i:] & FLAG_TRIP) and d["u_v"][-1] == 0.0
-    np.testing.assert_array_equal(d.view("<f8"), load_telemetry(summary["telemetry"])[-len(d):].view("<f8"))
+    np.testing.assert_array_equal(d.view("u1"), load_telemetry(summary["telemetry"])[-len(d):].view("u1"))   # bytes
     side = json.loads(Path(path + ".json").read_text())
     assert side["file"] == Path(path).name and side["metadata"]["trip_k"] == at
     assert path in [x["path"] for x in twr.telemetry_files(Path(path).parent)]    # retention counts it
@@ -376,7 +381,9 @@ def test_the_readmes_notebook_example_records_and_plots(make_cfg, daemons):
         warnings.simplefilter("ignore")          # Agg's "non-interactive" notice from plt.show()
         exec(compile(code.replace('"configs/sim.yaml"', repr(str(cfg))), "README.md", "exec"), ns)
     d, ax = ns["d"], ns["ax"]
-    assert d.dtype == trf.RECORD_DTYPE and len(d) == 2 * RT_RATE_HZ
+    edge = np.rint(d["t_s"] * RT_RATE_HZ).astype(np.int64)                # 2 s of sample-clock time
+    assert d.dtype == trf.RECORD_DTYPE and edge[-1] - edge[0] < 2 * RT_RATE_HZ
+    assert len(d) == 2 * RT_RATE_HZ or not np.all(np.diff(edge) == 1)
     plotted = {line.get_label(): line.get_ydata() for a in ax for line in a.get_lines()}
     np.testing.assert_array_equal(plotted["y"], d["y_nm"])
     np.testing.assert_array_equal(plotted["y_r"], d["yr_nm"])

@@ -65,8 +65,16 @@ def test_layout_constants():
     assert FIELDS == ("k", "t_s", "y_nm", "yr_nm", "e_nm", "u_v", "sigma_hat",
                       "e_hat0", "e_hat1", "e_hat2", "e_hat3", "flags", "latency_us")
     assert N_FIELDS == 13
-    assert RECORD_DTYPE.names == FIELDS
-    assert all(RECORD_DTYPE[n] == np.dtype("<f8") for n in FIELDS)
+    assert RECORD_DTYPE.names == FIELDS and RECORD_DTYPE.isnative
+    # as a user reads it: k an int64, flags an integer bitmask, t_s a float64 (a float32 after an hour of
+    # clock resolves 0.24 ms, more than a sample), the rest float32 (100 µm in float32 resolves < 0.01 nm)
+    assert RECORD_DTYPE["k"] == np.dtype("<i8") and RECORD_DTYPE["t_s"] == np.dtype("<f8")
+    assert np.issubdtype(RECORD_DTYPE["flags"], np.integer) and RECORD_DTYPE["flags"].itemsize == 2
+    assert all(RECORD_DTYPE[n] == np.dtype("<f4") for n in FIELDS if n not in ("k", "t_s", "flags"))
+    assert RECORD_DTYPE.itemsize == 58 and RECORD_DTYPE.itemsize <= 0.56 * 13 * 8    # the disk per hour: 56 %
+    assert np.spacing(np.float32(1e5)) <= 0.01 and np.spacing(np.float32(10.0)) <= 1e-6
+    assert np.spacing(np.float64(3600.0)) < 1e-9 < np.spacing(np.float32(3600.0))
+    assert {n: t for n, _, t in RL.RECORD_FIELDS} == {n: RECORD_DTYPE[n].str for n in FIELDS}   # one home
     for i, name in enumerate(FIELDS):
         assert getattr(RL, "F_" + name.upper()) == i
     assert (FL.FLAG_LATE, FL.FLAG_CLAMPED, FL.FLAG_SLEW, FL.FLAG_RAMP, FL.FLAG_TRIP) == \
@@ -170,6 +178,8 @@ def test_writer_with_numba_producer_records_every_sample(tmp_path):
     np.testing.assert_array_equal(a["u_v"], 0.5 * k)
     np.testing.assert_array_equal(a["e_hat3"], np.full(n_total, 4.0))
     np.testing.assert_array_equal(a["flags"], k % 32)
+    np.testing.assert_array_equal(a["flags"] & 16, (np.arange(n_total) % 32) & 16)   # an integer: & works
+    assert a["k"].dtype == np.int64 and a["u_v"].dtype == np.float32
     m = np.load(path, mmap_mode="r")
     np.testing.assert_array_equal(m["k"], k)
     np.testing.assert_array_equal(RD.read(path)["k"], k)
@@ -421,9 +431,10 @@ ITEM = RECORD_DTYPE.itemsize
 HDR = RF.HEADER_LEN
 
 
-def _push_range(ring, k0, n):
+def _push_range(ring, k0, n, rate_hz=1000.0, edge_of=lambda k: k):
+    """Records k0.. with y = 2 k; t_s the clock edge's time (``edge_of(k)`` / rate: every edge by default)."""
     for k in range(k0, k0 + n):
-        assert _push_k(ring, k, y_nm=2.0 * k)
+        assert _push_k(ring, k, y_nm=2.0 * k, t_s=edge_of(k) / rate_hz)
 
 
 def _ours(directory):
@@ -743,17 +754,39 @@ def test_record_file_and_sink_checks(tmp_path):
     a["k"] = range(5)
     rf.append(a)
     rf.append(a[:0])
-    rf.commit(tmp_path / "out.npy")
+    rf.commit(tmp_path / "out.npy", metadata={"seconds": 1.0})
     assert list(np.load(tmp_path / "out.npy")["k"]) == list(range(5))
-    assert os.listdir(tmp_path) == ["out.npy"] and (os.stat(tmp_path / "out.npy").st_mode & 0o777) == 0o640
+    assert sorted(os.listdir(tmp_path)) == ["out.npy", "out.npy.json"]
+    assert (os.stat(tmp_path / "out.npy").st_mode & 0o777) == 0o640
+    side = json.loads((tmp_path / "out.npy.json").read_text())
+    assert side["file"] == "out.npy" and side["kind"] == "record" and side["records"] == 5
+    assert side["dtype"] == [list(x) for x in RECORD_DTYPE.descr] and side["metadata"] == {"seconds": 1.0}
     assert _ours(tmp_path) == []                          # a record copy is never taken for telemetry
+    # nothing replaced without force: a file, a symbolic link, a sidecar at the name
+    (tmp_path / "taken.npy").write_bytes(b"theirs")
+    os.symlink(tmp_path / "elsewhere", tmp_path / "link.npy")
+    (tmp_path / "side.npy.json").write_text("{}")
+    for name in ("taken.npy", "link.npy", "side.npy"):
+        rf = W.RecordFile(tmp_path)
+        rf.append(a)
+        with pytest.raises(FileExistsError):
+            rf.commit(tmp_path / name)
+        rf.discard()
+    assert (tmp_path / "taken.npy").read_bytes() == b"theirs" and not (tmp_path / "elsewhere").exists()
+    assert (tmp_path / "side.npy.json").read_text() == "{}" and not (tmp_path / "side.npy").exists()
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+    rf = W.RecordFile(tmp_path)
+    rf.append(a[:3])
+    rf.commit(tmp_path / "taken.npy", force=True)          # --force replaces
+    assert list(np.load(tmp_path / "taken.npy")["k"]) == [0, 1, 2]
 
 
 # ----------------------------------------------------------------------------- record (the CLI side)
 class _FakeDaemon:
     """Answers cmd_record's requests like the daemon, writing telemetry (rotating) as the polls go by."""
 
-    def __init__(self, tmp_path, stop_after_polls=None):
+    def __init__(self, tmp_path, stop_after_polls=None, edge_of=lambda k: k, on_poll=None):
+        self.edge_of, self.on_poll = edge_of, on_poll
         self.ring = Ring(4096)
         fb = HDR + 300 * ITEM
         self.w = TelemetryWriter(self.ring, tmp_path / "tel" / "run.npy", file_bytes=fb, max_total_bytes=50 * fb)
@@ -766,7 +799,7 @@ class _FakeDaemon:
     def advance(self, n):
         while n > 0:
             m = min(n, 2000)
-            _push_range(self.ring, self.k, m)
+            _push_range(self.ring, self.k, m, edge_of=self.edge_of)
             self.k += m
             n -= m
             self.w.flush()
@@ -780,6 +813,8 @@ class _FakeDaemon:
             return {"ok": True, "telemetry": self.w.path, "sample": self.k_record, "records_written": self.k,
                     "sample_rate_hz": 1000.0, "telemetry_writer": self.w.status()}
         polls = self.requests.count("status")
+        if self.on_poll is not None:
+            self.on_poll(polls)
         if self.stop_after_polls is not None and polls > self.stop_after_polls:
             raise DaemonNotRunning(f"no piezo-rt daemon listening on {path}")
         if polls == 2:                                    # a failed request is not the end of the daemon
@@ -843,16 +878,16 @@ def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch,
     assert cd.cmd_record(_record_args(out, seconds=2.0)) == 0
     monkeypatch.undo()
     k0 = fake.k_record
-    files = os.listdir(out)
+    files = sorted(os.listdir(out))
     stem = os.path.basename(fake.record_path)[:-4]
-    assert stem == "run.66" and files == [f"{stem}-k{k0}.npy"]   # --out DIR: DIR/<telemetry stem>-k<first sample>.npy
+    assert stem == "run.66" and files == [f"{stem}-k{k0}.npy", f"{stem}-k{k0}.npy.json"]   # DIR/<stem>-k<first k>.npy
     d = np.load(out / files[0])
     np.testing.assert_array_equal(d["k"], np.arange(k0, k0 + 2000, dtype=float))
     np.testing.assert_array_equal(d["y_nm"], 2.0 * d["k"])
     assert f"wrote 2000 samples (k {k0}..{k0 + 1999})" in capsys.readouterr().out
-    # what was read: the records from k0 on, headers, a binary search; not the 1.5 MB of history before
+    # what was read: the records from k0 on, headers, a binary search; not the 15000 records of history before
     (r,) = readers
-    assert _dir_bytes(tmp_path / "tel") > 1_500_000
+    assert _dir_bytes(tmp_path / "tel") > 14_000 * ITEM
     assert r.bytes_read < (fake.k - k0) * ITEM + 64 * 1024
     fake.w.stop()
 
@@ -870,3 +905,119 @@ def test_record_when_the_daemon_stops_early_writes_what_there_is(tmp_path, monke
     err = capsys.readouterr().err
     assert f"{5000 - len(d)} of 5000 samples missing: the daemon stopped" in err
     fake.w.stop()
+
+
+def test_record_seconds_are_sample_clock_time_on_a_machine_that_misses_edges(tmp_path, monkeypatch, capsys):
+    """--seconds 2 at 1000 Hz: the 2000 clock edges from the request, not 2000 samples; one edge in five missed."""
+    from piezo_rt.cli import daemon as cd
+    from piezo_rt.daemon import ipc
+    (tmp_path / "tel").mkdir()
+    fake = _FakeDaemon(tmp_path, edge_of=lambda k: k + k // 4)    # after every 4 samples the loop misses an edge
+    monkeypatch.setattr(ipc, "request", fake)
+    monkeypatch.setattr(cd.time, "sleep", lambda s: None)
+    assert cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=2.0)) == 0
+    d = np.load(tmp_path / "x.npy")
+    edge = np.rint(d["t_s"] * 1000.0).astype(np.int64)
+    assert d["k"][0] == fake.k_record and np.all(np.diff(d["k"]) == 1)            # nothing lost
+    assert edge[-1] - edge[0] <= 1999 and edge[-1] - edge[0] >= 1998              # 2 s of clock, not more
+    assert len(d) == 1600                                                          # 4 of every 5 edges
+    io = capsys.readouterr()
+    assert "wrote 1600 samples" in io.out and "2 s of sample-clock time" in io.out
+    assert "the loop missed 400 of the 2000 clock edges" in io.err and "samples missing" not in io.err
+    side = json.loads((tmp_path / "x.npy.json").read_text())
+    assert side["kind"] == "record" and side["file"] == "x.npy" and side["records"] == 1600
+    assert side["metadata"]["clock_edges"] == 2000 and side["metadata"]["missed_edges"] == 400
+    assert _ours(tmp_path) == []
+    fake.w.stop()
+
+
+def test_record_refuses_an_existing_out_and_seconds_out_of_range(tmp_path, monkeypatch):
+    from piezo_rt.cli import daemon as cd
+    from piezo_rt.daemon import ipc
+    monkeypatch.setattr(ipc, "request", lambda *a, **k: pytest.fail("refused before asking the daemon"))
+    for bad in ("inf", "nan", "-1", "0"):
+        with pytest.raises(UsageError, match=rf"^--seconds {bad}: the value is not allowed: must be > 0 and finite"):
+            cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=float(bad)))
+    old = tmp_path / "old.npy"
+    old.write_bytes(b"keep me")
+    with pytest.raises(UsageError, match=r"old\.npy exists: not replaced \(--force replaces it\)"):
+        cd.cmd_record(_record_args(old))
+    os.symlink(tmp_path / "nowhere", tmp_path / "link.npy")
+    with pytest.raises(UsageError, match=r"link\.npy: exists and is not a regular file"):   # --force or not
+        cd.cmd_record(_record_args(tmp_path / "link.npy"))
+    assert old.read_bytes() == b"keep me" and not (tmp_path / "nowhere").exists()
+    # through the command line: exit 2, one line naming the path or the flag, no traceback
+    for argv, line in ((["--out", str(old)], f"piezo-rt: error: --out {old}: {old} exists: not replaced (--force "
+                                                 f"replaces it)"),
+                       (["--seconds", "inf", "--out", str(tmp_path / "y.npy")],
+                        "piezo-rt: error: --seconds inf: the value is not allowed: must be > 0 and finite (seconds of "
+                        "sample-clock time)")):
+        p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "record", "--socket", str(tmp_path / "none.sock"),
+                            *argv], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 2 and p.stderr.strip().splitlines() == [line], p.stderr
+    assert old.read_bytes() == b"keep me" and not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGINT"])
+def test_an_interrupted_record_keeps_what_it_had(tmp_path, monkeypatch, capsys, how):
+    from piezo_rt.cli import daemon as cd
+    from piezo_rt.daemon import ipc
+    (tmp_path / "tel").mkdir()
+    signum = getattr(signal, how)
+
+    def interrupt(polls):
+        if polls == 4:
+            os.kill(os.getpid(), signum)            # SIGTERM: the record's handler; SIGINT: KeyboardInterrupt
+
+    fake = _FakeDaemon(tmp_path, on_poll=interrupt)
+    monkeypatch.setattr(ipc, "request", fake)
+    monkeypatch.setattr(cd.time, "sleep", lambda s: None)
+    before = signal.getsignal(signal.SIGTERM)
+    assert cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=60.0)) == 128 + signum
+    assert signal.getsignal(signal.SIGTERM) == before                  # restored
+    d = np.load(tmp_path / "x.npy")
+    assert 0 < len(d) < 60_000
+    np.testing.assert_array_equal(d["k"], np.arange(fake.k_record, fake.k_record + len(d)))
+    assert json.loads((tmp_path / "x.npy.json").read_text())["metadata"]["interrupted_by_signal"] == signum
+    assert sorted(os.listdir(tmp_path)) == ["tel", "x.npy", "x.npy.json"]                # no .tmp left
+    assert f"interrupted (signal {signum}) after {len(d)} samples" in capsys.readouterr().err
+    fake.w.stop()
+
+
+def test_a_planted_name_cannot_suppress_the_trip_capture(tmp_path):
+    rows = np.zeros((30, N_FIELDS))
+    rows[:, RL.F_K] = np.arange(100, 130)
+    rows[:, RL.F_FLAGS] = FL.FLAG_TRIP
+    (tmp_path / "run-trip-k100.npy").write_bytes(b"planted")                       # a file at the name
+    os.symlink(tmp_path / "victim", tmp_path / "b-trip-k100.npy")                  # a symbolic link
+    os.mkdir(tmp_path / "c-trip-k100.npy.json")                                    # a directory at the sidecar's
+    for stem in ("run", "b", "c", "d"):
+        want = str(tmp_path / f"{stem}-trip-k100.npy")
+        got = W.write_capture(want, rows, metadata={"trip_k": 100})
+        assert (got == want) == (stem == "d") and os.path.dirname(got) == str(tmp_path)
+        d = np.load(got)
+        assert list(d["k"]) == list(range(100, 130)) and np.all(d["flags"] & FL.FLAG_TRIP)
+        side = json.loads(open(got + ".json").read())
+        assert side["file"] == os.path.basename(got) and side["kind"] == "trip capture"
+        assert got in [f["path"] for f in W.telemetry_files(tmp_path)]            # retention counts it
+    assert (tmp_path / "run-trip-k100.npy").read_bytes() == b"planted" and not (tmp_path / "victim").exists()
+
+
+def test_files_of_the_float64_record_are_still_read_and_retained(tmp_path):
+    """Files written before the narrow record (every field float64): the reader converts, retention counts them."""
+    n = 500
+    old = np.zeros(n, RF.LEGACY_DTYPE)
+    old["k"] = np.arange(n)
+    old["y_nm"] = 0.5 * np.arange(n)
+    old["flags"] = 16.0
+    path = tmp_path / "old.npy"
+    path.write_bytes(RF.header_bytes(n, RF.LEGACY_DTYPE) + old.tobytes())
+    (tmp_path / "old.npy.json").write_text(json.dumps({"file": "old.npy", "series": "old", "sequence": 0}))
+    assert _ours(tmp_path) == ["old.npy"]
+    with RD.TelemetryReader(path) as r:
+        r.seek_k(123)
+        got = r.read()
+    assert got.dtype == RECORD_DTYPE and list(got["k"]) == list(range(123, n)) and np.all(got["flags"] & 16)
+    np.testing.assert_array_equal(got["y_nm"], 0.5 * np.arange(123, n))
+    assert RD.read(path).dtype == RF.LEGACY_DTYPE
+

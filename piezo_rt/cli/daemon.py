@@ -186,12 +186,14 @@ def cmd_set(args):
     return EXIT_OK
 
 
-def _record_out(out):
+def _record_out(out, force=False):
     """``record --out``: the sink (created now, so an unwritable destination fails before any wait) and the target.
 
-    ``--out FILE`` writes FILE; ``--out DIR`` (an existing directory, or a path ending in ``/``) writes
-    ``DIR/<telemetry file stem>-k<first sample>.npy`` (target None: named once the first sample is known).
+    ``--out FILE`` writes FILE (an existing FILE only with ``--force``); ``--out DIR`` (an existing directory,
+    or a path ending in ``/``) writes ``DIR/<telemetry file stem>-k<first sample>.npy`` (target None: named
+    once the first sample is known). Each gets a sidecar ``<file>.json``.
     """
+    from ..runtime.recfile import sidecar_path
     from ..runtime.writer import RecordFile
     is_dir = out.endswith(os.sep) or os.path.isdir(out)
     directory = out if is_dir else (os.path.dirname(out) or ".")
@@ -199,6 +201,10 @@ def _record_out(out):
         raise UsageError(f"--out {out}: no such directory {directory}")
     if not is_dir and os.path.lexists(out) and not os.path.isfile(out):
         raise UsageError(f"--out {out}: exists and is not a regular file")
+    if not is_dir and not force:
+        for p in (out, sidecar_path(out)):
+            if os.path.lexists(p):
+                raise UsageError(f"--out {out}: {p} exists: not replaced (--force replaces it)")
     try:
         return RecordFile(directory), (None if is_dir else out)
     except OSError as exc:
@@ -214,24 +220,77 @@ def _to_out(fn, arg, target):
         raise UsageError(f"--out {target}: {exc.strerror or exc}") from None
 
 
+def _commit(sink, target, force, metadata, in_dir):
+    """Put the record at ``target`` (its sidecar too); returns the path written.
+
+    A name taken meanwhile is not replaced without ``force``: in a directory the file takes the next free
+    name ``<stem>-2.npy``, ``-3``...; a ``--out FILE`` that appeared while recording keeps the samples at
+    such a name and ends with a one-line error naming both.
+    """
+    stem = target[:-len(".npy")] if target.endswith(".npy") else target
+    for i in range(1, 100):
+        name = target if i == 1 else f"{stem}-{i}.npy"
+        try:
+            sink.commit(name, force=force and i == 1, metadata=metadata)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise UsageError(f"--out {name}: {exc.strerror or exc}") from None
+        if i > 1 and not in_dir:
+            raise UsageError(f"--out {target}: created while recording: not replaced; the {sink.count} samples are "
+                             f"in {name}")
+        return name
+    raise UsageError(f"--out {target}: no free name beside it (tried {stem}-2.npy .. -99.npy)")
+
+
+class _Signals:
+    """While recording: SIGTERM ends it like Ctrl-C (KeyboardInterrupt), so what was copied is kept; the
+    signal's number is remembered (exit ``128 + signum``). ``hold()`` defers both during the commit."""
+
+    def __init__(self):
+        import signal
+        self._signal, self.signum, self._old = signal, None, None
+        try:
+            self._old = signal.signal(signal.SIGTERM, self._raise)
+        except ValueError:                                  # not the main thread (a test): Ctrl-C only
+            pass
+
+    def _raise(self, signum, frame):
+        self.signum = signum
+        raise KeyboardInterrupt
+
+    def hold(self):
+        s = self._signal
+        s.pthread_sigmask(s.SIG_BLOCK, {s.SIGINT, s.SIGTERM})
+
+    def restore(self):
+        s = self._signal
+        if self._old is not None:
+            s.signal(s.SIGTERM, self._old)
+        s.pthread_sigmask(s.SIG_UNBLOCK, {s.SIGINT, s.SIGTERM})     # a signal held meanwhile arrives now
+
+
 def _stem(path):
     name = os.path.basename(path or "capture")
     return name[:-len(".npy")] if name.endswith(".npy") else name
 
 
 def cmd_record(args):
-    """Print the telemetry file, copy the next ``--seconds`` into ``--out`` (``np.load`` reads it), or with
-    ``--trigger`` keep the samples around the next event.
+    """Print the telemetry file, copy the next ``--seconds`` of sample-clock time into ``--out`` (``np.load``
+    reads it, a ``.json`` sidecar describes it), or with ``--trigger`` keep the samples around the next event.
 
     Without a trigger it reads only the records it needs (:class:`~piezo_rt.daemon.client.Recording`: the
     header count, a binary search for the first sample, then only new records), following rotated files.
+    Interrupted (Ctrl-C, SIGTERM), it writes what it copied so far and exits ``128 + signal``.
     """
+    from ..daemon.client import check_seconds
     from ..runtime.writer import STOPPED
     if getattr(args, "trigger", None) is not None:
         return _record_trigger(args)
-    if args.seconds <= 0:
-        raise UsageError(f"--seconds {args.seconds:g}: must be > 0")
-    sink, target = _record_out(args.out) if args.out else (None, None)
+    seconds = check_seconds(args.seconds)
+    force = bool(getattr(args, "force", False))
+    sink, target = _record_out(args.out, force) if args.out else (None, None)
+    rec, sig = None, (_Signals() if sink is not None else None)
     try:
         client = _client(args)
         if sink is None:
@@ -245,21 +304,40 @@ def cmd_record(args):
                 print(f"piezo-rt: note: telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}",
                       file=sys.stderr)
             return EXIT_OK
-        rec = _calling(lambda: client.recording(args.seconds))
-        if target is None:
-            target = os.path.join(args.out, f"{_stem(rec.path)}-k{rec.k0}.npy")
-        for rows in rec:
-            _to_out(sink.append, rows, target)
-        _to_out(sink.commit, target, target)
+        try:
+            rec = _calling(lambda: client.recording(seconds))
+            for rows in rec:
+                _to_out(sink.append, rows, target or args.out)
+        except KeyboardInterrupt:
+            sig.signum = sig.signum or 2
+            if rec is None or sink.count == 0:
+                print(f"piezo-rt: interrupted (signal {sig.signum}) before any sample: nothing written",
+                      file=sys.stderr)
+                return 128 + sig.signum
+        sig.hold()
+        in_dir = target is None
+        if in_dir:
+            target = os.path.join(args.out, f"{_stem(rec.path)}-k{rec.k_first if rec.k_first is not None else rec.k0}"
+                                  f".npy")
+        meta = {"source": rec.path, "seconds": rec.seconds, "sample_rate_hz": rec.sample_rate_hz,
+                "clock_edges": rec.n_edges, "first_edge": rec.edge0, "k_first": rec.k_first, "k_last": rec.k_last,
+                "missed_edges": rec.missed, "lost_samples": rec.lost, "why": rec.why,
+                "interrupted_by_signal": sig.signum}
+        target = _commit(sink, target, force, meta, in_dir)
     finally:
         if sink is not None:
             sink.discard()                      # nothing left after commit
-    n = rec.k1 - rec.k0
-    print(f"wrote {sink.count} samples (k {rec.k0}..{rec.k1 - 1}) to {target} (np.load it)")
-    if sink.count < n:
-        print(f"piezo-rt: note: {n - sink.count} of {n} samples missing"
-              f"{': ' + rec.why if rec.why else ' (dropped by the daemon: see status telemetry_writer)'}",
+        if sig is not None:
+            sig.restore()
+    span = f"k {rec.k_first}..{rec.k_last}" if rec.count else "none"
+    print(f"wrote {sink.count} samples ({span}) of {rec.seconds:g} s of sample-clock time to {target} (np.load it; "
+          f"{os.path.basename(target)}.json describes it)")
+    if sig.signum:
+        print(f"piezo-rt: note: interrupted (signal {sig.signum}) after {sink.count} samples: the file holds them",
               file=sys.stderr)
+        return 128 + sig.signum
+    for note in rec.notes():
+        print(f"piezo-rt: note: {note}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -269,22 +347,35 @@ def _record_trigger(args):
     Trigger(args.trigger)                       # a bad condition fails before anything waits
     if not args.out:
         raise UsageError("record --trigger needs --out FILE (or DIR)")
-    sink, target = _record_out(args.out)
+    force = bool(getattr(args, "force", False))
+    sink, target = _record_out(args.out, force)
+    sig = _Signals()
     try:
         client = _client(args)
         print(f"waiting for {args.trigger!r} (--pre {args.pre:g} s, --post {args.post:g} s)", file=sys.stderr)
-        cap = _calling(lambda: client.capture(args.trigger, pre_s=args.pre, post_s=args.post, timeout_s=args.timeout))
+        try:
+            cap = _calling(lambda: client.capture(args.trigger, pre_s=args.pre, post_s=args.post,
+                                                  timeout_s=args.timeout))
+        except KeyboardInterrupt:
+            sig.signum = sig.signum or 2
+            print(f"piezo-rt: interrupted (signal {sig.signum}) before the event: nothing written", file=sys.stderr)
+            return 128 + sig.signum
+        sig.hold()
         if cap.trigger_k is None:
             raise UsageError(f"no {args.trigger!r} event before {cap.reason or 'the stream ended'}")
-        if target is None:
+        in_dir = target is None
+        if in_dir:
             target = os.path.join(args.out, f"capture-k{cap.trigger_k}.npy")
         _to_out(sink.append, cap.data, target)
-        _to_out(sink.commit, target, target)
+        meta = {"trigger": cap.trigger, "trigger_k": cap.trigger_k, "pre_s": cap.pre_s, "post_s": cap.post_s,
+                "complete": cap.complete, "reason": cap.reason, "lost_samples": cap.lost_samples}
+        target = _commit(sink, target, force, meta, in_dir)
     finally:
         sink.discard()
+        sig.restore()
     k = cap.data["k"]
     print(f"trigger {cap.trigger!r} at sample {cap.trigger_k}: wrote {len(k)} samples (k {int(k[0])}..{int(k[-1])}) "
-          f"to {target} (np.load it)")
+          f"to {target} (np.load it; {os.path.basename(target)}.json describes it)")
     if not cap.complete:
         print(f"piezo-rt: note: the capture is shorter than --pre/--post: {cap.reason}", file=sys.stderr)
     if cap.lost_samples:
@@ -341,9 +432,14 @@ def add_commands(sub, epilog):
 
     s = sub.add_parser("record", help="print the telemetry file, copy the next --seconds into --out, or keep the "
                        "samples around the next --trigger event", epilog=epilog)
-    s.add_argument("--seconds", type=float, default=1.0)
-    s.add_argument("--out", metavar="FILE|DIR", help="output .npy; a directory gets DIR/<telemetry file stem>-k<first "
-                   "sample>.npy, or DIR/capture-k<trigger sample>.npy (checked before waiting)")
+    s.add_argument("--seconds", type=float, default=1.0, metavar="S",
+                   help="seconds of sample-clock time to copy (> 0, finite): the S * sample_rate_hz clock edges from "
+                   "now, fewer samples if the loop misses edges (default 1)")
+    s.add_argument("--out", metavar="FILE|DIR", help="output .npy, with a .json sidecar; a directory gets "
+                   "DIR/<telemetry file stem>-k<first sample>.npy, or DIR/capture-k<trigger sample>.npy (checked "
+                   "before waiting; an existing FILE is refused without --force). Ctrl-C or SIGTERM ends it with "
+                   "what was copied")
+    s.add_argument("--force", action="store_true", help="--out FILE: replace an existing FILE")
     s.add_argument("--trigger", metavar="COND", help="trip, late, or FIELD<OP>NUMBER on a telemetry field, e.g. "
                    "'e_nm>50' (one of < <= > >= == !=)")
     s.add_argument("--pre", type=float, default=0.5, metavar="S", help="--trigger: seconds before the event "

@@ -314,18 +314,35 @@ def _stopped_text(w):
     return f"telemetry stopped since sample {w.get('since_k')}: {w.get('reason')}"
 
 
-class Recording:
-    """The next ``seconds`` of telemetry read from the daemon's files (:meth:`Client.recording`).
+def check_seconds(seconds, flag: str = "--seconds") -> float:
+    """``seconds`` as a float if it is a length of time to record (> 0 and finite); else :class:`UsageError`."""
+    try:
+        s = float(seconds)
+    except (TypeError, ValueError):
+        s = math.nan
+    if not (s > 0 and math.isfinite(s)):
+        shown = f"{seconds:g}" if isinstance(seconds, float) else seconds
+        raise UsageError(f"{flag} {shown}: the value is not allowed: must be > 0 and finite (seconds of "
+                         f"sample-clock time)")
+    return s
 
-    Iterate for chunks (structured arrays of the telemetry dtype, ``k`` in ``[k0, k1)``); it follows
-    rotation and reads only new records (:class:`piezo_rt.runtime.reader.TelemetryReader`). After the
-    iteration ``count`` is the records returned and ``why`` the reason for any missing (or None).
-    Attributes: ``path`` (the telemetry file it started from), ``k0``, ``k1``, ``sample_rate_hz``.
+
+class Recording:
+    """The next ``seconds`` of sample-clock time read from the daemon's telemetry files (:meth:`Client.recording`).
+
+    The window is ``round(seconds * sample_rate_hz)`` clock edges from the edge of the loop's sample at the
+    request (``t_s`` is the edge's time, so the edge is ``t_s * sample_rate_hz``): on a machine that misses
+    clock edges it holds fewer samples, never more time. Iterate for chunks (structured arrays of the
+    telemetry dtype, oldest first); it follows rotation and reads only new records
+    (:class:`piezo_rt.runtime.reader.TelemetryReader`). After the iteration: ``count`` the records returned,
+    ``k_first``/``k_last`` their sample numbers (None if none), ``missed`` the window's clock edges at which
+    the loop took no sample, ``lost`` the samples the loop took in the window that are not returned (dropped
+    by telemetry, or not reached: ``why`` says why, or None). Attributes: ``path`` (the telemetry file it
+    started from), ``k0`` (the loop's sample at the request), ``n_edges``, ``seconds``, ``sample_rate_hz``.
     """
 
     def __init__(self, client: "Client", seconds: float):
-        if not seconds > 0:
-            raise UsageError(f"--seconds {seconds:g}: must be > 0")
+        seconds = check_seconds(seconds)
         self._client = client
         first = client.telemetry_info()
         self.path, w = first.get("telemetry"), first.get("telemetry_writer") or {}
@@ -335,9 +352,10 @@ class Recording:
             raise UsageError(_stopped_text(w) if w else "the daemon records no telemetry (daemon.telemetry: false)")
         self.sample_rate_hz = float(first["sample_rate_hz"])
         self.k0 = int(first["sample"])
-        self.k1 = self.k0 + int(round(seconds * self.sample_rate_hz))
+        self.n_edges = max(int(round(seconds * self.sample_rate_hz)), 1)
         self.seconds = seconds
-        self.count = 0
+        self.count = self.missed = 0
+        self.k_first = self.k_last = self.edge0 = self._edge_last = None
         self.why = None
         try:
             self._reader = TelemetryReader(self.path)
@@ -345,18 +363,45 @@ class Recording:
             raise UsageError(f"{self.path}: cannot read the telemetry: {getattr(exc, 'strerror', None) or exc}") \
                 from None
 
+    @property
+    def lost(self) -> int:
+        """Samples the loop took in the window that were not returned (the edges neither returned nor missed)."""
+        return max(self.n_edges - self.count - self.missed, 0)
+
+    def _window(self, rows):
+        """The rows of the clock window, counting the edges the loop missed between them; and whether it is done."""
+        rows = rows[rows["k"] >= self.k0]
+        if not len(rows):
+            return rows, False
+        edge = np.rint(rows["t_s"] * self.sample_rate_hz).astype(np.int64)
+        if self.edge0 is None:
+            self.edge0 = int(edge[0])
+        inside = edge < self.edge0 + self.n_edges
+        out, e_in = rows[inside], edge[inside]
+        if len(out):
+            k = out["k"].astype(np.int64)
+            if self.k_last is not None:
+                k, e_in = np.concatenate(([self.k_last], k)), np.concatenate(([self._edge_last], e_in))
+            step = np.diff(k) == 1                     # consecutive samples: the edges between them were missed
+            self.missed += int(np.sum(np.diff(e_in)[step] - 1))
+            self.k_first = int(out["k"][0]) if self.k_first is None else self.k_first
+            self.k_last, self._edge_last = int(out["k"][-1]), int(e_in[-1])
+            self.count += len(out)
+        end = self.edge0 + self.n_edges
+        beyond = np.flatnonzero(~inside)
+        if len(beyond) and self.k_last is not None and int(rows["k"][beyond[0]]) == self.k_last + 1:
+            self.missed += end - self._edge_last - 1   # the next sample is past the window: its last edges missed
+        return out, bool(edge[-1] >= end - 1)
+
     def __iter__(self) -> Iterator[np.ndarray]:
-        k0, k1 = self.k0, self.k1
         deadline = time.monotonic() + self.seconds + 10.0
         with self._reader as reader:
-            reader.seek_k(k0)
+            reader.seek_k(self.k0)
             done, daemon_gone = False, False
             while not done:
                 rows = reader.read()
                 if len(rows):
-                    out = rows[(rows["k"] >= k0) & (rows["k"] < k1)]
-                    self.count += len(out)
-                    done = rows["k"][-1] >= k1 - 1
+                    out, done = self._window(rows)
                     if len(out):
                         yield out
                     continue
@@ -378,6 +423,17 @@ class Recording:
                     self.why = "timed out waiting for the telemetry"
                     break
                 time.sleep(0.1)
+
+    def notes(self) -> list:
+        """One line for each shortfall after the iteration: samples lost (and why), clock edges the loop missed."""
+        out = []
+        if self.lost:
+            out.append(f"{self.lost} of {self.n_edges} samples missing"
+                       f"{': ' + self.why if self.why else ' (dropped by the daemon: see status telemetry_writer)'}")
+        if self.missed:
+            out.append(f"the loop missed {self.missed} of the {self.n_edges} clock edges of these {self.seconds:g} s "
+                       f"(no sample at them: see status late/missed)")
+        return out
 
 
 # --------------------------------------------------------------------------- the client
@@ -534,27 +590,26 @@ class Client:
         return self._call({"cmd": "record"})
 
     def recording(self, seconds: float) -> Recording:
-        """The next ``seconds`` (s) of telemetry from the daemon's files, as an iterable of chunks (lossless)."""
+        """The next ``seconds`` (s of sample-clock time) of telemetry from the daemon's files, as an iterable of
+        chunks (lossless; :class:`Recording`)."""
         return Recording(self, seconds)
 
     def record(self, seconds: float) -> np.ndarray:
-        """The next ``seconds`` (s) of telemetry: a structured array of the telemetry dtype (``RECORD_DTYPE``).
+        """The next ``seconds`` (s of sample-clock time: ``seconds * sample_rate_hz`` clock edges) of telemetry:
+        a structured array of the telemetry dtype (``RECORD_DTYPE``).
 
-        Fields (``piezo_rt.runtime.layout.FIELDS``): ``k`` (loop sample), ``t_s`` (s, sample clock),
-        ``y_nm``, ``yr_nm``, ``e_nm`` (nm), ``u_v`` (V, the amplifier command), ``sigma_hat``,
-        ``e_hat0..3`` (nm/τ^k), ``flags`` (1 late, 2 clamped, 4 slew-limited, 8 ramp, 16 tripped, 32
-        resumed), ``latency_us`` (µs). Read from the telemetry files the daemon writes (nothing is lost
-        that reached the disk); fewer samples than asked (the daemon stopped, telemetry stopped) come
-        with a warning saying why.
+        Fields (``piezo_rt.runtime.layout.FIELDS``): ``k`` (int64, loop sample), ``t_s`` (float64, s, sample
+        clock), ``y_nm``, ``yr_nm``, ``e_nm`` (nm), ``u_v`` (V, the amplifier command), ``sigma_hat``,
+        ``e_hat0..3`` (nm/τ^k), ``latency_us`` (µs), all float32, and ``flags`` (uint16: 1 late, 2 clamped,
+        4 slew-limited, 8 ramp, 16 tripped, 32 resumed; ``d["flags"] & 16``). Read from the telemetry files
+        the daemon writes (nothing is lost that reached the disk); fewer samples than the window's clock
+        edges (the daemon stopped, telemetry stopped, the loop missed edges) come with a warning saying why.
         """
         rec = self.recording(seconds)
         chunks = list(rec)
         data = np.concatenate(chunks) if chunks else np.empty(0, RECORD_DTYPE)
-        n = rec.k1 - rec.k0
-        if len(data) < n:
-            warnings.warn(f"record: {n - len(data)} of {n} samples missing"
-                          f"{': ' + rec.why if rec.why else ' (dropped by the daemon: see status telemetry_writer)'}",
-                          stacklevel=2)
+        for note in rec.notes():
+            warnings.warn(f"record: {note}", stacklevel=2)
         return data
 
     def stream(self, channels=None, decimate: int = 1, backlog_s: float = 0.0,

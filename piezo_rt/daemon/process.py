@@ -654,8 +654,7 @@ class Daemon:
         tdir = paths.secure_dir(paths.telemetry_dir(d))
         stem = os.path.basename(self.telemetry_path)[:-len(".npy")] if self.telemetry_path else \
             f"{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}"
-        path = str(tdir / f"{stem}-trip-k{k_trip}.npy")
-        write_capture(path, rows, metadata={
+        path = write_capture(str(tdir / f"{stem}-trip-k{k_trip}.npy"), rows, metadata={   # a taken name: a fallback
             "trip": self.trip_reason(), "trip_k": k_trip, "trip_capture_s": d.trip_capture_s,
             "sample_rate_hz": self.cfg.daq.sample_rate_hz, "config_path": self.config_path})
         self.trip_capture = path

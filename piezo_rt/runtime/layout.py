@@ -47,31 +47,32 @@ TB_SIZE = 4
 HIST_BINS = 20001      #: latency histogram: 0 .. 20 ms in 1 µs bins, plus overflow
 MAX_DAQ_ERRORS = 3     #: consecutive I/O errors before the loop gives up on the clocked ramp
 
-# ---- telemetry record: ring data columns (float64) and the fields of a telemetry file's records
-#: Field names, in column order.
-FIELDS = (
-    "k", "t_s", "y_nm", "yr_nm", "e_nm", "u_v", "sigma_hat",
-    "e_hat0", "e_hat1", "e_hat2", "e_hat3", "flags", "latency_us",
+# ---- telemetry record: ring data columns (all float64) and the fields of a telemetry file's records
+#: (name, unit, on-disk type) of each field, in column order. On disk each field has the narrowest type that
+#: keeps its resolution (``docs/telemetry.md``, file format): ``k`` an int64, ``flags`` a uint16 bitmask,
+#: ``t_s`` a float64 (a float32 resolves only 0.24 ms after an hour), the others float32 (100 µm in float32:
+#: 0.008 nm; 10 V: 1 µV; 20 ms of latency: 0.002 µs).
+RECORD_FIELDS = (
+    ("k", "sample", "<i8"),
+    ("t_s", "s", "<f8"),
+    ("y_nm", "nm", "<f4"),
+    ("yr_nm", "nm", "<f4"),
+    ("e_nm", "nm", "<f4"),
+    ("u_v", "V", "<f4"),
+    ("sigma_hat", "model units", "<f4"),
+    ("e_hat0", "model units", "<f4"),
+    ("e_hat1", "model units", "<f4"),
+    ("e_hat2", "model units", "<f4"),
+    ("e_hat3", "model units", "<f4"),
+    ("flags", "bitmask", "<u2"),
+    ("latency_us", "us", "<f4"),
 )
+#: Field names, in column order.
+FIELDS = tuple(name for name, _, _ in RECORD_FIELDS)
 #: Number of fields (columns of the ring's ``data``).
 N_FIELDS = len(FIELDS)
-
 #: Units of each field (written to the JSON sidecar).
-UNITS = {
-    "k": "sample",
-    "t_s": "s",
-    "y_nm": "nm",
-    "yr_nm": "nm",
-    "e_nm": "nm",
-    "u_v": "V",
-    "sigma_hat": "model units",
-    "e_hat0": "model units",
-    "e_hat1": "model units",
-    "e_hat2": "model units",
-    "e_hat3": "model units",
-    "flags": "bitmask",
-    "latency_us": "us",
-}
+UNITS = {name: unit for name, unit, _ in RECORD_FIELDS}
 
 # Column indices, usable as compile-time constants inside numba kernels:
 # ``ring[i, F_U_V] = u``.
@@ -81,4 +82,4 @@ UNITS = {
 # ---- telemetry ring idx: int64 counters
 I_WRITTEN, I_CONSUMED, I_OVERRUNS, I_HIGH_WATER = range(4)
 
-assert [globals()["F_" + n.upper()] for n in FIELDS] == list(range(N_FIELDS)) and set(UNITS) == set(FIELDS)
+assert [globals()["F_" + n.upper()] for n in FIELDS] == list(range(N_FIELDS))

@@ -13,13 +13,12 @@ import json
 import logging
 import os
 import re
-import struct
 
 import numpy as np
 
 from .. import paths
 from ..errors import UsageError
-from .recfile import ITEM_BYTES, RECORD_DTYPE, pread_exact, read_npy_header, read_small, sidecar_path
+from .recfile import LEGACY_DTYPE, RECORD_DTYPE, pread_exact, read_npy_header, read_small, sidecar_path, to_records
 
 
 log = logging.getLogger(__name__)
@@ -62,6 +61,7 @@ def read(path, mmap: bool = False) -> np.ndarray:
     Returns
     -------
     ndarray of RECORD_DTYPE, shape (n,)
+        (of :data:`~piezo_rt.runtime.recfile.LEGACY_DTYPE`, all float64, for a file of an earlier version)
     """
     try:
         return np.load(path, mmap_mode="r" if mmap else None)
@@ -130,7 +130,7 @@ class TelemetryReader:
             raw = pread_exact(fd, 1 << 16, 0)
             shape, dtype, offset = read_npy_header(io.BytesIO(raw))
             self.bytes_read += offset
-            if dtype != RECORD_DTYPE or len(shape) != 1:
+            if dtype not in (RECORD_DTYPE, LEGACY_DTYPE) or len(shape) != 1:
                 raise UsageError(f"{path}: not a piezo-rt telemetry file (dtype {dtype}, shape {shape})")
         except BaseException:
             os.close(fd)
@@ -138,6 +138,7 @@ class TelemetryReader:
         if self._fd >= 0:
             os.close(self._fd)
         self.path, self._fd, self._offset, self._pos = path, fd, offset, 0
+        self._dtype, self._item = dtype, dtype.itemsize        # a legacy file's records are converted when read
 
     def count(self) -> int:
         """Complete records committed in the current file (header read twice alike: the writer may update it)."""
@@ -148,12 +149,14 @@ class TelemetryReader:
             if shape[0] == prev:
                 break
             prev = shape[0]
-        present = max(os.fstat(self._fd).st_size - self._offset, 0) // ITEM_BYTES
+        present = max(os.fstat(self._fd).st_size - self._offset, 0) // self._item
         return min(int(prev), present)
 
     def _k_at(self, i: int) -> float:
-        self.bytes_read += 8
-        return struct.unpack("<d", os.pread(self._fd, 8, self._offset + i * ITEM_BYTES))[0]
+        kt = self._dtype["k"]                             # the first field: int64 (float64 in a legacy file)
+        self.bytes_read += kt.itemsize
+        raw = os.pread(self._fd, kt.itemsize, self._offset + i * self._item)
+        return np.frombuffer(raw, dtype=kt)[0].item()
 
     def _bsearch(self, k) -> None:
         lo, hi = self._pos, self.count()
@@ -219,20 +222,20 @@ class TelemetryReader:
                     self._bsearch(self._min_k)
                 n = self.count() - self._pos
         n = min(max(n, 0), int(max_records))
-        out = np.empty(n, RECORD_DTYPE)
+        out = np.empty(n, self._dtype)
         if n:
             view = memoryview(out).cast("B")
-            got, off = 0, self._offset + self._pos * ITEM_BYTES
+            got, off = 0, self._offset + self._pos * self._item
             while got < len(view):
                 k = os.preadv(self._fd, [view[got:]], off + got)
                 if k <= 0:
                     break
                 got += k
             self.bytes_read += got
-            n = got // ITEM_BYTES
+            n = got // self._item
             self._pos += n
             out = out[:n]
-        return out
+        return out if self._dtype == RECORD_DTYPE else to_records(out)
 
     def close(self) -> None:
         if self._fd >= 0:

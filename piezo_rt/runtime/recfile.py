@@ -15,15 +15,16 @@ import os
 import numpy as np
 
 from .. import paths
-from .layout import FIELDS
+from .layout import FIELDS, RECORD_FIELDS
 
-#: Structured dtype of one on-disk record. Every field is a little-endian float64.
-RECORD_DTYPE = np.dtype([(name, "<f8") for name in FIELDS])
+#: Structured dtype of one on-disk record: the types of :data:`~piezo_rt.runtime.layout.RECORD_FIELDS`
+#: (``k`` int64, ``flags`` uint16, ``t_s`` float64, the others float32; 58 bytes), packed, little-endian.
+RECORD_DTYPE = np.dtype([(name, dtype) for name, _, dtype in RECORD_FIELDS])
+#: The record of files written before: every field a float64 (104 bytes). Read, and retention counts them.
+LEGACY_DTYPE = np.dtype([(name, "<f8") for name in FIELDS])
 
 _SHAPE_WIDTH = 20          # digits of the in-place updatable record count
 _HEADER_ALIGN = 128        # header padded to a multiple of this (npy needs 64)
-
-assert RECORD_DTYPE.itemsize == 8 * len(FIELDS)
 
 #: bytes in a MiB (the unit of ``daemon.telemetry_*_mb``)
 MIB = 1 << 20
@@ -43,10 +44,10 @@ def series_path(first_path, seq: int) -> str:
     return f"{stem}.{seq}.npy"
 
 
-def header_bytes(count: int) -> bytes:
+def header_bytes(count: int, dtype=RECORD_DTYPE) -> bytes:
     """``.npy`` v1.0 header with a fixed-width, in-place updatable count."""
     d = ("{'descr': %r, 'fortran_order': False, 'shape': (%*d,), }"
-         % (RECORD_DTYPE.descr, _SHAPE_WIDTH, count))
+         % (dtype.descr, _SHAPE_WIDTH, count))
     prefix = 10  # magic (6) + version (2) + header length (2)
     total = prefix + len(d) + 1
     total = -(-total // _HEADER_ALIGN) * _HEADER_ALIGN
@@ -69,11 +70,37 @@ def count_field(count: int) -> bytes:
     return b"%*d" % (_SHAPE_WIDTH, count)
 
 
+_WRITER_HEADERS = (HEADER, header_bytes(0, LEGACY_DTYPE))
+
+
 def is_writer_header(raw: bytes) -> bool:
-    """Whether ``raw`` starts with the writer's fixed-width header (any count)."""
-    end = COUNT_OFFSET + _SHAPE_WIDTH
-    return (len(raw) >= HEADER_LEN and raw[:COUNT_OFFSET] == HEADER[:COUNT_OFFSET]
-            and raw[end:HEADER_LEN] == HEADER[end:] and raw[COUNT_OFFSET:end].strip().isdigit())
+    """Whether ``raw`` starts with the writer's fixed-width header (any count; this record or the legacy one)."""
+    for head in _WRITER_HEADERS:
+        at = head.index(b"'shape': (") + len(b"'shape': (")
+        end = at + _SHAPE_WIDTH
+        if (len(raw) >= len(head) and raw[:at] == head[:at] and raw[end:len(head)] == head[end:]
+                and raw[at:end].strip().isdigit()):
+            return True
+    return False
+
+
+def to_records(rows, out=None) -> np.ndarray:
+    """Records of :data:`RECORD_DTYPE` from ring rows (``float64[n, N_FIELDS]``) or records of another dtype.
+
+    ``k`` and ``flags`` hold integers in the ring (exact in a float64); each field is cast to its on-disk
+    type. ``out``: a preallocated record array of at least ``n`` (no allocation); returns ``out[:n]``.
+    """
+    rows = np.asarray(rows)
+    n = len(rows)
+    out = np.empty(n, RECORD_DTYPE) if out is None else out[:n]
+    if rows.dtype.names is None:
+        rows = rows.reshape(n, len(FIELDS))
+        for c, name in enumerate(FIELDS):
+            out[name] = rows[:, c]
+    else:
+        for name in FIELDS:
+            out[name] = rows[name]
+    return out
 
 
 def read_npy_header(f):

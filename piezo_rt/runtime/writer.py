@@ -15,6 +15,7 @@ import errno
 import json
 import logging
 import os
+import secrets
 import stat
 import sys
 import threading
@@ -28,7 +29,7 @@ from ..errors import UsageError
 from .layout import F_K, FIELDS, N_FIELDS, UNITS
 from .recfile import (COUNT_OFFSET, HEADER, HEADER_LEN, ITEM_BYTES, MIB, RECORD_DTYPE, count_field,
                       describe_write_error, header_bytes, is_writer_header, pwrite_all, pwrite_or_raise,
-                      read_small, series_path, sidecar_path, unlink_quietly, write_atomic)
+                      read_small, series_path, sidecar_path, to_records, unlink_quietly, write_atomic)
 from .ring import Ring, ring_copy, ring_release
 
 
@@ -53,7 +54,8 @@ def telemetry_files(directory) -> list:
 
     A file is ours only if it is a regular ``*.npy`` owned by us with one link, starts with the
     writer's fixed-width header, and has a JSON sidecar naming it. Anything else (``daemon.log``,
-    ``record --out`` copies, ``np.save`` files, links) is never counted nor deleted.
+    ``record --out`` copies (their sidecar says ``kind: record``), ``np.save`` files, links) is never
+    counted nor deleted.
 
     Returns
     -------
@@ -76,7 +78,8 @@ def telemetry_files(directory) -> list:
                 continue
             if not is_writer_header(read_small(entry.path, HEADER_LEN)):
                 continue
-            if json.loads(read_small(side)).get("file") != name:
+            meta = json.loads(read_small(side))
+            if meta.get("file") != name or meta.get("kind") == RECORD_KIND:
                 continue
         except (OSError, ValueError, UsageError, AttributeError):
             continue
@@ -170,7 +173,8 @@ class TelemetryWriter:
         self.stops, self.last_stop = 0, None
         self._metadata = metadata if metadata is not None else {}
         self._sample_rate_hz = sample_rate_hz
-        self._buf = np.empty((ring.capacity, N_FIELDS), dtype=np.float64)
+        self._buf = np.empty((ring.capacity, N_FIELDS), dtype=np.float64)   # ring rows
+        self._rec = np.empty(ring.capacity, RECORD_DTYPE)                  # the same as file records
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -202,23 +206,10 @@ class TelemetryWriter:
     # -- files -------------------------------------------------------------
 
     def _sidecar_data(self, path: str, seq: int) -> bytes:
-        side = {
-            "format": "npy-1.0 structured array; header count updated in place "
-                      "after each flush; bytes beyond it are an unfinished flush",
-            "writer": "piezo_rt.runtime.writer",
-            "file": os.path.basename(path),
-            "series": os.path.basename(series_path(self.first_path, 1))[:-len(".1.npy")],
-            "sequence": seq,
-            "fields": list(FIELDS),
-            "dtype": RECORD_DTYPE.descr,
-            "units": UNITS,
-            "flag_bits": FLAG_NAMES,
-            "sample_rate_hz": self._sample_rate_hz,
-            "created_unix_s": time.time(),
-            "pid": os.getpid(),
-            "metadata": self._metadata,
-        }
-        return (json.dumps(side, indent=2, sort_keys=False, default=str) + "\n").encode("utf-8")
+        return sidecar_bytes(path, "telemetry", "npy-1.0 structured array; header count updated in place after each "
+                             "flush; bytes beyond it are an unfinished flush", "piezo_rt.runtime.writer",
+                             self._metadata, series=os.path.basename(series_path(self.first_path, 1))[:-len(".1.npy")],
+                             sequence=seq, sample_rate_hz=self._sample_rate_hz)
 
     def _start_file(self, next_k, overwrite: bool = False) -> bool:
         """Open the next file of the series (retention first); on failure stop writing. Returns success."""
@@ -519,7 +510,7 @@ class TelemetryWriter:
     def _commit(self, i: int, n: int) -> int:
         """Write ``_buf[i:i+n]``, then the header count of the whole records written; returns that count."""
         offset = HEADER_LEN + self._file_records * ITEM_BYTES
-        written, err = pwrite_all(self._fd, self._buf[i:i + n], offset)       # 1. data
+        written, err = pwrite_all(self._fd, to_records(self._buf[i:i + n], self._rec), offset)   # 1. data
         complete = written // ITEM_BYTES
         if complete:
             try:
@@ -558,42 +549,79 @@ def _mib(n) -> str:
 
 
 
-def write_capture(path, rows, metadata=None) -> int:
-    """Write records (``float64[n, N_FIELDS]`` ring rows or :data:`RECORD_DTYPE`) as a telemetry file of its own.
+#: ``kind`` in the sidecar of a ``record --out`` file: the user's, never counted nor deleted by retention
+RECORD_KIND = "record"
+
+
+def sidecar_bytes(path, kind: str, fmt: str, writer: str, metadata=None, **extra) -> bytes:
+    """The JSON sidecar of a file of records: its name, the fields, their dtype and units, the flag bits.
+
+    ``kind``: ``telemetry`` (the writer's series), ``trip capture`` or :data:`RECORD_KIND`; ``extra`` keys
+    follow the common ones, then ``metadata`` (the caller's, JSON-serialisable).
+    """
+    side = {"format": fmt, "writer": writer, "kind": kind, "file": os.path.basename(os.fspath(path)), **extra,
+            "fields": list(FIELDS), "dtype": RECORD_DTYPE.descr, "units": UNITS, "flag_bits": FLAG_NAMES,
+            "created_unix_s": time.time(), "pid": os.getpid(), "metadata": metadata or {}}
+    return (json.dumps(side, indent=2, default=str) + "\n").encode("utf-8")
+
+
+def _fallback_names(path: str):
+    """``path``, then ``<stem>-<8 random hex>.npy`` names: a name planted in advance cannot take a file's place."""
+    yield path
+    stem = path[:-4] if path.endswith(".npy") else path
+    for _ in range(8):
+        yield f"{stem}-{secrets.token_hex(4)}.npy"
+
+
+def write_capture(path, rows, metadata=None) -> str:
+    """Write records (``float64[n, N_FIELDS]`` ring rows or records) as a telemetry file of its own; returns its path.
 
     The file is the writer's format (``np.load`` reads it), created exclusively with
-    :func:`piezo_rt.paths.open_file` (0640, no symlink), with a JSON sidecar naming it: it counts as
-    piezo-rt telemetry for ``daemon.telemetry_max_total_mb`` (retention may delete it, oldest first).
-    Used for the trip capture (``daemon.trip_capture_s``). Returns the records written; raises ``OSError``
-    or :class:`~piezo_rt.errors.UsageError`.
+    :func:`piezo_rt.paths.open_file` (``O_EXCL``, ``O_NOFOLLOW``, 0640), with a JSON sidecar naming it: it
+    counts as piezo-rt telemetry for ``daemon.telemetry_max_total_mb`` (retention may delete it, oldest
+    first). A name already taken (a file, a symbolic link, a directory at the file's or its sidecar's
+    name, planted in advance or not) is never written through nor replaced: the file gets a fallback
+    name ``<stem>-<random>.npy`` instead, which is returned. Used for the trip capture
+    (``daemon.trip_capture_s``). Raises ``OSError`` or :class:`~piezo_rt.errors.UsageError`.
     """
-    path = os.fspath(path)
-    rows = np.ascontiguousarray(rows)
-    if rows.dtype.names is None:
-        rows = np.ascontiguousarray(rows, dtype=np.float64).reshape(-1, N_FIELDS).view(RECORD_DTYPE).reshape(-1)
-    rows = np.ascontiguousarray(rows, dtype=RECORD_DTYPE)
-    side = {"format": "npy-1.0 structured array (complete)", "writer": "piezo_rt.runtime.writer.write_capture",
-            "file": os.path.basename(path), "fields": list(FIELDS), "dtype": RECORD_DTYPE.descr, "units": UNITS,
-            "flag_bits": FLAG_NAMES, "created_unix_s": time.time(), "pid": os.getpid(), "metadata": metadata or {}}
-    fd = paths.open_file(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL)
-    try:
-        pwrite_or_raise(fd, header_bytes(len(rows)), 0)
-        pwrite_or_raise(fd, rows, HEADER_LEN)
-        os.fsync(fd)
-        write_atomic(sidecar_path(path), (json.dumps(side, indent=2, default=str) + "\n").encode("utf-8"))
-    except BaseException:
+    rows = to_records(rows)
+    err = None
+    for name in _fallback_names(os.fspath(path)):
+        if os.path.lexists(sidecar_path(name)):
+            err = FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), sidecar_path(name))
+            continue
+        try:
+            fd = paths.open_file(name, os.O_WRONLY | os.O_CREAT | os.O_EXCL)
+        except FileExistsError as exc:                 # a planted name: the next one
+            err = exc
+            continue
+        try:
+            pwrite_or_raise(fd, header_bytes(len(rows)), 0)
+            pwrite_or_raise(fd, rows, HEADER_LEN)
+            os.fsync(fd)
+            write_atomic(sidecar_path(name), sidecar_bytes(name, "trip capture", "npy-1.0 structured array "
+                                                           "(complete)", "piezo_rt.runtime.writer.write_capture",
+                                                           metadata))
+        except OSError as exc:                         # e.g. a directory planted at the sidecar's name
+            os.close(fd)
+            unlink_quietly(name)
+            err = exc
+            continue
+        except BaseException:
+            os.close(fd)
+            unlink_quietly(name)
+            raise
         os.close(fd)
-        unlink_quietly(path)
-        raise
-    os.close(fd)
-    return len(rows)
+        return name
+    raise err
 
 
 class RecordFile:
     """A ``.npy`` of :data:`RECORD_DTYPE` written as records come, put in place at the end (``record --out``).
 
     A hidden temporary file is created at once in ``directory`` (0640, :func:`piezo_rt.paths.open_file`),
-    so an unwritable destination fails before anything waits; :meth:`commit` renames it onto the target.
+    so an unwritable destination fails before anything waits; :meth:`commit` puts it at the target with
+    a JSON sidecar ``<target>.json`` (``kind: record``: retention never counts nor deletes it).
 
     Parameters
     ----------
@@ -612,18 +640,40 @@ class RecordFile:
             raise
 
     def append(self, rows) -> None:
-        """Append structured records (raises ``OSError`` on a write error)."""
-        rows = np.ascontiguousarray(rows, dtype=RECORD_DTYPE)
+        """Append records (raises ``OSError`` on a write error)."""
+        rows = rows if getattr(rows, "dtype", None) == RECORD_DTYPE else to_records(rows)
         if len(rows):
             pwrite_or_raise(self._fd, rows, HEADER_LEN + self.count * ITEM_BYTES)
             self.count += len(rows)
 
-    def commit(self, target) -> None:
-        """Write the count, close, and rename onto ``target``."""
+    def commit(self, target, force: bool = False, metadata=None) -> None:
+        """Write the count, fsync, close, and put the file at ``target``, then its sidecar.
+
+        Without ``force`` an existing ``target`` (or its sidecar) is never replaced: ``FileExistsError``
+        (the file is linked, which fails on any existing name, then the temporary name removed).
+        """
+        target = os.fspath(target)
+        side = sidecar_bytes(target, RECORD_KIND, "npy-1.0 structured array (complete)",
+                             "piezo_rt.runtime.writer.RecordFile", metadata, records=self.count)
+        if not force and os.path.lexists(sidecar_path(target)):
+            raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), sidecar_path(target))
         pwrite_or_raise(self._fd, count_field(self.count), COUNT_OFFSET)
+        os.fsync(self._fd)
         os.close(self._fd)
         self._fd = -1
-        os.replace(self.tmp, os.fspath(target))
+        if force:
+            os.replace(self.tmp, target)
+        else:
+            try:
+                os.link(self.tmp, target, follow_symlinks=False)   # EEXIST on any name there, a symlink too
+            except FileExistsError:
+                raise
+            except OSError:                            # no hard links (vfat, some network file systems)
+                if os.path.lexists(target):
+                    raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), target) from None
+                os.rename(self.tmp, target)
+            unlink_quietly(self.tmp)
+        write_atomic(sidecar_path(target), side)
 
     def discard(self) -> None:
         """Close and delete the temporary file."""
