@@ -590,12 +590,12 @@ class Client:
         return self._call({"cmd": "record"})
 
     def recording(self, seconds: float) -> Recording:
-        """The next ``seconds`` (s of sample-clock time) of telemetry from the daemon's files, as an iterable of
+        """The next ``seconds`` (s) of sample-clock time of telemetry from the daemon's files, as an iterable of
         chunks (lossless; :class:`Recording`)."""
         return Recording(self, seconds)
 
     def record(self, seconds: float) -> np.ndarray:
-        """The next ``seconds`` (s of sample-clock time: ``seconds * sample_rate_hz`` clock edges) of telemetry:
+        """The next ``seconds`` (s) of sample-clock time (``seconds * sample_rate_hz`` clock edges) of telemetry:
         a structured array of the telemetry dtype (``RECORD_DTYPE``).
 
         Fields (``piezo_rt.runtime.layout.FIELDS``): ``k`` (int64, loop sample), ``t_s`` (float64, s, sample
