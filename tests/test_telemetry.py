@@ -1021,3 +1021,43 @@ def test_files_of_the_float64_record_are_still_read_and_retained(tmp_path):
     np.testing.assert_array_equal(got["y_nm"], 0.5 * np.arange(123, n))
     assert RD.read(path).dtype == RF.LEGACY_DTYPE
 
+
+
+def _trigger_args(out, force=False):
+    import argparse
+    return argparse.Namespace(out=str(out), trigger="e_nm>50", pre=0.01, post=0.01, timeout=None, force=force,
+                              seconds=1.0, socket="/nonexistent.sock", config=None)
+
+
+def test_record_trigger_writes_a_sidecar_takes_a_free_name_and_leaves_nothing_when_interrupted(tmp_path, monkeypatch,
+                                                                                               capsys):
+    from piezo_rt.cli import daemon as cd
+    from piezo_rt.daemon.client import Capture
+    data = np.zeros(21, RECORD_DTYPE)
+    data["k"] = np.arange(490, 511)
+    data["e_nm"][10:] = 60.0
+
+    class Fake:
+        interrupt = False
+
+        def capture(self, trigger, pre_s, post_s, timeout_s):
+            if self.interrupt:
+                raise KeyboardInterrupt
+            return Capture(data=data, trigger_k=500, trigger=trigger, pre_s=pre_s, post_s=post_s, lost_samples=0,
+                           complete=True)
+
+    fake = Fake()
+    monkeypatch.setattr(cd, "_client", lambda args: fake)
+    out = tmp_path / "caps"
+    out.mkdir()
+    (out / "capture-k500.npy").write_bytes(b"an earlier capture")         # taken: the next free name
+    assert cd.cmd_record(_trigger_args(out)) == 0
+    got = np.load(out / "capture-k500-2.npy")
+    assert list(got["k"]) == list(range(490, 511)) and (out / "capture-k500.npy").read_bytes() == b"an earlier capture"
+    side = json.loads((out / "capture-k500-2.npy.json").read_text())
+    assert side["kind"] == "record" and side["metadata"]["trigger"] == "e_nm>50" and side["metadata"]["trigger_k"] == 500
+    assert f"to {out / 'capture-k500-2.npy'}" in capsys.readouterr().out
+    fake.interrupt = True                                                    # Ctrl-C while waiting for the event
+    assert cd.cmd_record(_trigger_args(tmp_path / "ev.npy")) == 130
+    assert "before the event: nothing written" in capsys.readouterr().err
+    assert not (tmp_path / "ev.npy").exists() and not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]

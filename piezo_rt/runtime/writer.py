@@ -650,17 +650,19 @@ class RecordFile:
         """Write the count, fsync, close, and put the file at ``target``, then its sidecar.
 
         Without ``force`` an existing ``target`` (or its sidecar) is never replaced: ``FileExistsError``
-        (the file is linked, which fails on any existing name, then the temporary name removed).
+        (the file is linked, which fails on any existing name, then the temporary name removed); the
+        records stay in the temporary file, and ``commit`` may be called again with another name.
         """
         target = os.fspath(target)
         side = sidecar_bytes(target, RECORD_KIND, "npy-1.0 structured array (complete)",
                              "piezo_rt.runtime.writer.RecordFile", metadata, records=self.count)
         if not force and os.path.lexists(sidecar_path(target)):
             raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), sidecar_path(target))
-        pwrite_or_raise(self._fd, count_field(self.count), COUNT_OFFSET)
-        os.fsync(self._fd)
-        os.close(self._fd)
-        self._fd = -1
+        if self._fd >= 0:                              # once: a commit refused by a taken name can be repeated
+            pwrite_or_raise(self._fd, count_field(self.count), COUNT_OFFSET)
+            os.fsync(self._fd)
+            os.close(self._fd)
+            self._fd = -1
         if force:
             os.replace(self.tmp, target)
         else:
