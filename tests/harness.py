@@ -21,7 +21,7 @@ import yaml
 from piezo_rt import config as C
 from piezo_rt.runtime import telemetry as tl
 from piezo_rt.control.layout import FLAG_RAMP
-from piezo_rt.daemon.ipc import request
+from piezo_rt.daemon.connection import request
 
 REPO = Path(__file__).resolve().parent.parent
 SIM_YAML = REPO / "configs" / "sim.yaml"

@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.daemon.ipc: line-based JSON over a Unix socket."""
+"""Tests of the control socket (piezo_rt.daemon.framing, server, peer, connection): line-based JSON over a Unix socket."""
 
 import json
 import os
@@ -14,11 +14,12 @@ import tracemalloc
 
 import pytest
 
-from piezo_rt.daemon import ipc as control
-from piezo_rt.daemon.ipc import (
-    MAX_LINE, RequestError, ControlServer, DaemonNotRunning, PeerCred,
-    peer_allowed, request,
-)
+from piezo_rt.daemon import connection, framing, peer
+from piezo_rt.daemon import server as control_server
+from piezo_rt.daemon.connection import DaemonNotRunning, request
+from piezo_rt.daemon.framing import MAX_LINE, RequestError
+from piezo_rt.daemon.peer import PeerCred, peer_allowed
+from piezo_rt.daemon.server import ControlServer
 from piezo_rt.errors import ConfigError, UsageError
 
 
@@ -241,13 +242,13 @@ def test_real_peer_credentials(server):
     srv, _ = server
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.connect(srv.path)
-        cred = control.get_peer_cred(s)       # our peer is the server (us)
+        cred = peer.get_peer_cred(s)       # our peer is the server (us)
     assert cred.pid == os.getpid() and cred.uid == os.getuid() and cred.gid == os.getgid()
 
 
 def test_refused_peer_gets_error_and_handler_not_called(server, monkeypatch):
     srv, rec = server
-    monkeypatch.setattr(control, "get_peer_cred",
+    monkeypatch.setattr(control_server, "get_peer_cred",
                         lambda sock: PeerCred(4242, 1234, 1234, (1234,)))
     (reply,) = _raw(srv.path, b'{"cmd":"echo"}\n')
     assert reply == {"ok": False, "error": "permission denied: uid 1234 not allowed"}
@@ -353,7 +354,7 @@ def test_idle_connections_cost_no_thread(sockdir):
             assert json.loads(reply)["ok"] is True
             assert threading.active_count() == before
             srv.handler.calls.clear()              # (the recorder keeps the requests, not the server)
-            only_ipc = [tracemalloc.Filter(True, control.__file__, all_frames=True)]
+            only_ipc = [tracemalloc.Filter(True, m.__file__, all_frames=True) for m in (control_server, framing)]
 
             def grown():
                 return sum(d.size_diff for d in tracemalloc.take_snapshot().filter_traces(only_ipc).compare_to(
@@ -479,7 +480,7 @@ class Slow(Recorder):
         if req["cmd"] in ("wait", "block"):
             self.calls.append(req)
         if req["cmd"] == "wait":
-            return control.Deferred(lambda: {"waited": self.release.wait(POLL_S)})
+            return control_server.Deferred(lambda: {"waited": self.release.wait(POLL_S)})
         if req["cmd"] == "block":
             self.release.wait(POLL_S)
             return {"blocked": True}
@@ -543,7 +544,7 @@ def test_full_backlog_is_a_clear_client_error(sockdir):
             except BlockingIOError:
                 break
             assert len(fillers) < 1000
-        with pytest.raises(control.SocketBusy, match="listen backlog stayed full"):
+        with pytest.raises(connection.SocketBusy, match="listen backlog stayed full"):
             request(path, {"cmd": "status"}, timeout_s=POLL_S)
         p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "status", "--socket", path],
                            capture_output=True, text=True, timeout=120)
@@ -562,7 +563,7 @@ def test_client_refuses_a_socket_served_by_an_untrusted_uid(sockdir):
     os.chown(sockdir, NOBODY, NOBODY)               # the other user's directory
     path = os.path.join(sockdir, "fake.sock")
     with fake_daemon(path) as received:
-        with pytest.raises(control.UntrustedDaemon, match="served by uid 65534"):
+        with pytest.raises(connection.UntrustedDaemon, match="served by uid 65534"):
             request(path, {"cmd": "stop"})
         for cmd in ("stop", "status"):
             p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", cmd, "--socket", path],
@@ -609,10 +610,10 @@ def test_socket_group_we_may_not_use_is_a_clear_error(sockdir):
 
 
 def test_resolve_names():
-    assert control.resolve_users(["root"]) == (0,)
-    assert control.resolve_groups(["root"]) == (0,)
+    assert peer.resolve_users(["root"]) == (0,)
+    assert peer.resolve_groups(["root"]) == (0,)
     with pytest.raises(ConfigError, match=r"^daemon\.allowed_groups\[1\]: 'no-such-grp' .*no such group"):
-        control.resolve_groups(["root", "no-such-grp"])
+        peer.resolve_groups(["root", "no-such-grp"])
     with pytest.raises(ConfigError, match=r"^daemon\.allowed_users\[0\]: 'no-such-usr'"):
-        control.resolve_users(["no-such-usr"])
-    assert control.resolve_users(["no-such-usr", "root"], strict=False) == (0,)
+        peer.resolve_users(["no-such-usr"])
+    assert peer.resolve_users(["no-such-usr", "root"], strict=False) == (0,)

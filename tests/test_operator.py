@@ -24,7 +24,7 @@ import pytest
 import piezo_rt
 from piezo_rt import config as C
 from piezo_rt.daemon.client import Capture, Client, NoEvent, Status, Summary
-from piezo_rt.daemon.ipc import RequestError
+from piezo_rt.daemon.framing import RequestError
 from piezo_rt.errors import EXIT_USAGE
 from piezo_rt.runtime import telemetry as tl
 
@@ -318,7 +318,7 @@ def test_a_start_file_is_checked_like_an_upload(make_cfg, tmp_path):
 
 def test_set_reference_file_without_samples_is_refused(make_cfg, daemons):
     """A raw request naming a file: the daemon reads no files for a client (it may be root)."""
-    from piezo_rt.daemon.ipc import request
+    from piezo_rt.daemon.connection import request
     cfg = make_cfg("nofile", **realtime_overrides())
     sock, _ = daemons.start(cfg)
     rep = request(sock, {"cmd": "set", "values": {"reference.file": "/etc/shadow", "reference.file_rate_hz": 10}})
@@ -352,7 +352,7 @@ def test_help_documents_every_method_with_units():
 
 
 def test_client_without_a_daemon_is_a_one_line_error(tmp_path):
-    from piezo_rt.daemon.ipc import DaemonNotRunning
+    from piezo_rt.daemon.connection import DaemonNotRunning
     with pytest.raises(DaemonNotRunning):
         Client(socket=tmp_path / "none.sock").status()
     p = cli("status", "--socket", tmp_path / "none.sock")

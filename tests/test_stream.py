@@ -11,7 +11,8 @@ import time
 import numpy as np
 import pytest
 
-from piezo_rt.daemon import ipc
+from piezo_rt.daemon import connection, server
+from piezo_rt.daemon.framing import RequestError, refusal
 from piezo_rt.daemon.client import Stream, Trigger
 from piezo_rt.daemon.stream import FLAG_END, HEADER_FIELDS, MAGIC, StreamHub
 from piezo_rt.errors import UsageError
@@ -42,7 +43,7 @@ class Rig:
     def __init__(self, path, capacity=4096, max_blocks=8, max_clients=16, idle_timeout_s=10.0):
         self.ring = tl.Ring(capacity)
         self.hub = StreamHub(self.ring, RATE, block_s=0.01, max_blocks=max_blocks)
-        self.server = ipc.ControlServer(path, self.handle, max_clients=max_clients,
+        self.server = server.ControlServer(path, self.handle, max_clients=max_clients,
                                         idle_timeout_s=idle_timeout_s).start()
         self.path = path
 
@@ -50,15 +51,15 @@ class Rig:
         if req["cmd"] == "stream":
             sub, reply = self.hub.subscribe(req.get("channels"), req.get("decimate", 1), req.get("backlog_s", 0.0),
                                             req.get("queue_blocks"))
-            return ipc.Subscribe(reply, sub)
+            return server.Subscribe(reply, sub)
         return {"pong": True}
 
     def stream(self, **req):
-        conn = ipc.Connection(self.path, 10.0)
+        conn = connection.Connection(self.path, 10.0)
         reply = conn.call({"cmd": "stream", **req}, timeout_s=10.0)
         if not reply["ok"]:
             conn.close()
-            raise ipc.refusal(reply)
+            raise refusal(reply)
         return Stream(conn, reply["stream"])
 
     def close(self):
@@ -177,9 +178,9 @@ def test_subscriptions_count_as_clients_and_are_never_idle_closed(rig):
     s1 = r.stream(channels=["y_nm"])
     s2 = r.stream(channels=["y_nm"])
     _wait(lambda: r.server.subscribers == 2, "two subscribers")
-    with pytest.raises(ipc.RequestError, match="too many clients"):
+    with pytest.raises(RequestError, match="too many clients"):
         r.stream(channels=["y_nm"])                      # refused
-    reply = ipc.request(r.path, {"cmd": "ping"}, timeout_s=10.0)
+    reply = connection.request(r.path, {"cmd": "ping"}, timeout_s=10.0)
     assert reply["ok"] is False and "too many clients" in reply["error"]
     time.sleep(0.6)                                      # > idle_timeout_s: a request connection would be closed
     _push(r.ring, 0, 10)
@@ -188,7 +189,7 @@ def test_subscriptions_count_as_clients_and_are_never_idle_closed(rig):
     s1.close()                                           # EOF unsubscribes: its place is free again
     _wait(lambda: r.server.clients == 1, "the closed subscription to go")
     _wait(lambda: r.hub.subscribers == 1, "the hub to drop it")
-    assert ipc.request(r.path, {"cmd": "ping"}, timeout_s=10.0)["pong"] is True
+    assert connection.request(r.path, {"cmd": "ping"}, timeout_s=10.0)["pong"] is True
     s2.close()
 
 
@@ -200,7 +201,7 @@ def test_stop_ends_every_stream_after_its_last_records(rig):
     b = s.read(timeout_s=TIMEOUT_S)
     assert len(b) == 30
     assert s.read(timeout_s=TIMEOUT_S) is None and s.ended and s.header["flags"] & FLAG_END
-    with pytest.raises(ipc.RequestError, match="stopping"):
+    with pytest.raises(RequestError, match="stopping"):
         r.stream(channels=["y_nm"])
 
 
@@ -209,7 +210,7 @@ def test_stop_ends_every_stream_after_its_last_records(rig):
                                       ({"queue_blocks": 9}, "queue_blocks")])
 def test_bad_stream_requests_are_refused_with_the_key(rig, req, key):
     r = rig()
-    reply = ipc.request(r.path, {"cmd": "stream", **req}, timeout_s=10.0)
+    reply = connection.request(r.path, {"cmd": "stream", **req}, timeout_s=10.0)
     assert reply["ok"] is False and reply["key"] == key and reply["allowed"], reply
     assert r.server.subscribers == 0
 

@@ -765,8 +765,8 @@ class _FakeDaemon:
             self.w.flush()
 
     def __call__(self, path, obj, timeout_s=10.0, **kw):
-        """``piezo_rt.daemon.ipc.request``."""
-        from piezo_rt.daemon.ipc import DaemonNotRunning
+        """``piezo_rt.daemon.connection.request``."""
+        from piezo_rt.daemon.connection import DaemonNotRunning
         self.requests.append(obj["cmd"])
         if obj["cmd"] == "record":
             self.record_path = self.w.path
@@ -789,8 +789,8 @@ def _record_args(out, seconds=2.0):
 
 def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypatch):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
-    monkeypatch.setattr(ipc, "request", lambda *a, **k: pytest.fail("--out must be checked first"))
+    from piezo_rt.daemon import connection
+    monkeypatch.setattr(connection, "request", lambda *a, **k: pytest.fail("--out must be checked first"))
     with pytest.raises(UsageError, match="no such directory"):
         cd.cmd_record(_record_args(tmp_path / "missing" / "x.npy"))
     with pytest.raises(UsageError, match="no such directory"):
@@ -816,10 +816,10 @@ def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypa
 
 def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch, capsys):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
+    from piezo_rt.daemon import connection
     (tmp_path / "tel").mkdir()
     fake = _FakeDaemon(tmp_path)
-    monkeypatch.setattr(ipc, "request", fake)
+    monkeypatch.setattr(connection, "request", fake)
     monkeypatch.setattr(cd.time, "sleep", lambda s: None)
     monkeypatch.setattr(np, "load", lambda *a, **k: pytest.fail("np.load of a telemetry file"))
     readers = []
@@ -852,10 +852,10 @@ def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch,
 
 def test_record_when_the_daemon_stops_early_writes_what_there_is(tmp_path, monkeypatch, capsys):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
+    from piezo_rt.daemon import connection
     (tmp_path / "tel").mkdir()
     fake = _FakeDaemon(tmp_path, stop_after_polls=3)
-    monkeypatch.setattr(ipc, "request", fake)
+    monkeypatch.setattr(connection, "request", fake)
     monkeypatch.setattr(cd.time, "sleep", lambda s: None)
     assert cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=5.0)) == 0
     d = np.load(tmp_path / "x.npy")

@@ -13,10 +13,10 @@ stream (``docs/stream.md``), triggered captures and trajectories uploaded at run
 
 The client finds the daemon as the CLI does (the config's ``daemon.socket_path``, else the
 default runtime directory) and believes it only if its ``SO_PEERCRED`` uid is root, ours or
-the config's ``daemon.allowed_uids``/``allowed_users`` (:func:`piezo_rt.daemon.ipc.daemon_trusted`).
+the config's ``daemon.allowed_uids``/``allowed_users`` (:func:`piezo_rt.daemon.peer.daemon_trusted`).
 Every error is a :class:`piezo_rt.errors.PiezoRtError`: a refused request is a
-:class:`piezo_rt.daemon.ipc.RequestError` carrying ``key`` and ``allowed``; no daemon, an
-untrusted one or no reply are :class:`piezo_rt.daemon.ipc.ClientError` subclasses.
+:class:`piezo_rt.daemon.framing.RequestError` carrying ``key`` and ``allowed``; no daemon, an
+untrusted one or no reply are :class:`piezo_rt.daemon.connection.ClientError` subclasses.
 """
 
 from __future__ import annotations
@@ -38,7 +38,9 @@ import numpy as np
 from ..control.layout import FLAG_LATE, FLAG_TRIP
 from ..errors import ConfigError, UsageError
 from ..runtime import telemetry as tl
-from . import ipc
+from . import connection
+from .framing import RequestError, refusal
+from .peer import resolve_users
 from .stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, VERSION
 
 __all__ = ["Client", "Status", "Summary", "Capture", "Stream", "Recording", "Trigger", "NoEvent", "trusted_uids"]
@@ -50,7 +52,7 @@ class NoEvent(UsageError):
 
 def trusted_uids(daemon_cfg) -> tuple:
     """Uids whose daemon we believe besides root and ourselves: ``daemon.allowed_uids`` and ``allowed_users``."""
-    return tuple(int(u) for u in daemon_cfg.allowed_uids) + ipc.resolve_users(daemon_cfg.allowed_users, strict=False)
+    return tuple(int(u) for u in daemon_cfg.allowed_uids) + resolve_users(daemon_cfg.allowed_users, strict=False)
 
 
 # --------------------------------------------------------------------------- replies as objects
@@ -242,7 +244,7 @@ class Stream:
     blocks), ``queue_blocks``, ``blocks`` (received), ``samples`` (received).
     """
 
-    def __init__(self, conn: ipc.Connection, info: dict):
+    def __init__(self, conn: connection.Connection, info: dict):
         self._conn = conn
         self.fields = tuple(info["fields"])
         self.dtype = np.dtype([(f, "<f8") for f in self.fields])
@@ -271,7 +273,7 @@ class Stream:
         if h["magic"] != MAGIC or h["version"] != VERSION or h["header_bytes"] != HEADER.size or \
                 h["n_fields"] != len(self.fields) or h["payload_bytes"] != h["count"] * 8 * len(self.fields):
             self.close()
-            raise ipc.NoReply(f"the piezo-rt daemon on {self._conn.path} sent a stream block this client cannot read "
+            raise connection.NoReply(f"the piezo-rt daemon on {self._conn.path} sent a stream block this client cannot read "
                               f"(magic {h['magic']!r}, version {h['version']})")
         payload = self._conn.read_exact(h["payload_bytes"], t) if h["payload_bytes"] else b""
         if payload is None:
@@ -416,23 +418,23 @@ class Client:
 
     # -- plumbing -------------------------------------------------------------
     def _call(self, obj: dict, timeout_s: Optional[float] = None) -> dict:
-        reply = ipc.request(self.socket_path, obj, timeout_s=timeout_s or self.timeout_s,
+        reply = connection.request(self.socket_path, obj, timeout_s=timeout_s or self.timeout_s,
                             trusted_uids=self.trusted_uids)
         if not reply.get("ok", False):
-            raise ipc.refusal(reply)
+            raise refusal(reply)
         return reply
 
-    def _connect(self, timeout_s: Optional[float] = None) -> ipc.Connection:
-        return ipc.Connection(self.socket_path, timeout_s or self.timeout_s, self.trusted_uids)
+    def _connect(self, timeout_s: Optional[float] = None) -> connection.Connection:
+        return connection.Connection(self.socket_path, timeout_s or self.timeout_s, self.trusted_uids)
 
     def _poll_status(self) -> Optional[dict]:
         """The status reply; None once the daemon is gone; {} for a failed or refused request (try again)."""
         try:
-            reply = ipc.request(self.socket_path, {"cmd": "status"}, timeout_s=self.timeout_s,
+            reply = connection.request(self.socket_path, {"cmd": "status"}, timeout_s=self.timeout_s,
                                 trusted_uids=self.trusted_uids)
-        except (ipc.DaemonNotRunning, ConnectionError):
+        except (connection.DaemonNotRunning, ConnectionError):
             return None
-        except (OSError, ValueError, ipc.ClientError):
+        except (OSError, ValueError, connection.ClientError):
             return {}
         return reply if reply.get("ok") else {}
 
@@ -440,7 +442,7 @@ class Client:
     def status(self) -> Status:
         """The daemon's state, counters and figures now: a :class:`Status` (the fields of ``status --json``).
 
-        Raises :class:`~piezo_rt.daemon.ipc.DaemonNotRunning` if no daemon listens on the socket.
+        Raises :class:`~piezo_rt.daemon.connection.DaemonNotRunning` if no daemon listens on the socket.
         """
         return Status.from_reply(self._call({"cmd": "status"}))
 
@@ -457,7 +459,7 @@ class Client:
         :meth:`load_trajectory` does.
 
         Returns the daemon's reply: ``applied`` (the values), ``sample`` (the loop sample by which they
-        applied), ``trajectory`` (when one plays). Raises :class:`~piezo_rt.daemon.ipc.RequestError` with
+        applied), ``trajectory`` (when one plays). Raises :class:`~piezo_rt.daemon.framing.RequestError` with
         ``key`` and ``allowed`` (e.g. ``"must be in [0, 20] (V)"``); nothing changes then.
         """
         values = dict(changes or {})
@@ -470,7 +472,7 @@ class Client:
             try:
                 samples = ref.read_samples(path)
             except ConfigError as exc:
-                raise ipc.RequestError(str(exc), key="reference.file", allowed="a file of one number per line") from None
+                raise RequestError(str(exc), key="reference.file", allowed="a file of one number per line") from None
             return self._set_trajectory(samples, {**values, "reference.file": os.fspath(path)})
         return self._call({"cmd": "set", "values": values}, timeout_s=max(self.timeout_s, 10.0))
 
@@ -488,7 +490,7 @@ class Client:
         ``state`` transition or playing, ``index``). ``changes``: other settable keys applied with it
         (dotted keys via ``**{...}``, or ``__`` for ``.``).
 
-        Returns the daemon's reply (as :meth:`set`); raises :class:`~piezo_rt.daemon.ipc.RequestError`.
+        Returns the daemon's reply (as :meth:`set`); raises :class:`~piezo_rt.daemon.framing.RequestError`.
         """
         samples = np.ascontiguousarray(samples_nm, dtype="<f8").reshape(-1)
         values = {k.replace("__", "."): v for k, v in changes.items()}
@@ -499,7 +501,7 @@ class Client:
     def _set_trajectory(self, samples, values: dict) -> dict:
         samples = np.ascontiguousarray(samples, dtype="<f8").reshape(-1)
         if not len(samples):
-            raise ipc.RequestError("reference.file: the trajectory has no samples", key="reference.file",
+            raise RequestError("reference.file: the trajectory has no samples", key="reference.file",
                                    allowed="at least one sample")
         with self._connect() as conn:
             begin = self._upload_call(conn, {"cmd": "trajectory", "op": "begin", "samples": int(len(samples))})
@@ -510,15 +512,15 @@ class Client:
             return self._upload_call(conn, {"cmd": "set", "values": values, "trajectory": uid},
                                      timeout_s=max(self.timeout_s, 10.0))
 
-    def _upload_call(self, conn: ipc.Connection, obj: dict, timeout_s: Optional[float] = None) -> dict:
+    def _upload_call(self, conn: connection.Connection, obj: dict, timeout_s: Optional[float] = None) -> dict:
         for _ in range(200):
             reply = conn.call(obj, timeout_s=timeout_s or self.timeout_s)
             if reply.get("ok"):
                 return reply
             if not str(reply.get("error", "")).startswith("too many requests"):
-                raise ipc.refusal(reply)
+                raise refusal(reply)
             time.sleep(0.05)                # the connection's request rate (daemon.max_requests_per_s)
-        raise ipc.refusal(reply)
+        raise refusal(reply)
 
     def stop(self, timeout_s: float = 60.0) -> Summary:
         """Stop the daemon: it ramps the output to 0 V, flushes telemetry and exits; returns its :class:`Summary`."""
@@ -574,7 +576,7 @@ class Client:
         try:
             reply = conn.call(req, timeout_s=self.timeout_s)
             if not reply.get("ok"):
-                raise ipc.refusal(reply)
+                raise refusal(reply)
         except BaseException:
             conn.close()
             raise
@@ -613,7 +615,7 @@ class Client:
                     wait = min(wait, remaining)
                 try:
                     block = st.read(timeout_s=wait)
-                except ipc.NoReply:
+                except connection.NoReply:
                     if trig_k is None and deadline is not None and time.monotonic() >= deadline:
                         raise NoEvent(f"capture: no {cond.text!r} event within {timeout_s:g} s") from None
                     raise

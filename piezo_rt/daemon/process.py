@@ -12,7 +12,7 @@ preallocated arrays):
     reads the ring with a cursor per subscriber and queues their blocks (:mod:`piezo_rt.daemon.stream`);
     it never writes the ring nor touches the loop.
 ``control-io``, ``control-handler``, ``control-wait``
-    the Unix-socket server (:mod:`piezo_rt.daemon.ipc`): status, set, stop, record, stream, trajectory
+    the Unix-socket server (:mod:`piezo_rt.daemon.server`): status, set, stop, record, stream, trajectory
     (one selector thread, one thread calling :meth:`Daemon.handle`, one for the wait of ``stop``).
 ``watchdog``
     feeds systemd's watchdog while the loop's heartbeat advances.
@@ -45,8 +45,9 @@ from ..runtime import layout as rl
 from ..runtime import loop as L
 from ..runtime import telemetry as tl
 from . import sched, sdnotify
-from . import ipc
-from .ipc import ControlServer, Deferred, RequestError, Subscribe
+from .framing import RequestError
+from .peer import resolve_groups, resolve_users
+from .server import ControlServer, Deferred, Subscribe
 from .lock import DeviceLock
 from .stream import StreamHub
 
@@ -204,8 +205,8 @@ class Daemon:
     def _socket_access(self):
         """Resolve ``daemon.allowed_users``/``allowed_groups``; create the socket's directory (of its group)."""
         d = self.cfg.daemon
-        self.allowed_uids = tuple(int(u) for u in d.allowed_uids) + ipc.resolve_users(d.allowed_users)
-        self.allowed_gids = ipc.resolve_groups(d.allowed_groups) + tuple(int(g) for g in d.allowed_gids)
+        self.allowed_uids = tuple(int(u) for u in d.allowed_uids) + resolve_users(d.allowed_users)
+        self.allowed_gids = resolve_groups(d.allowed_groups) + tuple(int(g) for g in d.allowed_gids)
         self.socket_group = self.allowed_gids[0] if self.allowed_gids else None
         self.socket_path = paths.socket_path(d)
         parent = paths.secure_dir(self.socket_path.parent, group=self.socket_group)

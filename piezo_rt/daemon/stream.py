@@ -8,7 +8,7 @@ keeps every ``decimate``-th sample (``k % decimate == 0``) of the channels asked
 and queues one binary block per subscriber. The queue is bounded
 (``daemon.stream_queue_blocks``): a subscriber that does not keep up loses the oldest
 blocks, and every block it does get carries how many it lost so far. The control
-socket's io thread sends the blocks (:class:`piezo_rt.daemon.ipc.Subscription`).
+socket's io thread sends the blocks (:class:`piezo_rt.daemon.server.Subscription`).
 
 The wire format is specified in ``docs/stream.md``; :data:`HEADER` is the block header.
 """
@@ -23,7 +23,8 @@ import threading
 import numpy as np
 
 from ..runtime import telemetry as tl
-from .ipc import RequestError, Subscription
+from .framing import RequestError
+from .server import Subscription
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +119,7 @@ class StreamHub:
     def subscribe(self, channels=None, decimate=1, backlog_s=0.0, queue_blocks=None):
         """A new subscription from a ``stream`` request's arguments; returns ``(subscription, reply)``.
 
-        Raises :class:`~piezo_rt.daemon.ipc.RequestError` naming the argument and what is allowed.
+        Raises :class:`~piezo_rt.daemon.framing.RequestError` naming the argument and what is allowed.
         """
         if self._ended:
             raise RequestError("stream: the daemon is stopping")

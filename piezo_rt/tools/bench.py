@@ -408,7 +408,7 @@ def bench_memory(cfg, soak_s):
     the most telemetry the directory held (it must stay under the cap), the files it saw, and the
     records lost (samples minus records written; the writer's and the ring's counts say why).
     """
-    from ..daemon.ipc import request
+    from ..daemon.connection import request
     with tempfile.TemporaryDirectory() as tmp:
         # the robust PI law and no late-sample trip: the soak measures memory, not this VM's scheduling
         path = _daemon_cfg(cfg, tmp, **{"daq.clock": "realtime", "controller.law": "pi",

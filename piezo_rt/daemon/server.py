@@ -1,17 +1,7 @@
-"""The daemon's control socket: line-based JSON over a Unix stream socket, bounded, peer credentials checked both ways.
+"""The daemon's control-socket server: a Unix stream socket, bounded, peer credentials checked, with subscriptions.
 
-Protocol
---------
-One request object per line (UTF-8, ``\\n``-terminated, at most :data:`MAX_LINE`
-bytes), exactly one reply object per line, several requests per connection. A
-request is a JSON object with a string ``"cmd"``; replies carry ``"ok"``:
-``{"ok": true, ...}`` or ``{"ok": false, "error": "<reason>"}``. Malformed requests
-(invalid UTF-8 or JSON, nested deeper than :data:`MAX_DEPTH`, an integer beyond
-Python's ``int_max_str_digits``, not an object, no string ``cmd``, over-long line)
-are answered by the server *before* the handler is called. An over-long line is
-discarded up to its newline and answered (the connection stays in sync); past
-:data:`MAX_DISCARD` bytes it is answered and the connection closed. NaN/inf in
-replies are sent as ``null``.
+The line format is :mod:`piezo_rt.daemon.framing`'s; who may connect is
+:func:`piezo_rt.daemon.peer.peer_allowed`; the client end is :mod:`piezo_rt.daemon.connection`.
 
 Limits (every request is answered or its connection closed within a bounded time)
 ---------------------------------------------------------------------------------
@@ -46,106 +36,39 @@ Access control
 --------------
 The server: socket file ``mode`` (0660) and ``group``, in a checked directory
 (:func:`piezo_rt.paths.check_dir`), and ``SO_PEERCRED``/``SO_PEERGROUPS`` of every
-connection (:func:`peer_allowed`). The client (:func:`request`) believes a server
-only if its ``SO_PEERCRED`` uid is root, ours or trusted (:func:`daemon_trusted`),
-and checks that before it sends anything; :class:`Connection` keeps one checked
-connection for several requests or a subscription.
+connection (:func:`piezo_rt.daemon.peer.peer_allowed`).
 """
 
 from __future__ import annotations
 
 import collections
 import errno
-import grp
-import json
 import logging
 import math
 import os
-import pwd
 import re
 import selectors
 import socket
 import stat
-import struct
-import sys
 import threading
 import time
 from typing import Callable, Iterable
 
 from .. import paths
-from ..errors import ConfigError, UsageError
+from ..errors import UsageError
+from .framing import MAX_DISCARD, MAX_LINE, RequestError, encode_line, error_line, parse_request
+from .peer import PeerCred, get_peer_cred, peer_allowed
 
-__all__ = [
-    "MAX_LINE", "MAX_DEPTH", "MAX_DISCARD", "RequestError", "ClientError", "DaemonNotRunning",
-    "SocketPermissionError", "SocketBusy", "UntrustedDaemon", "NoReply", "Deferred", "Subscribe", "Subscription",
-    "ControlServer", "Connection", "PeerCred", "peer_allowed", "daemon_trusted", "get_peer_cred", "parse_request",
-    "request", "resolve_users", "resolve_groups", "refusal",
-]
+__all__ = ["Deferred", "Subscribe", "Subscription", "ControlServer", "LISTEN_BACKLOG"]
 
 log = logging.getLogger(__name__)
 
-#: Maximum request/reply line length in bytes (newline excluded).
-MAX_LINE = 64 * 1024
-#: Deepest nesting of arrays/objects in a request.
-MAX_DEPTH = 32
-#: Bytes of one over-long line discarded before the server answers and closes.
-MAX_DISCARD = 16 * MAX_LINE
-#: Longest reply line the client reads.
-MAX_REPLY = 16 * MAX_LINE
 #: Pending connections the kernel queues for the server.
 LISTEN_BACKLOG = 64
-#: Client: attempts to connect while the listen backlog is full, backoff doubling from 20 ms.
-CONNECT_ATTEMPTS = 6
-
-_UCRED = struct.Struct("3i")                    # struct ucred {pid, uid, gid}
-_SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)   # Linux >= 4.13
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\[\s\S])*(?:"|\\?\Z)')   # always matches at a quote: linear
-_NOT_BRACKET = bytes(b for b in range(256) if b not in b"[]{}")
 _LEADING_WS = re.compile(rb"[ \t\r\n]*")
 _SUB_CHUNK = 1 << 18          # bytes of a subscription's frames moved into its output at a time
 _IO_STACK = 1 << 20            # the io thread (no handler code) needs little stack; mlockall locks all of it
 _stack_lock = threading.Lock()
-
-
-class RequestError(UsageError):
-    """A request the daemon refuses: a handler raises it to reply ``{"ok": false, "error": str(exc)}``.
-
-    ``key`` (the dotted config key refused) and ``allowed`` (what it must be, e.g. ``"must be in [0, 20]
-    (V)"``) go into the reply too when given; :func:`refusal` rebuilds the exception on the client side.
-    """
-
-    def __init__(self, message, key: str | None = None, allowed: str | None = None):
-        super().__init__(message)
-        self.key, self.allowed = key, allowed
-
-
-def refusal(reply: dict) -> RequestError:
-    """The :class:`RequestError` of an ``{"ok": false, ...}`` reply (its ``error``, ``key`` and ``allowed``)."""
-    return RequestError(str(reply.get("error", "request failed")), key=reply.get("key"), allowed=reply.get("allowed"))
-
-
-class ClientError(UsageError):
-    """:func:`request` could not get a reply it may believe (one line, exit 2)."""
-
-
-class DaemonNotRunning(ClientError, ConnectionError):
-    """No daemon is listening on the control socket."""
-
-
-class SocketPermissionError(ClientError, PermissionError):
-    """The socket file's permissions do not let this user connect."""
-
-
-class SocketBusy(ClientError, ConnectionError):
-    """The listen backlog stayed full: the daemon accepts no connections."""
-
-
-class UntrustedDaemon(ClientError):
-    """The socket is served by a process of a uid the client does not trust."""
-
-
-class NoReply(ClientError, TimeoutError):
-    """The daemon did not reply (in time, or at all, or with a valid line)."""
 
 
 class Deferred:
@@ -239,186 +162,6 @@ class Subscribe:
 
     def __init__(self, reply: dict, subscription: Subscription):
         self.reply, self.subscription = reply, subscription
-
-
-class PeerCred(tuple):
-    """Credentials of a connected peer: ``(pid, uid, gid, groups)``."""
-
-    __slots__ = ()
-
-    def __new__(cls, pid: int, uid: int, gid: int, groups: tuple = ()):
-        return super().__new__(cls, (pid, uid, gid, tuple(groups)))
-
-    pid = property(lambda self: self[0])
-    uid = property(lambda self: self[1])
-    gid = property(lambda self: self[2])
-    groups = property(lambda self: self[3])
-
-
-def get_peer_cred(sock: socket.socket) -> PeerCred:
-    """Credentials of the process at the other end of a Unix socket.
-
-    Parameters
-    ----------
-    sock : socket.socket
-        A connected ``AF_UNIX`` socket.
-
-    Returns
-    -------
-    PeerCred
-        ``pid``, ``uid``, primary ``gid`` from ``SO_PEERCRED`` (for a client: those
-        of the server when it called ``listen``) and the supplementary ``groups``
-        from ``SO_PEERGROUPS`` (empty if the kernel does not support it).
-    """
-    pid, uid, gid = _UCRED.unpack(
-        sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _UCRED.size))
-    groups: tuple = ()
-    try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_PEERGROUPS, 4 * 256)
-        groups = struct.unpack(f"{len(raw) // 4}I", raw[: len(raw) // 4 * 4])
-    except OSError:
-        pass
-    return PeerCred(pid, uid, gid, groups)
-
-
-def peer_allowed(uid: int, gids: Iterable[int], allowed_uids: Iterable[int] = (),
-                 allowed_gids: Iterable[int] = (), own_uid: int | None = None) -> bool:
-    """Decide whether a peer may use the control socket.
-
-    Parameters
-    ----------
-    uid : int
-        Peer's user id.
-    gids : iterable of int
-        Peer's primary gid and supplementary groups.
-    allowed_uids, allowed_gids : iterable of int, optional
-        Extra users / groups granted access.
-    own_uid : int, optional
-        The daemon's uid (default ``os.getuid()``).
-
-    Returns
-    -------
-    bool
-        ``True`` if ``uid == 0``, ``uid == own_uid``, ``uid`` is in
-        ``allowed_uids`` or any of ``gids`` is in ``allowed_gids``.
-    """
-    if own_uid is None:
-        own_uid = os.getuid()
-    if uid == 0 or uid == own_uid or uid in set(allowed_uids):
-        return True
-    return bool(set(gids) & set(allowed_gids))
-
-
-def daemon_trusted(uid: int, trusted_uids: Iterable[int] = (), own_uid: int | None = None) -> bool:
-    """Whether the client may believe a server running as ``uid``: root, ours (``os.geteuid()``) or trusted."""
-    if own_uid is None:
-        own_uid = os.geteuid()
-    return uid == 0 or uid == own_uid or uid in set(trusted_uids)
-
-
-def resolve_users(names: Iterable[str], key: str = "daemon.allowed_users", strict: bool = True) -> tuple:
-    """Uids of user names; an unknown name is a :class:`ConfigError` naming ``key`` (skipped unless ``strict``)."""
-    out = []
-    for i, name in enumerate(names):
-        try:
-            out.append(pwd.getpwnam(name).pw_uid)
-        except KeyError:
-            if strict:
-                raise ConfigError(f"{key}[{i}]: {name!r} is not allowed: no such user on this machine") from None
-    return tuple(out)
-
-
-def resolve_groups(names: Iterable[str], key: str = "daemon.allowed_groups") -> tuple:
-    """Gids of group names; an unknown name is a :class:`ConfigError` naming ``key``."""
-    out = []
-    for i, name in enumerate(names):
-        try:
-            out.append(grp.getgrnam(name).gr_gid)
-        except KeyError:
-            raise ConfigError(f"{key}[{i}]: {name!r} is not allowed: no such group on this machine "
-                              "(create it, e.g. with systemd/piezo-rt.sysusers)") from None
-    return tuple(out)
-
-
-def _finite(obj):
-    """Replace NaN/inf (not valid JSON) by None, recursively."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def _encode(obj: dict) -> bytes:
-    """One strict-JSON line (NaN/inf become null)."""
-    try:
-        text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
-    except ValueError:
-        text = json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False)
-    return text.encode("utf-8") + b"\n"
-
-
-def _error(text: str) -> bytes:
-    return _encode({"ok": False, "error": text})
-
-
-def _too_deep(line: bytes, limit: int = MAX_DEPTH) -> bool:
-    """Whether arrays/objects in ``line`` nest deeper than ``limit`` (brackets in strings ignored); linear time."""
-    if line.count(b"[") + line.count(b"{") <= limit:
-        return False
-    depth = 0
-    for b in _JSON_STRING.sub(b"", line).translate(None, _NOT_BRACKET):
-        if b == 0x5B or b == 0x7B:                 # [ {
-            depth += 1
-            if depth > limit:
-                return True
-        else:
-            depth -= 1
-    return False
-
-
-def parse_request(line: bytes) -> dict:
-    """Validate one request line (newline stripped).
-
-    Parameters
-    ----------
-    line : bytes
-
-    Returns
-    -------
-    dict
-        The request object.
-
-    Raises
-    ------
-    RequestError
-        With a clear reason if the line is not a valid request.
-    """
-    if len(line) > MAX_LINE:
-        raise RequestError(f"request line exceeds {MAX_LINE} bytes")
-    try:
-        text = line.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise RequestError(f"request is not valid UTF-8 ({exc.reason} at byte {exc.start})")
-    if _too_deep(line):
-        raise RequestError(f"bad request: arrays/objects nested deeper than {MAX_DEPTH}")
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise RequestError(f"invalid JSON: {exc.msg} at column {exc.colno}")
-    except ValueError:          # an integer beyond int_max_str_digits
-        raise RequestError(f"bad request: an integer of more than {sys.get_int_max_str_digits()} digits")
-    except RecursionError:      # not reached after _too_deep; kept as a guard
-        raise RequestError(f"bad request: arrays/objects nested deeper than {MAX_DEPTH}")
-    if not isinstance(obj, dict):
-        raise RequestError(f"request must be a JSON object, got {type(obj).__name__}")
-    if "cmd" not in obj:
-        raise RequestError('request has no "cmd" field')
-    if not isinstance(obj["cmd"], str):
-        raise RequestError('"cmd" must be a string')
-    return obj
 
 
 def _start_thread(target, name: str, stack_size: int | None = None) -> threading.Thread:
@@ -754,7 +497,7 @@ class ControlServer:
         self._sock.close()                     # new connections are refused from now on
         for job in self._handler_lane.take_all():
             job.conn.busy = False
-            self._reply_now(job.conn, _error("the daemon is shutting down"))
+            self._reply_now(job.conn, error_line("the daemon is shutting down"))
         for conn in list(self._conns):
             self._after_io(conn)
 
@@ -775,7 +518,7 @@ class ControlServer:
 
     def _refuse(self, sock: socket.socket, cred: PeerCred, reason: str) -> None:
         try:
-            sock.send(_error(reason))           # an empty send buffer takes this whole
+            sock.send(error_line(reason))           # an empty send buffer takes this whole
         except OSError:
             pass
         sock.close()
@@ -835,12 +578,12 @@ class ControlServer:
             conn.discarded += n
             if conn.discarded > MAX_DISCARD:
                 conn.closing = True
-                self._reply_now(conn, _error(f"request line exceeds {MAX_LINE} bytes (more than {MAX_DISCARD} "
+                self._reply_now(conn, error_line(f"request line exceeds {MAX_LINE} bytes (more than {MAX_DISCARD} "
                                              "without a newline: closing the connection)"))
             return
         conn.discarded = None
         conn.inbuf += self._rview[nl + 1:n]
-        self._reply_now(conn, _error(f"request line exceeds {MAX_LINE} bytes"))
+        self._reply_now(conn, error_line(f"request line exceeds {MAX_LINE} bytes"))
 
     def _process(self, conn: _Conn) -> None:
         """Dispatch or answer the complete lines of the buffer while nothing is in progress."""
@@ -874,13 +617,13 @@ class ControlServer:
             del conn.inbuf[: nl + 1]
             now = time.monotonic()
             if not conn.take_token(now, self.rate):
-                self._reply_now(conn, _error(f"too many requests: at most {self.rate:g} per second per "
+                self._reply_now(conn, error_line(f"too many requests: at most {self.rate:g} per second per "
                                              "connection (daemon.max_requests_per_s)"))
                 continue
             try:
                 req = parse_request(line)
             except RequestError as exc:
-                self._reply_now(conn, _error(str(exc)))
+                self._reply_now(conn, error_line(str(exc)))
                 continue
             conn.busy = True
             self._handler_lane.submit(_Job(conn, req, now))
@@ -981,7 +724,7 @@ class ControlServer:
             job.conn.busy = False
             running = self._handler_lane.current
             what = f" (running {running.req.get('cmd')!r})" if running is not None else ""
-            self._reply_now(job.conn, _error(f"daemon busy: the request waited {self.request_timeout_s:g} s for "
+            self._reply_now(job.conn, error_line(f"daemon busy: the request waited {self.request_timeout_s:g} s for "
                                              f"the handler{what}; try again"))
             self._after_io(job.conn)
         if self.idle_timeout_s is not None:
@@ -1033,7 +776,7 @@ class ControlServer:
                 raise TypeError(f"handler returned {type(reply).__name__}, not dict")
             reply = dict(reply)
             reply.setdefault("ok", True)
-            return _encode(reply)
+            return encode_line(reply)
         except Exception as exc:  # noqa: BLE001
             return self._failure(job, exc)
 
@@ -1045,182 +788,6 @@ class ControlServer:
                 out["key"] = exc.key
             if exc.allowed is not None:
                 out["allowed"] = exc.allowed
-            return _encode(out)
+            return encode_line(out)
         log.error("control handler failed on cmd %r", job.req.get("cmd"), exc_info=exc)
-        return _error(f"internal error: {type(exc).__name__}: {exc}")
-
-
-# -- the client ------------------------------------------------------------------
-
-def _connect(path: str, deadline: float) -> socket.socket:
-    wait = 0.02
-    for _ in range(CONNECT_ATTEMPTS):
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.settimeout(max(deadline - time.monotonic(), 0.001))
-        try:
-            s.connect(path)
-            return s
-        except BlockingIOError:             # EAGAIN: the listen backlog is full
-            s.close()
-        except (FileNotFoundError, ConnectionRefusedError):
-            s.close()
-            raise DaemonNotRunning(f"no piezo-rt daemon listening on {path}") from None
-        except PermissionError:
-            s.close()
-            raise SocketPermissionError(f"permission denied connecting to {path} (not in the daemon's group, "
-                                        "daemon.allowed_groups?)") from None
-        except TimeoutError:
-            s.close()
-            raise NoReply(f"the piezo-rt daemon on {path} did not accept the connection in time") from None
-        except OSError as exc:
-            s.close()
-            raise ClientError(f"cannot connect to {path}: {exc.strerror or exc}") from None
-        if time.monotonic() + wait > deadline:
-            break
-        time.sleep(wait)
-        wait *= 2
-    raise SocketBusy(f"the control socket {path} accepts no connections (its listen backlog stayed full): "
-                     "the daemon is overloaded or hung")
-
-
-class Connection:
-    """One connection to the daemon, its server's credentials checked once: several requests, or a subscription.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Control socket path.
-    timeout_s : float, optional
-        Bound on connecting.
-    trusted_uids : iterable of int, optional
-        Uids of a daemon we believe besides root and our own (as :func:`request`).
-
-    Raises
-    ------
-    ClientError
-        As :func:`request`: :class:`DaemonNotRunning`, :class:`SocketPermissionError`, :class:`SocketBusy`,
-        :class:`UntrustedDaemon` (nothing is sent), :class:`NoReply`.
-    """
-
-    def __init__(self, path, timeout_s: float = 5.0, trusted_uids: Iterable[int] = ()):
-        self.path = os.fspath(path)
-        self.sock = _connect(self.path, time.monotonic() + timeout_s)
-        try:
-            cred = get_peer_cred(self.sock)
-            if not daemon_trusted(cred.uid, trusted_uids):
-                raise UntrustedDaemon(f"refusing the control socket {self.path}: it is served by uid {cred.uid} (pid "
-                                      f"{cred.pid}), not by root, by us (uid {os.geteuid()}) or by "
-                                      "daemon.allowed_uids/allowed_users")
-        except BaseException:
-            self.sock.close()
-            raise
-        self.peer = cred
-        self._buf = bytearray()
-
-    def call(self, obj: dict, timeout_s: float = 5.0) -> dict:
-        """Send one request and return its reply object (check ``reply["ok"]``); ``timeout_s`` bounds both."""
-        deadline = time.monotonic() + timeout_s
-        try:
-            self.sock.settimeout(max(deadline - time.monotonic(), 0.001))
-            self.sock.sendall(_encode(obj))
-        except TimeoutError:
-            raise NoReply(f"the piezo-rt daemon on {self.path} did not take the request within {timeout_s:g} s") \
-                from None
-        except OSError:
-            pass                         # it may have answered and closed (a refusal): read that
-        line = self._line(deadline, timeout_s)
-        try:
-            reply = json.loads(line.decode("utf-8"))
-        except ValueError:
-            raise NoReply(f"the piezo-rt daemon on {self.path} sent an invalid reply") from None
-        if not isinstance(reply, dict):
-            raise NoReply(f"the piezo-rt daemon on {self.path} sent a reply that is not an object")
-        return reply
-
-    def _recv(self, deadline: float, what: str, timeout_s: float) -> bytes:
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise NoReply(f"no {what} from the piezo-rt daemon on {self.path} within {timeout_s:g} s")
-            self.sock.settimeout(remaining)
-            try:
-                return self.sock.recv(1 << 18)
-            except TimeoutError:
-                continue
-            except ConnectionResetError:
-                return b""
-
-    def _line(self, deadline: float, timeout_s: float) -> bytes:
-        while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0:
-                line = bytes(self._buf[:nl])
-                del self._buf[:nl + 1]
-                return line
-            if len(self._buf) > MAX_REPLY:
-                raise NoReply(f"the reply of the piezo-rt daemon on {self.path} exceeds {MAX_REPLY} bytes")
-            chunk = self._recv(deadline, "reply", timeout_s)
-            if not chunk:
-                raise NoReply(f"the piezo-rt daemon on {self.path} closed the connection without replying")
-            self._buf += chunk
-
-    def read_exact(self, n: int, timeout_s: float = 5.0) -> bytes | None:
-        """The next ``n`` bytes of a subscription; None if the daemon closed the connection before the first.
-
-        Raises :class:`NoReply` on a timeout or a connection closed within the ``n`` bytes.
-        """
-        deadline = time.monotonic() + timeout_s
-        while len(self._buf) < n:
-            chunk = self._recv(deadline, "data", timeout_s)
-            if not chunk:
-                if not self._buf:
-                    return None
-                raise NoReply(f"the piezo-rt daemon on {self.path} closed the connection within a frame")
-            self._buf += chunk
-        out = bytes(self._buf[:n])
-        del self._buf[:n]
-        return out
-
-    def close(self) -> None:
-        self.sock.close()
-
-    def __enter__(self) -> "Connection":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def request(path, obj: dict, timeout_s: float = 5.0, trusted_uids: Iterable[int] = ()) -> dict:
-    """Send one request to the daemon and return its reply, if the daemon is one we trust.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Control socket path.
-    obj : dict
-        Request object (must contain a string ``"cmd"`` to be accepted).
-    timeout_s : float, optional
-        Bound on the whole exchange (connect, send, reply).
-    trusted_uids : iterable of int, optional
-        Uids of a daemon we believe besides root and our own (the config's
-        ``daemon.allowed_uids`` and ``allowed_users``).
-
-    Returns
-    -------
-    dict
-        The reply object (check ``reply["ok"]``).
-
-    Raises
-    ------
-    ClientError
-        One-line reasons (exit 2): :class:`DaemonNotRunning` (no socket, nobody
-        listening), :class:`SocketPermissionError`, :class:`SocketBusy` (the listen
-        backlog stayed full over a few attempts with backoff),
-        :class:`UntrustedDaemon` (``SO_PEERCRED`` uid not trusted: nothing is
-        sent), :class:`NoReply` (timeout, closed, invalid reply).
-    """
-    deadline = time.monotonic() + timeout_s
-    with Connection(path, timeout_s, trusted_uids) as conn:
-        reply = conn.call(obj, timeout_s=max(deadline - time.monotonic(), 0.001))
-    return reply
+        return error_line(f"internal error: {type(exc).__name__}: {exc}")
