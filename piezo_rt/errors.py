@@ -5,6 +5,8 @@ attribute ``exit_code`` is what ``piezo-rt`` exits with. The CLI prints
 ``piezo-rt: error: <message>`` (one line) and exits with that code.
 """
 
+from __future__ import annotations
+
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DAQ, EXIT_TRIP = 0, 1, 2, 3, 4
 EXIT_CODES = ("exit codes: 0 ok, 1 internal error (a bug: a traceback is printed), 2 bad config or usage, "
               "3 DAQ or driver error, 4 safety trip.")
@@ -38,3 +40,90 @@ class SafetyTrip(PiezoRtError):
     """The safety chain stopped the loop (exit 4)."""
 
     exit_code = EXIT_TRIP
+
+
+# -- the control socket (piezo_rt.daemon.framing, server, connection) -------------------------------
+
+class RequestError(UsageError):
+    """A request the daemon refuses: a handler raises it to reply ``{"ok": false, "error": str(exc)}``.
+
+    ``key`` (the dotted config key refused) and ``allowed`` (what it must be, e.g. ``"must be in [0, 20]
+    (V)"``) go into the reply too when given; :func:`piezo_rt.daemon.framing.refusal` rebuilds the
+    exception on the client side.
+    """
+
+    def __init__(self, message, key: str | None = None, allowed: str | None = None):
+        super().__init__(message)
+        self.key, self.allowed = key, allowed
+
+
+class ClientError(UsageError):
+    """The client could not get a reply it may believe (one line, exit 2)."""
+
+
+class DaemonNotRunning(ClientError, ConnectionError):
+    """No daemon is listening on the control socket."""
+
+
+class SocketPermissionError(ClientError, PermissionError):
+    """The socket file's permissions do not let this user connect."""
+
+
+class SocketBusy(ClientError, ConnectionError):
+    """The listen backlog stayed full: the daemon accepts no connections."""
+
+
+class UntrustedDaemon(ClientError):
+    """The socket is served by a process of a uid the client does not trust."""
+
+
+class NoReply(ClientError, TimeoutError):
+    """The daemon did not reply (in time, or at all, or with a valid line)."""
+
+
+class NoEvent(UsageError):
+    """:meth:`piezo_rt.daemon.client.Client.capture`: the trigger's event did not come within the timeout (exit 2)."""
+
+
+# -- the NI-DAQmx backend (piezo_rt.runtime.daqmx) ----------------------------------------------
+
+#: The message of :class:`DaqmxDriverNotFound`.
+NO_DRIVER_MESSAGE = "no NI-DAQmx driver on this machine"
+
+
+def daqmx_status_text(code: int, message: str) -> str:
+    """``"DAQmx error|warning|status <code>: <message>"`` (negative codes are errors, positive warnings)."""
+    kind = "DAQmx error" if code < 0 else ("DAQmx warning" if code > 0 else "DAQmx status")
+    return f"{kind} {code}: {message}"
+
+
+class DaqmxError(DriverError):
+    """A DAQmx driver error or warning turned into an exception or trip reason.
+
+    Parameters
+    ----------
+    code : int
+        DAQmx status code (negative: error, positive: warning).
+    message : str
+        Driver text for the code.
+    """
+
+    def __init__(self, code: int, message: str):
+        self.code = int(code)
+        self.message = message
+        super().__init__(daqmx_status_text(self.code, message))
+
+
+class DaqmxDriverNotFound(DaqmxError):
+    """``nidaqmx`` could not find ``libnidaqmx`` (or the package is missing)."""
+
+    def __init__(self, detail: str = ""):
+        DriverError.__init__(self, NO_DRIVER_MESSAGE + (f" ({detail})" if detail else ""))
+        self.code = 0
+        self.message = NO_DRIVER_MESSAGE
+
+
+# -- controller design (piezo_rt.control) ---------------------------------------------------------
+
+class ObserverDesignError(ConfigError):
+    """The observer cannot be discretised at the requested sample period (a config error: exit 2)."""

@@ -14,13 +14,13 @@ import tracemalloc
 
 import pytest
 
-from piezo_rt.daemon import connection, framing, peer
+from piezo_rt.daemon import framing, peer
 from piezo_rt.daemon import server as control_server
-from piezo_rt.daemon.connection import DaemonNotRunning, request
-from piezo_rt.daemon.framing import MAX_LINE, RequestError
+from piezo_rt.daemon.connection import request
+from piezo_rt.daemon.framing import MAX_LINE
 from piezo_rt.daemon.peer import PeerCred, peer_allowed
 from piezo_rt.daemon.server import ControlServer
-from piezo_rt.errors import ConfigError, UsageError
+from piezo_rt.errors import ConfigError, DaemonNotRunning, RequestError, SocketBusy, UntrustedDaemon, UsageError
 
 
 @pytest.fixture
@@ -544,7 +544,7 @@ def test_full_backlog_is_a_clear_client_error(sockdir):
             except BlockingIOError:
                 break
             assert len(fillers) < 1000
-        with pytest.raises(connection.SocketBusy, match="listen backlog stayed full"):
+        with pytest.raises(SocketBusy, match="listen backlog stayed full"):
             request(path, {"cmd": "status"}, timeout_s=POLL_S)
         p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "status", "--socket", path],
                            capture_output=True, text=True, timeout=120)
@@ -563,7 +563,7 @@ def test_client_refuses_a_socket_served_by_an_untrusted_uid(sockdir):
     os.chown(sockdir, NOBODY, NOBODY)               # the other user's directory
     path = os.path.join(sockdir, "fake.sock")
     with fake_daemon(path) as received:
-        with pytest.raises(connection.UntrustedDaemon, match="served by uid 65534"):
+        with pytest.raises(UntrustedDaemon, match="served by uid 65534"):
             request(path, {"cmd": "stop"})
         for cmd in ("stop", "status"):
             p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", cmd, "--socket", path],

@@ -38,7 +38,8 @@ import yaml
 
 from piezo_rt import config as C
 from piezo_rt.control.layout import FLAG_LATE, FLAG_SLEW, FLAG_TRIP
-from piezo_rt.daemon.connection import DaemonNotRunning, request
+from piezo_rt.daemon.connection import request
+from piezo_rt.errors import DaemonNotRunning
 from piezo_rt.runtime import telemetry as tl
 
 from harness import (RT_RATE_HZ, alive, assert_contiguous, assert_ends_in_ramp_to_zero, cli, cli_json, flags_of,

@@ -17,6 +17,7 @@ from numba import cfunc, njit, types
 
 
 from piezo_rt.runtime import daqmx
+from piezo_rt.errors import DaqmxError
 from piezo_rt.runtime.daqmx import DaqmxBackend, describe_status
 from piezo_rt.runtime.layout import BACKEND_DAQMX, IO_LATE, IO_STATUS
 from piezo_rt.fakedaq.build import ao_history, read_ao_log
@@ -202,7 +203,7 @@ def test_wait_modes_are_the_configs_choices():
 
 def test_open_error_carries_code_and_message(fake_daqmx):
     be = DaqmxBackend(make_cfg(ai_channel="Dev1/ai9"))
-    with pytest.raises(daqmx.DaqmxError) as ei:
+    with pytest.raises(DaqmxError) as ei:
         be.open()
     assert ei.value.code == -200170
     assert "does not exist" in str(ei.value) and "Dev1/ai9" in str(ei.value)

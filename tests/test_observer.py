@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from piezo_rt.control import observer as obs
+from piezo_rt.errors import ObserverDesignError
 
 PAPER = dict(r=4, delta=1.0, mu=1.0, xi=1e7)
 TAU_S = 1e-3          # time unit: 1 ms (NOTES §2)
@@ -165,7 +166,7 @@ def test_zoh_is_much_worse_on_third_derivative(sine_runs):
 
 def test_euler_unstable_at_long_period_raises():
     # euler is stable only while T < 0.125 τ (NOTES §2): 0.2 τ here
-    with pytest.raises(obs.ObserverDesignError, match="unstable"):
+    with pytest.raises(ObserverDesignError, match="unstable"):
         obs.design(**PAPER, time_unit_s=TAU_S, sample_period_s=0.2 * TAU_S, method="euler")
     # the same period with bilinear is stable (A-stable) but warns: |pole|·T = 1.7 > 0.5
     d = obs.design(**PAPER, time_unit_s=TAU_S, sample_period_s=0.2 * TAU_S, method="bilinear")

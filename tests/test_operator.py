@@ -23,9 +23,8 @@ import pytest
 
 import piezo_rt
 from piezo_rt import config as C
-from piezo_rt.daemon.client import Capture, Client, NoEvent, Status, Summary
-from piezo_rt.daemon.framing import RequestError
-from piezo_rt.errors import EXIT_USAGE
+from piezo_rt.daemon.client import Capture, Client, Status, Summary
+from piezo_rt.errors import EXIT_USAGE, NoEvent, RequestError
 from piezo_rt.runtime import telemetry as tl
 
 from piezo_rt.control.layout import FLAG_RAMP, FLAG_TRIP
@@ -352,7 +351,7 @@ def test_help_documents_every_method_with_units():
 
 
 def test_client_without_a_daemon_is_a_one_line_error(tmp_path):
-    from piezo_rt.daemon.connection import DaemonNotRunning
+    from piezo_rt.errors import DaemonNotRunning
     with pytest.raises(DaemonNotRunning):
         Client(socket=tmp_path / "none.sock").status()
     p = cli("status", "--socket", tmp_path / "none.sock")

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from piezo_rt.daemon import connection, server
-from piezo_rt.daemon.framing import RequestError, refusal
+from piezo_rt.daemon.framing import refusal
+from piezo_rt.errors import RequestError
 from piezo_rt.daemon.client import Stream, Trigger
 from piezo_rt.daemon.stream import FLAG_END, HEADER_FIELDS, MAGIC, StreamHub
 from piezo_rt.errors import UsageError

@@ -766,7 +766,7 @@ class _FakeDaemon:
 
     def __call__(self, path, obj, timeout_s=10.0, **kw):
         """``piezo_rt.daemon.connection.request``."""
-        from piezo_rt.daemon.connection import DaemonNotRunning
+        from piezo_rt.errors import DaemonNotRunning
         self.requests.append(obj["cmd"])
         if obj["cmd"] == "record":
             self.record_path = self.w.path

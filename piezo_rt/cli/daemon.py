@@ -27,7 +27,7 @@ def _client(args):
 
 def _calling(fn):
     """Run a client call; no daemon is a one-line error with the way to start one."""
-    from ..daemon.connection import DaemonNotRunning
+    from ..errors import DaemonNotRunning
     try:
         return fn()
     except DaemonNotRunning as exc:
@@ -89,7 +89,7 @@ def cmd_start(args):
     """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error."""
     cfg = load_config(args.config)      # a bad config fails here, before anything starts
     from ..daemon.client import Client
-    from ..daemon.connection import DaemonNotRunning
+    from ..errors import DaemonNotRunning
     client = Client(cfg, timeout_s=2.0)
     sock = client.socket_path
     parent = os.path.dirname(sock)
@@ -120,7 +120,7 @@ def _log_tail(fd, lines=5):
 
 
 def _wait_ready(args, cmd, client, log_fd, log_path):
-    from ..daemon.connection import DaemonNotRunning
+    from ..errors import DaemonNotRunning
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_fd, stderr=log_fd, start_new_session=True)
     deadline = time.monotonic() + args.timeout
     while time.monotonic() < deadline:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg
 
-from ..errors import ConfigError
+from ..errors import ObserverDesignError
 from ..jit import kernel
 from .discretise import METHODS, cont2discrete
 from .layout import (MAX_R, OD_AD, OD_BD, OD_CD, OD_DD, OD_LAM, OD_R, OD_SIZE,  # noqa: F401 (re-exported)
@@ -186,10 +186,6 @@ class ObserverDesign:
     def discrete_poles(self):
         """Eigenvalues of ``Ad``."""
         return np.linalg.eigvals(self.Ad)
-
-
-class ObserverDesignError(ConfigError):
-    """The observer cannot be discretised at the requested sample period (a config error: exit 2)."""
 
 
 def continuous_observer(L, alpha, r):

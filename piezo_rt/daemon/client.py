@@ -15,8 +15,8 @@ The client finds the daemon as the CLI does (the config's ``daemon.socket_path``
 default runtime directory) and believes it only if its ``SO_PEERCRED`` uid is root, ours or
 the config's ``daemon.allowed_uids``/``allowed_users`` (:func:`piezo_rt.daemon.peer.daemon_trusted`).
 Every error is a :class:`piezo_rt.errors.PiezoRtError`: a refused request is a
-:class:`piezo_rt.daemon.framing.RequestError` carrying ``key`` and ``allowed``; no daemon, an
-untrusted one or no reply are :class:`piezo_rt.daemon.connection.ClientError` subclasses.
+:class:`piezo_rt.errors.RequestError` carrying ``key`` and ``allowed``; no daemon, an
+untrusted one or no reply are :class:`piezo_rt.errors.ClientError` subclasses.
 """
 
 from __future__ import annotations
@@ -36,18 +36,14 @@ from typing import Any, Iterator, Optional
 import numpy as np
 
 from ..control.layout import FLAG_LATE, FLAG_TRIP
-from ..errors import ConfigError, UsageError
+from ..errors import ClientError, ConfigError, DaemonNotRunning, NoEvent, NoReply, RequestError, UsageError
 from ..runtime import telemetry as tl
 from . import connection
-from .framing import RequestError, refusal
+from .framing import refusal
 from .peer import resolve_users
 from .stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, VERSION
 
-__all__ = ["Client", "Status", "Summary", "Capture", "Stream", "Recording", "Trigger", "NoEvent", "trusted_uids"]
-
-
-class NoEvent(UsageError):
-    """:meth:`Client.capture`: the trigger's event did not come within the timeout (exit 2)."""
+__all__ = ["Client", "Status", "Summary", "Capture", "Stream", "Recording", "Trigger", "trusted_uids"]
 
 
 def trusted_uids(daemon_cfg) -> tuple:
@@ -273,7 +269,7 @@ class Stream:
         if h["magic"] != MAGIC or h["version"] != VERSION or h["header_bytes"] != HEADER.size or \
                 h["n_fields"] != len(self.fields) or h["payload_bytes"] != h["count"] * 8 * len(self.fields):
             self.close()
-            raise connection.NoReply(f"the piezo-rt daemon on {self._conn.path} sent a stream block this client cannot read "
+            raise NoReply(f"the piezo-rt daemon on {self._conn.path} sent a stream block this client cannot read "
                               f"(magic {h['magic']!r}, version {h['version']})")
         payload = self._conn.read_exact(h["payload_bytes"], t) if h["payload_bytes"] else b""
         if payload is None:
@@ -432,9 +428,9 @@ class Client:
         try:
             reply = connection.request(self.socket_path, {"cmd": "status"}, timeout_s=self.timeout_s,
                                 trusted_uids=self.trusted_uids)
-        except (connection.DaemonNotRunning, ConnectionError):
+        except (DaemonNotRunning, ConnectionError):
             return None
-        except (OSError, ValueError, connection.ClientError):
+        except (OSError, ValueError, ClientError):
             return {}
         return reply if reply.get("ok") else {}
 
@@ -442,7 +438,7 @@ class Client:
     def status(self) -> Status:
         """The daemon's state, counters and figures now: a :class:`Status` (the fields of ``status --json``).
 
-        Raises :class:`~piezo_rt.daemon.connection.DaemonNotRunning` if no daemon listens on the socket.
+        Raises :class:`~piezo_rt.errors.DaemonNotRunning` if no daemon listens on the socket.
         """
         return Status.from_reply(self._call({"cmd": "status"}))
 
@@ -459,7 +455,7 @@ class Client:
         :meth:`load_trajectory` does.
 
         Returns the daemon's reply: ``applied`` (the values), ``sample`` (the loop sample by which they
-        applied), ``trajectory`` (when one plays). Raises :class:`~piezo_rt.daemon.framing.RequestError` with
+        applied), ``trajectory`` (when one plays). Raises :class:`~piezo_rt.errors.RequestError` with
         ``key`` and ``allowed`` (e.g. ``"must be in [0, 20] (V)"``); nothing changes then.
         """
         values = dict(changes or {})
@@ -490,7 +486,7 @@ class Client:
         ``state`` transition or playing, ``index``). ``changes``: other settable keys applied with it
         (dotted keys via ``**{...}``, or ``__`` for ``.``).
 
-        Returns the daemon's reply (as :meth:`set`); raises :class:`~piezo_rt.daemon.framing.RequestError`.
+        Returns the daemon's reply (as :meth:`set`); raises :class:`~piezo_rt.errors.RequestError`.
         """
         samples = np.ascontiguousarray(samples_nm, dtype="<f8").reshape(-1)
         values = {k.replace("__", "."): v for k, v in changes.items()}
@@ -593,7 +589,7 @@ class Client:
         starts ``pre_s`` back (at most the ring), so the pre-window is there at once. Only samples after
         the call can trigger. Every sample at full rate comes over the telemetry stream; if the stream
         loses blocks, ``lost_samples`` says so. ``timeout_s``: how long to wait for the event (s; None:
-        as long as the daemon runs); raises :class:`NoEvent` when it passes.
+        as long as the daemon runs); raises :class:`~piezo_rt.errors.NoEvent` when it passes.
         """
         cond = Trigger(trigger)
         if not (pre_s >= 0 and post_s >= 0 and math.isfinite(pre_s) and math.isfinite(post_s)):
@@ -615,7 +611,7 @@ class Client:
                     wait = min(wait, remaining)
                 try:
                     block = st.read(timeout_s=wait)
-                except connection.NoReply:
+                except NoReply:
                     if trig_k is None and deadline is not None and time.monotonic() >= deadline:
                         raise NoEvent(f"capture: no {cond.text!r} event within {timeout_s:g} s") from None
                     raise

@@ -13,39 +13,14 @@ import socket
 import time
 from typing import Iterable
 
-from ..errors import UsageError
+from ..errors import ClientError, DaemonNotRunning, NoReply, SocketBusy, SocketPermissionError, UntrustedDaemon
 from .framing import MAX_REPLY, encode_line
 from .peer import daemon_trusted, get_peer_cred
 
-__all__ = ["Connection", "request", "CONNECT_ATTEMPTS", "ClientError", "DaemonNotRunning", "SocketPermissionError",
-           "SocketBusy", "UntrustedDaemon", "NoReply"]
+__all__ = ["Connection", "request", "CONNECT_ATTEMPTS"]
 
 #: Client: attempts to connect while the listen backlog is full, backoff doubling from 20 ms.
 CONNECT_ATTEMPTS = 6
-
-
-class ClientError(UsageError):
-    """:func:`request` could not get a reply it may believe (one line, exit 2)."""
-
-
-class DaemonNotRunning(ClientError, ConnectionError):
-    """No daemon is listening on the control socket."""
-
-
-class SocketPermissionError(ClientError, PermissionError):
-    """The socket file's permissions do not let this user connect."""
-
-
-class SocketBusy(ClientError, ConnectionError):
-    """The listen backlog stayed full: the daemon accepts no connections."""
-
-
-class UntrustedDaemon(ClientError):
-    """The socket is served by a process of a uid the client does not trust."""
-
-
-class NoReply(ClientError, TimeoutError):
-    """The daemon did not reply (in time, or at all, or with a valid line)."""
 
 
 def _connect(path: str, deadline: float) -> socket.socket:

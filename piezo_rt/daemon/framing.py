@@ -21,9 +21,9 @@ import math
 import re
 import sys
 
-from ..errors import UsageError
+from ..errors import RequestError
 
-__all__ = ["RequestError", "MAX_LINE", "MAX_DEPTH", "MAX_DISCARD", "MAX_REPLY", "encode_line", "error_line", "parse_request",
+__all__ = ["MAX_LINE", "MAX_DEPTH", "MAX_DISCARD", "MAX_REPLY", "encode_line", "error_line", "parse_request",
            "refusal"]
 
 #: Maximum request/reply line length in bytes (newline excluded).
@@ -36,18 +36,6 @@ MAX_DISCARD = 16 * MAX_LINE
 MAX_REPLY = 16 * MAX_LINE
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\[\s\S])*(?:"|\\?\Z)')   # always matches at a quote: linear
 _NOT_BRACKET = bytes(b for b in range(256) if b not in b"[]{}")
-
-
-class RequestError(UsageError):
-    """A request the daemon refuses: a handler raises it to reply ``{"ok": false, "error": str(exc)}``.
-
-    ``key`` (the dotted config key refused) and ``allowed`` (what it must be, e.g. ``"must be in [0, 20]
-    (V)"``) go into the reply too when given; :func:`refusal` rebuilds the exception on the client side.
-    """
-
-    def __init__(self, message, key: str | None = None, allowed: str | None = None):
-        super().__init__(message)
-        self.key, self.allowed = key, allowed
 
 
 def refusal(reply: dict) -> RequestError:

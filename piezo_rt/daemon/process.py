@@ -40,12 +40,11 @@ from ..control import controller as ctl
 from ..control import layout as cl
 from ..control import reference as ref
 from ..control import safety
-from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
+from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP, RequestError
 from ..runtime import layout as rl
 from ..runtime import loop as L
 from ..runtime import telemetry as tl
 from . import sched, sdnotify
-from .framing import RequestError
 from .peer import resolve_groups, resolve_users
 from .server import ControlServer, Deferred, Subscribe
 from .lock import DeviceLock

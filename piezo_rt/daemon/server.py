@@ -55,8 +55,8 @@ import time
 from typing import Callable, Iterable
 
 from .. import paths
-from ..errors import UsageError
-from .framing import MAX_DISCARD, MAX_LINE, RequestError, encode_line, error_line, parse_request
+from ..errors import RequestError, UsageError
+from .framing import MAX_DISCARD, MAX_LINE, encode_line, error_line, parse_request
 from .peer import PeerCred, get_peer_cred, peer_allowed
 
 __all__ = ["Deferred", "Subscribe", "Subscription", "ControlServer", "LISTEN_BACKLOG"]

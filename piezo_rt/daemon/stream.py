@@ -22,8 +22,8 @@ import threading
 
 import numpy as np
 
+from ..errors import RequestError
 from ..runtime import telemetry as tl
-from .framing import RequestError
 from .server import Subscription
 
 log = logging.getLogger(__name__)
@@ -119,7 +119,7 @@ class StreamHub:
     def subscribe(self, channels=None, decimate=1, backlog_s=0.0, queue_blocks=None):
         """A new subscription from a ``stream`` request's arguments; returns ``(subscription, reply)``.
 
-        Raises :class:`~piezo_rt.daemon.framing.RequestError` naming the argument and what is allowed.
+        Raises :class:`~piezo_rt.errors.RequestError` naming the argument and what is allowed.
         """
         if self._ended:
             raise RequestError("stream: the daemon is stopping")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import DriverError
+from ..errors import NO_DRIVER_MESSAGE, DaqmxDriverNotFound, DaqmxError, daqmx_status_text
 from ..jit import kernel
 from . import clock
 from .backend import Backend
@@ -35,37 +35,9 @@ BI_SIZE = 16
 BF_TIMEOUT, BF_READ_VALUE = range(IO_RESERVED, IO_RESERVED + 2)
 BF_SIZE = 8
 
-NO_DRIVER_MESSAGE = "no NI-DAQmx driver on this machine"
-
 #: config ``daq.wait_mode`` -> DAQmx_Val_* (nidaqmx.constants.WaitMode): the two values NI documents for
 #: DAQmx_RealTime_WaitForNextSampClkWaitMode (value set WaitMode3)
 WAIT_MODES = {"wait_for_interrupt": 12523, "poll": 12524}
-
-
-class DaqmxError(DriverError):
-    """A DAQmx driver error or warning turned into an exception or trip reason.
-
-    Parameters
-    ----------
-    code : int
-        DAQmx status code (negative: error, positive: warning).
-    message : str
-        Driver text for the code.
-    """
-
-    def __init__(self, code: int, message: str):
-        self.code = int(code)
-        self.message = message
-        super().__init__(f"{_kind(code)} {code}: {message}")
-
-
-class DaqmxDriverNotFound(DaqmxError):
-    """``nidaqmx`` could not find ``libnidaqmx`` (or the package is missing)."""
-
-    def __init__(self, detail: str = ""):
-        DriverError.__init__(self, NO_DRIVER_MESSAGE + (f" ({detail})" if detail else ""))
-        self.code = 0
-        self.message = NO_DRIVER_MESSAGE
 
 
 @dataclass(frozen=True)
@@ -85,10 +57,6 @@ class CheckResult:
     name: str
     ok: bool
     message: str
-
-
-def _kind(code: int) -> str:
-    return "DAQmx error" if code < 0 else ("DAQmx warning" if code > 0 else "DAQmx status")
 
 
 # ---------------------------------------------------------------- library access
@@ -217,7 +185,7 @@ def describe_status(code: int) -> str:
     if code == 0:
         return "DAQmx status 0: ok"
     msg = " ".join(error_message(code).split())
-    return f"{_kind(code)} {code}: {msg}"
+    return daqmx_status_text(code, msg)
 
 
 def _task_handle(task) -> int:

@@ -278,6 +278,7 @@ def _daqmx_in_process(n, n_python):
     from nidaqmx.stream_readers import AnalogSingleChannelReader
     from nidaqmx.stream_writers import AnalogSingleChannelWriter
 
+    from ..errors import DaqmxError
     from ..runtime import daqmx
     cfg = SimpleNamespace(device="Dev1", product_type="PCIe-6346", ai_channel="Dev1/ai0", ai_terminal="DIFF",
                           ai_min_v=-10.0, ai_max_v=10.0, ao_channel="Dev1/ao0", ao_min_v=-10.0, ao_max_v=10.0,
@@ -291,7 +292,7 @@ def _daqmx_in_process(n, n_python):
         st = _io_loop(kind, bi, bf, n)
         numba_ns = (time.perf_counter_ns() - t0) / n
         if st < 0:
-            raise daqmx.DaqmxError(int(st), daqmx.describe_status(int(st)))
+            raise DaqmxError(int(st), daqmx.describe_status(int(st)))
         # the same with nidaqmx's stream reader/writer and a ctypes wait, from Python
         reader = AnalogSingleChannelReader(be.ai_task.in_stream)
         writer = AnalogSingleChannelWriter(be.ao_task.out_stream, auto_start=False)
