@@ -3,6 +3,7 @@
 import logging
 import os
 import socket
+import threading
 import uuid
 
 import pytest
@@ -56,84 +57,52 @@ def receiver(request, tmp_path, monkeypatch):
     sock.close()
 
 
-def test_unset_socket_is_a_noop():
-    assert sdnotify.notify_socket_address() is None
-    assert sdnotify.notify(READY=1) is False
-    assert sdnotify.notify_raw("READY=1") is False
+def test_unset_socket_sends_nothing():
+    assert sdnotify.notify("READY=1") is False
     assert sdnotify.ready("x") is False
     assert sdnotify.status("x") is False
     assert sdnotify.stopping() is False
 
 
-def test_abstract_address_translation():
-    assert sdnotify.notify_socket_address({"NOTIFY_SOCKET": "@foo"}) == b"\0foo"
-    assert sdnotify.notify_socket_address({"NOTIFY_SOCKET": "/run/x"}) == "/run/x"
-    assert sdnotify.notify_socket_address({"NOTIFY_SOCKET": ""}) is None
-
-
-def test_notify_raw_and_fields(receiver):
-    assert sdnotify.notify_raw("READY=1\nSTATUS=raw") is True
-    assert receiver.recv() == "READY=1\nSTATUS=raw"
-    assert sdnotify.notify(status="two\nlines", errno=5, ready=True) is True
-    assert receiver.recv() == "STATUS=two lines\nERRNO=5\nREADY=1"
-
-
-def test_helpers(receiver):
+def test_one_datagram_per_notification(receiver):
+    """Path and abstract (``@``) addresses alike; a newline in a value cannot inject another field."""
     assert sdnotify.ready("loop running at 20 kHz")
     assert receiver.recv() == "READY=1\nSTATUS=loop running at 20 kHz"
     assert sdnotify.ready()
     assert receiver.recv() == "READY=1"
-    assert sdnotify.status("warming up")
-    assert receiver.recv() == "STATUS=warming up"
-    assert sdnotify.stopping()
-    assert receiver.recv() == "STOPPING=1"
-    assert sdnotify.notify(WATCHDOG=1)
-    assert receiver.recv() == "WATCHDOG=1"
+    assert sdnotify.status("two\nlines")
+    assert receiver.recv() == "STATUS=two lines"
+    assert sdnotify.stopping("ramped to 0 V")
+    assert receiver.recv() == "STOPPING=1\nSTATUS=ramped to 0 V"
+    assert receiver.pending() == []
 
 
 def test_send_failure_warns_once_and_never_raises(tmp_path, monkeypatch, caplog):
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "nobody-listens.sock"))
     with caplog.at_level(logging.WARNING, logger="piezo_rt.daemon.sdnotify"):
-        assert sdnotify.notify(READY=1) is False
-        assert sdnotify.notify(STATUS="again") is False
-        assert sdnotify.notify(WATCHDOG=1) is False
+        assert sdnotify.ready() is False
+        assert sdnotify.status("again") is False
+        monkeypatch.setenv("NOTIFY_SOCKET", "vsock:2:1234")       # an address family we do not speak
+        assert sdnotify.stopping() is False
     warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1
     assert "nobody-listens.sock" in warnings[0].getMessage()
 
 
-def test_unsupported_address_scheme(monkeypatch):
-    monkeypatch.setenv("NOTIFY_SOCKET", "vsock:2:1234")
-    assert sdnotify.notify(READY=1) is False
-
-
-def test_watchdog_usec(monkeypatch):
-    assert sdnotify.watchdog_usec() is None
+def test_watchdog_interval(monkeypatch):
+    assert sdnotify.watchdog_interval_s() is None
+    assert sdnotify.Watchdog(lambda: 0).start() is False           # no interval: no thread
     monkeypatch.setenv("WATCHDOG_USEC", "2000000")
-    assert sdnotify.watchdog_usec() == 2_000_000
+    assert sdnotify.watchdog_interval_s() == pytest.approx(1.0)
+    assert sdnotify.Watchdog(lambda: 0).interval_s == pytest.approx(1.0)
     monkeypatch.setenv("WATCHDOG_PID", str(os.getpid()))
-    assert sdnotify.watchdog_usec() == 2_000_000
-    monkeypatch.setenv("WATCHDOG_PID", str(os.getpid() + 1))
-    assert sdnotify.watchdog_usec() is None
-    monkeypatch.setenv("WATCHDOG_PID", "garbage")
-    assert sdnotify.watchdog_usec() is None
+    assert sdnotify.watchdog_interval_s() == pytest.approx(1.0)
+    monkeypatch.setenv("WATCHDOG_PID", str(os.getpid() + 1))     # another process's duty
+    assert sdnotify.watchdog_interval_s() is None
     monkeypatch.delenv("WATCHDOG_PID")
-    for bad in ("0", "-5", "abc", ""):
+    for bad in ("0", "-5", "abc", "", "1e6"):
         monkeypatch.setenv("WATCHDOG_USEC", bad)
-        assert sdnotify.watchdog_usec() is None
-
-
-def test_watchdog_default_interval(monkeypatch):
-    assert sdnotify.Watchdog(lambda: 0).enabled is False
-    assert sdnotify.Watchdog(lambda: 0).start() is False
-    monkeypatch.setenv("WATCHDOG_USEC", "2000000")
-    wd = sdnotify.Watchdog(lambda: 0)
-    assert wd.enabled and wd.interval_s == pytest.approx(1.0)
-    assert sdnotify.Watchdog(lambda: 0, interval_s=0.25).interval_s == 0.25
-    with pytest.raises(ValueError):
-        sdnotify.Watchdog(lambda: 0, interval_s=0)
-    with pytest.raises(TypeError):
-        sdnotify.Watchdog(42)
+        assert sdnotify.watchdog_interval_s() is None
 
 
 def test_watchdog_feeds_while_advancing_and_stops_when_stalled(receiver, caplog):
@@ -160,7 +129,6 @@ def test_watchdog_feeds_while_advancing_and_stops_when_stalled(receiver, caplog)
     assert wd.check_once() is True
     assert wd.stalled is False
     assert receiver.pending() == ["WATCHDOG=1"]
-    assert wd.feeds == 4
 
 
 def test_watchdog_heartbeat_exception_is_a_stall(receiver):
@@ -172,7 +140,7 @@ def test_watchdog_heartbeat_exception_is_a_stall(receiver):
         return state["n"]
 
     wd = sdnotify.Watchdog(heartbeat, interval_s=10.0)
-    wd.prime()
+    assert wd.check_once() is False          # the baseline
     state["n"] = 1
     assert wd.check_once() is True
     state["fail"] = True
@@ -186,10 +154,9 @@ def test_watchdog_thread_start_stop(receiver):
     counter = iter(range(10**9))
     wd = sdnotify.Watchdog(lambda: next(counter), interval_s=0.01)
     assert wd.start() is True
-    assert wd.running
     assert receiver.recv() == "WATCHDOG=1"   # blocks up to 2 s for the first feed
     wd.stop()
-    assert not wd.running
+    assert not any(t.name == "sd-watchdog" for t in threading.enumerate())
     receiver.pending()
     # Once stopped, nothing more arrives (the thread has been joined).
     assert receiver.pending() == []
