@@ -133,7 +133,8 @@ daemon:
   allowed_users: []             # user names, as allowed_uids (resolved at start)
   allowed_gids: []              # gids allowed on the control socket
   allowed_groups: []            # group names allowed; the first is the socket's group
-  max_clients: 16               # control connections at once
+  max_clients: 16               # control connections at once (streams not counted)
+  max_streams: 8                # telemetry stream subscribers at once
   client_idle_timeout_s: 10.0   # s, a connection without a request in progress is closed
   request_timeout_s: 10.0       # s, a request queued behind a busy handler is answered busy
   max_requests_per_s: 50.0      # 1/s per connection

@@ -349,8 +349,11 @@ class DaemonConfig:
     allowed_gids: tuple = _f((), doc="gids allowed on the control socket")
     allowed_groups: tuple[str, ...] = _f((), doc="group names allowed on the control socket (resolved when the daemon "
                                          "starts); the first one (else the first allowed_gids) is the socket's group")
-    max_clients: int = _f(16, "connections", "control connections at once; one more is refused with a one-line error",
-                          lo=1, hi=1024)
+    max_clients: int = _f(16, "connections", "control connections at once (streams not counted); when all are open "
+                          "a new one closes the one idle longest, when none is idle 2 more get in, then one more is "
+                          "refused with a one-line error", lo=1, hi=1024)
+    max_streams: int = _f(8, "streams", "telemetry stream subscribers at once (each holds at most "
+                          "stream_queue_blocks blocks); one more is refused with a one-line error", lo=1, hi=1024)
     client_idle_timeout_s: float = _f(10.0, "s", "a control connection with no request in progress for this long is "
                                       "closed", lo=0.01, hi=3600.0)
     request_timeout_s: float = _f(10.0, "s", "a request still waiting for the handler after this long is answered "

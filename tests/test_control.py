@@ -11,6 +11,7 @@ import tempfile
 import threading
 import time
 import tracemalloc
+from pathlib import Path
 
 import pytest
 
@@ -105,6 +106,8 @@ def test_several_requests_on_one_connection(server):
     (b'"cmd"\n', "must be a JSON object"),
     (b'{"arg": 1}\n', 'no "cmd"'),
     (b'{"cmd": 5}\n', '"cmd" must be a string'),
+    (b'{"cmd":"status","cmd":"stop"}\n', "key 'cmd' given twice"),
+    (b'{"cmd":"set","values":{"a":1,"a":2}}\n', "key 'a' given twice"),
     (b'{"cmd": "echo\xff"}\n', "not valid UTF-8"),
     (b'{"cmd": "echo", "pad": "' + b"x" * (MAX_LINE + 10) + b'"}\n', "exceeds 65536 bytes"),
 ])
@@ -368,22 +371,48 @@ def test_idle_connections_cost_no_thread(sockdir):
         _poll(lambda: srv.clients == 0, "closed connections to be dropped")
 
 
-def test_max_clients_refused_with_one_line(sockdir):
+def test_a_new_connection_closes_the_one_idle_longest_when_max_clients_are_open(sockdir):
+    """Idle connections cannot lock the operator out: the oldest idle one gives its place."""
     path = os.path.join(sockdir, "m.sock")
     with ControlServer(path, Recorder(), max_clients=2) as srv:
-        a, b = _connect(path), _connect(path)
+        a = _connect(path)
+        _poll(lambda: srv.clients == 1, "the first connection")
+        b = _connect(path)
         try:
             _poll(lambda: srv.clients == 2, "2 accepted connections")
+            assert request(path, {"cmd": "echo", "arg": 1}) == {"echo": 1, "ok": True}
+            assert _read_until_eof(a) == b""                 # the one idle longest was closed, silently
+            b.sendall(b'{"cmd":"echo","arg":2}\n')         # the other one still works
+            assert json.loads(b.recv(65536)) == {"echo": 2, "ok": True}
+        finally:
+            a.close()
+            b.close()
+
+
+def test_max_clients_busy_then_the_reserve_then_refused_with_one_line(sockdir):
+    """With every connection's request in progress, CONTROL_RESERVE more get in, then one more is refused."""
+    path = os.path.join(sockdir, "r.sock")
+    h = Slow()
+    with ControlServer(path, h, max_clients=2) as srv:
+        busy = []
+        try:
+            for i in range(2 + control_server.CONTROL_RESERVE):
+                busy.append(_connect(path))
+                busy[-1].sendall(b'{"cmd":"block"}\n')          # the first blocks the handler, the rest queue
+                _poll(lambda: srv.clients == i + 1, f"{i + 1} busy connections")
             with _connect(path) as c:
                 lines = _read_until_eof(c).splitlines()
             assert len(lines) == 1
             reply = json.loads(lines[0])
-            assert reply["ok"] is False and "too many clients: at most 2" in reply["error"]
-            r = request(path, {"cmd": "echo"})
-            assert r["ok"] is False and "too many clients" in r["error"]
+            assert reply["ok"] is False and "too many clients: 2 connections at once" in reply["error"]
+            assert "daemon.max_clients" in reply["error"]
+            h.release.set()
+            for c in busy:
+                assert json.loads(c.recv(65536)) == {"blocked": True, "ok": True}
         finally:
-            a.close()
-            b.close()
+            h.release.set()
+            for c in busy:
+                c.close()
         _poll(lambda: srv.clients == 0, "closed connections to be dropped")
         assert request(path, {"cmd": "echo", "arg": 1}) == {"echo": 1, "ok": True}
 
@@ -617,3 +646,31 @@ def test_resolve_names():
     with pytest.raises(ConfigError, match=r"^daemon\.allowed_users\[0\]: 'no-such-usr'"):
         peer.resolve_users(["no-such-usr"])
     assert peer.resolve_users(["no-such-usr", "root"], strict=False) == (0,)
+
+
+@pytest.mark.parametrize("kind", ["file", "symlink", "symlinked-dir", "too-long"])
+def test_check_socket_path_names_the_key_and_the_path(sockdir, kind):
+    if kind == "file":
+        path = os.path.join(sockdir, "f.sock")
+        open(path, "w").close()
+        why = "is a file, not a socket"
+    elif kind == "symlink":
+        path = os.path.join(sockdir, "l.sock")
+        os.symlink("/nonexistent", path)
+        why = "is a symbolic link, not a socket"
+    elif kind == "symlinked-dir":
+        os.mkdir(os.path.join(sockdir, "real"))
+        os.symlink(os.path.join(sockdir, "real"), os.path.join(sockdir, "dir"))
+        path = os.path.join(sockdir, "dir", "c.sock")
+        why = "refusing a symbolic link as a directory"
+    else:
+        path = os.path.join(sockdir, "t" * (control_server.SUN_PATH_MAX + 1 - len(sockdir) - 6) + ".sock")
+        assert len(path) == control_server.SUN_PATH_MAX + 1
+        why = f"must be at most {control_server.SUN_PATH_MAX}"
+    with pytest.raises(ConfigError, match="^daemon.socket_path: ") as ei:
+        control_server.check_socket_path(path)
+    assert why in str(ei.value) and "\n" not in str(ei.value)
+    ok = os.path.join(sockdir, "t" * (control_server.SUN_PATH_MAX - len(sockdir) - 6) + ".sock")
+    assert control_server.check_socket_path(ok) == Path(sockdir)         # 107 bytes: fits
+    with ControlServer(ok, Recorder()):
+        assert request(ok, {"cmd": "echo", "arg": 1})["echo"] == 1

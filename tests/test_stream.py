@@ -15,7 +15,7 @@ from piezo_rt.daemon import connection, server
 from piezo_rt.daemon.framing import refusal
 from piezo_rt.errors import RequestError
 from piezo_rt.daemon.client import Stream, Trigger
-from piezo_rt.daemon.stream import FLAG_END, HEADER_FIELDS, MAGIC, StreamHub
+from piezo_rt.daemon.stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, StreamHub
 from piezo_rt.errors import UsageError
 from piezo_rt.runtime import telemetry as tl
 
@@ -41,17 +41,19 @@ def _push(ring, k0, n):
 class Rig:
     """A ControlServer whose handler subscribes to a StreamHub on a ring the test fills (poll by hand)."""
 
-    def __init__(self, path, capacity=4096, max_blocks=8, max_clients=16, idle_timeout_s=10.0):
+    def __init__(self, path, capacity=4096, max_blocks=8, max_clients=16, max_streams=8, idle_timeout_s=10.0):
         self.ring = tl.Ring(capacity)
         self.hub = StreamHub(self.ring, RATE, block_s=0.01, max_blocks=max_blocks)
-        self.server = server.ControlServer(path, self.handle, max_clients=max_clients,
-                                        idle_timeout_s=idle_timeout_s).start()
+        self.server = server.ControlServer(path, self.handle, max_clients=max_clients, max_streams=max_streams,
+                                           idle_timeout_s=idle_timeout_s).start()
         self.path = path
+        self.subs = []                 # every subscription the hub made
 
     def handle(self, req):
         if req["cmd"] == "stream":
             sub, reply = self.hub.subscribe(req.get("channels"), req.get("decimate", 1), req.get("backlog_s", 0.0),
                                             req.get("queue_blocks"))
+            self.subs.append(sub)
             return server.Subscribe(reply, sub)
         return {"pong": True}
 
@@ -174,24 +176,68 @@ def test_a_stream_falling_a_ring_behind_counts_the_records_skipped(rig):
     s.close()
 
 
-def test_subscriptions_count_as_clients_and_are_never_idle_closed(rig):
-    r = rig(max_clients=2, idle_timeout_s=0.2)
+def test_streams_have_a_limit_of_their_own_and_are_never_idle_closed(rig):
+    r = rig(max_clients=2, max_streams=2, idle_timeout_s=0.2)
     s1 = r.stream(channels=["y_nm"])
     s2 = r.stream(channels=["y_nm"])
     _wait(lambda: r.server.subscribers == 2, "two subscribers")
-    with pytest.raises(RequestError, match="too many clients"):
+    with pytest.raises(RequestError, match=r"too many streams: at most 2 .*daemon.max_streams"):
         r.stream(channels=["y_nm"])                      # refused
+    idle = [socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) for _ in range(2)]
+    for c in idle:                                       # max_clients idle control connections besides
+        c.connect(r.path)
+    _wait(lambda: r.server.control_clients == 2, "two idle connections")
     reply = connection.request(r.path, {"cmd": "ping"}, timeout_s=10.0)
-    assert reply["ok"] is False and "too many clients" in reply["error"]
+    assert reply == {"pong": True, "ok": True}           # control gets in: an idle one gave its place
+    for c in idle:
+        c.close()
     time.sleep(0.6)                                      # > idle_timeout_s: a request connection would be closed
     _push(r.ring, 0, 10)
     r.hub.poll()
     assert len(s1.read(timeout_s=TIMEOUT_S)) == 10 and len(s2.read(timeout_s=TIMEOUT_S)) == 10
     s1.close()                                           # EOF unsubscribes: its place is free again
-    _wait(lambda: r.server.clients == 1, "the closed subscription to go")
+    _wait(lambda: r.server.subscribers == 1, "the closed subscription to go")
     _wait(lambda: r.hub.subscribers == 1, "the hub to drop it")
+    s3 = r.stream(channels=["y_nm"])
     assert connection.request(r.path, {"cmd": "ping"}, timeout_s=10.0)["pong"] is True
     s2.close()
+    s3.close()
+
+
+def test_a_silent_subscriber_holds_its_queue_budget_and_no_more(rig):
+    """Frames the socket does not take stay in the queue (the one being sent included), bounded by queue_blocks;
+    the bytes go when the subscriber does."""
+    max_blocks = 6
+    r = rig(capacity=1 << 16, max_blocks=max_blocks)
+    silent = []
+    for _ in range(3):
+        c = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        c.settimeout(TIMEOUT_S)
+        c.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)   # a reader that takes nothing more
+        c.connect(r.path)
+        c.sendall(b'{"cmd":"stream"}\n')
+        line = b""
+        while not line.endswith(b"\n"):
+            line += c.recv(1)
+        assert b'"ok":true' in line
+        silent.append(c)
+    _wait(lambda: r.server.subscribers == 3, "three subscribers")
+    subs = list(r.subs)
+    block_bytes = HEADER.size + 100 * tl.N_FIELDS * 8              # 100 samples of every field
+    k = 0
+    for _ in range(200):                                            # 20 000 samples: far beyond the queue
+        _push(r.ring, k, 100)
+        k += 100
+        r.hub.poll()
+        for sub in subs:
+            assert sub.queued_items <= max_blocks
+            assert sub.queued_bytes <= max_blocks * block_bytes
+    _wait(lambda: all(sub.queued_items == max_blocks for sub in subs), "the queues to fill")
+    assert all(sub.dropped > 0 for sub in subs)
+    for c in silent:
+        c.close()
+    _wait(lambda: r.server.subscribers == 0, "the subscribers to go")
+    assert all(sub.queued_bytes == 0 for sub in subs)
 
 
 def test_stop_ends_every_stream_after_its_last_records(rig):

@@ -70,7 +70,8 @@ class Status:
     file; ``telemetry_writer``: its writer's state (README, Telemetry). ``trip``: the reason or None;
     ``trip_capture``: the file a trip left. ``reference``: kind, offset, amplitude, frequencies, slew and
     whether a transition runs; ``trajectory``: the sampled trajectory playing (or None). ``streams``:
-    telemetry subscribers now. Keys a newer daemon sends that this class does not know are in ``extra``.
+    telemetry subscribers now; ``stream_queues``: each one's ``queued_bytes``, ``budget_bytes`` and ``dropped``.
+    Keys a newer daemon sends that this class does not know are in ``extra``.
     """
 
     state: Optional[str] = None
@@ -114,6 +115,7 @@ class Status:
     reference: Optional[dict] = None
     trajectory: Optional[dict] = None
     streams: Optional[int] = None
+    stream_queues: Optional[list] = None
     loop_busy_ns: Optional[int] = None
     loop_busy_ns_per_sample: Optional[float] = None
     extra: dict = field(default_factory=dict, repr=False, compare=False)

@@ -4,10 +4,10 @@ Protocol
 --------
 One request object per line (UTF-8, ``\\n``-terminated, at most :data:`MAX_LINE`
 bytes), exactly one reply object per line, several requests per connection. A
-request is a JSON object with a string ``"cmd"``; replies carry ``"ok"``:
+request is a JSON object with a string ``"cmd"`` and no key twice; replies carry ``"ok"``:
 ``{"ok": true, ...}`` or ``{"ok": false, "error": "<reason>"}``. Malformed requests
 (invalid UTF-8 or JSON, nested deeper than :data:`MAX_DEPTH`, an integer beyond
-Python's ``int_max_str_digits``, not an object, no string ``cmd``,
+Python's ``int_max_str_digits``, a key given twice in an object, not an object, no string ``cmd``,
 over-long line) are answered by the server (:mod:`piezo_rt.daemon.server`) *before*
 the handler is called. An over-long line is discarded up to its newline and answered
 (the connection stays in sync); past :data:`MAX_DISCARD` bytes it is answered and the
@@ -83,6 +83,16 @@ def _too_deep(line: bytes, limit: int = MAX_DEPTH) -> bool:
     return False
 
 
+def _unique_keys(pairs: list) -> dict:
+    """``object_pairs_hook`` refusing a key given twice (``{"cmd":"status","cmd":"stop"}`` must not stop)."""
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        seen: set = set()
+        dup = next(k for k, _ in pairs if k in seen or seen.add(k))
+        raise RequestError(f"bad request: key {dup!r} given twice in an object")
+    return obj
+
+
 def parse_request(line: bytes) -> dict:
     """Validate one request line (newline stripped).
 
@@ -109,7 +119,7 @@ def parse_request(line: bytes) -> dict:
     if _too_deep(line):
         raise RequestError(f"bad request: arrays/objects nested deeper than {MAX_DEPTH}")
     try:
-        obj = json.loads(text)
+        obj = json.loads(text, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
         raise RequestError(f"invalid JSON: {exc.msg} at column {exc.colno}")
     except ValueError:          # an integer beyond int_max_str_digits

@@ -46,7 +46,7 @@ from ..runtime import loop as L
 from ..runtime import telemetry as tl
 from . import sched, sdnotify
 from .peer import resolve_groups, resolve_users
-from .server import ControlServer, Deferred, Subscribe
+from .server import ControlServer, Deferred, Subscribe, check_socket_path
 from .lock import DeviceLock
 from .stream import StreamHub
 
@@ -183,7 +183,7 @@ class Daemon:
         d = cfg.daemon
         self.server = ControlServer(str(self.socket_path), self.handle, allowed_uids=self.allowed_uids,
                                     allowed_gids=self.allowed_gids, group=self.socket_group,
-                                    max_clients=d.max_clients, idle_timeout_s=d.client_idle_timeout_s,
+                                    max_clients=d.max_clients, max_streams=d.max_streams, idle_timeout_s=d.client_idle_timeout_s,
                                     request_timeout_s=d.request_timeout_s, max_requests_per_s=d.max_requests_per_s)
 
     def _load_start_file(self, cfg):
@@ -208,7 +208,7 @@ class Daemon:
         self.allowed_gids = resolve_groups(d.allowed_groups) + tuple(int(g) for g in d.allowed_gids)
         self.socket_group = self.allowed_gids[0] if self.allowed_gids else None
         self.socket_path = paths.socket_path(d)
-        parent = paths.secure_dir(self.socket_path.parent, group=self.socket_group)
+        parent = check_socket_path(self.socket_path, self.socket_group)     # a ConfigError before any I/O
         st = os.stat(parent)
         if self.socket_group is not None and st.st_gid != self.socket_group and not st.st_mode & stat.S_IXOTH:
             log.warning("members of group %d cannot reach the control socket: its directory %s is group %d, "
@@ -443,6 +443,7 @@ class Daemon:
             "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
             "reference": self._reference_status(), "trajectory": self._trajectory_status(),
             "streams": self.hub.subscribers if self.hub else 0,
+            "stream_queues": self.hub.queues() if self.hub else [],
             "loop_busy_ns": int(c[rl.C_BUSY_NS]),
             "loop_busy_ns_per_sample": float(c[rl.C_BUSY_NS]) / int(c[rl.C_SAMPLES]) if c[rl.C_SAMPLES] else None,
         }

@@ -5,8 +5,11 @@ The line format is :mod:`piezo_rt.daemon.framing`'s; who may connect is
 
 Limits (every request is answered or its connection closed within a bounded time)
 ---------------------------------------------------------------------------------
-``max_clients`` connections at once (one more is answered ``too many clients`` and
-closed); a connection with no request in progress for ``idle_timeout_s`` is closed
+``max_clients`` control connections at once; when they are all open, a new one closes
+the one idle longest (no request in progress), and when none is idle :data:`CONTROL_RESERVE`
+more are admitted (so ``status`` and ``stop`` get in), then one more is answered ``too
+many clients`` and closed. Subscriptions have a limit of their own, ``max_streams``, and
+take no control connection's place. A connection with no request in progress for ``idle_timeout_s`` is closed
 (a slow sender too: the clock runs from its last reply); ``max_requests_per_s``
 per connection (token bucket), more are answered with an error; a request still
 queued for the handler after ``request_timeout_s`` is answered ``busy``. Per idle
@@ -17,10 +20,11 @@ Subscriptions
 A handler may return :class:`Subscribe` ``(reply, subscription)``: the server sends the
 reply line, and from then on the connection carries the :class:`Subscription`'s binary
 frames only (the telemetry stream, ``docs/stream.md``). Anything the client sends then is
-read and discarded; its EOF ends the subscription. A subscription counts as a client
-(``max_clients``), is never idle-closed, and holds a bounded queue: its producer pushes
-frames from any thread, a full queue drops the oldest frame (counted, see
-:meth:`Subscription.dropped`), and the io thread sends them as the socket takes them. After
+read and discarded; its EOF ends the subscription. A subscription counts against
+``max_streams`` (not ``max_clients``), is never idle-closed, and holds a bounded queue: its
+producer pushes frames from any thread, a full queue drops the oldest frame (counted, see
+:meth:`Subscription.dropped`), and the io thread sends them one at a time as the socket takes
+them (the frame being sent is one of the queue's; the socket's kernel send buffer is set small). After
 :meth:`Subscription.end` and its last frame the server closes the connection.
 
 Threads (three, whatever the number of connections)
@@ -45,6 +49,7 @@ import collections
 import errno
 import logging
 import math
+import mmap
 import os
 import re
 import selectors
@@ -52,21 +57,28 @@ import socket
 import stat
 import threading
 import time
+from pathlib import Path
 from typing import Callable, Iterable
 
 from .. import paths
-from ..errors import RequestError, UsageError
+from ..errors import ConfigError, RequestError, UsageError
 from .framing import MAX_DISCARD, MAX_LINE, encode_line, error_line, parse_request
 from .peer import PeerCred, get_peer_cred, peer_allowed
 
-__all__ = ["Deferred", "Subscribe", "Subscription", "ControlServer", "LISTEN_BACKLOG"]
+__all__ = ["Deferred", "Subscribe", "Subscription", "ControlServer", "LISTEN_BACKLOG", "CONTROL_RESERVE", "SUN_PATH_MAX",
+           "check_socket_path"]
 
 log = logging.getLogger(__name__)
 
 #: Pending connections the kernel queues for the server.
 LISTEN_BACKLOG = 64
+#: Control connections admitted beyond ``max_clients`` when none of those is idle (none can be closed for a new
+#: one): a ``status`` or ``stop`` gets in while the others all have a request in progress.
+CONTROL_RESERVE = 2
+#: Bytes of a Unix socket's path at most (``sizeof(sun_path)`` is 108 on Linux, its NUL included).
+SUN_PATH_MAX = 107
 _LEADING_WS = re.compile(rb"[ \t\r\n]*")
-_SUB_CHUNK = 1 << 18          # bytes of a subscription's frames moved into its output at a time
+_SUB_SNDBUF = 1 << 16         # a subscribed socket's kernel send buffer (bytes): the queue holds the rest
 _IO_STACK = 1 << 20            # the io thread (no handler code) needs little stack; mlockall locks all of it
 _stack_lock = threading.Lock()
 
@@ -87,46 +99,100 @@ class Deferred:
 class Subscription:
     """A bounded queue of binary frames the server sends on a subscribed connection (see the module docstring).
 
-    Producer side (any thread): :meth:`push`, :meth:`end`. The io thread: :meth:`pop`. Subclasses may
-    override :meth:`encode` (the bytes of an item, built when it is sent: e.g. a header carrying the
-    drop count so far) and :meth:`on_drop` (called, under the lock, for each item dropped from a full queue).
+    The frames live in one anonymous memory map of ``budget_bytes``, made when the subscription is and
+    unmapped when it ends (the memory goes back to the system, also under ``mlockall``); nothing is
+    allocated per frame. A frame is placed after the newest one (or at the start of the map), never over
+    one queued or being sent; when it does not fit, or ``max_items`` are queued, the oldest queued frames
+    are dropped. A subscriber that reads nothing costs this budget and no more (the kernel's socket buffer
+    aside, bounded by the connection's ``SO_SNDBUF``).
+
+    Producer side (any thread): :meth:`push`, :meth:`end`. The io thread: :meth:`pop`, :meth:`sent`.
+    Subclasses may override :meth:`encode` (complete a frame in place when it is sent: e.g. a header
+    carrying the drop count so far) and :meth:`on_drop` (called, under the lock, for each frame dropped).
 
     Parameters
     ----------
     max_items : int
-        Items queued at most; pushing one more drops the oldest.
+        Frames queued at most (besides the one being sent); pushing one more drops the oldest.
+    budget_bytes : int
+        Bytes of the frames' map (a frame larger than half of it may be dropped on arrival).
     """
 
-    def __init__(self, max_items: int):
+    def __init__(self, max_items: int, budget_bytes: int):
         self.max_items = max(1, int(max_items))
-        self._q: collections.deque = collections.deque()
+        self.budget_bytes = max(1, int(budget_bytes))
+        self._mem: mmap.mmap | None = mmap.mmap(-1, self.budget_bytes)
+        self._q: collections.deque = collections.deque()      # (offset, bytes, meta), oldest first
+        self._inflight: tuple | None = None                     # (offset, bytes) the io thread is sending
         self._lock = threading.Lock()
         self._wake: Callable[[], None] | None = None
-        self.dropped = 0                  # items dropped from a full queue
+        self.dropped = 0                  # frames dropped (from a full queue, or too large to place)
         self.closed = False               # the connection is gone (the producer may stop)
-        self.ended = False                # no more items will come: close after the last one
+        self.ended = False                # no more frames will come: close after the last one
+
+    @property
+    def queued_bytes(self) -> int:
+        """Bytes of the frames queued and of the one being sent (at most ``budget_bytes``)."""
+        with self._lock:
+            return sum(n for _, n, _ in self._q) + (self._inflight[1] if self._inflight else 0)
+
+    @property
+    def queued_items(self) -> int:
+        """Frames queued and being sent (at most ``max_items + 1``)."""
+        with self._lock:
+            return len(self._q) + (1 if self._inflight else 0)
+
+    def _view(self, off: int, nbytes: int) -> memoryview:
+        return memoryview(self._mem)[off:off + nbytes]
+
+    def _place(self, n: int) -> int | None:
+        """An offset where ``n`` bytes overlap no frame in use (after the newest, else at 0); None if none."""
+        used = list(self._q)
+        if self._inflight is not None:
+            used.append(self._inflight)
+        if not used:
+            return 0 if n <= self.budget_bytes else None
+        newest = self._q[-1] if self._q else self._inflight
+        for off in (newest[0] + newest[1], 0):
+            if off + n <= self.budget_bytes and all(off + n <= o or o + m <= off for o, m, *_ in used):
+                return off
+        return None
 
     def attach(self, wake: Callable[[], None]) -> None:
         """Called by the server once the reply is out: ``wake()`` makes its io thread look at the queue."""
         self._wake = wake
         wake()
 
-    def push(self, item) -> bool:
-        """Queue ``item`` (dropping the oldest if full); False once the connection is gone."""
+    def push(self, nbytes: int, fill: Callable[[memoryview], None], meta=None) -> bool:
+        """Queue a frame of ``nbytes`` that ``fill(buf)`` writes in place, with ``meta`` for :meth:`encode`;
+        drops the oldest while it does not fit. False once the connection is gone."""
         with self._lock:
             if self.closed:
                 return False
-            if len(self._q) >= self.max_items:
-                self.on_drop(self._q.popleft())
+            while len(self._q) >= self.max_items:
+                self._drop_oldest()
+            off = self._place(nbytes)
+            while off is None and self._q:
+                self._drop_oldest()
+                off = self._place(nbytes)
+            if off is None:                      # larger than the room beside the frame being sent
+                self.on_drop(meta)
                 self.dropped += 1
-            self._q.append(item)
+                return True
+            fill(self._view(off, nbytes))
+            self._q.append((off, nbytes, meta))
             first = len(self._q) == 1
         if first and self._wake is not None:
             self._wake()
         return True
 
+    def _drop_oldest(self) -> None:
+        _, _, meta = self._q.popleft()
+        self.on_drop(meta)
+        self.dropped += 1
+
     def end(self) -> None:
-        """No more items: the server closes the connection once the queue is sent."""
+        """No more frames: the server closes the connection once the queue is sent."""
         self.ended = True
         if self._wake is not None:
             self._wake()
@@ -134,25 +200,35 @@ class Subscription:
     def pending(self) -> bool:
         return bool(self._q)
 
-    def pop(self) -> bytes | None:
-        """The next frame's bytes, or None (io thread)."""
+    def pop(self) -> memoryview | None:
+        """The next frame (a view into the map), or None (io thread); its bytes are kept until :meth:`sent`."""
         with self._lock:
-            if not self._q:
+            if not self._q or self.closed:
                 return None
-            item = self._q.popleft()
-            return self.encode(item)
+            off, nbytes, meta = self._q.popleft()
+            self._inflight = (off, nbytes)
+            buf = self._view(off, nbytes)
+            self.encode(buf, meta)
+            return buf
 
-    def encode(self, item) -> bytes:
-        return bytes(item)
+    def sent(self) -> None:
+        """The frame from :meth:`pop` is out of the process (io thread): its bytes are free again."""
+        with self._lock:
+            self._inflight = None
 
-    def on_drop(self, item) -> None:
+    def encode(self, buf: memoryview, meta) -> None:
+        """Complete a frame in place just before it is sent (nothing by default)."""
+
+    def on_drop(self, meta) -> None:
         pass
 
     def close(self) -> None:
-        """The connection is gone (server side); the queue is released."""
+        """The connection is gone (server side): the queue and its memory map are released."""
         with self._lock:
             self.closed = True
             self._q.clear()
+            self._inflight = None
+            self._mem = None              # unmapped once the io thread lets go of the frame it was sending
 
 
 class Subscribe:
@@ -267,6 +343,44 @@ class _Conn:
         return True
 
 
+def check_socket_path(path, group: int | None = None, key: str = "daemon.socket_path") -> Path:
+    """Refuse, naming ``key`` and the path, a control socket that could not be made at ``path``; its directory.
+
+    Checked before any hardware is touched: the path fits ``sun_path`` (:data:`SUN_PATH_MAX` bytes), its
+    directory is created or trusted (:func:`piezo_rt.paths.secure_dir`: no symbolic link on the way),
+    and nothing but a socket is there (a file or a symbolic link at the path is not replaced).
+
+    Raises
+    ------
+    ConfigError
+        One line, e.g. ``daemon.socket_path: /srv/x.sock is a symbolic link, not a socket: refusing to
+        replace it`` or ``daemon.socket_path: /srv/l/x.sock: its directory /srv/l: refusing a symbolic link
+        as a directory``.
+    """
+    path = os.fspath(path)
+    n = len(os.fsencode(path))
+    if n > SUN_PATH_MAX:
+        raise ConfigError(f"{key}: {path} is {n} bytes long: must be at most {SUN_PATH_MAX} (a Unix socket's "
+                          "sun_path); choose a shorter path")
+    try:
+        parent = paths.secure_dir(os.path.dirname(os.path.abspath(path)), group=group)
+    except UsageError as exc:
+        raise ConfigError(f"{key}: {path}: its directory {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{key}: cannot create the directory of {path}: {exc.strerror or exc}") from None
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return parent
+    except OSError as exc:
+        raise ConfigError(f"{key}: {path}: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise ConfigError(f"{key}: {path} is a symbolic link, not a socket: refusing to replace it")
+    if not stat.S_ISSOCK(st.st_mode):
+        raise ConfigError(f"{key}: {path} is a file, not a socket: refusing to replace it")
+    return parent
+
+
 class ControlServer:
     """Serve the line-based JSON control protocol on a Unix socket (see the module docstring).
 
@@ -288,7 +402,11 @@ class ControlServer:
         Group of the socket file (we must be root or a member), so that members
         may connect; default: our primary group.
     max_clients : int, optional
-        Connections at once (default 16).
+        Control connections at once (default 16; subscriptions not counted). When they are all open,
+        a new one closes the one idle longest; when none is idle, :data:`CONTROL_RESERVE` more are
+        admitted, then one more is refused.
+    max_streams : int, optional
+        Subscriptions at once (default 8); one more is answered ``too many streams``.
     idle_timeout_s : float or None, optional
         Close a connection with no request in progress this long after its last
         reply (default 10 s; ``None``: never).
@@ -307,7 +425,7 @@ class ControlServer:
     def __init__(self, path, handler: Callable[[dict], dict | None],
                  allowed_uids: Iterable[int] = (), allowed_gids: Iterable[int] = (),
                  mode: int = 0o660, group: int | None = None, max_clients: int = 16,
-                 idle_timeout_s: float | None = 10.0, request_timeout_s: float = 10.0,
+                 max_streams: int = 8, idle_timeout_s: float | None = 10.0, request_timeout_s: float = 10.0,
                  max_requests_per_s: float = 50.0):
         self.path = os.fspath(path)
         self.handler = handler
@@ -315,6 +433,7 @@ class ControlServer:
         self.allowed_gids = frozenset(int(g) for g in allowed_gids)
         self.mode, self.group = mode, group
         self.max_clients = int(max_clients)
+        self.max_streams = int(max_streams)
         self.idle_timeout_s = idle_timeout_s
         self.request_timeout_s = float(request_timeout_s)
         self.rate = float(max_requests_per_s)
@@ -395,6 +514,11 @@ class ControlServer:
     def clients(self) -> int:
         """Connections currently open (subscriptions included)."""
         return len(self._conns)
+
+    @property
+    def control_clients(self) -> int:
+        """Control connections currently open (subscriptions not included)."""
+        return len(self._conns) - len(self._subs)
 
     @property
     def subscribers(self) -> int:
@@ -549,13 +673,26 @@ class ControlServer:
                 continue
             if not peer_allowed(cred.uid, (cred.gid, *cred.groups), self.allowed_uids, self.allowed_gids):
                 self._refuse(sock, cred, f"permission denied: uid {cred.uid} not allowed")
-            elif len(self._conns) >= self.max_clients:
-                self._refuse(sock, cred, f"too many clients: at most {self.max_clients} connections at once "
-                                         "(daemon.max_clients); try again")
+            elif not self._make_room():
+                self._refuse(sock, cred, f"too many clients: {self.max_clients} connections at once "
+                                         f"(daemon.max_clients) and {CONTROL_RESERVE} more, each with a request in "
+                                         "progress; try again")
             else:
                 conn = _Conn(sock, cred, time.monotonic(), self.rate)
                 self._conns.add(conn)
                 self._update(conn)
+
+    def _make_room(self) -> bool:
+        """Whether a new control connection may come in: below ``max_clients``; else after closing the one idle
+        longest (no request in progress, nothing to send); else within :data:`CONTROL_RESERVE` more."""
+        n = len(self._conns) - len(self._subs)
+        if n < self.max_clients:
+            return True
+        idle = [c for c in self._conns if c.sub is None and not (c.busy or c.out or c.closing)]
+        if idle:
+            self._drop(min(idle, key=lambda c: c.t_idle))
+            return True
+        return n < self.max_clients + CONTROL_RESERVE
 
     def _read(self, conn: _Conn) -> None:
         try:
@@ -634,8 +771,11 @@ class ControlServer:
 
     def _flush(self, conn: _Conn) -> None:
         while not conn.closed:
-            if conn.sub is not None and len(conn.out) < _SUB_CHUNK:
-                self._refill(conn)
+            if conn.sub is not None and not conn.out:
+                frame = conn.sub.pop()            # one frame at a time, sent from its slot
+                if frame is None:
+                    return
+                conn.out = frame
             if not conn.out:
                 return
             try:
@@ -645,21 +785,17 @@ class ControlServer:
             except OSError:
                 self._drop(conn)
                 return
-            del conn.out[:n]
+            if isinstance(conn.out, memoryview):
+                conn.out = conn.out[n:]
+            else:
+                del conn.out[:n]
             if not conn.out:
                 conn.out = bytearray()
                 conn.t_idle = time.monotonic()
+                if conn.sub is not None:
+                    conn.sub.sent()
             if conn.sub is None or n == 0:
                 return
-
-    @staticmethod
-    def _refill(conn: _Conn) -> None:
-        """Move a subscription's frames into the connection's output, up to about _SUB_CHUNK bytes."""
-        while len(conn.out) < _SUB_CHUNK:
-            frame = conn.sub.pop()
-            if frame is None:
-                return
-            conn.out += frame
 
     def _after_io(self, conn: _Conn) -> None:
         if not conn.closed and not conn.out:
@@ -695,6 +831,7 @@ class ControlServer:
             conn.events = 0
         conn.sock.close()
         self._conns.discard(conn)
+        conn.out = bytearray()
         if conn.sub is not None:
             self._subs.discard(conn)
             conn.sub.close()
@@ -709,10 +846,19 @@ class ControlServer:
                     sub.close()
                 if conn.closed:
                     continue
+            elif sub is not None and len(self._subs) >= self.max_streams:
+                sub.close()
+                sub = None
+                data = error_line(f"too many streams: at most {self.max_streams} at once (daemon.max_streams); "
+                                  "try again")
             elif sub is not None:
                 conn.sub = sub
                 conn.inbuf = bytearray()
                 self._subs.add(conn)
+                try:                              # the kernel holds little: the queue's budget holds the rest
+                    conn.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SUB_SNDBUF)
+                except OSError:
+                    pass
             self._reply_now(conn, data)
             if conn.sub is not None and not conn.closed:
                 conn.sub.attach(self._wake)

@@ -50,32 +50,39 @@ assert HEADER.size == 64
 class StreamSubscription(Subscription):
     """One subscriber: its channels, decimation, ring cursor and counters; the queue is the base class's.
 
-    Queue items are ``(seq, first_k, count, flags, payload)``; the header is packed when the io thread
-    sends the block, so it carries the losses up to that moment.
+    Its budget is ``max_blocks`` blocks of one ``block_s`` tick each (the bytes
+    :meth:`StreamHub.budget_bytes` gives), so a backlog larger than that loses its oldest blocks. The
+    header is packed into the frame when the io thread sends the block, so it carries the losses up to
+    that moment.
     """
 
-    def __init__(self, fields, cols, decimate, cursor, max_blocks):
-        super().__init__(max_blocks)
+    def __init__(self, fields, cols, decimate, cursor, max_blocks, budget_bytes):
         self.fields, self.cols, self.decimate, self.cursor = tuple(fields), np.asarray(cols), int(decimate), cursor
+        super().__init__(max_blocks, budget_bytes)
         self.seq = 0
         self.lost_samples = 0        # samples in the blocks dropped from the queue
         self.skipped = 0             # ring records overwritten before this stream read them
 
-    def encode(self, item) -> bytes:
-        seq, first_k, count, flags, payload = item
-        return HEADER.pack(MAGIC, VERSION, HEADER.size, flags, len(self.fields), count, self.decimate, len(payload),
-                           seq, first_k, self.dropped, self.lost_samples, self.skipped) + payload
+    def encode(self, buf, meta) -> None:
+        seq, first_k, count, flags = meta
+        HEADER.pack_into(buf, 0, MAGIC, VERSION, HEADER.size, flags, len(self.fields), count, self.decimate,
+                         len(buf) - HEADER.size, seq, first_k, self.dropped, self.lost_samples, self.skipped)
 
-    def on_drop(self, item) -> None:
-        self.lost_samples += item[2]
+    def on_drop(self, meta) -> None:
+        self.lost_samples += meta[2]
 
     def push_block(self, rows) -> None:
-        payload = np.ascontiguousarray(rows[:, self.cols], dtype="<f8").tobytes()
-        self.push((self.seq, int(rows[0, tl.F_K]), len(rows), 0, payload))
+        n, nf = len(rows), len(self.fields)
+
+        def fill(buf):
+            out = np.frombuffer(buf, dtype="<f8", count=n * nf, offset=HEADER.size).reshape(n, nf)
+            np.take(rows, self.cols, axis=1, out=out, mode="clip")    # clip: no buffer
+
+        self.push(HEADER.size + 8 * n * nf, fill, (self.seq, int(rows[0, tl.F_K]), n, 0))
         self.seq += 1
 
     def push_end(self) -> None:
-        self.push((self.seq, -1, 0, FLAG_END, b""))
+        self.push(HEADER.size, lambda buf: None, (self.seq, -1, 0, FLAG_END))
         self.seq += 1
         self.end()
 
@@ -110,6 +117,18 @@ class StreamHub:
     def ring_s(self) -> float:
         """Seconds of samples a backlog may reach back (the ring, less one record)."""
         return (self.ring.capacity - 1) / self.sample_rate_hz
+
+    def budget_bytes(self, n_fields: int, decimate: int, max_blocks: int) -> int:
+        """Bytes of a subscriber's queue: ``max_blocks`` blocks of one ``block_s`` tick of ``n_fields`` channels
+        at ``decimate`` (room for two of the largest blocks, :data:`MAX_BLOCK_SAMPLES`, at least)."""
+        tick = math.ceil(self.block_s * self.sample_rate_hz / decimate)
+        return max(max_blocks * (HEADER.size + 8 * n_fields * tick), 2 * (HEADER.size + 8 * n_fields * MAX_BLOCK_SAMPLES))
+
+    def queues(self) -> list:
+        """Each subscriber's queue now: ``queued_bytes``, ``budget_bytes``, ``dropped`` (``status`` ``stream_queues``)."""
+        with self._lock:
+            subs = [s for s in self._subs if not s.closed]
+        return [{"queued_bytes": s.queued_bytes, "budget_bytes": s.budget_bytes, "dropped": s.dropped} for s in subs]
 
     @property
     def subscribers(self) -> int:
@@ -153,7 +172,8 @@ class StreamHub:
         back = min(int(round(min(float(backlog_s), self.ring_s) * self.sample_rate_hz)), self.ring.capacity - 1)
         cursor = max(0, written - back)
         cols = [tl.FIELDS.index(f) for f in fields]
-        sub = StreamSubscription(fields, cols, decimate, cursor, queue_blocks)
+        sub = StreamSubscription(fields, cols, decimate, cursor, queue_blocks,
+                                 self.budget_bytes(len(fields), decimate, queue_blocks))
         now_k = None
         if written:
             last = self.ring.tail(1)
