@@ -1,4 +1,4 @@
-"""Tests of piezo_rt.daemon.ipc: line-based JSON over a Unix socket."""
+"""Tests of the control socket (piezo_rt.daemon.framing, server, peer, connection): line-based JSON over a Unix socket."""
 
 import json
 import os
@@ -11,15 +11,17 @@ import tempfile
 import threading
 import time
 import tracemalloc
+from pathlib import Path
 
 import pytest
 
-from piezo_rt.daemon import ipc as control
-from piezo_rt.daemon.ipc import (
-    MAX_LINE, RequestError, ControlServer, DaemonNotRunning, PeerCred,
-    peer_allowed, request,
-)
-from piezo_rt.errors import ConfigError, UsageError
+from piezo_rt.daemon import framing, peer
+from piezo_rt.daemon import server as control_server
+from piezo_rt.daemon.connection import request
+from piezo_rt.daemon.framing import MAX_LINE
+from piezo_rt.daemon.peer import PeerCred, peer_allowed
+from piezo_rt.daemon.server import ControlServer
+from piezo_rt.errors import ConfigError, DaemonNotRunning, RequestError, SocketBusy, UntrustedDaemon, UsageError
 
 
 @pytest.fixture
@@ -104,6 +106,8 @@ def test_several_requests_on_one_connection(server):
     (b'"cmd"\n', "must be a JSON object"),
     (b'{"arg": 1}\n', 'no "cmd"'),
     (b'{"cmd": 5}\n', '"cmd" must be a string'),
+    (b'{"cmd":"status","cmd":"stop"}\n', "key 'cmd' given twice"),
+    (b'{"cmd":"set","values":{"a":1,"a":2}}\n', "key 'a' given twice"),
     (b'{"cmd": "echo\xff"}\n', "not valid UTF-8"),
     (b'{"cmd": "echo", "pad": "' + b"x" * (MAX_LINE + 10) + b'"}\n', "exceeds 65536 bytes"),
 ])
@@ -241,13 +245,13 @@ def test_real_peer_credentials(server):
     srv, _ = server
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.connect(srv.path)
-        cred = control.get_peer_cred(s)       # our peer is the server (us)
+        cred = peer.get_peer_cred(s)       # our peer is the server (us)
     assert cred.pid == os.getpid() and cred.uid == os.getuid() and cred.gid == os.getgid()
 
 
 def test_refused_peer_gets_error_and_handler_not_called(server, monkeypatch):
     srv, rec = server
-    monkeypatch.setattr(control, "get_peer_cred",
+    monkeypatch.setattr(control_server, "get_peer_cred",
                         lambda sock: PeerCred(4242, 1234, 1234, (1234,)))
     (reply,) = _raw(srv.path, b'{"cmd":"echo"}\n')
     assert reply == {"ok": False, "error": "permission denied: uid 1234 not allowed"}
@@ -353,7 +357,7 @@ def test_idle_connections_cost_no_thread(sockdir):
             assert json.loads(reply)["ok"] is True
             assert threading.active_count() == before
             srv.handler.calls.clear()              # (the recorder keeps the requests, not the server)
-            only_ipc = [tracemalloc.Filter(True, control.__file__, all_frames=True)]
+            only_ipc = [tracemalloc.Filter(True, m.__file__, all_frames=True) for m in (control_server, framing)]
 
             def grown():
                 return sum(d.size_diff for d in tracemalloc.take_snapshot().filter_traces(only_ipc).compare_to(
@@ -367,22 +371,48 @@ def test_idle_connections_cost_no_thread(sockdir):
         _poll(lambda: srv.clients == 0, "closed connections to be dropped")
 
 
-def test_max_clients_refused_with_one_line(sockdir):
+def test_a_new_connection_closes_the_one_idle_longest_when_max_clients_are_open(sockdir):
+    """Idle connections cannot lock the operator out: the oldest idle one gives its place."""
     path = os.path.join(sockdir, "m.sock")
     with ControlServer(path, Recorder(), max_clients=2) as srv:
-        a, b = _connect(path), _connect(path)
+        a = _connect(path)
+        _poll(lambda: srv.clients == 1, "the first connection")
+        b = _connect(path)
         try:
             _poll(lambda: srv.clients == 2, "2 accepted connections")
+            assert request(path, {"cmd": "echo", "arg": 1}) == {"echo": 1, "ok": True}
+            assert _read_until_eof(a) == b""                 # the one idle longest was closed, silently
+            b.sendall(b'{"cmd":"echo","arg":2}\n')         # the other one still works
+            assert json.loads(b.recv(65536)) == {"echo": 2, "ok": True}
+        finally:
+            a.close()
+            b.close()
+
+
+def test_max_clients_busy_then_the_reserve_then_refused_with_one_line(sockdir):
+    """With every connection's request in progress, CONTROL_RESERVE more get in, then one more is refused."""
+    path = os.path.join(sockdir, "r.sock")
+    h = Slow()
+    with ControlServer(path, h, max_clients=2) as srv:
+        busy = []
+        try:
+            for i in range(2 + control_server.CONTROL_RESERVE):
+                busy.append(_connect(path))
+                busy[-1].sendall(b'{"cmd":"block"}\n')          # the first blocks the handler, the rest queue
+                _poll(lambda: srv.clients == i + 1, f"{i + 1} busy connections")
             with _connect(path) as c:
                 lines = _read_until_eof(c).splitlines()
             assert len(lines) == 1
             reply = json.loads(lines[0])
-            assert reply["ok"] is False and "too many clients: at most 2" in reply["error"]
-            r = request(path, {"cmd": "echo"})
-            assert r["ok"] is False and "too many clients" in r["error"]
+            assert reply["ok"] is False and "too many clients: 2 connections at once" in reply["error"]
+            assert "daemon.max_clients" in reply["error"]
+            h.release.set()
+            for c in busy:
+                assert json.loads(c.recv(65536)) == {"blocked": True, "ok": True}
         finally:
-            a.close()
-            b.close()
+            h.release.set()
+            for c in busy:
+                c.close()
         _poll(lambda: srv.clients == 0, "closed connections to be dropped")
         assert request(path, {"cmd": "echo", "arg": 1}) == {"echo": 1, "ok": True}
 
@@ -479,7 +509,7 @@ class Slow(Recorder):
         if req["cmd"] in ("wait", "block"):
             self.calls.append(req)
         if req["cmd"] == "wait":
-            return control.Deferred(lambda: {"waited": self.release.wait(POLL_S)})
+            return control_server.Deferred(lambda: {"waited": self.release.wait(POLL_S)})
         if req["cmd"] == "block":
             self.release.wait(POLL_S)
             return {"blocked": True}
@@ -543,7 +573,7 @@ def test_full_backlog_is_a_clear_client_error(sockdir):
             except BlockingIOError:
                 break
             assert len(fillers) < 1000
-        with pytest.raises(control.SocketBusy, match="listen backlog stayed full"):
+        with pytest.raises(SocketBusy, match="listen backlog stayed full"):
             request(path, {"cmd": "status"}, timeout_s=POLL_S)
         p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "status", "--socket", path],
                            capture_output=True, text=True, timeout=120)
@@ -562,7 +592,7 @@ def test_client_refuses_a_socket_served_by_an_untrusted_uid(sockdir):
     os.chown(sockdir, NOBODY, NOBODY)               # the other user's directory
     path = os.path.join(sockdir, "fake.sock")
     with fake_daemon(path) as received:
-        with pytest.raises(control.UntrustedDaemon, match="served by uid 65534"):
+        with pytest.raises(UntrustedDaemon, match="served by uid 65534"):
             request(path, {"cmd": "stop"})
         for cmd in ("stop", "status"):
             p = subprocess.run([sys.executable, "-m", "piezo_rt.cli", cmd, "--socket", path],
@@ -609,10 +639,38 @@ def test_socket_group_we_may_not_use_is_a_clear_error(sockdir):
 
 
 def test_resolve_names():
-    assert control.resolve_users(["root"]) == (0,)
-    assert control.resolve_groups(["root"]) == (0,)
+    assert peer.resolve_users(["root"]) == (0,)
+    assert peer.resolve_groups(["root"]) == (0,)
     with pytest.raises(ConfigError, match=r"^daemon\.allowed_groups\[1\]: 'no-such-grp' .*no such group"):
-        control.resolve_groups(["root", "no-such-grp"])
+        peer.resolve_groups(["root", "no-such-grp"])
     with pytest.raises(ConfigError, match=r"^daemon\.allowed_users\[0\]: 'no-such-usr'"):
-        control.resolve_users(["no-such-usr"])
-    assert control.resolve_users(["no-such-usr", "root"], strict=False) == (0,)
+        peer.resolve_users(["no-such-usr"])
+    assert peer.resolve_users(["no-such-usr", "root"], strict=False) == (0,)
+
+
+@pytest.mark.parametrize("kind", ["file", "symlink", "symlinked-dir", "too-long"])
+def test_check_socket_path_names_the_key_and_the_path(sockdir, kind):
+    if kind == "file":
+        path = os.path.join(sockdir, "f.sock")
+        open(path, "w").close()
+        why = "is a file, not a socket"
+    elif kind == "symlink":
+        path = os.path.join(sockdir, "l.sock")
+        os.symlink("/nonexistent", path)
+        why = "is a symbolic link, not a socket"
+    elif kind == "symlinked-dir":
+        os.mkdir(os.path.join(sockdir, "real"))
+        os.symlink(os.path.join(sockdir, "real"), os.path.join(sockdir, "dir"))
+        path = os.path.join(sockdir, "dir", "c.sock")
+        why = "refusing a symbolic link as a directory"
+    else:
+        path = os.path.join(sockdir, "t" * (control_server.SUN_PATH_MAX + 1 - len(sockdir) - 6) + ".sock")
+        assert len(path) == control_server.SUN_PATH_MAX + 1
+        why = f"must be at most {control_server.SUN_PATH_MAX}"
+    with pytest.raises(ConfigError, match="^daemon.socket_path: ") as ei:
+        control_server.check_socket_path(path)
+    assert why in str(ei.value) and "\n" not in str(ei.value)
+    ok = os.path.join(sockdir, "t" * (control_server.SUN_PATH_MAX - len(sockdir) - 6) + ".sock")
+    assert control_server.check_socket_path(ok) == Path(sockdir)         # 107 bytes: fits
+    with ControlServer(ok, Recorder()):
+        assert request(ok, {"cmd": "echo", "arg": 1})["echo"] == 1

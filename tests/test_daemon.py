@@ -38,7 +38,8 @@ import yaml
 
 from piezo_rt import config as C
 from piezo_rt.control.layout import FLAG_LATE, FLAG_SLEW, FLAG_TRIP
-from piezo_rt.daemon.ipc import DaemonNotRunning, request
+from piezo_rt.daemon.connection import request
+from piezo_rt.errors import DaemonNotRunning
 from piezo_rt.runtime import reader as trd
 from piezo_rt.runtime import writer as twr
 

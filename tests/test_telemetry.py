@@ -805,8 +805,8 @@ class _FakeDaemon:
             self.w.flush()
 
     def __call__(self, path, obj, timeout_s=10.0, **kw):
-        """``piezo_rt.daemon.ipc.request``."""
-        from piezo_rt.daemon.ipc import DaemonNotRunning
+        """``piezo_rt.daemon.connection.request``."""
+        from piezo_rt.errors import DaemonNotRunning
         self.requests.append(obj["cmd"])
         if obj["cmd"] == "record":
             self.record_path = self.w.path
@@ -831,8 +831,8 @@ def _record_args(out, seconds=2.0):
 
 def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypatch):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
-    monkeypatch.setattr(ipc, "request", lambda *a, **k: pytest.fail("--out must be checked first"))
+    from piezo_rt.daemon import connection
+    monkeypatch.setattr(connection, "request", lambda *a, **k: pytest.fail("--out must be checked first"))
     with pytest.raises(UsageError, match="no such directory"):
         cd.cmd_record(_record_args(tmp_path / "missing" / "x.npy"))
     with pytest.raises(UsageError, match="no such directory"):
@@ -858,10 +858,10 @@ def test_record_out_unwritable_fails_before_asking_or_waiting(tmp_path, monkeypa
 
 def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch, capsys):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
+    from piezo_rt.daemon import connection
     (tmp_path / "tel").mkdir()
     fake = _FakeDaemon(tmp_path)
-    monkeypatch.setattr(ipc, "request", fake)
+    monkeypatch.setattr(connection, "request", fake)
     monkeypatch.setattr(cd.time, "sleep", lambda s: None)
     monkeypatch.setattr(np, "load", lambda *a, **k: pytest.fail("np.load of a telemetry file"))
     readers = []
@@ -894,10 +894,10 @@ def test_record_follows_rotation_reading_only_new_records(tmp_path, monkeypatch,
 
 def test_record_when_the_daemon_stops_early_writes_what_there_is(tmp_path, monkeypatch, capsys):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
+    from piezo_rt.daemon import connection
     (tmp_path / "tel").mkdir()
     fake = _FakeDaemon(tmp_path, stop_after_polls=3)
-    monkeypatch.setattr(ipc, "request", fake)
+    monkeypatch.setattr(connection, "request", fake)
     monkeypatch.setattr(cd.time, "sleep", lambda s: None)
     assert cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=5.0)) == 0
     d = np.load(tmp_path / "x.npy")
@@ -910,7 +910,7 @@ def test_record_when_the_daemon_stops_early_writes_what_there_is(tmp_path, monke
 def test_record_seconds_are_sample_clock_time_on_a_machine_that_misses_edges(tmp_path, monkeypatch, capsys):
     """--seconds 2 at 1000 Hz: the 2000 clock edges from the request, not 2000 samples; one edge in five missed."""
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
+    from piezo_rt.daemon import connection as ipc
     (tmp_path / "tel").mkdir()
     fake = _FakeDaemon(tmp_path, edge_of=lambda k: k + k // 4)    # after every 4 samples the loop misses an edge
     monkeypatch.setattr(ipc, "request", fake)
@@ -933,7 +933,7 @@ def test_record_seconds_are_sample_clock_time_on_a_machine_that_misses_edges(tmp
 
 def test_record_refuses_an_existing_out_and_seconds_out_of_range(tmp_path, monkeypatch):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
+    from piezo_rt.daemon import connection as ipc
     monkeypatch.setattr(ipc, "request", lambda *a, **k: pytest.fail("refused before asking the daemon"))
     for bad in ("inf", "nan", "-1", "0"):
         with pytest.raises(UsageError, match=rf"^--seconds {bad}: the value is not allowed: must be > 0 and finite"):
@@ -961,7 +961,7 @@ def test_record_refuses_an_existing_out_and_seconds_out_of_range(tmp_path, monke
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGINT"])
 def test_an_interrupted_record_keeps_what_it_had(tmp_path, monkeypatch, capsys, how):
     from piezo_rt.cli import daemon as cd
-    from piezo_rt.daemon import ipc
+    from piezo_rt.daemon import connection as ipc
     (tmp_path / "tel").mkdir()
     signum = getattr(signal, how)
 

@@ -280,6 +280,7 @@ def _daqmx_in_process(n, n_python):
     from nidaqmx.stream_readers import AnalogSingleChannelReader
     from nidaqmx.stream_writers import AnalogSingleChannelWriter
 
+    from ..errors import DaqmxError
     from ..runtime import daqmx
     cfg = SimpleNamespace(device="Dev1", product_type="PCIe-6346", ai_channel="Dev1/ai0", ai_terminal="DIFF",
                           ai_min_v=-10.0, ai_max_v=10.0, ao_channel="Dev1/ao0", ao_min_v=-10.0, ao_max_v=10.0,
@@ -293,7 +294,7 @@ def _daqmx_in_process(n, n_python):
         st = _io_loop(kind, bi, bf, n)
         numba_ns = (time.perf_counter_ns() - t0) / n
         if st < 0:
-            raise daqmx.DaqmxError(int(st), daqmx.describe_status(int(st)))
+            raise DaqmxError(int(st), daqmx.describe_status(int(st)))
         # the same with nidaqmx's stream reader/writer and a ctypes wait, from Python
         reader = AnalogSingleChannelReader(be.ai_task.in_stream)
         writer = AnalogSingleChannelWriter(be.ao_task.out_stream, auto_start=False)
@@ -410,7 +411,7 @@ def bench_memory(cfg, soak_s):
     the most telemetry the directory held (it must stay under the cap), the files it saw, and the
     records lost (samples minus records written; the writer's and the ring's counts say why).
     """
-    from ..daemon.ipc import request
+    from ..daemon.connection import request
     with tempfile.TemporaryDirectory() as tmp:
         # the robust PI law and no late-sample trip: the soak measures memory, not this VM's scheduling
         path = _daemon_cfg(cfg, tmp, **{"daq.clock": "realtime", "controller.law": "pi",

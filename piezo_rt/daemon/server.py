@@ -1,22 +1,15 @@
-"""The daemon's control socket: line-based JSON over a Unix stream socket, bounded, peer credentials checked both ways.
+"""The daemon's control-socket server: a Unix stream socket, bounded, peer credentials checked, with subscriptions.
 
-Protocol
---------
-One request object per line (UTF-8, ``\\n``-terminated, at most :data:`MAX_LINE`
-bytes), exactly one reply object per line, several requests per connection. A
-request is a JSON object with a string ``"cmd"``; replies carry ``"ok"``:
-``{"ok": true, ...}`` or ``{"ok": false, "error": "<reason>"}``. Malformed requests
-(invalid UTF-8 or JSON, nested deeper than :data:`MAX_DEPTH`, an integer beyond
-Python's ``int_max_str_digits``, not an object, no string ``cmd``, over-long line)
-are answered by the server *before* the handler is called. An over-long line is
-discarded up to its newline and answered (the connection stays in sync); past
-:data:`MAX_DISCARD` bytes it is answered and the connection closed. NaN/inf in
-replies are sent as ``null``.
+The line format is :mod:`piezo_rt.daemon.framing`'s; who may connect is
+:func:`piezo_rt.daemon.peer.peer_allowed`; the client end is :mod:`piezo_rt.daemon.connection`.
 
 Limits (every request is answered or its connection closed within a bounded time)
 ---------------------------------------------------------------------------------
-``max_clients`` connections at once (one more is answered ``too many clients`` and
-closed); a connection with no request in progress for ``idle_timeout_s`` is closed
+``max_clients`` control connections at once; when they are all open, a new one closes
+the one idle longest (no request in progress), and when none is idle :data:`CONTROL_RESERVE`
+more are admitted (so ``status`` and ``stop`` get in), then one more is answered ``too
+many clients`` and closed. Subscriptions have a limit of their own, ``max_streams``, and
+take no control connection's place. A connection with no request in progress for ``idle_timeout_s`` is closed
 (a slow sender too: the clock runs from its last reply); ``max_requests_per_s``
 per connection (token bucket), more are answered with an error; a request still
 queued for the handler after ``request_timeout_s`` is answered ``busy``. Per idle
@@ -27,10 +20,11 @@ Subscriptions
 A handler may return :class:`Subscribe` ``(reply, subscription)``: the server sends the
 reply line, and from then on the connection carries the :class:`Subscription`'s binary
 frames only (the telemetry stream, ``docs/stream.md``). Anything the client sends then is
-read and discarded; its EOF ends the subscription. A subscription counts as a client
-(``max_clients``), is never idle-closed, and holds a bounded queue: its producer pushes
-frames from any thread, a full queue drops the oldest frame (counted, see
-:meth:`Subscription.dropped`), and the io thread sends them as the socket takes them. After
+read and discarded; its EOF ends the subscription. A subscription counts against
+``max_streams`` (not ``max_clients``), is never idle-closed, and holds a bounded queue: its
+producer pushes frames from any thread, a full queue drops the oldest frame (counted, see
+:meth:`Subscription.dropped`), and the io thread sends them one at a time as the socket takes
+them (the frame being sent is one of the queue's; the socket's kernel send buffer is set small). After
 :meth:`Subscription.end` and its last frame the server closes the connection.
 
 Threads (three, whatever the number of connections)
@@ -46,106 +40,47 @@ Access control
 --------------
 The server: socket file ``mode`` (0660) and ``group``, in a checked directory
 (:func:`piezo_rt.paths.check_dir`), and ``SO_PEERCRED``/``SO_PEERGROUPS`` of every
-connection (:func:`peer_allowed`). The client (:func:`request`) believes a server
-only if its ``SO_PEERCRED`` uid is root, ours or trusted (:func:`daemon_trusted`),
-and checks that before it sends anything; :class:`Connection` keeps one checked
-connection for several requests or a subscription.
+connection (:func:`piezo_rt.daemon.peer.peer_allowed`).
 """
 
 from __future__ import annotations
 
 import collections
 import errno
-import grp
-import json
 import logging
 import math
+import mmap
 import os
-import pwd
 import re
 import selectors
 import socket
 import stat
-import struct
-import sys
 import threading
 import time
+from pathlib import Path
 from typing import Callable, Iterable
 
 from .. import paths
-from ..errors import ConfigError, UsageError
+from ..errors import ConfigError, RequestError, UsageError
+from .framing import MAX_DISCARD, MAX_LINE, encode_line, error_line, parse_request
+from .peer import PeerCred, get_peer_cred, peer_allowed
 
-__all__ = [
-    "MAX_LINE", "MAX_DEPTH", "MAX_DISCARD", "RequestError", "ClientError", "DaemonNotRunning",
-    "SocketPermissionError", "SocketBusy", "UntrustedDaemon", "NoReply", "Deferred", "Subscribe", "Subscription",
-    "ControlServer", "Connection", "PeerCred", "peer_allowed", "daemon_trusted", "get_peer_cred", "parse_request",
-    "request", "resolve_users", "resolve_groups", "refusal",
-]
+__all__ = ["Deferred", "Subscribe", "Subscription", "ControlServer", "LISTEN_BACKLOG", "CONTROL_RESERVE", "SUN_PATH_MAX",
+           "check_socket_path"]
 
 log = logging.getLogger(__name__)
 
-#: Maximum request/reply line length in bytes (newline excluded).
-MAX_LINE = 64 * 1024
-#: Deepest nesting of arrays/objects in a request.
-MAX_DEPTH = 32
-#: Bytes of one over-long line discarded before the server answers and closes.
-MAX_DISCARD = 16 * MAX_LINE
-#: Longest reply line the client reads.
-MAX_REPLY = 16 * MAX_LINE
 #: Pending connections the kernel queues for the server.
 LISTEN_BACKLOG = 64
-#: Client: attempts to connect while the listen backlog is full, backoff doubling from 20 ms.
-CONNECT_ATTEMPTS = 6
-
-_UCRED = struct.Struct("3i")                    # struct ucred {pid, uid, gid}
-_SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)   # Linux >= 4.13
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\[\s\S])*(?:"|\\?\Z)')   # always matches at a quote: linear
-_NOT_BRACKET = bytes(b for b in range(256) if b not in b"[]{}")
+#: Control connections admitted beyond ``max_clients`` when none of those is idle (none can be closed for a new
+#: one): a ``status`` or ``stop`` gets in while the others all have a request in progress.
+CONTROL_RESERVE = 2
+#: Bytes of a Unix socket's path at most (``sizeof(sun_path)`` is 108 on Linux, its NUL included).
+SUN_PATH_MAX = 107
 _LEADING_WS = re.compile(rb"[ \t\r\n]*")
-_SUB_CHUNK = 1 << 18          # bytes of a subscription's frames moved into its output at a time
+_SUB_SNDBUF = 1 << 16         # a subscribed socket's kernel send buffer (bytes): the queue holds the rest
 _IO_STACK = 1 << 20            # the io thread (no handler code) needs little stack; mlockall locks all of it
 _stack_lock = threading.Lock()
-
-
-class RequestError(UsageError):
-    """A request the daemon refuses: a handler raises it to reply ``{"ok": false, "error": str(exc)}``.
-
-    ``key`` (the dotted config key refused) and ``allowed`` (what it must be, e.g. ``"must be in [0, 20]
-    (V)"``) go into the reply too when given; :func:`refusal` rebuilds the exception on the client side.
-    """
-
-    def __init__(self, message, key: str | None = None, allowed: str | None = None):
-        super().__init__(message)
-        self.key, self.allowed = key, allowed
-
-
-def refusal(reply: dict) -> RequestError:
-    """The :class:`RequestError` of an ``{"ok": false, ...}`` reply (its ``error``, ``key`` and ``allowed``)."""
-    return RequestError(str(reply.get("error", "request failed")), key=reply.get("key"), allowed=reply.get("allowed"))
-
-
-class ClientError(UsageError):
-    """:func:`request` could not get a reply it may believe (one line, exit 2)."""
-
-
-class DaemonNotRunning(ClientError, ConnectionError):
-    """No daemon is listening on the control socket."""
-
-
-class SocketPermissionError(ClientError, PermissionError):
-    """The socket file's permissions do not let this user connect."""
-
-
-class SocketBusy(ClientError, ConnectionError):
-    """The listen backlog stayed full: the daemon accepts no connections."""
-
-
-class UntrustedDaemon(ClientError):
-    """The socket is served by a process of a uid the client does not trust."""
-
-
-class NoReply(ClientError, TimeoutError):
-    """The daemon did not reply (in time, or at all, or with a valid line)."""
 
 
 class Deferred:
@@ -164,46 +99,100 @@ class Deferred:
 class Subscription:
     """A bounded queue of binary frames the server sends on a subscribed connection (see the module docstring).
 
-    Producer side (any thread): :meth:`push`, :meth:`end`. The io thread: :meth:`pop`. Subclasses may
-    override :meth:`encode` (the bytes of an item, built when it is sent: e.g. a header carrying the
-    drop count so far) and :meth:`on_drop` (called, under the lock, for each item dropped from a full queue).
+    The frames live in one anonymous memory map of ``budget_bytes``, made when the subscription is and
+    unmapped when it ends (the memory goes back to the system, also under ``mlockall``); nothing is
+    allocated per frame. A frame is placed after the newest one (or at the start of the map), never over
+    one queued or being sent; when it does not fit, or ``max_items`` are queued, the oldest queued frames
+    are dropped. A subscriber that reads nothing costs this budget and no more (the kernel's socket buffer
+    aside, bounded by the connection's ``SO_SNDBUF``).
+
+    Producer side (any thread): :meth:`push`, :meth:`end`. The io thread: :meth:`pop`, :meth:`sent`.
+    Subclasses may override :meth:`encode` (complete a frame in place when it is sent: e.g. a header
+    carrying the drop count so far) and :meth:`on_drop` (called, under the lock, for each frame dropped).
 
     Parameters
     ----------
     max_items : int
-        Items queued at most; pushing one more drops the oldest.
+        Frames queued at most (besides the one being sent); pushing one more drops the oldest.
+    budget_bytes : int
+        Bytes of the frames' map (a frame larger than half of it may be dropped on arrival).
     """
 
-    def __init__(self, max_items: int):
+    def __init__(self, max_items: int, budget_bytes: int):
         self.max_items = max(1, int(max_items))
-        self._q: collections.deque = collections.deque()
+        self.budget_bytes = max(1, int(budget_bytes))
+        self._mem: mmap.mmap | None = mmap.mmap(-1, self.budget_bytes)
+        self._q: collections.deque = collections.deque()      # (offset, bytes, meta), oldest first
+        self._inflight: tuple | None = None                     # (offset, bytes) the io thread is sending
         self._lock = threading.Lock()
         self._wake: Callable[[], None] | None = None
-        self.dropped = 0                  # items dropped from a full queue
+        self.dropped = 0                  # frames dropped (from a full queue, or too large to place)
         self.closed = False               # the connection is gone (the producer may stop)
-        self.ended = False                # no more items will come: close after the last one
+        self.ended = False                # no more frames will come: close after the last one
+
+    @property
+    def queued_bytes(self) -> int:
+        """Bytes of the frames queued and of the one being sent (at most ``budget_bytes``)."""
+        with self._lock:
+            return sum(n for _, n, _ in self._q) + (self._inflight[1] if self._inflight else 0)
+
+    @property
+    def queued_items(self) -> int:
+        """Frames queued and being sent (at most ``max_items + 1``)."""
+        with self._lock:
+            return len(self._q) + (1 if self._inflight else 0)
+
+    def _view(self, off: int, nbytes: int) -> memoryview:
+        return memoryview(self._mem)[off:off + nbytes]
+
+    def _place(self, n: int) -> int | None:
+        """An offset where ``n`` bytes overlap no frame in use (after the newest, else at 0); None if none."""
+        used = list(self._q)
+        if self._inflight is not None:
+            used.append(self._inflight)
+        if not used:
+            return 0 if n <= self.budget_bytes else None
+        newest = self._q[-1] if self._q else self._inflight
+        for off in (newest[0] + newest[1], 0):
+            if off + n <= self.budget_bytes and all(off + n <= o or o + m <= off for o, m, *_ in used):
+                return off
+        return None
 
     def attach(self, wake: Callable[[], None]) -> None:
         """Called by the server once the reply is out: ``wake()`` makes its io thread look at the queue."""
         self._wake = wake
         wake()
 
-    def push(self, item) -> bool:
-        """Queue ``item`` (dropping the oldest if full); False once the connection is gone."""
+    def push(self, nbytes: int, fill: Callable[[memoryview], None], meta=None) -> bool:
+        """Queue a frame of ``nbytes`` that ``fill(buf)`` writes in place, with ``meta`` for :meth:`encode`;
+        drops the oldest while it does not fit. False once the connection is gone."""
         with self._lock:
             if self.closed:
                 return False
-            if len(self._q) >= self.max_items:
-                self.on_drop(self._q.popleft())
+            while len(self._q) >= self.max_items:
+                self._drop_oldest()
+            off = self._place(nbytes)
+            while off is None and self._q:
+                self._drop_oldest()
+                off = self._place(nbytes)
+            if off is None:                      # larger than the room beside the frame being sent
+                self.on_drop(meta)
                 self.dropped += 1
-            self._q.append(item)
+                return True
+            fill(self._view(off, nbytes))
+            self._q.append((off, nbytes, meta))
             first = len(self._q) == 1
         if first and self._wake is not None:
             self._wake()
         return True
 
+    def _drop_oldest(self) -> None:
+        _, _, meta = self._q.popleft()
+        self.on_drop(meta)
+        self.dropped += 1
+
     def end(self) -> None:
-        """No more items: the server closes the connection once the queue is sent."""
+        """No more frames: the server closes the connection once the queue is sent."""
         self.ended = True
         if self._wake is not None:
             self._wake()
@@ -211,25 +200,35 @@ class Subscription:
     def pending(self) -> bool:
         return bool(self._q)
 
-    def pop(self) -> bytes | None:
-        """The next frame's bytes, or None (io thread)."""
+    def pop(self) -> memoryview | None:
+        """The next frame (a view into the map), or None (io thread); its bytes are kept until :meth:`sent`."""
         with self._lock:
-            if not self._q:
+            if not self._q or self.closed:
                 return None
-            item = self._q.popleft()
-            return self.encode(item)
+            off, nbytes, meta = self._q.popleft()
+            self._inflight = (off, nbytes)
+            buf = self._view(off, nbytes)
+            self.encode(buf, meta)
+            return buf
 
-    def encode(self, item) -> bytes:
-        return bytes(item)
+    def sent(self) -> None:
+        """The frame from :meth:`pop` is out of the process (io thread): its bytes are free again."""
+        with self._lock:
+            self._inflight = None
 
-    def on_drop(self, item) -> None:
+    def encode(self, buf: memoryview, meta) -> None:
+        """Complete a frame in place just before it is sent (nothing by default)."""
+
+    def on_drop(self, meta) -> None:
         pass
 
     def close(self) -> None:
-        """The connection is gone (server side); the queue is released."""
+        """The connection is gone (server side): the queue and its memory map are released."""
         with self._lock:
             self.closed = True
             self._q.clear()
+            self._inflight = None
+            self._mem = None              # unmapped once the io thread lets go of the frame it was sending
 
 
 class Subscribe:
@@ -239,186 +238,6 @@ class Subscribe:
 
     def __init__(self, reply: dict, subscription: Subscription):
         self.reply, self.subscription = reply, subscription
-
-
-class PeerCred(tuple):
-    """Credentials of a connected peer: ``(pid, uid, gid, groups)``."""
-
-    __slots__ = ()
-
-    def __new__(cls, pid: int, uid: int, gid: int, groups: tuple = ()):
-        return super().__new__(cls, (pid, uid, gid, tuple(groups)))
-
-    pid = property(lambda self: self[0])
-    uid = property(lambda self: self[1])
-    gid = property(lambda self: self[2])
-    groups = property(lambda self: self[3])
-
-
-def get_peer_cred(sock: socket.socket) -> PeerCred:
-    """Credentials of the process at the other end of a Unix socket.
-
-    Parameters
-    ----------
-    sock : socket.socket
-        A connected ``AF_UNIX`` socket.
-
-    Returns
-    -------
-    PeerCred
-        ``pid``, ``uid``, primary ``gid`` from ``SO_PEERCRED`` (for a client: those
-        of the server when it called ``listen``) and the supplementary ``groups``
-        from ``SO_PEERGROUPS`` (empty if the kernel does not support it).
-    """
-    pid, uid, gid = _UCRED.unpack(
-        sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _UCRED.size))
-    groups: tuple = ()
-    try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_PEERGROUPS, 4 * 256)
-        groups = struct.unpack(f"{len(raw) // 4}I", raw[: len(raw) // 4 * 4])
-    except OSError:
-        pass
-    return PeerCred(pid, uid, gid, groups)
-
-
-def peer_allowed(uid: int, gids: Iterable[int], allowed_uids: Iterable[int] = (),
-                 allowed_gids: Iterable[int] = (), own_uid: int | None = None) -> bool:
-    """Decide whether a peer may use the control socket.
-
-    Parameters
-    ----------
-    uid : int
-        Peer's user id.
-    gids : iterable of int
-        Peer's primary gid and supplementary groups.
-    allowed_uids, allowed_gids : iterable of int, optional
-        Extra users / groups granted access.
-    own_uid : int, optional
-        The daemon's uid (default ``os.getuid()``).
-
-    Returns
-    -------
-    bool
-        ``True`` if ``uid == 0``, ``uid == own_uid``, ``uid`` is in
-        ``allowed_uids`` or any of ``gids`` is in ``allowed_gids``.
-    """
-    if own_uid is None:
-        own_uid = os.getuid()
-    if uid == 0 or uid == own_uid or uid in set(allowed_uids):
-        return True
-    return bool(set(gids) & set(allowed_gids))
-
-
-def daemon_trusted(uid: int, trusted_uids: Iterable[int] = (), own_uid: int | None = None) -> bool:
-    """Whether the client may believe a server running as ``uid``: root, ours (``os.geteuid()``) or trusted."""
-    if own_uid is None:
-        own_uid = os.geteuid()
-    return uid == 0 or uid == own_uid or uid in set(trusted_uids)
-
-
-def resolve_users(names: Iterable[str], key: str = "daemon.allowed_users", strict: bool = True) -> tuple:
-    """Uids of user names; an unknown name is a :class:`ConfigError` naming ``key`` (skipped unless ``strict``)."""
-    out = []
-    for i, name in enumerate(names):
-        try:
-            out.append(pwd.getpwnam(name).pw_uid)
-        except KeyError:
-            if strict:
-                raise ConfigError(f"{key}[{i}]: {name!r} is not allowed: no such user on this machine") from None
-    return tuple(out)
-
-
-def resolve_groups(names: Iterable[str], key: str = "daemon.allowed_groups") -> tuple:
-    """Gids of group names; an unknown name is a :class:`ConfigError` naming ``key``."""
-    out = []
-    for i, name in enumerate(names):
-        try:
-            out.append(grp.getgrnam(name).gr_gid)
-        except KeyError:
-            raise ConfigError(f"{key}[{i}]: {name!r} is not allowed: no such group on this machine "
-                              "(create it, e.g. with systemd/piezo-rt.sysusers)") from None
-    return tuple(out)
-
-
-def _finite(obj):
-    """Replace NaN/inf (not valid JSON) by None, recursively."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def _encode(obj: dict) -> bytes:
-    """One strict-JSON line (NaN/inf become null)."""
-    try:
-        text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
-    except ValueError:
-        text = json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False)
-    return text.encode("utf-8") + b"\n"
-
-
-def _error(text: str) -> bytes:
-    return _encode({"ok": False, "error": text})
-
-
-def _too_deep(line: bytes, limit: int = MAX_DEPTH) -> bool:
-    """Whether arrays/objects in ``line`` nest deeper than ``limit`` (brackets in strings ignored); linear time."""
-    if line.count(b"[") + line.count(b"{") <= limit:
-        return False
-    depth = 0
-    for b in _JSON_STRING.sub(b"", line).translate(None, _NOT_BRACKET):
-        if b == 0x5B or b == 0x7B:                 # [ {
-            depth += 1
-            if depth > limit:
-                return True
-        else:
-            depth -= 1
-    return False
-
-
-def parse_request(line: bytes) -> dict:
-    """Validate one request line (newline stripped).
-
-    Parameters
-    ----------
-    line : bytes
-
-    Returns
-    -------
-    dict
-        The request object.
-
-    Raises
-    ------
-    RequestError
-        With a clear reason if the line is not a valid request.
-    """
-    if len(line) > MAX_LINE:
-        raise RequestError(f"request line exceeds {MAX_LINE} bytes")
-    try:
-        text = line.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise RequestError(f"request is not valid UTF-8 ({exc.reason} at byte {exc.start})")
-    if _too_deep(line):
-        raise RequestError(f"bad request: arrays/objects nested deeper than {MAX_DEPTH}")
-    try:
-        obj = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise RequestError(f"invalid JSON: {exc.msg} at column {exc.colno}")
-    except ValueError:          # an integer beyond int_max_str_digits
-        raise RequestError(f"bad request: an integer of more than {sys.get_int_max_str_digits()} digits")
-    except RecursionError:      # not reached after _too_deep; kept as a guard
-        raise RequestError(f"bad request: arrays/objects nested deeper than {MAX_DEPTH}")
-    if not isinstance(obj, dict):
-        raise RequestError(f"request must be a JSON object, got {type(obj).__name__}")
-    if "cmd" not in obj:
-        raise RequestError('request has no "cmd" field')
-    if not isinstance(obj["cmd"], str):
-        raise RequestError('"cmd" must be a string')
-    return obj
 
 
 def _start_thread(target, name: str, stack_size: int | None = None) -> threading.Thread:
@@ -524,6 +343,44 @@ class _Conn:
         return True
 
 
+def check_socket_path(path, group: int | None = None, key: str = "daemon.socket_path") -> Path:
+    """Refuse, naming ``key`` and the path, a control socket that could not be made at ``path``; its directory.
+
+    Checked before any hardware is touched: the path fits ``sun_path`` (:data:`SUN_PATH_MAX` bytes), its
+    directory is created or trusted (:func:`piezo_rt.paths.secure_dir`: no symbolic link on the way),
+    and nothing but a socket is there (a file or a symbolic link at the path is not replaced).
+
+    Raises
+    ------
+    ConfigError
+        One line, e.g. ``daemon.socket_path: /srv/x.sock is a symbolic link, not a socket: refusing to
+        replace it`` or ``daemon.socket_path: /srv/l/x.sock: its directory /srv/l: refusing a symbolic link
+        as a directory``.
+    """
+    path = os.fspath(path)
+    n = len(os.fsencode(path))
+    if n > SUN_PATH_MAX:
+        raise ConfigError(f"{key}: {path} is {n} bytes long: must be at most {SUN_PATH_MAX} (a Unix socket's "
+                          "sun_path); choose a shorter path")
+    try:
+        parent = paths.secure_dir(os.path.dirname(os.path.abspath(path)), group=group)
+    except UsageError as exc:
+        raise ConfigError(f"{key}: {path}: its directory {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{key}: cannot create the directory of {path}: {exc.strerror or exc}") from None
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return parent
+    except OSError as exc:
+        raise ConfigError(f"{key}: {path}: {exc.strerror or exc}") from None
+    if stat.S_ISLNK(st.st_mode):
+        raise ConfigError(f"{key}: {path} is a symbolic link, not a socket: refusing to replace it")
+    if not stat.S_ISSOCK(st.st_mode):
+        raise ConfigError(f"{key}: {path} is a file, not a socket: refusing to replace it")
+    return parent
+
+
 class ControlServer:
     """Serve the line-based JSON control protocol on a Unix socket (see the module docstring).
 
@@ -545,7 +402,11 @@ class ControlServer:
         Group of the socket file (we must be root or a member), so that members
         may connect; default: our primary group.
     max_clients : int, optional
-        Connections at once (default 16).
+        Control connections at once (default 16; subscriptions not counted). When they are all open,
+        a new one closes the one idle longest; when none is idle, :data:`CONTROL_RESERVE` more are
+        admitted, then one more is refused.
+    max_streams : int, optional
+        Subscriptions at once (default 8); one more is answered ``too many streams``.
     idle_timeout_s : float or None, optional
         Close a connection with no request in progress this long after its last
         reply (default 10 s; ``None``: never).
@@ -564,7 +425,7 @@ class ControlServer:
     def __init__(self, path, handler: Callable[[dict], dict | None],
                  allowed_uids: Iterable[int] = (), allowed_gids: Iterable[int] = (),
                  mode: int = 0o660, group: int | None = None, max_clients: int = 16,
-                 idle_timeout_s: float | None = 10.0, request_timeout_s: float = 10.0,
+                 max_streams: int = 8, idle_timeout_s: float | None = 10.0, request_timeout_s: float = 10.0,
                  max_requests_per_s: float = 50.0):
         self.path = os.fspath(path)
         self.handler = handler
@@ -572,6 +433,7 @@ class ControlServer:
         self.allowed_gids = frozenset(int(g) for g in allowed_gids)
         self.mode, self.group = mode, group
         self.max_clients = int(max_clients)
+        self.max_streams = int(max_streams)
         self.idle_timeout_s = idle_timeout_s
         self.request_timeout_s = float(request_timeout_s)
         self.rate = float(max_requests_per_s)
@@ -652,6 +514,11 @@ class ControlServer:
     def clients(self) -> int:
         """Connections currently open (subscriptions included)."""
         return len(self._conns)
+
+    @property
+    def control_clients(self) -> int:
+        """Control connections currently open (subscriptions not included)."""
+        return len(self._conns) - len(self._subs)
 
     @property
     def subscribers(self) -> int:
@@ -754,7 +621,7 @@ class ControlServer:
         self._sock.close()                     # new connections are refused from now on
         for job in self._handler_lane.take_all():
             job.conn.busy = False
-            self._reply_now(job.conn, _error("the daemon is shutting down"))
+            self._reply_now(job.conn, error_line("the daemon is shutting down"))
         for conn in list(self._conns):
             self._after_io(conn)
 
@@ -775,7 +642,7 @@ class ControlServer:
 
     def _refuse(self, sock: socket.socket, cred: PeerCred, reason: str) -> None:
         try:
-            sock.send(_error(reason))           # an empty send buffer takes this whole
+            sock.send(error_line(reason))           # an empty send buffer takes this whole
         except OSError:
             pass
         sock.close()
@@ -806,13 +673,26 @@ class ControlServer:
                 continue
             if not peer_allowed(cred.uid, (cred.gid, *cred.groups), self.allowed_uids, self.allowed_gids):
                 self._refuse(sock, cred, f"permission denied: uid {cred.uid} not allowed")
-            elif len(self._conns) >= self.max_clients:
-                self._refuse(sock, cred, f"too many clients: at most {self.max_clients} connections at once "
-                                         "(daemon.max_clients); try again")
+            elif not self._make_room():
+                self._refuse(sock, cred, f"too many clients: {self.max_clients} connections at once "
+                                         f"(daemon.max_clients) and {CONTROL_RESERVE} more, each with a request in "
+                                         "progress; try again")
             else:
                 conn = _Conn(sock, cred, time.monotonic(), self.rate)
                 self._conns.add(conn)
                 self._update(conn)
+
+    def _make_room(self) -> bool:
+        """Whether a new control connection may come in: below ``max_clients``; else after closing the one idle
+        longest (no request in progress, nothing to send); else within :data:`CONTROL_RESERVE` more."""
+        n = len(self._conns) - len(self._subs)
+        if n < self.max_clients:
+            return True
+        idle = [c for c in self._conns if c.sub is None and not (c.busy or c.out or c.closing)]
+        if idle:
+            self._drop(min(idle, key=lambda c: c.t_idle))
+            return True
+        return n < self.max_clients + CONTROL_RESERVE
 
     def _read(self, conn: _Conn) -> None:
         try:
@@ -835,12 +715,12 @@ class ControlServer:
             conn.discarded += n
             if conn.discarded > MAX_DISCARD:
                 conn.closing = True
-                self._reply_now(conn, _error(f"request line exceeds {MAX_LINE} bytes (more than {MAX_DISCARD} "
+                self._reply_now(conn, error_line(f"request line exceeds {MAX_LINE} bytes (more than {MAX_DISCARD} "
                                              "without a newline: closing the connection)"))
             return
         conn.discarded = None
         conn.inbuf += self._rview[nl + 1:n]
-        self._reply_now(conn, _error(f"request line exceeds {MAX_LINE} bytes"))
+        self._reply_now(conn, error_line(f"request line exceeds {MAX_LINE} bytes"))
 
     def _process(self, conn: _Conn) -> None:
         """Dispatch or answer the complete lines of the buffer while nothing is in progress."""
@@ -874,13 +754,13 @@ class ControlServer:
             del conn.inbuf[: nl + 1]
             now = time.monotonic()
             if not conn.take_token(now, self.rate):
-                self._reply_now(conn, _error(f"too many requests: at most {self.rate:g} per second per "
+                self._reply_now(conn, error_line(f"too many requests: at most {self.rate:g} per second per "
                                              "connection (daemon.max_requests_per_s)"))
                 continue
             try:
                 req = parse_request(line)
             except RequestError as exc:
-                self._reply_now(conn, _error(str(exc)))
+                self._reply_now(conn, error_line(str(exc)))
                 continue
             conn.busy = True
             self._handler_lane.submit(_Job(conn, req, now))
@@ -891,8 +771,11 @@ class ControlServer:
 
     def _flush(self, conn: _Conn) -> None:
         while not conn.closed:
-            if conn.sub is not None and len(conn.out) < _SUB_CHUNK:
-                self._refill(conn)
+            if conn.sub is not None and not conn.out:
+                frame = conn.sub.pop()            # one frame at a time, sent from its slot
+                if frame is None:
+                    return
+                conn.out = frame
             if not conn.out:
                 return
             try:
@@ -902,21 +785,17 @@ class ControlServer:
             except OSError:
                 self._drop(conn)
                 return
-            del conn.out[:n]
+            if isinstance(conn.out, memoryview):
+                conn.out = conn.out[n:]
+            else:
+                del conn.out[:n]
             if not conn.out:
                 conn.out = bytearray()
                 conn.t_idle = time.monotonic()
+                if conn.sub is not None:
+                    conn.sub.sent()
             if conn.sub is None or n == 0:
                 return
-
-    @staticmethod
-    def _refill(conn: _Conn) -> None:
-        """Move a subscription's frames into the connection's output, up to about _SUB_CHUNK bytes."""
-        while len(conn.out) < _SUB_CHUNK:
-            frame = conn.sub.pop()
-            if frame is None:
-                return
-            conn.out += frame
 
     def _after_io(self, conn: _Conn) -> None:
         if not conn.closed and not conn.out:
@@ -952,6 +831,7 @@ class ControlServer:
             conn.events = 0
         conn.sock.close()
         self._conns.discard(conn)
+        conn.out = bytearray()
         if conn.sub is not None:
             self._subs.discard(conn)
             conn.sub.close()
@@ -966,10 +846,19 @@ class ControlServer:
                     sub.close()
                 if conn.closed:
                     continue
+            elif sub is not None and len(self._subs) >= self.max_streams:
+                sub.close()
+                sub = None
+                data = error_line(f"too many streams: at most {self.max_streams} at once (daemon.max_streams); "
+                                  "try again")
             elif sub is not None:
                 conn.sub = sub
                 conn.inbuf = bytearray()
                 self._subs.add(conn)
+                try:                              # the kernel holds little: the queue's budget holds the rest
+                    conn.sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SUB_SNDBUF)
+                except OSError:
+                    pass
             self._reply_now(conn, data)
             if conn.sub is not None and not conn.closed:
                 conn.sub.attach(self._wake)
@@ -981,7 +870,7 @@ class ControlServer:
             job.conn.busy = False
             running = self._handler_lane.current
             what = f" (running {running.req.get('cmd')!r})" if running is not None else ""
-            self._reply_now(job.conn, _error(f"daemon busy: the request waited {self.request_timeout_s:g} s for "
+            self._reply_now(job.conn, error_line(f"daemon busy: the request waited {self.request_timeout_s:g} s for "
                                              f"the handler{what}; try again"))
             self._after_io(job.conn)
         if self.idle_timeout_s is not None:
@@ -1033,7 +922,7 @@ class ControlServer:
                 raise TypeError(f"handler returned {type(reply).__name__}, not dict")
             reply = dict(reply)
             reply.setdefault("ok", True)
-            return _encode(reply)
+            return encode_line(reply)
         except Exception as exc:  # noqa: BLE001
             return self._failure(job, exc)
 
@@ -1045,182 +934,6 @@ class ControlServer:
                 out["key"] = exc.key
             if exc.allowed is not None:
                 out["allowed"] = exc.allowed
-            return _encode(out)
+            return encode_line(out)
         log.error("control handler failed on cmd %r", job.req.get("cmd"), exc_info=exc)
-        return _error(f"internal error: {type(exc).__name__}: {exc}")
-
-
-# -- the client ------------------------------------------------------------------
-
-def _connect(path: str, deadline: float) -> socket.socket:
-    wait = 0.02
-    for _ in range(CONNECT_ATTEMPTS):
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.settimeout(max(deadline - time.monotonic(), 0.001))
-        try:
-            s.connect(path)
-            return s
-        except BlockingIOError:             # EAGAIN: the listen backlog is full
-            s.close()
-        except (FileNotFoundError, ConnectionRefusedError):
-            s.close()
-            raise DaemonNotRunning(f"no piezo-rt daemon listening on {path}") from None
-        except PermissionError:
-            s.close()
-            raise SocketPermissionError(f"permission denied connecting to {path} (not in the daemon's group, "
-                                        "daemon.allowed_groups?)") from None
-        except TimeoutError:
-            s.close()
-            raise NoReply(f"the piezo-rt daemon on {path} did not accept the connection in time") from None
-        except OSError as exc:
-            s.close()
-            raise ClientError(f"cannot connect to {path}: {exc.strerror or exc}") from None
-        if time.monotonic() + wait > deadline:
-            break
-        time.sleep(wait)
-        wait *= 2
-    raise SocketBusy(f"the control socket {path} accepts no connections (its listen backlog stayed full): "
-                     "the daemon is overloaded or hung")
-
-
-class Connection:
-    """One connection to the daemon, its server's credentials checked once: several requests, or a subscription.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Control socket path.
-    timeout_s : float, optional
-        Bound on connecting.
-    trusted_uids : iterable of int, optional
-        Uids of a daemon we believe besides root and our own (as :func:`request`).
-
-    Raises
-    ------
-    ClientError
-        As :func:`request`: :class:`DaemonNotRunning`, :class:`SocketPermissionError`, :class:`SocketBusy`,
-        :class:`UntrustedDaemon` (nothing is sent), :class:`NoReply`.
-    """
-
-    def __init__(self, path, timeout_s: float = 5.0, trusted_uids: Iterable[int] = ()):
-        self.path = os.fspath(path)
-        self.sock = _connect(self.path, time.monotonic() + timeout_s)
-        try:
-            cred = get_peer_cred(self.sock)
-            if not daemon_trusted(cred.uid, trusted_uids):
-                raise UntrustedDaemon(f"refusing the control socket {self.path}: it is served by uid {cred.uid} (pid "
-                                      f"{cred.pid}), not by root, by us (uid {os.geteuid()}) or by "
-                                      "daemon.allowed_uids/allowed_users")
-        except BaseException:
-            self.sock.close()
-            raise
-        self.peer = cred
-        self._buf = bytearray()
-
-    def call(self, obj: dict, timeout_s: float = 5.0) -> dict:
-        """Send one request and return its reply object (check ``reply["ok"]``); ``timeout_s`` bounds both."""
-        deadline = time.monotonic() + timeout_s
-        try:
-            self.sock.settimeout(max(deadline - time.monotonic(), 0.001))
-            self.sock.sendall(_encode(obj))
-        except TimeoutError:
-            raise NoReply(f"the piezo-rt daemon on {self.path} did not take the request within {timeout_s:g} s") \
-                from None
-        except OSError:
-            pass                         # it may have answered and closed (a refusal): read that
-        line = self._line(deadline, timeout_s)
-        try:
-            reply = json.loads(line.decode("utf-8"))
-        except ValueError:
-            raise NoReply(f"the piezo-rt daemon on {self.path} sent an invalid reply") from None
-        if not isinstance(reply, dict):
-            raise NoReply(f"the piezo-rt daemon on {self.path} sent a reply that is not an object")
-        return reply
-
-    def _recv(self, deadline: float, what: str, timeout_s: float) -> bytes:
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise NoReply(f"no {what} from the piezo-rt daemon on {self.path} within {timeout_s:g} s")
-            self.sock.settimeout(remaining)
-            try:
-                return self.sock.recv(1 << 18)
-            except TimeoutError:
-                continue
-            except ConnectionResetError:
-                return b""
-
-    def _line(self, deadline: float, timeout_s: float) -> bytes:
-        while True:
-            nl = self._buf.find(b"\n")
-            if nl >= 0:
-                line = bytes(self._buf[:nl])
-                del self._buf[:nl + 1]
-                return line
-            if len(self._buf) > MAX_REPLY:
-                raise NoReply(f"the reply of the piezo-rt daemon on {self.path} exceeds {MAX_REPLY} bytes")
-            chunk = self._recv(deadline, "reply", timeout_s)
-            if not chunk:
-                raise NoReply(f"the piezo-rt daemon on {self.path} closed the connection without replying")
-            self._buf += chunk
-
-    def read_exact(self, n: int, timeout_s: float = 5.0) -> bytes | None:
-        """The next ``n`` bytes of a subscription; None if the daemon closed the connection before the first.
-
-        Raises :class:`NoReply` on a timeout or a connection closed within the ``n`` bytes.
-        """
-        deadline = time.monotonic() + timeout_s
-        while len(self._buf) < n:
-            chunk = self._recv(deadline, "data", timeout_s)
-            if not chunk:
-                if not self._buf:
-                    return None
-                raise NoReply(f"the piezo-rt daemon on {self.path} closed the connection within a frame")
-            self._buf += chunk
-        out = bytes(self._buf[:n])
-        del self._buf[:n]
-        return out
-
-    def close(self) -> None:
-        self.sock.close()
-
-    def __enter__(self) -> "Connection":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def request(path, obj: dict, timeout_s: float = 5.0, trusted_uids: Iterable[int] = ()) -> dict:
-    """Send one request to the daemon and return its reply, if the daemon is one we trust.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Control socket path.
-    obj : dict
-        Request object (must contain a string ``"cmd"`` to be accepted).
-    timeout_s : float, optional
-        Bound on the whole exchange (connect, send, reply).
-    trusted_uids : iterable of int, optional
-        Uids of a daemon we believe besides root and our own (the config's
-        ``daemon.allowed_uids`` and ``allowed_users``).
-
-    Returns
-    -------
-    dict
-        The reply object (check ``reply["ok"]``).
-
-    Raises
-    ------
-    ClientError
-        One-line reasons (exit 2): :class:`DaemonNotRunning` (no socket, nobody
-        listening), :class:`SocketPermissionError`, :class:`SocketBusy` (the listen
-        backlog stayed full over a few attempts with backoff),
-        :class:`UntrustedDaemon` (``SO_PEERCRED`` uid not trusted: nothing is
-        sent), :class:`NoReply` (timeout, closed, invalid reply).
-    """
-    deadline = time.monotonic() + timeout_s
-    with Connection(path, timeout_s, trusted_uids) as conn:
-        reply = conn.call(obj, timeout_s=max(deadline - time.monotonic(), 0.001))
-    return reply
+        return error_line(f"internal error: {type(exc).__name__}: {exc}")
