@@ -366,7 +366,8 @@ def test_record_follows_rotation_on_a_running_daemon(make_cfg, daemons, tmp_path
     out = tmp_path / "rec-out"
     out.mkdir()
     p = cli("record", "--socket", sock, "--seconds", 3, "--out", out, check=0)
-    (name,) = os.listdir(out)
+    (name,) = [f for f in os.listdir(out) if f.endswith(".npy")]
+    assert sorted(os.listdir(out)) == [name, name + ".json"]                # with its sidecar
     k0 = int(name.rsplit("-k", 1)[1][:-len(".npy")])
     assert f"to {out / name}" in p.stdout
     d = load_telemetry(out / name)

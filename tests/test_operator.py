@@ -186,11 +186,13 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
     assert_contiguous(tel)
     # everything streamed is the telemetry, exactly
     for name in ("y_nm", "yr_nm", "u_v"):
-        np.testing.assert_array_equal(streamed[name], _rows_at(tel, streamed["k"])[name])
+        want = _rows_at(tel, streamed["k"])[name]                       # the file's float32 of the same sample
+        np.testing.assert_array_equal(streamed[name].astype(want.dtype), want)
     if st.lost_blocks == 0 and st.skipped == 0:
         assert streamed["k"][-1] == (summary.samples - 1) // 10 * 10
     for f_ in ("y_nm", "yr_nm", "e_nm", "u_v", "latency_us"):
-        np.testing.assert_array_equal(data[f_], _rows_at(tel, data["k"])[f_])
+        want = _rows_at(tel, data["k"])[f_]
+        np.testing.assert_array_equal(data[f_].astype(want.dtype), want)
     np.testing.assert_array_equal(d, _rows_at(tel, d["k"]))
     np.testing.assert_array_equal(cap.data, _rows_at(tel, cap.data["k"]))
 
@@ -201,7 +203,8 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
     slew_step = 2e5 / RT_RATE_HZ
     edges = np.round(np.diff(tel["t_s"]) * RT_RATE_HZ)
     track = (tel["flags"].astype(int)[1:] & FLAG_RAMP) == 0
-    assert np.all(np.abs(np.diff(yr))[track] <= slew_step * edges[track] * (1 + 1e-9))
+    ulp = 2 * float(np.spacing(np.abs(yr).max()))                 # the file's y_r is a float32: its resolution
+    assert np.all(np.abs(np.diff(yr.astype(np.float64)))[track] <= slew_step * edges[track] * (1 + 1e-9) + ulp)
     # after its transition the trajectory plays from its first sample, each held 10 clock edges (its time is
     # the sample clock's: t_s, which jumps over missed edges)
     def played(start, stop, values, edges_per_sample):
@@ -211,6 +214,7 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
         t = tel["t_s"]
         e = np.round((t[start:stop] - t[start]) * RT_RATE_HZ).astype(np.int64)
         missed = max(int(round((t[start] - t[start - 1]) * RT_RATE_HZ)) - 1, 0)
+        values = np.asarray(values).astype(yr.dtype)               # as the file holds them (float32)
         fits = [o for o in range(edges_per_sample + missed)
                 if np.array_equal(yr[start:stop], values[((e + o) // edges_per_sample) % len(values)])]
         assert fits, (start, stop, missed)
@@ -218,7 +222,7 @@ def _exercise(cfg, sock, pid, backend, tmp_path):
 
     def transition_end(k_from, values):
         """The first row from k_from on whose y_r is one of the trajectory's samples."""
-        return int(np.flatnonzero((tel["k"] >= k_from) & np.isin(yr, values))[0])
+        return int(np.flatnonzero((tel["k"] >= k_from) & np.isin(yr, np.asarray(values).astype(yr.dtype)))[0])
 
     start = transition_end(k1 - 200, traj)
     assert start <= k1 + 2 * 1500 / slew_step
