@@ -78,9 +78,11 @@ safety:
   slew_v_per_s: 2000.0          # V/s at the amplifier input (assumed: 0.1 V per sample at 20 kHz)
   sensor_min_v: -1.0            # V, trip below (E-509 0-10 V over the travel)
   sensor_max_v: 9.99            # V, trip above (the AI clips at 10 V)
-  max_late_in_row: 200          # samples missed in a row before a trip: 10 ms (assumed; this VM stalls for
-                                #   milliseconds, NOTES §6; on a PREEMPT_RT rig tighten to ~10)
-  max_late_per_s: 2000          # samples late within one second before a trip (10 %)
+  max_late_in_row: 2000         # clock edges missed in a row before a trip: 100 ms at 20 kHz, the most a preset allows
+                                #   (sized for a desktop PC, which stalls a loop for tens of ms; a PREEMPT_RT rig keeps
+                                #   ~10: hil/rig.yaml)
+  max_late_per_s: 18000         # edges missed within one second before a trip: 90 % (a busy 2-core PC misses 35-83 %;
+                                #   status warns above 1 %); the rig keeps 200
   ramp_down_s: 0.05             # s, every exit ramps the output to 0 V over this time
 
 stage:                          # the simulated rig (sim backend and the fake NI-DAQmx driver)

@@ -166,7 +166,7 @@ def test_a_reference_beyond_the_stroke_is_refused_before_anything_runs(make_cfg,
 @pytest.mark.parametrize("faults, at, text, extra", [
     ("range@5000", 5000, "sensor out of range", {}),
     ("nan@3000", 3000, "NaN", {}),
-    ("missed@4000:50", 4000, "late", {"safety.max_late_in_row": 10}),
+    ("missed@4000:50", 4000, "late samples in a row (safety.max_late_in_row=10)", {"safety.max_late_in_row": 10}),
 ], ids=["range", "nan", "missed"])
 def test_fault_drill_trips_and_ramps_to_zero(make_cfg, base_cfg, faults, at, text, extra):
     cfg = make_cfg("fault", **extra)

@@ -82,6 +82,26 @@ TRIP_NAMES = {
     TRIP_FOLLOWING: "following error: |e| above safety.max_error_nm for safety.max_error_s",
     TRIP_OSCILLATION: "oscillation: command rms above 1 kHz over safety.max_u_hf_rms_v",
 }
+#: the settings each trip judges by: its message names them with their values (trip_message)
+TRIP_SETTINGS = {
+    TRIP_SENSOR_RANGE: ("safety.sensor_min_v", "safety.sensor_max_v"),
+    TRIP_LATE_ROW: ("safety.max_late_in_row",), TRIP_LATE_RATE: ("safety.max_late_per_s",),
+    TRIP_FOLLOWING: ("safety.max_error_nm", "safety.max_error_s"),
+    TRIP_OSCILLATION: ("safety.max_u_hf_rms_v", "safety.u_hf_window_s"),
+}
+
+
+def trip_message(code, cfg=None):
+    """What tripped in one line, with the settings that tripped it and their values in ``cfg`` (a
+    :class:`~piezo_rt.config.Config`), e.g. ``too many late samples in a row (safety.max_late_in_row=10)``."""
+    text = TRIP_NAMES.get(code, f"trip {code}")
+    keys = TRIP_SETTINGS.get(code, ())
+    if cfg is not None and keys:
+        values = (getattr(getattr(cfg, key.split(".")[0]), key.split(".")[1]) for key in keys)
+        text += " (" + ", ".join(f"{key}={v:g}" for key, v in zip(keys, values)) + ")"
+    return text
+
+
 #: trips that are a normal way out (exit 0), not a fault
 TRIPS_NORMAL = (TRIP_NONE, TRIP_STOP, TRIP_SIGNAL)
 

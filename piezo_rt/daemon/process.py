@@ -337,7 +337,7 @@ class Daemon:
         code = int(self.ctl[rl.C_TRIP])
         if code == 0:
             return None
-        text = cl.TRIP_NAMES.get(code, f"trip {code}")
+        text = cl.trip_message(code, self.cfg)
         if code == cl.TRIP_DAQ:
             from ..runtime.daqmx import describe_status
             text = describe_status(int(self.ctl[rl.C_TRIP_STATUS]))

@@ -81,7 +81,7 @@ class Record:
         late = metrics.after((self.flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0, self.cfg.period_s)
         out = tl.judge_records(self.e_nm[m], self.u_v[m], self.yr_nm[m], self.flags[m], self.t_s[m], self.cfg.period_s,
                                ref.period_s(self.cfg.reference), disturbed=late[m])
-        out["trip"] = cl.TRIP_NAMES[self.trip] if self.tripped else None
+        out["trip"] = cl.trip_message(self.trip, self.cfg) if self.tripped else None
         if self.tripped:
             out["e_rms_nm"] = math.inf
             out["trip_t_s"] = self.trip_t_s
