@@ -32,6 +32,7 @@ from scipy import optimize
 from .. import config as C
 from .. import metrics
 from .. import paths
+from .. import yamlio
 from ..control import controller as ctl_
 from ..control import filters
 from ..control import layout as cl
@@ -1051,25 +1052,11 @@ PROVENANCE = {
 }
 
 
-def yaml_number(x):
-    """A number as YAML that every loader reads back exactly: ints as ints, floats by ``repr`` with a
-    decimal point (``1e-05`` → ``1.0e-05``, which YAML 1.1 would otherwise read as a string)."""
-    if isinstance(x, (bool, np.bool_)):
-        return "true" if x else "false"
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    r = repr(float(x))
-    if "e" in r and "." not in r.split("e")[0]:
-        m, e = r.split("e")
-        r = f"{m}.0e{e}"
-    return r
-
-
 def _yaml_value(v, indent, width=110):
     if isinstance(v, str):
-        return v if v and v.replace("_", "").isalnum() else repr(v)
+        return yamlio.scalar(v)
     if isinstance(v, (list, tuple)):
-        items = [yaml_number(x) for x in v]
+        items = [yamlio.number(x) for x in v]
         lines, cur = [], "["
         for i, it in enumerate(items):
             piece = it + (", " if i < len(items) - 1 else "")
@@ -1079,7 +1066,7 @@ def _yaml_value(v, indent, width=110):
             cur += piece
         lines.append(cur + "]")
         return "\n".join(lines)
-    return yaml_number(v)
+    return yamlio.number(v)
 
 
 def _field_meta(cls, path):
@@ -1164,7 +1151,7 @@ def model_yaml(res, config_path=None):
         f"{res['hysteresis_percent_model']:.3g} %)",
         "# the amplifier and the sensor lag are interchangeable in the response: the lower bandwidth is the "
         "amplifier's.",
-        f"# feedforward: controller.feedforward.gain_nm_per_v: {yaml_number(res['dc_gain_nm_per_v'])}",
+        f"# feedforward: controller.feedforward.gain_nm_per_v: {yamlio.number(res['dc_gain_nm_per_v'])}",
     ]
     lines = head + ["", "stage:"]
     _emit(lines, res["stage"], C.StageConfig, (), 2, _provenance(res["stage"]))

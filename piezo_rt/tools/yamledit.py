@@ -5,7 +5,8 @@ indentation) with lists in flow style, as the presets write them, or in block
 style (``- item`` lines, as ``yaml.safe_dump`` writes them: a replaced list
 is written in flow style). A key the text lacks is added at the end of its
 section (the section at the end of the file when it lacks that too). The
-result is parsed back and checked to hold the values asked for.
+result is parsed back (by plain YAML 1.1, as any other tool would) and checked to hold the values
+asked for. Values are written by :func:`piezo_rt.yamlio.scalar`, the project's one YAML writer.
 """
 
 from __future__ import annotations
@@ -13,6 +14,9 @@ from __future__ import annotations
 import re
 
 import yaml
+
+from .. import yamlio
+from ..errors import ConfigError
 
 _LINE = re.compile(r"^(?P<indent> *)(?P<key>[A-Za-z_][A-Za-z0-9_]*):(?P<rest>.*)$")
 _ITEM = re.compile(r"^(?P<indent> *)- ")
@@ -37,19 +41,6 @@ def _block_sequence(lines, i, indent):
             end = j + 1
         j += 1
     return end
-
-
-def _scalar(value):
-    """One YAML flow value: floats at full precision, lists in brackets."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_scalar(v) for v in value) + "]"
-    if isinstance(value, str):
-        return yaml.safe_dump(value, default_style=None).strip().removesuffix("...").strip() if value else '""'
-    return str(value)
 
 
 def _split_comment(rest):
@@ -102,7 +93,7 @@ def replace_values(text, values):
             for j in range(len(stack)):
                 ends[".".join(k for _, k in stack[:j + 1])] = end - 1
         if path in todo:
-            new = f"{m['indent']}{m['key']}: {_scalar(todo.pop(path))}"
+            new = f"{m['indent']}{m['key']}: {yamlio.scalar(todo.pop(path))}"
             if comment:
                 column = len(line) - len(comment)          # keep the comment where it was, if the value fits
                 new = (new.ljust(column) if len(new) < column else new + "  ") + comment
@@ -121,7 +112,7 @@ def replace_values(text, values):
         while depth > 0 and ".".join(parts[:depth]) not in ends:
             depth -= 1
         block = [f"{'  ' * d}{parts[d]}:" for d in range(depth, len(parts) - 1)]
-        block.append(f"{'  ' * (len(parts) - 1)}{parts[-1]}: {_scalar(value)}")
+        block.append(f"{'  ' * (len(parts) - 1)}{parts[-1]}: {yamlio.scalar(value)}")
         if depth == 0:
             lines += [""] + block if not lines or lines[-1].strip() else block
             ends.update({".".join(parts[:d + 1]): len(lines) - len(block) + d for d in range(len(parts) - 1)})
@@ -141,15 +132,22 @@ def replace_values(text, values):
 
 
 def _check(text, values):
-    """Raise ``ValueError`` unless ``text`` parses and holds every dotted value of ``values``."""
-    data = yaml.safe_load(text)
+    """Raise :class:`ConfigError`, naming the key, unless ``text`` parses (as YAML 1.1) and holds every
+    dotted value of ``values``."""
+    try:
+        data = yaml.safe_load(text)
+    except (yaml.YAMLError, RecursionError) as exc:
+        raise ConfigError(f"the edited config is not YAML ({' '.join(str(exc).split())[:200]}): "
+                          "its layout is not one this editor handles") from None
     for key, want in values.items():
         node = data
         for part in key.split("."):
             if not isinstance(node, dict) or part not in node:
-                raise ValueError(f"yamledit: {key} missing after the edit")
+                raise ConfigError(f"{key}: missing after the edit: the config's layout is not one this editor "
+                                  "handles (block mappings, one key a line)")
             node = node[part]
         if isinstance(want, tuple):
             want = list(want)
         if node != want:
-            raise ValueError(f"yamledit: {key} is {node!r} after the edit, not {want!r}")
+            raise ConfigError(f"{key}: reads back as {yamlio.short(node)} after the edit, not {yamlio.short(want)}: "
+                              "the config's layout is not one this editor handles")
