@@ -6,9 +6,14 @@ naming the key path, the bad value and what is allowed, e.g.::
 
     controller.rho2: -1.0 is not allowed: must be >= 0 (V)
 
-``piezo-rt check CONFIG`` validates a file. The presets live in the
+``piezo-rt check CONFIG`` validates a file (``--show`` prints it merged). The presets live in the
 repository's ``configs/`` and are installed as the package ``piezo_rt.presets``
-(:func:`preset_path`, :func:`default_config`; ``piezo-rt configs`` lists them).
+(:func:`preset_path`, :func:`default_config`; ``piezo-rt configs`` lists them); wherever a config
+file is expected, a preset's name will do (:func:`resolve`: a path that exists wins).
+
+A config may be an overlay: ``base: sim`` (a preset's name, or a path relative to the file) and
+only the keys that differ; mappings merge key by key, any other value replaces the base's
+(:func:`load_data`, :func:`~piezo_rt.yamlio.overlay`). The YAML itself is read by :mod:`piezo_rt.yamlio`.
 """
 
 from __future__ import annotations
@@ -16,17 +21,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import re
-import reprlib
-import stat
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-import yaml
-
 from .errors import ConfigError  # noqa: F401 (re-exported: config errors are raised from here)
+from .yamlio import (MAX_CONFIG_BYTES, MAX_INT_DIGITS, flatten, overlay, parse, parse_value,  # noqa: F401
+                     read_text)  # (re-exported: the config's file format)
+from .yamlio import short as _short
 
 #: names the config accepts, each defined here once (the compiled code's integer codes derive from these)
 LAW_NAMES = ("tracking_smc", "boundary_layer", "sgn", "pi", "open_loop")
@@ -39,8 +42,6 @@ MAX_NOTCHES = 2
 PRESETS_PACKAGE = "piezo_rt.presets"
 #: the preset every command without a config uses
 DEFAULT_PRESET = "sim.yaml"
-#: a config file larger than this is refused before it is read (the presets are about 8 kB)
-MAX_CONFIG_BYTES = 1 << 20
 
 
 def presets():
@@ -439,17 +440,7 @@ class Config:
         return 1.0 / self.daq.sample_rate_hz
 
 
-# ------------------------------------------------------------------ loading
-_repr = reprlib.Repr()
-_repr.maxlevel, _repr.maxlist, _repr.maxtuple, _repr.maxdict = 3, 8, 8, 4
-_repr.maxstring, _repr.maxother, _repr.maxlong = 80, 80, 40
-
-
-def _short(v):
-    """``repr(v)``, cut to a readable length: an error message is one line, whatever the file holds."""
-    return _repr.repr(v)
-
-
+# ------------------------------------------------------------------ validation
 def _describe_rule(meta):
     parts = []
     if meta.get("choices"):
@@ -629,89 +620,53 @@ def _cross_checks(cfg):
     for i, gid in enumerate(cfg.daemon.allowed_gids):
         if gid < 0 or not float(gid).is_integer():
             raise ConfigError(f"daemon.allowed_gids[{i}]: {gid} is not allowed: must be an integer >= 0")
+    _check_preallocation(cfg)
 
 
-class _Loader(yaml.SafeLoader):
-    """SafeLoader that reads ``1e7`` and ``1.0e-4`` as floats (YAML 1.2), not strings, and refuses a key
-    given twice in one mapping (plain YAML keeps the last), naming its key path and lines.
+#: bytes of one telemetry record, at most (an upper bound: runtime.telemetry's record is 13 fields of 8 bytes)
+RECORD_BYTES_MAX = 128
+#: the daemon's preallocated buffers (:func:`preallocated_bytes`) may take at most this much (2 GiB), and at
+#: most half of the machine's memory, so that what ``piezo-rt check`` accepts ``run`` can allocate (and lock)
+MAX_PREALLOCATED_BYTES = 2 << 30
 
-    Merge keys (``<<: *base``) are allowed: the mapping's own keys override the merged ones.
+
+def preallocated_bytes(cfg):
+    """Upper bounds of what the daemon allocates for ``cfg`` before the first sample, in bytes, by the key
+    that sizes each buffer.
+
+    ``daemon.ring_seconds``: the telemetry ring of ring_seconds × daq.sample_rate_hz records, three times
+    (the ring, the writer's copy of it, a trip capture's copy); ``daemon.stream_queue_blocks``: the queues of
+    daemon.max_clients stream subscribers, each of stream_queue_blocks blocks of stream_block_s × the rate;
+    ``daemon.max_trajectory_samples``: the two trajectory banks of 8-byte samples. Records at
+    :data:`RECORD_BYTES_MAX`.
     """
-
-    def __init__(self, stream):
-        super().__init__(stream)
-        self.key_paths = {}           # id(node) -> key path, filled top-down as mappings are constructed
-
-    def construct_sequence(self, node, deep=False):
-        base = self.key_paths.get(id(node), "")
-        for i, child in enumerate(getattr(node, "value", ())):
-            self.key_paths.setdefault(id(child), f"{base}[{i}]")
-        return super().construct_sequence(node, deep=deep)
-
-    def construct_mapping(self, node, deep=False):
-        base = self.key_paths.get(id(node), "")
-        first_line = {}
-        for key_node, value_node in getattr(node, "value", ()):
-            if key_node.tag == "tag:yaml.org,2002:merge":
-                continue
-            key = self.construct_object(key_node, deep=True)
-            try:
-                seen = first_line.get(key)
-            except TypeError:         # unhashable: SafeLoader names it below
-                continue
-            path = f"{base}.{key}" if base else str(key)
-            line = key_node.start_mark.line + 1
-            if seen is not None:
-                raise ConfigError(f"line {line}: duplicate key {_short(path) if not path.isprintable() else path} "
-                                  f"(first at line {seen}): a key may appear once")
-            first_line[key] = line
-            self.key_paths.setdefault(id(value_node), path)
-        return super().construct_mapping(node, deep=deep)
+    rate, dm = cfg.daq.sample_rate_hz, cfg.daemon
+    block = max(1.0, dm.stream_block_s * rate) * RECORD_BYTES_MAX
+    return {"daemon.ring_seconds": 3 * int(dm.ring_seconds * rate) * RECORD_BYTES_MAX,
+            "daemon.stream_queue_blocks": int(dm.max_clients * dm.stream_queue_blocks * block),
+            "daemon.max_trajectory_samples": 2 * 8 * dm.max_trajectory_samples}
 
 
-    def construct_yaml_int(self, node):
-        digits = sum(ch.isdigit() for ch in str(node.value))
-        if digits > MAX_INT_DIGITS:
-            path = self.key_paths.get(id(node), "a value")
-            raise ConfigError(f"line {node.start_mark.line + 1}: {path}: an integer of {digits} digits is not "
-                              f"allowed: at most {MAX_INT_DIGITS}")
-        return super().construct_yaml_int(node)
-
-
-#: an integer in a config has at most this many digits (Python refuses to convert more than 4300)
-MAX_INT_DIGITS = 30
-_Loader.add_constructor("tag:yaml.org,2002:int", _Loader.construct_yaml_int)
-
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
-                  |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
-                  |\.[0-9_]+(?:[eE][-+][0-9]+)?
-                  |[-+]?\.(?:inf|Inf|INF)
-                  |\.(?:nan|NaN|NAN))$""", re.X),
-    list("-+0123456789."))
-
-
-def _yaml_problem(exc):
-    """One line of a YAML error: where (line, column) and what, without PyYAML's source snippet."""
-    if isinstance(exc, yaml.MarkedYAMLError):
-        mark = exc.problem_mark or exc.context_mark
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
-        context = exc.context or ""
-        if exc.context and exc.context_mark and exc.problem_mark and exc.context_mark.line != exc.problem_mark.line:
-            context += f" (from line {exc.context_mark.line + 1})"
-        return where + "; ".join(p for p in (context, exc.problem) if p)
-    if isinstance(exc, yaml.reader.ReaderError) and isinstance(exc.character, int):
-        return f"character {exc.position + 1}: unacceptable character #x{exc.character:04x}: {exc.reason}"
-    return " ".join(str(exc).split())
-
-
-def parse_value(text):
-    """A value given on the command line (``KEY=VALUE``), read as YAML like the config file; else the text."""
+def preallocation_limit():
+    """:data:`MAX_PREALLOCATED_BYTES`, or half of this machine's memory if that is less."""
     try:
-        return yaml.load(text, Loader=_Loader)
-    except yaml.YAMLError:
-        return text
+        half = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+    except (ValueError, OSError):
+        half = MAX_PREALLOCATED_BYTES
+    return min(MAX_PREALLOCATED_BYTES, half) if half > 0 else MAX_PREALLOCATED_BYTES
+
+
+def _check_preallocation(cfg):
+    sizes = preallocated_bytes(cfg)
+    total, limit = sum(sizes.values()), preallocation_limit()
+    if total > limit:
+        key = max(sizes, key=sizes.get)
+        section, name = key.split(".")
+        parts = ", ".join(f"{k.split('.')[1]} {v / 2**20:.0f}" for k, v in sizes.items())
+        raise ConfigError(f"{key}: {getattr(getattr(cfg, section), name)!r} is not allowed: the daemon's "
+                          f"preallocated buffers would take {total / 2**20:.0f} MiB ({parts} MiB at "
+                          f"daq.sample_rate_hz {cfg.daq.sample_rate_hz:g}), more than the {limit / 2**20:.0f} MiB "
+                          "allowed (2 GiB, at most half of this machine's memory)")
 
 
 def _check_required(cls, data, path):
@@ -753,71 +708,6 @@ def section_from_dict(name, data):
     return sec
 
 
-def read_text(path, errors="strict"):
-    """The text of a config file, refused before reading if it is not a regular file of at most
-    :data:`MAX_CONFIG_BYTES`; ``errors`` as for ``bytes.decode`` (``"strict"``: invalid UTF-8 is an error).
-
-    Raises
-    ------
-    ConfigError
-        Naming the file and what is wrong, in one line.
-    """
-    try:
-        st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            raise ConfigError(f"{path}: cannot read config: not a regular file")
-        if st.st_size > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{path}: {st.st_size} bytes is too large for a config: at most "
-                              f"{MAX_CONFIG_BYTES} bytes (1 MiB)")
-        with open(path, "rb") as fh:
-            raw = fh.read(MAX_CONFIG_BYTES + 1)
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from None
-    if len(raw) > MAX_CONFIG_BYTES:               # it grew after the stat
-        raise ConfigError(f"{path}: too large for a config: at most {MAX_CONFIG_BYTES} bytes (1 MiB)")
-    try:
-        return raw.decode("utf-8", errors=errors)
-    except UnicodeDecodeError as exc:
-        line = raw.count(b"\n", 0, exc.start) + 1
-        raise ConfigError(f"{path}: not UTF-8 text: byte 0x{raw[exc.start]:02x} at line {line} "
-                          f"(offset {exc.start}): save the file as UTF-8") from None
-
-
-def parse(text, name="config"):
-    """The one YAML document of a config's text, parsed with the strict loader (no validation).
-
-    Raises
-    ------
-    ConfigError
-        Naming ``name`` and the line: invalid YAML, a duplicate key, more than one document, an
-        empty document (nothing but comments), or a document that is not a mapping of sections.
-    """
-    loader = _Loader(text)
-    try:
-        node = loader.get_single_node()
-        data = None if node is None else loader.construct_document(node)
-    except yaml.composer.ComposerError as exc:
-        if exc.problem == "but found another document":
-            raise ConfigError(f"{name}: line {exc.problem_mark.line + 1}: a second YAML document ('---'): "
-                              "a config is one document") from None
-        raise ConfigError(f"{name}: invalid YAML: {_yaml_problem(exc)}") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{name}: invalid YAML: {_yaml_problem(exc)}") from None
-    except ConfigError as exc:
-        raise ConfigError(f"{name}: {exc}") from None
-    except RecursionError:
-        raise ConfigError(f"{name}: invalid config: nested too deeply to read") from None
-    finally:
-        loader.dispose()
-    if data is None:
-        raise ConfigError(f"{name}: empty config (no settings, only comments or nothing): "
-                          "it must state at least daq.backend (sim or daqmx)")
-    if not isinstance(data, dict):
-        raise ConfigError(f"{name}: the document is a {type(data).__name__} ({_short(data)}), "
-                          "not a mapping of sections (daq:, controller:, ...)")
-    return data
-
-
 def merge_fragment(cfg, path, sections=("stage", "identified")):
     """``cfg`` with the named sections taken from the config fragment at ``path`` (e.g. ``piezo-rt identify``'s).
 
@@ -834,29 +724,104 @@ def merge_fragment(cfg, path, sections=("stage", "identified")):
     return from_dict(whole)
 
 
-def flatten(data, prefix=""):
-    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}``: the dotted keys of a nested mapping."""
-    out = {}
-    for k, v in data.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
+# ------------------------------------------------------------------ files, presets, overlays
+#: the top-level key by which a config names the config it overlays
+BASE_KEY = "base"
+#: at most this many files in a chain of bases, the config itself included
+MAX_BASE_CHAIN = 8
+
+
+def _preset_name(name):
+    """``name`` as a preset's file name if it is one (``sim`` or ``sim.yaml``), else None."""
+    n = str(name)
+    fname = n if n.endswith(".yaml") else f"{n}.yaml"
+    return fname if os.sep not in n and "/" not in n and fname in presets() else None
+
+
+def resolve(name, relative_to=None):
+    """The file a config argument (or a ``base:``) names: a path that exists wins over a preset's name.
+
+    Parameters
+    ----------
+    name : str or Path
+        A path, or the name of a preset (``sim``, ``sim.yaml``: :func:`presets`).
+    relative_to : str or Path, optional
+        The config whose ``base:`` this is: a relative path is taken from that file's directory.
+
+    Raises
+    ------
+    ConfigError
+        If ``name`` is a bare word (no directory, no ``.yaml``) that is neither a file nor a preset.
+    """
+    p = Path(name)
+    if relative_to is not None and not p.is_absolute():
+        p = Path(relative_to).parent / p
+    if os.path.lexists(p):
+        return p
+    if _preset_name(name):
+        return preset_path(name)
+    n = str(name)
+    if "/" not in n and not n.endswith((".yaml", ".yml")):
+        where = f"{relative_to}: base: " if relative_to is not None else ""
+        raise ConfigError(f"{where}{n}: no such file ({p}) and no such preset; presets: "
+                          f"{', '.join(x[:-5] for x in presets())}")
+    return p                                   # read_text names what is wrong with it
+
+
+def load_data(path, sources=None):
+    """The mapping the config file at ``path`` stands for: its keys over its ``base:``'s, recursively
+    (:func:`~piezo_rt.yamlio.overlay`), without ``base:``. ``path`` may name a preset (:func:`resolve`).
+
+    Parameters
+    ----------
+    sources : list, optional
+        Gets the files read, in order: the config, its base, the base's base, ...
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file (and ``base:``): any error of :func:`~piezo_rt.yamlio.read_text` or
+        :func:`~piezo_rt.yamlio.parse`, a ``base:`` that is not a non-empty string or names nothing, a
+        cycle of bases, or a chain of more than :data:`MAX_BASE_CHAIN` files.
+    """
+    chain = [resolve(path)]
+    layers = [parse(read_text(chain[0]), str(chain[0]))]
+    while BASE_KEY in layers[-1]:
+        where, base = chain[-1], layers[-1].pop(BASE_KEY)
+        if not isinstance(base, str) or not base.strip():
+            raise ConfigError(f"{where}: base: {_short(base)} is not allowed: must be a preset's name "
+                              f"({', '.join(x[:-5] for x in presets())}) or a path relative to {where}")
+        p = resolve(base, relative_to=where)
+        if os.path.realpath(p) in [os.path.realpath(c) for c in chain]:
+            raise ConfigError(f"{where}: base: {base}: a cycle of bases: {' -> '.join(map(str, chain + [p]))}")
+        if len(chain) >= MAX_BASE_CHAIN:
+            raise ConfigError(f"{where}: base: {base}: a chain of more than {MAX_BASE_CHAIN} configs is not "
+                              "allowed")
+        try:
+            layers.append(parse(read_text(p), str(p)))
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: base: {exc}") from None
+        chain.append(p)
+    merged = {}
+    for layer in reversed(layers):
+        merged = overlay(merged, layer)
+    if sources is not None:
+        sources.extend(chain)
+    return merged
 
 
 def load(path):
-    """Load and validate a YAML config file.
+    """Load and validate a YAML config file (or a preset by name), its ``base:`` chain merged (:func:`load_data`).
 
     Raises
     ------
     ConfigError
         One line naming the file (or the key path) and what is wrong: a missing, unreadable, non-regular
-        or oversized (> :data:`MAX_CONFIG_BYTES`, refused before reading) file, invalid UTF-8, invalid
-        YAML, a duplicate key, several documents, an empty or non-mapping document, or any invalid value.
+        or oversized (> :data:`MAX_CONFIG_BYTES`, refused before reading) file, invalid UTF-8, NUL or
+        control characters, invalid YAML, a duplicate key, several documents, an empty or non-mapping
+        document, a bad ``base:``, or any invalid value.
     """
-    return from_dict(parse(read_text(path), str(path)))
+    return from_dict(load_data(path))
 
 
 def replace(cfg, **dotted):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import re
 
+import numpy as np
 import pytest
 
 from piezo_rt import config as C
@@ -227,6 +228,13 @@ BROKEN = {   # name: (file content, what the one-line message must say)
     "two_documents": (b"daq:\n  backend: sim\n---\ndaq:\n  backend: daqmx\n", "line 3: a second YAML document"),
     "nested_too_deep": (b"[" * 100_000 + b"\n", "nested too deeply"),
     "invalid_yaml": (b"daq:\n  backend: sim\ncontroller: [1\n", "invalid YAML: line 4"),
+    # issue 15: yaml's ReaderError escaped the loader (a traceback)
+    "nul": (b"daq:\n  backend: sim\x00\n", "line 2, column 15: unacceptable character #x0000"),
+    "nul_only": (b"\x00" * 64, "line 1, column 1: unacceptable character #x0000"),
+    "control": (b"daq:\n  backend: sim\n\x01\x02\x1b[2J\n", "line 3, column 1: unacceptable character #x0001"),
+    "truncated": ((CONFIGS / "sim.yaml").read_bytes()[:(CONFIGS / "sim.yaml").read_bytes().index(b"notch_hz: [") + 14],
+                  "invalid YAML: line"),
+    "truncated_quote": (b"daq:\n  backend: sim\n  device: \"Dev1\n", "invalid YAML: line"),
 }
 
 
@@ -334,7 +342,8 @@ def test_section_from_dict_validates_one_section():
         C.section_from_dict("nope", {})
 
 
-BROKEN_FOR_CLI = ["empty", "daq_empty", "duplicate_section", "invalid_utf8", "two_documents", "nested_too_deep"]
+BROKEN_FOR_CLI = ["empty", "daq_empty", "duplicate_section", "invalid_utf8", "two_documents", "nested_too_deep",
+                  "nul", "control", "truncated"]
 
 
 @pytest.mark.parametrize("name", BROKEN_FOR_CLI + ["too_large"])
@@ -395,3 +404,97 @@ def test_name_lists(tmp_path):
     assert cfg.daemon.allowed_groups == ("piezo-rt", "lab") and cfg.daemon.allowed_users == ("piezo-rt",)
     msg = _error(tmp_path, "daq:\n  backend: sim\ndaemon:\n  allowed_groups: [7]\n")
     assert msg.startswith("daemon.allowed_groups:") and "list of names" in msg
+
+
+# ----------------------------------------------------------------- preallocated buffers (issue 15)
+@pytest.mark.parametrize("text, key", [
+    ("daq:\n  backend: sim\n  sample_rate_hz: 500000\ndaemon:\n  ring_seconds: 600\n", "daemon.ring_seconds"),
+    ("daq:\n  backend: sim\n  sample_rate_hz: 500000\ndaemon:\n  stream_block_s: 1.0\n  stream_queue_blocks: 10000\n",
+     "daemon.stream_queue_blocks"),
+])
+def test_buffers_run_cannot_allocate_are_refused_naming_the_key(tmp_path, text, key):
+    msg = _error(tmp_path, text)
+    assert msg.startswith(f"{key}: ") and "preallocated buffers would take" in msg and "MiB allowed" in msg
+    assert "\n" not in msg
+    p = _write(tmp_path, text, "big.yaml")
+    res = _cli("check", p)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and key in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_the_preallocation_bound_is_what_the_daemon_allocates():
+    """The bound counts every record at RECORD_BYTES_MAX, at least what the ring's record takes; the presets
+    (ring, stream queues, trajectory banks) stay well inside the limit, which is at most 2 GiB."""
+    from piezo_rt.runtime import telemetry as tl
+    assert tl.N_FIELDS * np.dtype(np.float64).itemsize <= C.RECORD_BYTES_MAX
+    assert tl.RECORD_DTYPE.itemsize <= C.RECORD_BYTES_MAX
+    cfg = C.load("sim")
+    sizes = C.preallocated_bytes(cfg)
+    assert sizes["daemon.ring_seconds"] == 3 * int(cfg.daemon.ring_seconds * cfg.daq.sample_rate_hz) * 128
+    assert sizes["daemon.max_trajectory_samples"] == 16 * cfg.daemon.max_trajectory_samples
+    assert 0 < C.preallocation_limit() <= C.MAX_PREALLOCATED_BYTES == 2 << 30
+    assert sum(sizes.values()) < C.preallocation_limit() / 4
+    with pytest.raises(C.ConfigError, match=r"^daemon\.ring_seconds: 300\.0 is not allowed"):
+        C.replace(cfg, **{"daemon.ring_seconds": 300.0})       # 6e6 records at 20 kHz, three copies: 2.3 GB
+
+
+# ----------------------------------------------------------------- late-sample limits (issue 15)
+@pytest.mark.parametrize("name", ["sim", "paper"])
+def test_simulated_presets_allow_a_desktop_but_at_most_100_ms_of_edges_in_a_row(name):
+    cfg = C.load(name)
+    rate = cfg.daq.sample_rate_hz
+    assert cfg.daq.backend == "sim"
+    assert 0.05 * rate <= cfg.safety.max_late_in_row <= 0.1 * rate       # tens of ms of stall, at most 100 ms
+    assert cfg.safety.max_late_per_s >= 0.5 * rate                        # a busy PC misses 35-83 % of its edges
+
+
+def test_the_rig_keeps_tight_late_sample_limits():
+    cfg = C.load(ROOT / "hil" / "rig.yaml")
+    rate = cfg.daq.sample_rate_hz
+    assert cfg.daq.backend == "daqmx"
+    assert cfg.safety.max_late_in_row <= 0.001 * rate and cfg.safety.max_late_per_s <= 0.01 * rate
+
+
+def test_a_trip_message_names_the_setting_that_tripped_it():
+    from piezo_rt.control import layout as cl
+    cfg = C.replace(C.load("sim"), **{"safety.max_late_in_row": 10})
+    assert cl.trip_message(cl.TRIP_LATE_ROW, cfg) == "too many late samples in a row (safety.max_late_in_row=10)"
+    assert cl.trip_message(cl.TRIP_LATE_RATE, cfg).endswith("(safety.max_late_per_s=18000)")
+    assert "safety.sensor_max_v=9.99" in cl.trip_message(cl.TRIP_SENSOR_RANGE, cfg)
+    for code in cl.TRIP_SETTINGS:                  # every setting named is a key of the config
+        for key in cl.TRIP_SETTINGS[code]:
+            assert key in C.flatten(C.to_dict(cfg)), key
+    assert cl.trip_message(cl.TRIP_NAN, cfg) == cl.TRIP_NAMES[cl.TRIP_NAN]
+
+
+# ----------------------------------------------------------------- a preset's name for a config (issue 15)
+def test_a_preset_name_is_a_config_and_a_file_of_that_name_wins(tmp_path, monkeypatch):
+    assert C.to_dict(C.load("sim")) == C.to_dict(C.load(C.preset_path("sim")))
+    assert C.resolve("paper.yaml") == C.preset_path("paper")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sim").write_text("daq:\n  backend: daqmx\n")
+    assert C.resolve("sim") == Path("sim") and C.load("sim").daq.backend == "daqmx"
+    with pytest.raises(C.ConfigError, match=r"^simm: no such file \(simm\) and no such preset; presets: paper, sim$"):
+        C.load("simm")
+
+
+@pytest.mark.parametrize("command", [["check"], ["run", "--duration", "0.1"], ["start", "--duration", "0.1"]])
+def test_cli_commands_take_a_preset_name_where_a_config_path_goes(tmp_path, command):
+    """``run sim`` and ``start sim``: the name reaches the loader (an unknown one lists the presets), and a file
+    of that name in the working directory wins over the preset (an empty one is refused as a file)."""
+    env = {**os.environ, "RUNTIME_DIRECTORY": str(tmp_path / "run"), "STATE_DIRECTORY": str(tmp_path / "state")}
+    for d in ("run", "state"):
+        (tmp_path / d).mkdir(mode=0o700)
+    (tmp_path / "sim").write_text("")
+    for name, needle in (("simm", "simm: no such file (simm) and no such preset; presets: paper, sim"),
+                         ("sim", "sim: empty config")):
+        res = subprocess.run([sys.executable, "-m", "piezo_rt.cli", command[0], name, *command[1:]], cwd=tmp_path,
+                             env=env, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 2 and res.stderr.count("\n") == 1 and needle in res.stderr, res.stderr
+    helps = subprocess.run([sys.executable, "-m", "piezo_rt.cli", command[0], "--help"], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, timeout=120).stdout
+    assert "a preset's name" in helps and "wins over the preset" in " ".join(helps.split())
+    if command[0] == "check":
+        res = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "check", "paper"], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0 and res.stdout == "paper: ok\n", res.stderr

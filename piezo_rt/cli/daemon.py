@@ -306,16 +306,16 @@ def cmd_scope(args):
     return EXIT_OK
 
 
-def add_commands(sub, epilog):
-    """Register the daemon commands on the ``piezo-rt`` sub-parser."""
+def add_commands(sub, epilog, config_help="YAML config"):
+    """Register the daemon commands on the ``piezo-rt`` sub-parser; ``config_help`` describes a config argument."""
     s = sub.add_parser("run", help="run the daemon in the foreground (what systemd runs)", epilog=epilog)
-    s.add_argument("config")
+    s.add_argument("config", help=config_help)
     s.add_argument("--duration", type=float, metavar="S", help="stop (ramp to 0 V) after S seconds")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
     s.set_defaults(fn=cmd_run)
 
     s = sub.add_parser("start", help="start the daemon in the background; returns once it is ready", epilog=epilog)
-    s.add_argument("config")
+    s.add_argument("config", help=config_help)
     s.add_argument("--duration", type=float, metavar="S")
     s.add_argument("--timeout", type=float, default=60.0, metavar="S", help="how long to wait for ready")
     s.add_argument("--json", action="store_true")

@@ -16,8 +16,12 @@ from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment
 EPILOG = EXIT_CODES + """
 presets, installed with piezo_rt (`piezo-rt configs` lists them, `piezo-rt configs NAME --out PATH` copies one):
 sim (the simulated rig with the product's controller, identified and tuned; the default config),
-paper (the paper's settings, eq. 27 exactly)."""
-DEFAULT_HELP = "YAML config (default: the packaged preset sim.yaml)"
+paper (the paper's settings, eq. 27 exactly). A preset's name will do wherever a config is expected
+(`piezo-rt run sim`); a file of that name, if there is one, wins. A config may name `base: sim` (or a path
+relative to it) and state only what differs; `piezo-rt check CONFIG --show` prints it merged."""
+#: what every config argument accepts (piezo_rt.config.resolve)
+CONFIG_HELP = "YAML config, or a preset's name (sim, paper); a file of that name wins over the preset"
+DEFAULT_HELP = CONFIG_HELP + " (default: the packaged preset sim.yaml)"
 
 
 # ------------------------------------------------------------------ parser
@@ -44,16 +48,20 @@ def build_parser():
     s.set_defaults(fn=cmd_experiment)
 
     s = sub.add_parser("check", help="validate a config (exit 0 or 2)", epilog=EPILOG)
-    s.add_argument("config")
+    s.add_argument("config", help=CONFIG_HELP)
     s.add_argument("--hardware", action="store_true", help="also check the NI-DAQmx driver and device (exit 3)")
+    s.add_argument("--show", action="store_true", help="print the config as it runs, as YAML: its base: chain "
+                   "merged, every key, defaults included")
     s.set_defaults(fn=cmd_check)
 
     s = sub.add_parser("tune", help="robust tuning of the config's law for its stage: (margins, a family of stages)",
                        epilog=EPILOG)
     s.add_argument("target", nargs="+", metavar="[LAW] CONFIG",
-                   help="the config (its controller.law, or LAW: tracking_smc, boundary_layer, pi)")
+                   help="the config (its controller.law, or LAW: tracking_smc, boundary_layer, pi); a preset's name "
+                   "will do (a file of that name wins)")
     s.add_argument("--stage", metavar="MODEL.yaml", help="take stage: and identified: from piezo-rt identify's output")
-    s.add_argument("--out", metavar="TUNED.yaml", help="write the config with the tuned values replaced")
+    s.add_argument("--out", metavar="TUNED.yaml", help="write the config with the tuned values replaced (an overlay "
+                   "stays an overlay over the same base:, with the values that differ from it)")
     s.add_argument("--keep-stage", action="store_true",
                    help="with --stage: tune on the model but keep the config's own stage: in --out (a simulated rig)")
     s.add_argument("--fixed-filters", action="store_true",
@@ -75,7 +83,7 @@ def build_parser():
                        "backend, the safety chain active (docs/identify.md): creep hold, multi-sine, hysteresis "
                        "triangles. Writes a config fragment with the fitted stage: and the measured identified: "
                        "section.")
-    s.add_argument("config", help="YAML config (backend, safety, identify:, sensor: calibration)")
+    s.add_argument("config", help=CONFIG_HELP + " (backend, safety, identify:, sensor: calibration)")
     s.add_argument("--out", required=True, metavar="MODEL.yaml", help="where the fitted model goes")
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="DIR", help="write the Bode plot and the hysteresis loops as PNG (matplotlib)")
@@ -87,7 +95,7 @@ def build_parser():
     s.add_argument("--soak", type=float, default=5.0, metavar="S", help="memory soak duration (s)")
     s.set_defaults(fn=cmd_bench)
 
-    daemon_commands.add_commands(sub, EPILOG)
+    daemon_commands.add_commands(sub, EPILOG, CONFIG_HELP)
     return p
 
 

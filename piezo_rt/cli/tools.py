@@ -158,7 +158,9 @@ def cmd_experiment(args):
 
 # ------------------------------------------------------------------ check, tune
 def cmd_check(args):
-    cfg = load_config(args.config)
+    from .. import config as C
+    sources = []
+    cfg = C.from_dict(C.load_data(args.config, sources))
     from ..control import controller as ctl
     from ..control import reference as ref
     ref.check_reach(cfg)                        # what the daemon refuses at start
@@ -172,15 +174,66 @@ def cmd_check(args):
             print(f"{'ok  ' if r.ok else 'FAIL'} {r.name}: {r.message}")
         if not all(r.ok for r in results):
             return EXIT_DAQ
-    print(f"{args.config}: ok")
+    if args.show:                               # YAML on stdout: piping it to a file gives a config that loads
+        from .. import yamlio
+        chain = " over ".join(map(str, sources))
+        print(f"# {args.config}: ok. The config as it runs ({chain}): every key, defaults included\n"
+              f"# (piezo-rt check {args.config} --show)")
+        sys.stdout.write(yamlio.dump(C.to_dict(cfg)))
+        return EXIT_OK
+    over = f" (over {' over '.join(map(str, sources[1:]))})" if len(sources) > 1 else ""
+    print(f"{args.config}: ok{over}")
     return EXIT_OK
+
+
+def stage_line(cfg, path, stage):
+    """The one line that says which ``stage:`` the tune designs for."""
+    if stage:
+        return f"tune: on the stage: of {stage} (--stage), with its identified: section"
+    sim = " (on the sim backend that is the simulated plant itself, not an identified model)" \
+        if cfg.daq.backend == "sim" else ""
+    return f"tune: on the stage: section of {path}{sim}; --stage MODEL.yaml tunes on an identified model"
+
+
+def tuned_text(src, out, values):
+    """The text ``tune --out`` writes: the config ``src`` with ``values`` (dotted keys) replaced. An overlay
+    stays an overlay over the same base: only the values that differ from the base's (or that it states
+    already) are written, and a relative ``base:`` path is made relative to ``out``'s directory."""
+    from .. import config as C
+    from .. import yamlio
+    from ..tools import yamledit
+    text = C.read_text(src)
+    own = C.parse(text, str(src))
+    if C.BASE_KEY in own:
+        base = own[C.BASE_KEY]
+        base_path = C.resolve(base, relative_to=src)
+        below = C.flatten(C.to_dict(C.load(base_path)))
+        stated = C.flatten({k: v for k, v in own.items() if k != C.BASE_KEY})
+        plain = (lambda v: list(v) if isinstance(v, tuple) else v)
+        values = {k: v for k, v in values.items() if k in stated or below.get(k) != plain(v)}
+        if os.path.lexists(Path(src).parent / base) and not os.path.isabs(base):     # a path, not a preset's name
+            moved = os.path.relpath(os.path.abspath(base_path), os.path.dirname(os.path.abspath(out)))
+            if moved != base:
+                values[C.BASE_KEY] = moved
+    try:
+        return yamledit.replace_values(text, values)
+    except C.ConfigError as exc:               # a layout the editor does not handle: the values, without comments
+        print(f"tune: warning: {exc}; {out} is written without {src}'s comments", file=sys.stderr)
+        nested = {}
+        for key, value in values.items():
+            node = nested
+            *parents, last = key.split(".")
+            for part in parents:
+                node = node.setdefault(part, {})
+            node[last] = list(value) if isinstance(value, tuple) else value
+        return yamlio.dump(C.overlay(own, nested))
 
 
 def cmd_tune(args):
     """``piezo-rt tune [LAW] CONFIG [--stage MODEL.yaml] [--out TUNED.yaml]``: the robust tuning."""
     import time as _time
     from .. import config as C
-    from ..tools import tuning, yamledit
+    from ..tools import tuning
     if len(args.target) > 2:
         raise UsageError("tune takes [LAW] CONFIG")
     law, path = (args.target if len(args.target) == 2 else (None, args.target[0]))
@@ -188,7 +241,8 @@ def cmd_tune(args):
     law = legacy.get(law, law)
     if law is not None and law not in ("tracking_smc", "boundary_layer", "pi"):
         raise UsageError(f"{law!r}: the law to tune must be one of tracking_smc, boundary_layer (or smc), pi")
-    cfg = load_config(path)
+    src = C.resolve(path)
+    cfg = load_config(src)
     if args.stage:
         cfg = C.merge_fragment(cfg, args.stage)
     if law:
@@ -196,6 +250,7 @@ def cmd_tune(args):
     if args.out and os.path.isdir(args.out):
         raise UsageError(f"--out {args.out}: is a directory; name the file to write")
     log = (lambda s: print(s, file=sys.stderr, flush=True))
+    log(stage_line(cfg, src, args.stage))
     budget = dict(n_screen=64, maxiter=15, n_score=3) if args.quick else {}
     try:
         best, report = tuning.tune(cfg, log=log, workers=args.workers, fixed_filters=args.fixed_filters, **budget)
@@ -212,7 +267,7 @@ def cmd_tune(args):
         if args.stage and not args.keep_stage:
             full = C.to_dict(best)
             values.update(C.flatten({"stage": full["stage"], "identified": full["identified"]}))
-        text = yamledit.replace_values(open(path, encoding="utf-8").read(), values)
+        text = tuned_text(src, args.out, values)
         head = (f"# tuned by `piezo-rt tune {' '.join(sys.argv[2:])}` on {_time.strftime('%Y-%m-%d %H:%M')}: "
                 f"law {best.controller.law}, gain margin {report['gain_margin_db']:.1f} dB, phase margin "
                 f"{report['phase_margin_deg']:.1f} deg, crossover {report['crossover_hz'] or 0:.0f} Hz;\n"
