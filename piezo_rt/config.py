@@ -330,7 +330,8 @@ class DaemonConfig:
     flush_interval_s: float = _f(0.2, "s", "telemetry flush interval (a SIGKILL loses at most this)",
                                  lo=0.001, hi=60.0)
     ring_seconds: float = _f(4.0, "s", "telemetry ring capacity in seconds of samples (the limit-cycle verdict "
-                             "of status needs two periods of the reference: 2 s at 1 Hz)", lo=0.01, hi=600.0)
+                             "of status needs two periods of the reference: 2 s at 1 Hz); with the other "
+                             "preallocated buffers at most 2 GiB (preallocated_bytes)", lo=0.01, hi=600.0)
     # 104 B per sample: 2.08 MB/s, 7.5 GB/h at 20 kHz. Sized for weeks unattended (docs/telemetry.md).
     telemetry_file_mb: float = _f(256.0, "MiB", "rotate telemetry files at this size (about 2 min at 20 kHz)",
                                   lo=1.0, hi=65536.0)

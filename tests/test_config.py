@@ -363,10 +363,15 @@ def test_cli_check_refuses_broken_files_in_one_line(tmp_path, name):
 
 
 @pytest.mark.parametrize("command", [["run", "--duration", "0.1"], ["start", "--duration", "0.1", "--timeout", "5"]])
-@pytest.mark.parametrize("name", BROKEN_FOR_CLI)
+@pytest.mark.parametrize("name", BROKEN_FOR_CLI + ["too_large"])
 def test_cli_run_and_start_refuse_broken_files_in_one_line(tmp_path, command, name):
     p = tmp_path / f"{name}.yaml"
-    p.write_bytes(BROKEN[name][0])
+    if name == "too_large":
+        with open(p, "wb") as f:
+            f.truncate(2 * C.MAX_CONFIG_BYTES)
+    else:
+        p.write_bytes(BROKEN[name][0])
+    needle = "too large" if name == "too_large" else BROKEN[name][1]
     for d in ("run", "state"):             # were the file taken, the daemon would stay in here and stop by itself
         (tmp_path / d).mkdir(mode=0o700)
     env = {**os.environ, "RUNTIME_DIRECTORY": str(tmp_path / "run"), "STATE_DIRECTORY": str(tmp_path / "state")}
@@ -374,7 +379,7 @@ def test_cli_run_and_start_refuse_broken_files_in_one_line(tmp_path, command, na
                          env=env, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2, res.stderr
     assert res.stderr.count("\n") == 1 and res.stderr.startswith("piezo-rt: error: ")
-    assert BROKEN[name][1] in res.stderr and "Traceback" not in res.stderr
+    assert needle in res.stderr and "Traceback" not in res.stderr
 
 
 # ----------------------------------------------------------------- huge numbers
