@@ -135,10 +135,13 @@ def test_tune_out_of_an_overlay_writes_an_overlay_over_the_same_base(tmp_path):
     assert yamlio.parse(cli_tools.tuned_text(preset, out, {"controller.rho2": 2.5}), "t")["base"] == "sim"
 
 
-def test_tune_says_which_stage_it_tunes_on():
+def test_tune_says_which_stage_it_tunes_on(tmp_path):
     sim = C.load("sim")
     line = cli_tools.stage_line(sim, "configs/sim.yaml", None)
-    assert "\n" not in line and "stage: section of configs/sim.yaml" in line and "simulated plant itself" in line
-    rig = C.load(RIG)
-    assert "simulated plant" not in cli_tools.stage_line(rig, RIG, None)
+    assert "\n" not in line and "stage: section of configs/sim.yaml:" in line and "simulated plant itself" in line
+    rig = cli_tools.stage_line(C.load(RIG), RIG, None)
+    assert "simulated plant" not in rig and "not a model measured on this rig" in rig
+    assert f"sim.yaml (the base of {RIG})" in rig                      # the rig states no stage: its base's
+    bare = _write(tmp_path / "bare.yaml", "daq:\n  backend: sim\n")
+    assert "on the defaults' stage:" in cli_tools.stage_line(C.load(bare), bare, None)
     assert "model.yaml (--stage)" in cli_tools.stage_line(sim, "configs/sim.yaml", "model.yaml")

@@ -187,12 +187,19 @@ def cmd_check(args):
 
 
 def stage_line(cfg, path, stage):
-    """The one line that says which ``stage:`` the tune designs for."""
+    """The one line that says which ``stage:`` the tune designs for: ``--stage``'s, or the config's own
+    (named in the file of its ``base:`` chain that states it), which on the sim backend is the plant itself."""
+    from .. import config as C
     if stage:
         return f"tune: on the stage: of {stage} (--stage), with its identified: section"
-    sim = " (on the sim backend that is the simulated plant itself, not an identified model)" \
-        if cfg.daq.backend == "sim" else ""
-    return f"tune: on the stage: section of {path}{sim}; --stage MODEL.yaml tunes on an identified model"
+    sources = []
+    C.load_data(path, sources)
+    origin = next((p for p in sources if "stage" in C.parse(C.read_text(p), str(p))), None)
+    where = "the defaults' stage:" if origin is None else f"the stage: section of {origin}" + \
+        (f" (the base of {path})" if origin != sources[0] else "")
+    note = ("on the sim backend that is the simulated plant itself, not an identified model"
+            if cfg.daq.backend == "sim" else "not a model measured on this rig unless identify wrote it")
+    return f"tune: on {where}: {note}; --stage MODEL.yaml tunes on an identified model"
 
 
 def tuned_text(src, out, values):
