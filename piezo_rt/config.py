@@ -322,7 +322,8 @@ class DaemonConfig:
 
     socket_path: str = _f("", doc="control socket; empty: <runtime dir>/control.sock ($XDG_RUNTIME_DIR/piezo-rt, "
                           "root: /run/piezo-rt; piezo_rt.paths)")
-    lock_dir: str = _f("", doc="directory of the per-device lock file; empty: the runtime dir")
+    lock_dir: str = _f("", doc="unused, kept so older configs load: the device lock and the trip latch are "
+                       "machine-wide, in /run/lock/piezo-rt ($PIEZO_RT_SYSTEM_DIR; piezo_rt.paths.system_dir)")
     telemetry_dir: str = _f("", doc="where telemetry files go; empty: <state dir>/telemetry ($XDG_STATE_HOME/piezo-rt, "
                             "root: /var/lib/piezo-rt)")
     telemetry: bool = _f(True, doc="record every sample")
@@ -342,6 +343,8 @@ class DaemonConfig:
     rt_priority: int = _f(0, "", "SCHED_FIFO priority of the loop thread (0: leave it; 1-49)", lo=0, hi=49)
     cpu: int = _f(-1, "", "CPU to pin the loop thread to (-1: leave it)", lo=-1, hi=4095)
     lock_memory: bool = _f(True, doc="mlockall(MCL_CURRENT|MCL_FUTURE)")
+    start_settle_s: float = _f(1.0, "s", "piezo-rt start returns once the daemon has run this long; a trip in it "
+                               "is reported (exit 4)", lo=0.0, hi=600.0)
     allowed_uids: tuple = _f((), doc="uids allowed on the control socket besides root and our own; the CLI also "
                              "believes a daemon running as one of them")
     allowed_users: tuple[str, ...] = _f((), doc="user names, as allowed_uids (resolved when the daemon starts), e.g. "

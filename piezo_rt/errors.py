@@ -38,3 +38,37 @@ class SafetyTrip(PiezoRtError):
     """The safety chain stopped the loop (exit 4)."""
 
     exit_code = EXIT_TRIP
+
+
+class DeviceBusy(UsageError):
+    """The device is already driven by another piezo-rt process (exit 2).
+
+    Attributes
+    ----------
+    device : str
+        The device's identity (:func:`piezo_rt.daemon.lock.device_identity`).
+    lock_path : str
+    pid : int or None
+        The holder's pid (``None`` if it could not be found).
+    """
+
+    def __init__(self, device: str, lock_path: str, pid: int | None):
+        self.device = device
+        self.lock_path = lock_path
+        self.pid = pid
+        who = f"piezo-rt pid {pid}" if pid is not None else "another piezo-rt process"
+        super().__init__(f"device {device} is already driven by {who} (lock {lock_path})")
+
+
+class TripLatched(SafetyTrip):
+    """A safety trip of an earlier run is latched on the device: nothing runs on it until it is cleared (exit 4).
+
+    Attributes
+    ----------
+    latch : dict
+        The latch record (:mod:`piezo_rt.daemon.latch`): what tripped, when, the values, the capture file.
+    """
+
+    def __init__(self, message: str, latch: dict):
+        self.latch = latch
+        super().__init__(message)

@@ -1,11 +1,14 @@
 """Where the daemon keeps its files, and how it opens them as if someone hostile had prepared the directory.
 
-Defaults, for a config's empty ``daemon.socket_path``, ``lock_dir``, ``telemetry_dir``:
+Defaults, for a config's empty ``daemon.socket_path``, ``telemetry_dir``:
 
-- runtime dir (socket ``control.sock``, locks): ``$RUNTIME_DIRECTORY`` (systemd's
+- runtime dir (socket ``control.sock``): ``$RUNTIME_DIRECTORY`` (systemd's
   ``RuntimeDirectory=``); root: ``/run/piezo-rt``; a user: ``$XDG_RUNTIME_DIR/piezo-rt``.
-- state dir (``telemetry/``): ``$STATE_DIRECTORY`` (systemd's ``StateDirectory=``);
-  root: ``/var/lib/piezo-rt``; a user: ``$XDG_STATE_HOME/piezo-rt`` (``~/.local/state``).
+- state dir (``telemetry/``, the last daemon's record for ``piezo-rt-zero``): ``$STATE_DIRECTORY``
+  (systemd's ``StateDirectory=``); root: ``/var/lib/piezo-rt``; a user: ``$XDG_STATE_HOME/piezo-rt``
+  (``~/.local/state``).
+- system dir (the device locks and the trip latches, one for every user and config): ``/run/lock/piezo-rt``
+  (:func:`system_dir`; ``$PIEZO_RT_SYSTEM_DIR`` overrides it, for test suites run side by side).
 
 Every directory is checked before use (:func:`secure_dir`): it must be a real
 directory (not a symlink), owned by us or root, and not writable by others
@@ -32,7 +35,7 @@ def _is_root():
 
 
 def runtime_dir():
-    """The default directory of the control socket and the locks."""
+    """The default directory of the control socket."""
     if os.environ.get("RUNTIME_DIRECTORY"):                 # systemd's RuntimeDirectory=
         return Path(os.environ["RUNTIME_DIRECTORY"].split(":")[0])
     if _is_root():
@@ -52,14 +55,54 @@ def state_dir():
     return Path(base) / "piezo-rt"
 
 
+#: the system-wide directory of the device locks and trip latches (:func:`system_dir`)
+SYSTEM_DIR = "/run/lock/piezo-rt"
+#: the environment variable that overrides :data:`SYSTEM_DIR` (a test suite's own directory)
+SYSTEM_DIR_ENV = "PIEZO_RT_SYSTEM_DIR"
+SYSTEM_DIR_MODE = 0o1777
+
+
+def system_dir():
+    """The one directory, for every user and every config, of the device locks and the trip latches.
+
+    ``/run/lock/piezo-rt`` (``$PIEZO_RT_SYSTEM_DIR`` if set): ``/run/lock`` is the FHS place of lock
+    files, on a tmpfs that no session's logout cleans (unlike ``/dev/shm``, which logind's and systemd's
+    ``RemoveIPC=`` empty of a user's files) and the same path for root and every user (unlike
+    ``$XDG_RUNTIME_DIR``). It is root's, mode 1777 (world-writable and sticky: anyone may add a lock file,
+    nobody may remove or replace another's), made at boot by ``systemd/piezo-rt.conf`` (tmpfiles.d) or by
+    the first daemon that finds it missing (:func:`secure_system_dir`).
+    """
+    return Path(os.environ.get(SYSTEM_DIR_ENV) or SYSTEM_DIR)
+
+
+def secure_system_dir():
+    """:func:`system_dir`, created (1777) if missing, and checked (:func:`check_dir`); one line if unusable.
+
+    A directory of another (non-root) user is refused, as in :func:`check_dir`: its owner could remove the
+    locks in it. The message says how to make a good one.
+    """
+    path = Path(os.path.abspath(system_dir()))
+    try:
+        for parent in reversed(path.parents):
+            check_dir(parent)
+        try:
+            os.mkdir(path, SYSTEM_DIR_MODE)
+            os.chmod(path, SYSTEM_DIR_MODE)          # the umask narrowed the mkdir
+        except FileExistsError:
+            pass
+        except OSError as exc:
+            raise UsageError(f"{path}: cannot create the directory: {exc.strerror}") from None
+        check_dir(path)
+    except UsageError as exc:
+        raise UsageError(f"the system-wide lock directory: {exc} (it must be root's, mode 1777: systemd-tmpfiles "
+                         f"--create systemd/piezo-rt.conf, or install -d -m 1777 {path}; ${SYSTEM_DIR_ENV} "
+                         "overrides the place)") from None
+    return path
+
+
 def socket_path(daemon_cfg):
     """The control socket of a config's ``daemon:`` section (its own, or the default)."""
     return Path(daemon_cfg.socket_path) if daemon_cfg.socket_path else runtime_dir() / "control.sock"
-
-
-def lock_dir(daemon_cfg):
-    """The lock directory of a config's ``daemon:`` section."""
-    return Path(daemon_cfg.lock_dir) if daemon_cfg.lock_dir else runtime_dir()
 
 
 def telemetry_dir(daemon_cfg):

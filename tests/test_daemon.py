@@ -488,8 +488,8 @@ def test_allowed_group_members_use_the_socket(make_cfg, daemons, sockdir):
     st_dir, st_sock = os.stat(run), os.stat(sock)
     assert (st_dir.st_gid, st_dir.st_mode & 0o777) == (65534, 0o750)
     assert (st_sock.st_gid, st_sock.st_mode & 0o777) == (65534, 0o660)
-    lock = os.path.join(yaml.safe_load(cfg.read_text())["daemon"]["lock_dir"], "sim-Dev1.lock")
-    assert os.stat(lock).st_mode & 0o777 == 0o640
+    lock = os.path.join(os.environ["PIEZO_RT_SYSTEM_DIR"], "sim-Dev1.lock")      # machine-wide (tests/conftest.py)
+    assert os.stat(lock).st_mode & 0o777 == 0o644                                 # others may lock it too
     rep = _request_as(65534, 65534, sock)                      # a member of the group
     assert rep.get("ok") is True and rep["pid"] == s["pid"], rep
     rep = _request_as(65534, 100, sock)                        # not a member (gid 100: users)

@@ -491,6 +491,19 @@ def test_zero_puts_0v_on_the_ao_of_a_broken_config(tmp_path, fake_daqmx_env, nam
     assert "zeroing Dev1/ao0 from its daq: section anyway" in errors[0] and "Traceback" not in r.stderr
 
 
+def test_zero_config_over_1_mib_is_zeroed_from_its_daq_section(tmp_path, fake_daqmx_env):
+    """Too large to load (50 MiB), its daq: section read in a bounded pass: zeroed anyway, exit 5."""
+    log = tmp_path / "ao.bin"
+    p = tmp_path / "cfg.yaml"
+    p.write_text(_zero_cfg_text())
+    with open(p, "ab") as f:
+        f.truncate(50 * 2**20)
+    r = _run_zero(p, fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log), FAKE_DAQMX_NO_INTERNAL="1"))
+    assert r.returncode == 5, r.stderr
+    assert "too large for a config" in r.stderr and "zeroing Dev1/ao0" in r.stderr and "Traceback" not in r.stderr
+    assert read_ao_log(log).tolist() == [0.0]
+
+
 def test_zero_broken_config_naming_two_aos_zeroes_both(tmp_path, fake_daqmx_env):
     log = tmp_path / "ao.bin"
     p = tmp_path / "cfg.yaml"
@@ -519,16 +532,11 @@ NOT_RESCUED = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(NOT_RESCUED) + ["too_large"])
+@pytest.mark.parametrize("name", sorted(NOT_RESCUED))
 def test_zero_broken_config_without_a_daqmx_ao_exits_2_in_one_line(tmp_path, fake_daqmx_env, name):
     log = tmp_path / "ao.bin"
     p = tmp_path / "cfg.yaml"
-    if name == "too_large":
-        p.write_text(_zero_cfg_text())
-        with open(p, "ab") as f:
-            f.truncate(50 * 2**20)
-    else:
-        p.write_bytes(NOT_RESCUED[name])
+    p.write_bytes(NOT_RESCUED[name])
     r = _run_zero(p, fake_daqmx_env(FAKE_DAQMX_AO_LOG=str(log)))
     assert r.returncode == 2, r.stderr
     assert r.stderr.count("\n") == 1 and r.stderr.startswith(f"piezo-rt-zero: ERROR {p}: ")

@@ -17,7 +17,7 @@ import yaml
 
 from piezo_rt import config as C
 from piezo_rt.control import layout as cl
-from piezo_rt.daemon.lock import DeviceBusy, DeviceLock
+from piezo_rt.daemon.lock import DeviceBusy, DeviceLock, device_lock
 from piezo_rt.errors import ConfigError, SafetyTrip
 from piezo_rt.plant import model as pm
 from piezo_rt.tools import identify as I
@@ -183,7 +183,7 @@ def test_large_loop_stays_inside_the_sensor_range(sim_cfg):
 
 def test_daqmx_identification_takes_the_device_lock(sim_cfg, tmp_path):
     cfg = C.replace(sim_cfg, **{"daq.backend": "daqmx", "daemon.lock_dir": str(tmp_path)})
-    with DeviceLock.for_device(cfg.daq.device, str(tmp_path)):
+    with device_lock(cfg.daq):                      # the daemon's machine-wide lock of the device
         with pytest.raises(DeviceBusy):
             I.identify(cfg)
 
@@ -327,5 +327,6 @@ def test_daqmx_sigterm_ramps_to_0v(tmp_path, fake_daqmx_env):
     assert ao.max() > 1.0 and np.all(ao[-2:] == 0.0)
     assert np.max(np.abs(np.diff(ao))) <= 0.1 + 1e-9          # the ramp too is within the slew limit
     assert not (tmp_path / "m.yaml").exists()
-    with DeviceLock.for_device("Dev1", str(tmp_path)):         # released
+    from piezo_rt import paths
+    with DeviceLock(paths.system_dir() / "ni-0FA4E000.lock"):   # released (machine-wide: the fake's serial number)
         pass

@@ -47,13 +47,6 @@ def test_second_lock_in_same_process_conflicts(tmp_path):
                       f"(lock {path})")
 
 
-def test_for_device_path_and_parent_dir(tmp_path):
-    lk = DeviceLock.for_device("Dev1", lock_dir=str(tmp_path / "run" / "piezo-rt"))
-    assert lk.path == str(tmp_path / "run" / "piezo-rt" / "Dev1.lock")
-    with lk:
-        assert os.path.exists(lk.path)
-
-
 def test_double_acquire_same_object_is_an_error(tmp_path):
     lk = DeviceLock(tmp_path / "d.lock").acquire()
     try:
@@ -64,12 +57,12 @@ def test_double_acquire_same_object_is_an_error(tmp_path):
     lk.release()                                          # idempotent
 
 
-def test_unknown_holder_pid(tmp_path):
+def test_the_holder_pid_comes_from_the_kernel_not_the_file(tmp_path):
     path = tmp_path / "Dev2.lock"
     with DeviceLock(path, device="Dev2"):
         path.write_text("garbage")
-        with pytest.raises(DeviceBusy, match=r"device Dev2 is already driven by "
-                                             r"another piezo-rt process \(lock "):
+        with pytest.raises(DeviceBusy, match=rf"device Dev2 is already driven by piezo-rt pid {os.getpid()} "
+                                             r"\(lock "):
             DeviceLock(path, device="Dev2").acquire()
 
 
@@ -127,9 +120,10 @@ def _victim(tmp_path):
     return victim
 
 
-def test_new_lock_file_is_0640(tmp_path):
+def test_new_lock_file_is_0644(tmp_path):
+    """Others (another user's daemon) open it read-only to lock it."""
     with DeviceLock(tmp_path / "run" / "Dev1.lock") as lk:
-        assert stat.S_IMODE(os.stat(lk.path).st_mode) == 0o640
+        assert stat.S_IMODE(os.stat(lk.path).st_mode) == 0o644
         assert stat.S_IMODE(os.stat(tmp_path / "run").st_mode) == 0o750
 
 
@@ -155,12 +149,16 @@ def test_hard_link_at_lock_path_is_refused(tmp_path):
 
 
 @needs_root
-def test_lock_file_of_another_uid_is_refused_not_truncated(tmp_path):
+def test_lock_file_of_another_uid_is_locked_read_only_not_truncated(tmp_path):
+    """In the shared (sticky) system dir a device's lock file is whoever locked it first's: others lock it too."""
     path = tmp_path / "Dev1.lock"
     path.write_text("4242\n")
     os.chown(path, 65534, 65534)
-    with pytest.raises(UsageError, match="owned by uid 65534"):
-        DeviceLock(path).acquire()
+    with DeviceLock(path) as lk:
+        assert lk.locked
+        with pytest.raises(DeviceBusy) as ei:
+            DeviceLock(path).acquire()
+        assert ei.value.pid == os.getpid()                     # from the kernel, not the file
     assert path.read_text() == "4242\n"
 
 

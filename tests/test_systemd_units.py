@@ -212,3 +212,20 @@ def test_the_group_recipe_lets_members_in():
     for name in UNITS:
         unit = parse_unit(SYSTEMD_DIR / name)
         assert svc(unit, "RuntimeDirectoryMode") == ["0750"] and svc(unit, "Group") == ["piezo-rt"]
+
+
+def test_a_trip_or_a_bad_config_is_not_restarted_a_crash_is(unit):
+    """Exit 2 (config) and 4 (trip, latched until `piezo-rt clear`) stay down; a crash restarts within the limits."""
+    codes = " ".join(svc(unit, "RestartPreventExitStatus")).split()
+    assert {"2", "4"} <= set(codes) and not {"0", "1", "3"} & set(codes), codes
+    assert svc(unit, "Restart") == ["on-failure"]
+    assert unit.get(("Unit", "StartLimitBurst")) == ["5"] and unit.get(("Unit", "StartLimitIntervalSec")) == ["120"]
+    # the machine-wide lock and latch directory is writable inside ProtectSystem=strict
+    assert "-/run/lock/piezo-rt" in svc(unit, "ReadWritePaths")
+
+
+def test_tmpfiles_makes_the_system_lock_directory_roots_and_sticky():
+    from piezo_rt import paths
+    lines = [l.split() for l in (SYSTEMD_DIR / "piezo-rt.conf").read_text().splitlines()
+             if l.strip() and not l.lstrip().startswith("#")]
+    assert ["d", paths.SYSTEM_DIR, "1777", "root", "root", "-", "-"] in lines

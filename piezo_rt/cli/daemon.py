@@ -1,4 +1,4 @@
-"""The daemon commands of ``piezo-rt``: run, start, stop, status, set, record, scope.
+"""The daemon commands of ``piezo-rt``: run, start, stop, status, clear, set, record, scope.
 
 Everything but ``run`` talks to the daemon through :class:`piezo_rt.daemon.client.Client`.
 """
@@ -11,7 +11,7 @@ import sys
 import time
 
 from .. import paths
-from ..errors import EXIT_DAQ, EXIT_OK, UsageError
+from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP, UsageError
 from .common import load_config, print_json, require_matplotlib
 
 
@@ -50,6 +50,8 @@ def _print_summary(s, as_json, title="summary"):
               f"{1000 * (s.get('u_hf_rms_v') or 0.0):.2f} mV rms, error peak {s['error_peak_nm']:.2f} nm at "
               f"{s['error_peak_hz']:.1f} Hz, limit cycle: {'yes' if s.get('limit_cycle') else 'no'}")
     print(f"  latency µs: p50 {lat.get('p50')}, p99 {lat.get('p99')}, max {lat.get('max')}")
+    if s.get("missed_warning"):
+        print(f"  warning: {s['missed_warning']}")
     t = s.get("trajectory")
     if t:
         print(f"  trajectory: {t.get('samples')} samples at {t.get('rate_hz'):g} Hz from {t.get('source')} "
@@ -100,6 +102,10 @@ def cmd_start(args):
         raise UsageError(f"a piezo-rt daemon is already listening on {sock}")
     except DaemonNotRunning:
         pass
+    from ..daemon import latch
+    from ..daemon.lock import device_identity
+    ident = device_identity(cfg.daq)
+    latch.refuse_if_latched(ident, args.config)       # exit 4, before anything starts
     log_dir = paths.secure_dir(paths.telemetry_dir(cfg.daemon))
     log_path = log_dir / "daemon.log"
     cmd = [sys.executable, "-m", "piezo_rt.cli", "run", args.config]
@@ -108,7 +114,7 @@ def cmd_start(args):
     log_fd = paths.open_file(log_path, os.O_RDWR | os.O_APPEND | os.O_CREAT)   # no symlink, ours, 0640
     try:
         client.timeout_s = 1.0          # short polls while it starts
-        return _wait_ready(args, cmd, client, log_fd, log_path)
+        return _wait_ready(args, cmd, client, log_fd, log_path, cfg.daemon.start_settle_s, ident)
     finally:
         os.close(log_fd)
 
@@ -119,32 +125,69 @@ def _log_tail(fd, lines=5):
     return text.strip().splitlines()[-lines:]
 
 
-def _wait_ready(args, cmd, client, log_fd, log_path):
+def _exited(proc, rc, log_fd, ident, ready):
+    """``start``'s report of a daemon that exited while it started or settled: its trip (exit 4) or its log."""
+    from ..daemon import latch
+    rec = latch.last_exit(ident)
+    rec = rec if rec and rec.get("pid") == proc.pid else None
+    when = "within its settle time (daemon.start_settle_s)" if ready else "before it was ready"
+    if rc == EXIT_TRIP and rec:
+        print(f"piezo-rt: error: the daemon tripped {when}: {latch.describe(rec)}; the trip is latched: look at "
+              f"it, then {latch.clear_command(rec.get('config'))}", file=sys.stderr)
+        return EXIT_TRIP
+    if rc == EXIT_OK:
+        print(f"piezo-rt: the daemon (pid {proc.pid}) ran and stopped {when} (exit 0)")
+        return EXIT_OK
+    print(f"piezo-rt: error: the daemon exited with {rc} {when}:", file=sys.stderr)
+    for line in _log_tail(log_fd):
+        print(f"  {line}", file=sys.stderr)
+    return rc or EXIT_DAQ
+
+
+def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
+    """Start the daemon; return once it has run ``settle_s`` (``daemon.start_settle_s``), or with its exit."""
     from ..daemon.ipc import DaemonNotRunning
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_fd, stderr=log_fd, start_new_session=True)
     deadline = time.monotonic() + args.timeout
+    said_compiling, ready, log_start = False, False, os.fstat(log_fd).st_size   # this start's lines come after
     while time.monotonic() < deadline:
         rc = proc.poll()
         if rc is not None:
-            print(f"piezo-rt: error: the daemon exited with {rc} before it was ready:", file=sys.stderr)
-            for line in _log_tail(log_fd):
-                print(f"  {line}", file=sys.stderr)
-            return rc or EXIT_DAQ
+            return _exited(proc, rc, log_fd, ident, ready)
+        if not said_compiling and b"compiling the control loop" in os.pread(log_fd, 1 << 16, log_start):
+            print("piezo-rt: compiling the control loop (the first start of this build; later starts load it "
+                  "from the cache)", file=sys.stderr)
+            said_compiling = True
         try:
             s = client.status()
-            if s.state in ("running", "ramping to 0 V", "stopped"):
-                if args.json:
-                    print_json(s.as_dict())
-                else:
-                    print(f"piezo-rt started: pid {s.pid}, {s.backend} backend, socket "
-                          f"{client.socket_path}, telemetry {s.telemetry}, log {log_path}")
-                return EXIT_OK
         except (DaemonNotRunning, OSError):
-            pass
+            time.sleep(0.05)
+            continue
+        ready = ready or s.state in ("running", "ramping to 0 V", "stopped")
+        if s.state in ("ramping to 0 V", "stopped"):       # a trip, a stop or the end of --duration: its exit says
+            rc = _wait_exit(proc, deadline)
+            if rc is not None:
+                return _exited(proc, rc, log_fd, ident, ready)
+        elif s.state == "running" and (s.uptime_s or 0.0) >= settle_s:
+            if args.json:
+                print_json(s.as_dict())
+            else:
+                print(f"piezo-rt started: pid {s.pid}, {s.backend} backend, socket "
+                      f"{client.socket_path}, telemetry {s.telemetry}, log {log_path}")
+            return EXIT_OK
         time.sleep(0.05)
     proc.terminate()
     print(f"piezo-rt: error: the daemon was not ready within {args.timeout:g} s (log {log_path})", file=sys.stderr)
     return EXIT_DAQ
+
+
+def _wait_exit(proc, deadline):
+    while time.monotonic() < deadline:
+        rc = proc.poll()
+        if rc is not None:
+            return rc
+        time.sleep(0.05)
+    return None
 
 
 def cmd_stop(args):
@@ -154,8 +197,51 @@ def cmd_stop(args):
 
 
 def cmd_status(args):
-    status = _calling(lambda: _client(args).status())
+    from ..daemon.ipc import DaemonNotRunning
+    client = _client(args)
+    try:
+        status = client.status()
+    except DaemonNotRunning as exc:
+        return _status_without_daemon(args, client, exc)
     _print_summary(status.as_dict(), args.json, title="status")
+    return EXIT_OK
+
+
+def _status_without_daemon(args, client, exc):
+    """``status`` when no daemon listens: how the last one on the device ended, and its latched trip (exit 2)."""
+    from ..daemon import latch
+    from ..daemon.lock import device_identity
+    cfg = client.config if getattr(args, "config", None) or not getattr(args, "socket", None) else None
+    ident = device_identity(cfg.daq) if cfg is not None else None
+    last = latch.last_exit(ident, None if ident else client.socket_path)
+    ident = ident or (last or {}).get("device")
+    held = latch.read_latch(ident) if ident else None
+    if args.json:
+        print_json({"state": None, "daemon": str(exc), "device": ident, "last_exit": last, "latched": held})
+    else:
+        if last:
+            print(f"last daemon on device {last.get('device')}: pid {last.get('pid')}, exited with "
+                  f"{last.get('exit_code')} at {last.get('time')}, trip: {last.get('trip') or 'none'}, "
+                  f"{last.get('samples')} samples, {last.get('late')} late ({last.get('missed')} missed)")
+            if last.get("missed_warning"):
+                print(f"  warning: {last['missed_warning']}")
+        if held:
+            print(f"latched trip on device {ident}: {latch.describe(held)}; clear it with: "
+                  f"{latch.clear_command(getattr(args, 'config', None))}")
+    raise UsageError(f"{exc} (start one with: piezo-rt start CONFIG)")
+
+
+def cmd_clear(args):
+    """``piezo-rt clear [--config C]``: remove the trip latched on the config's device, saying what it was."""
+    from ..daemon import latch
+    from ..daemon.lock import device_identity
+    cfg = load_config(args.config)
+    ident = device_identity(cfg.daq)
+    rec = latch.clear_latch(ident)
+    if rec is None:
+        print(f"no trip is latched on device {ident}")
+    else:
+        print(f"cleared the trip latched on device {ident}: {latch.describe(rec)}")
     return EXIT_OK
 
 
@@ -320,6 +406,11 @@ def add_commands(sub, epilog):
     s.add_argument("--timeout", type=float, default=60.0, metavar="S", help="how long to wait for ready")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_start)
+
+    s = sub.add_parser("clear", help="clear the safety trip latched on the config's device (after looking at it)",
+                       epilog=epilog)
+    s.add_argument("--config", help="config whose daq device to clear (default: the packaged preset sim.yaml)")
+    s.set_defaults(fn=cmd_clear)
 
     for name, fn, hlp in (("stop", cmd_stop, "ramp to 0 V, flush telemetry, print the final summary"),
                           ("status", cmd_status, "state, counters, e_rms, latency")):

@@ -44,10 +44,10 @@ from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
 from ..runtime import layout as rl
 from ..runtime import loop as L
 from ..runtime import telemetry as tl
-from . import sched, sdnotify
-from . import ipc
+from . import ipc, sched, sdnotify
+from . import latch as lt
 from .ipc import ControlServer, Deferred, RequestError, Subscribe
-from .lock import DeviceLock
+from .lock import device_lock
 from .stream import StreamHub
 
 log = logging.getLogger("piezo_rt.daemon")
@@ -127,6 +127,7 @@ class Daemon:
         self.trajectory = None          # the sampled trajectory playing (kind file), reported in status
         self._upload = None             # the trajectory being uploaded (into the bank not playing)
         self._ref_gen = 0               # the reference's generation (rp RP_GENERATION): a new one restarts it
+        self._left_for_file = {}        # the amplitude and offset a trajectory replaced: leaving it restores them
 
     # ---------------------------------------------------------------- setup
     def prepare(self):
@@ -161,9 +162,10 @@ class Daemon:
         self.ctl[rl.C_SETTLE_EDGES] = int(round(cfg.experiment.settle_s * cfg.daq.sample_rate_hz))
         # a virtual clock has no deadline to miss: it waits for the telemetry writer instead of dropping
         self.ctl[rl.C_BACKPRESSURE] = 1 if (cfg.daq.backend == "sim" and cfg.daq.clock == "virtual") else 0
-        self.lock = DeviceLock.for_device(cfg.daq.device if cfg.daq.backend == "daqmx" else f"sim-{cfg.daq.device}",
-                                          str(paths.secure_dir(paths.lock_dir(cfg.daemon))))
+        self.lock = device_lock(cfg.daq)                 # machine-wide, by the device's identity (serial number)
         self.lock.acquire()
+        lt.refuse_if_latched(self.lock.device, self.config_path)   # under the lock: a tripping daemon latched first
+        self._record_start()
         self._warm_up()
         self.backend = L.make_backend(cfg)
         self.kind, self.bi, self.bf = self.backend.open()
@@ -214,8 +216,18 @@ class Daemon:
             log.warning("members of group %d cannot reach the control socket: its directory %s is group %d, "
                         "mode %04o", self.socket_group, parent, st.st_gid, stat.S_IMODE(st.st_mode))
 
+    def _record_start(self):
+        """The ``daq:`` section in the state dir, before the device is touched (``piezo-rt-zero`` reads it)."""
+        if self.config_path:
+            rec = {"device": self.lock.device, "pid": os.getpid(), "daq": C.to_dict(self.cfg)["daq"],
+                   "safety": {"ramp_down_s": self.cfg.safety.ramp_down_s}}
+            self._step("the daemon's record", lambda: lt.write_daemon_record(self.config_path, rec))
+
     def _warm_up(self):
         """Compile (or load from cache) the loop by running it on a throw-away simulated stage."""
+        if sched.jit_cache_cold():
+            log.warning("compiling the control loop: the first start of this build of piezo_rt takes a minute or "
+                        "more (later starts load it from the cache)")
         L.SimulatedRun(C.replace(self.cfg, **{"daq.clock": "virtual"}), 8, od=self.od)()
 
     # ---------------------------------------------------------------- run
@@ -304,7 +316,8 @@ class Daemon:
         self.summary = summary if summary is not None else self._minimal_summary(u_last)
         if self.server:
             self._step("control socket", self.server.close)   # a stop request in progress gets its reply first
-        if self.lock:
+        if self.lock and self.lock.locked:
+            self._step("trip latch", self._record_exit)      # before the lock goes: the next daemon sees it
             self._step("device lock", self.lock.release)
         log.info("stopped: %s", {k: self.summary.get(k) for k in ("samples", "late", "e_rms_nm", "trip")})
         return self.summary
@@ -317,6 +330,31 @@ class Daemon:
                 "trip_capture": self.trip_capture,
                 "e_rms_nm": self._run_e_rms(), "final_output_v": final_output_v, "zero_error": self.zero_error,
                 "stop_errors": list(self.stop_errors)}
+
+    def exit_code(self):
+        """The exit status of the run: 0 stopped, 3 a DAQ error (or 0 V not written), 4 a safety trip."""
+        trip = int(self.ctl[rl.C_TRIP])
+        if trip == cl.TRIP_DAQ or self.exc is not None or self.zero_error:
+            return EXIT_DAQ
+        return EXIT_OK if trip in cl.TRIPS_NORMAL else EXIT_TRIP
+
+    def _record_exit(self):
+        """How the run ended, beside the device lock; a trip (exit 4) is latched there (:mod:`.latch`)."""
+        s, code = self.summary, self.exit_code()
+        row = self._step("the values at the trip", lambda: self._tracking_rows(1))
+        values = {} if row is None or not len(row) else {
+            "y_nm": float(row[-1, tl.F_Y_NM]), "yr_nm": float(row[-1, tl.F_YR_NM]),
+            "e_nm": float(row[-1, tl.F_E_NM]), "u_v": float(row[-1, tl.F_U_V])}
+        rec = {"device": self.lock.device, "exit_code": code, "trip": s.get("trip"),
+               "trip_k": int(self.ctl[rl.C_RAMP_START]) if code == EXIT_TRIP else None, "values": values,
+               "trip_capture": self.trip_capture, "telemetry": self.telemetry_path, "time": lt.now(),
+               "ended_unix": time.time(), "started_unix": self.started_at, "pid": os.getpid(), "uid": os.geteuid(),
+               "config": self.config_path, "socket": str(getattr(self, "socket_path", "")),
+               "samples": s.get("samples"), "late": s.get("late"), "missed": s.get("missed"),
+               "missed_warning": s.get("missed_warning")}
+        if code == EXIT_TRIP:
+            rec["latch"] = lt.write_latch(self.lock.device, rec)
+        lt.write_exit(self.lock.device, rec)
 
     def close_on_error(self):
         """Release what ``prepare`` took when start-up fails."""
@@ -428,6 +466,8 @@ class Daemon:
             "law": self.cfg.controller.law, "sample_rate_hz": self.cfg.daq.sample_rate_hz,
             "samples": int(c[rl.C_SAMPLES]), "late": int(c[rl.C_LATE]), "missed": int(c[rl.C_MISSED]),
             "resumes": int(c[rl.C_RESUMES]), "warnings": int(c[rl.C_WARNINGS]),
+            "missed_warning": sched.missed_edges_warning(int(c[rl.C_MISSED]), int(c[rl.C_EDGES]), self.cfg.daemon,
+                                                         self.cfg.daq.clock),
             **{k: (m[k] if m else None) for k in figures},
             "window_s": self.cfg.daemon.metrics_window_s,
             "run_e_rms_nm": self._run_e_rms(),
@@ -694,6 +734,8 @@ class Daemon:
         if up is not None:
             values.setdefault("reference.file", UPLOADED)
             values["reference.kind"] = "file"
+        elif self.cfg.reference.kind == "file" and values.get("reference.kind", "file") != "file":
+            values = {**self._left_for_file, **values}        # back to the sine (or ...) that was there
         try:
             new = C.replace(self.cfg, **values)
         except C.ConfigError as exc:
@@ -735,6 +777,9 @@ class Daemon:
                     raise RequestError("the loop did not pick up the parameters")
                 time.sleep(0.0005)
         k = int(self.ctl[rl.C_SAMPLES])
+        if new.reference.kind == "file" and self.cfg.reference.kind != "file":
+            r = self.cfg.reference
+            self._left_for_file = {"reference.amplitude_nm": r.amplitude_nm, "reference.offset_nm": r.offset_nm}
         self.cfg, self._ref_gen = new, gen
         if up is not None:
             self._upload = None
@@ -798,11 +843,4 @@ def run_foreground(cfg, config_path=None, duration_s=None):
         summary = d.finish()
         for s, h in old.items():
             signal.signal(s, h)
-    trip = int(d.ctl[rl.C_TRIP])
-    if trip == cl.TRIP_DAQ or d.exc is not None or d.zero_error:
-        code = EXIT_DAQ
-    elif trip in cl.TRIPS_NORMAL:
-        code = EXIT_OK
-    else:
-        code = EXIT_TRIP
-    return summary, code
+    return summary, d.exit_code()

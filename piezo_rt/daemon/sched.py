@@ -36,6 +36,8 @@ __all__ = [
     "kernel_info",
     "parse_cpu_list",
     "mlockall",
+    "missed_edges_warning",
+    "jit_cache_cold",
 ]
 
 log = logging.getLogger(__name__)
@@ -322,3 +324,42 @@ def kernel_info() -> dict:
         "sched_rt_period_us": _int("/proc/sys/kernel/sched_rt_period_us"),
         "rt_throttling": None if runtime is None else runtime != -1,
     }
+
+
+#: ``status`` and the summary warn when more than this fraction of the clock edges passed without a sample
+MISSED_WARN_FRACTION = 0.01
+_preempt_rt = None
+
+
+def missed_edges_warning(missed: int, edges: int, daemon_cfg, clock: str = "realtime") -> Optional[str]:
+    """The warning of ``status`` and the summary when more than 1 % of the clock edges were missed, or None.
+
+    It names the cause (the loop thread did not get a CPU in time) and what to do that this run does not
+    do yet: a real-time (PREEMPT_RT) kernel, ``daemon.rt_priority``, ``daemon.cpu``. A virtual clock
+    misses no edges (None).
+    """
+    global _preempt_rt
+    if clock == "virtual" or edges <= 0 or missed <= MISSED_WARN_FRACTION * edges:
+        return None
+    if _preempt_rt is None:
+        _preempt_rt = kernel_info()["preempt_rt"]
+    todo = [] if _preempt_rt else ["run a real-time (PREEMPT_RT) kernel"]
+    if not daemon_cfg.rt_priority:
+        todo.append("set daemon.rt_priority (SCHED_FIFO 1-49, e.g. 40)")
+    if daemon_cfg.cpu < 0:
+        todo.append("pin the loop with daemon.cpu (a CPU nothing else uses, ideally isolcpus=)")
+    if not todo:
+        todo.append("keep other work off daemon.cpu (isolcpus=, CPUAffinity= of other services)")
+    return (f"{100.0 * missed / edges:.1f} % of the clock edges were missed ({missed} of {edges}): the loop thread "
+            f"did not get a CPU in time (other processes, a kernel that is not real-time); to fix it: "
+            + "; ".join(todo))
+
+
+def jit_cache_cold() -> bool:
+    """Whether this build's hard loop has no compiled copy in the numba cache (the next start compiles it)."""
+    from ..jit import cache_dir
+    base = Path(cache_dir())
+    try:
+        return not any(base.glob("*/loop.hard_loop-*.nbi"))
+    except OSError:
+        return True

@@ -1,8 +1,9 @@
 """``piezo-rt-zero CONFIG``: put the amplifier input at 0 V (systemd ``ExecStopPost=``).
 
 A small separate program that runs after the daemon stopped, crashed or was
-killed. It imports only :mod:`piezo_rt.config` (yaml and dataclasses; nothing
-of the control stack, so a broken one cannot keep it from running) and
+killed. It imports only :mod:`piezo_rt.config` (yaml and dataclasses) and
+:mod:`piezo_rt.daemon.latch` (the standard library): nothing of the control
+stack, so a broken one cannot keep it from running. It
 validates CONFIG as the daemon does. For ``daq.backend: daqmx`` it writes 0 V
 to ``daq.ao_channel`` (range ``daq.ao_min_v..ao_max_v``, timeout
 ``daq.timeout_s``) with an on-demand task. If the device's internal channel
@@ -13,10 +14,15 @@ value to 0 V in :data:`RAMP_STEPS` equal steps over ``safety.ramp_down_s``
 A config that fails validation must not leave a piezo at its last voltage (this
 runs after a crash, perhaps one the broken file caused): the AO is then zeroed
 from the file's ``daq:`` section if one can be read at all (:func:`rescue_targets`:
-the whole file parsed leniently, else each top-level ``daq:`` block alone),
-with backend daqmx and an ``ao_channel`` that validates; range and timeout from
-the section when they validate, else the defaults (±10 V, 1 s); the ramp over
-the default ``safety.ramp_down_s``. Every AO so named is zeroed.
+the whole file parsed leniently, and each top-level ``daq:`` block alone, read
+from a file of any size in a bounded pass: :data:`RESCUE_MAX_BYTES` at most, each
+block at most :data:`RESCUE_BLOCK_BYTES`), with backend daqmx and an ``ao_channel``
+that validates; range and timeout from the section when they validate, else the
+defaults (±10 V, 1 s); the ramp over the default ``safety.ramp_down_s``. And from
+the ``daq:`` section the last daemon of this config ran with, which it recorded in
+the state directory before it touched the device (:mod:`piezo_rt.daemon.latch`):
+that AO is zeroed even when the file is gone, empty or unreadable. Every AO so
+named is zeroed.
 
 Exit status: 0 the config is valid and the output is at 0 V (``backend: sim``:
 nothing to zero); 2 the config is invalid (or the command line is) and nothing
@@ -46,6 +52,10 @@ EXIT_ZEROED_BAD_CONFIG = 5
 RAMP_STEPS = 50
 #: the ``daq:`` keys a rescue reads from a config that failed validation
 RESCUE_KEYS = ("backend", "ao_channel", "ao_min_v", "ao_max_v", "timeout_s")
+#: a rescue reads at most this much of a config that failed validation, line by line
+RESCUE_MAX_BYTES = 256 << 20
+#: and keeps at most this much of each top-level ``daq:`` block (and of each line)
+RESCUE_BLOCK_BYTES = 64 << 10
 
 _log = logging.getLogger(__name__)
 
@@ -124,10 +134,10 @@ def zero_daqmx(daq, ramp_s: float, steps: int = RAMP_STEPS) -> list:
     return values
 
 
-def _top_level_blocks(text: str, key: str) -> list:
-    """Each top-level ``key:`` block of a YAML text (its line and the indented lines after it), alone."""
+def _top_level_blocks(lines, key: str) -> list:
+    """Each top-level ``key:`` block of YAML lines (its line and the indented lines after it), alone."""
     blocks, cur = [], None
-    for line in text.splitlines():
+    for line in lines:
         if cur is not None and (not line.strip() or line[0] in " \t#"):
             cur.append(line)
             continue
@@ -141,20 +151,48 @@ def _top_level_blocks(text: str, key: str) -> list:
     return blocks
 
 
-def _daq_sections(text: str) -> list:
-    """Every ``daq:`` mapping that can be read from a config text, leniently (YAML's last-key-wins)."""
+def _bounded_lines(path):
+    """The lines of ``path`` (text, undecodable bytes replaced), read line by line within the rescue's bounds:
+    :data:`RESCUE_MAX_BYTES` in all, each line cut at :data:`RESCUE_BLOCK_BYTES`; only the lines that begin
+    a top-level ``daq:`` block or continue one are kept beyond :data:`piezo_rt.config.MAX_CONFIG_BYTES`."""
+    import os
+    import stat
+    fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NONBLOCK)
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(f"{path}: not a regular file")
+        total, lines, in_daq, kept = 0, [], False, 0
+        while total < RESCUE_MAX_BYTES:
+            raw = fh.readline(RESCUE_BLOCK_BYTES)
+            if not raw:
+                break
+            total += len(raw)
+            line = raw.decode("utf-8", "replace").rstrip("\r\n")
+            top = bool(line) and line[0] not in " \t#"
+            in_daq = re.match(r"daq\s*:", line) is not None if top else in_daq
+            kept = 0 if top else kept
+            if total <= C.MAX_CONFIG_BYTES or (in_daq and kept < RESCUE_BLOCK_BYTES):
+                lines.append(line)
+                kept += len(raw)
+        return lines, total <= C.MAX_CONFIG_BYTES
+
+
+def _daq_sections(path) -> list:
+    """Every ``daq:`` mapping that can be read from a config file, leniently (YAML's last-key-wins)."""
     import yaml
 
+    lines, whole = _bounded_lines(path)
     docs = []
-    for block in _top_level_blocks(text, "daq"):          # in file order, each alone: robust to errors elsewhere
+    for block in _top_level_blocks(lines, "daq"):         # in file order, each alone: robust to errors elsewhere
         try:
             docs.append(yaml.safe_load(block))
         except (yaml.YAMLError, RecursionError, ValueError):   # ValueError: a >4300-digit int
             pass
-    try:                                                  # and what a whole-file parse sees (flow style, aliases)
-        docs += list(yaml.safe_load_all(text))
-    except (yaml.YAMLError, RecursionError, ValueError):   # ValueError: a >4300-digit int
-        pass
+    if whole:                                             # and what a whole-file parse sees (flow style, aliases)
+        try:
+            docs += list(yaml.safe_load_all("\n".join(lines)))
+        except (yaml.YAMLError, RecursionError, ValueError):   # ValueError: a >4300-digit int
+            pass
     return [d["daq"] for d in docs if isinstance(d, dict) and isinstance(d.get("daq"), dict)]
 
 
@@ -170,11 +208,10 @@ def rescue_targets(path) -> list:
     Raises
     ------
     ConfigError
-        If the file cannot be read at all (missing, not a regular file, larger than 1 MiB).
+        If the file is not a regular file; OSError if it cannot be opened.
     """
-    text = C.read_text(path, errors="replace")
     out = {}
-    for sec in _daq_sections(text):
+    for sec in _daq_sections(path):
         given = {k: sec[k] for k in RESCUE_KEYS if k in sec}
         for keys in (RESCUE_KEYS, ("backend", "ao_channel")):      # the section's range, else ±10 V
             try:
@@ -211,18 +248,46 @@ def _zero_all(targets, ramp_s: float) -> int:
     return code
 
 
+def recorded_target(path):
+    """The daqmx AO the last daemon of config ``path`` recorded in the state dir (a DaqConfig), or None."""
+    try:
+        from . import latch
+        rec = latch.read_daemon_record(path)
+        sec = (rec or {}).get("daq")
+        if not isinstance(sec, dict):
+            return None
+        daq = C.section_from_dict("daq", {k: sec[k] for k in RESCUE_KEYS if k in sec})
+    except Exception:               # noqa: BLE001 (a broken record: nothing to rescue from it)
+        return None
+    return daq if daq.backend == "daqmx" and daq.ao_channel.strip() else None
+
+
+def _with_recorded(path, targets):
+    """``targets`` and the recorded AO of the config's last daemon (:func:`recorded_target`), each AO once."""
+    rec = recorded_target(path)
+    if rec is not None and rec.ao_channel not in {d.ao_channel for d in targets}:
+        targets = list(targets) + [rec]
+    return targets
+
+
 def _rescue(path, exc) -> int:
-    """Zero the AOs an invalid config names (:func:`rescue_targets`); the error and the outcome in one line."""
+    """Zero the AOs an invalid config names (:func:`rescue_targets`) and the one its last daemon recorded;
+    the error and the outcome in one line."""
     msg = str(exc) if str(exc).startswith(str(path)) else f"{path}: {exc}"
     try:
         targets = rescue_targets(path)
-    except Exception:               # noqa: BLE001 (unreadable: nothing to rescue; said below)
+    except Exception:               # noqa: BLE001 (unreadable: nothing to rescue from the file; said below)
         targets = []
+    named = len(targets)
+    targets = _with_recorded(path, targets)
     if not targets:
         _log.error("%s; the AO was NOT zeroed: no daq: section with backend daqmx and a valid ao_channel can be "
-                   "read", msg)
+                   "read, and no daemon of this config recorded one in the state directory", msg)
         return EXIT_CONFIG
-    _log.error("%s; zeroing %s from its daq: section anyway", msg, ", ".join(d.ao_channel for d in targets))
+    _log.error("%s; zeroing %s %s anyway", msg, ", ".join(d.ao_channel for d in targets),
+               "from its daq: section" if len(targets) == named else
+               "from the daq: section its last daemon recorded" if not named else
+               "from its daq: section and the one its last daemon recorded")
     code = _zero_all(targets, C.SafetyConfig().ramp_down_s)
     return EXIT_ZEROED_BAD_CONFIG if code == EXIT_OK else code
 
@@ -255,10 +320,11 @@ def main(argv=None) -> int:
         return _rescue(args.config, exc)
     except Exception as exc:        # noqa: BLE001 (a bug or a broken install must not keep the AO from 0 V)
         return _rescue(args.config, f"cannot validate: {type(exc).__name__}: {' '.join(str(exc).split())}")
-    if cfg.daq.backend == "sim":
+    targets = _with_recorded(args.config, [cfg.daq] if cfg.daq.backend == "daqmx" else [])
+    if not targets:
         _log.warning("backend is sim: nothing to zero")
         return EXIT_OK
-    return _zero_all([cfg.daq], cfg.safety.ramp_down_s)
+    return _zero_all(targets, cfg.safety.ramp_down_s)
 
 
 if __name__ == "__main__":

@@ -353,9 +353,10 @@ def _cli(*args, env=None, timeout=120):
 
 
 def bench_startup(cfg):
-    """``piezo-rt start`` until ready, with an empty numba cache (cold) and again (warm)."""
+    """``piezo-rt start`` until ready (``daemon.start_settle_s`` 0), with an empty numba cache (cold) and again
+    (warm)."""
     with tempfile.TemporaryDirectory() as tmp:
-        path = _daemon_cfg(cfg, tmp, **{"daq.clock": "virtual"})
+        path = _daemon_cfg(cfg, tmp, **{"daq.clock": "virtual", "daemon.start_settle_s": 0.0})   # to READY
         env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
         times = []
         for _ in range(5):                      # one cold start, then four warm ones (median)
@@ -535,7 +536,26 @@ def bench_subscriber(cfg, seconds, rounds, warmup_s=3.0):
 
 # ------------------------------------------------------------------ driver
 def run(quick=False, soak_s=5.0, config=None, only=None):
-    """Run every benchmark; returns ``{"machine": ..., "results": [...]}``."""
+    """Run every benchmark; returns ``{"machine": ..., "results": [...]}``.
+
+    The daemons it starts lock and latch the simulated device in a directory of the benchmark's own
+    (``$PIEZO_RT_SYSTEM_DIR``), not the machine's: another run, or a daemon, on ``sim-Dev1`` is no obstacle.
+    """
+    from .. import paths
+    with tempfile.TemporaryDirectory(prefix="piezo-rt-bench-") as own:
+        os.chmod(own, paths.SYSTEM_DIR_MODE)
+        old = os.environ.get(paths.SYSTEM_DIR_ENV)
+        os.environ[paths.SYSTEM_DIR_ENV] = own
+        try:
+            return _run(quick, soak_s, config, only)
+        finally:
+            if old is None:
+                os.environ.pop(paths.SYSTEM_DIR_ENV, None)
+            else:
+                os.environ[paths.SYSTEM_DIR_ENV] = old
+
+
+def _run(quick, soak_s, config, only):
     cfg = C.load(config or C.default_config())
     reps = 3 if quick else 7
     res = []

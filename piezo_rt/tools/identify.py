@@ -31,7 +31,6 @@ from scipy import optimize
 
 from .. import config as C
 from .. import metrics
-from .. import paths
 from ..control import controller as ctl_
 from ..control import filters
 from ..control import layout as cl
@@ -383,8 +382,8 @@ class DeviceLockFor:
     def __init__(self, cfg):
         self.lock = None
         if cfg.daq.backend == "daqmx":
-            from ..daemon.lock import DeviceLock
-            self.lock = DeviceLock.for_device(cfg.daq.device, str(paths.secure_dir(paths.lock_dir(cfg.daemon))))
+            from ..daemon.lock import device_lock
+            self.lock = device_lock(cfg.daq)          # the daemon's: machine-wide, by the device's identity
 
     def __enter__(self):
         if self.lock is not None:
