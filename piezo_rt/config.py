@@ -236,10 +236,16 @@ class SafetyConfig:
     ramp_down_s: float = _f(0.05, "s", "time to ramp the output to 0 V on every exit", lo=0.0, hi=10.0)
     max_error_nm: float = _f(10000.0, "nm", "following-error trip: |e| above this for max_error_s (servo off on "
                                             "motion error; 10 % of a 100 µm stroke)", lo=0.0, lo_open=True, hi=1e7)
-    max_error_s: float = _f(0.005, "s", "how long the error may stay above max_error_nm", lo=0.0, hi=10.0)
+    max_error_s: float = _f(0.005, "s", "how long the envelope of |e| (its peaks held 5 ms) may stay above "
+                                        "max_error_nm", lo=0.0, hi=10.0)
     max_u_hf_rms_v: float = _f(0.1, "V", "oscillation trip: rms of the command above 1 kHz over u_hf_window_s "
                                          "(10 x the tuning's quiet-command bound)", lo=0.0, lo_open=True, hi=20.0)
-    u_hf_window_s: float = _f(0.02, "s", "window of the command's high-frequency rms", lo=0.001, hi=10.0)
+    u_hf_window_s: float = _f(0.02, "s", "window of the command's and the error's high-frequency rms", lo=0.001,
+                              hi=10.0)
+    max_e_hf_rms_nm: float = _f(500.0, "nm", "oscillation trip: rms over u_hf_window_s of the error above 100 Hz "
+                                "beyond what 4 x the reference's content there explains", lo=0.0, lo_open=True, hi=1e7)
+    max_chatter_s: float = _f(0.0, "s", "chatter trip: the command's rms above 1 kHz over half max_u_hf_rms_v for "
+                              "this long (0: off, only reported)", lo=0.0, hi=1e6)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,17 @@ import numpy as np
 SPAN_NM = 625.0
 #: above this the command is noise to the stage: the quiet-command rule and the oscillation trip watch it (Hz)
 U_HF_HZ = 1000.0
+#: the oscillation trip on the error judges it from this frequency up (Hz), and the following-error envelope
+#: holds a peak for half its period (docs/safety.md)
+E_HF_HZ = 100.0
+#: the most a loop that keeps the tuner's bound on the sensitivity (12 dB) makes of the reference's own content
+#: above E_HF_HZ: the error's content up to this many times the reference's is its tracking error, explained
+E_HF_REFERENCE_GAIN = 4.0
+#: chatter: the command's rms above U_HF_HZ (the oscillation trip's signal) above this fraction of
+#: safety.max_u_hf_rms_v ...
+CHATTER_FRACTION = 0.5
+#: ... for longer than this (s): reported in status and the summary (``chatter``)
+CHATTER_S = 0.5
 
 
 def e_rms(e):

@@ -18,6 +18,7 @@ import pytest
 from numba import carray, cfunc, types
 
 from piezo_rt import config as C
+from piezo_rt import metrics
 from piezo_rt.control import layout as cl
 from piezo_rt.control import controller as ctl_
 from piezo_rt.control import reference as ref
@@ -409,3 +410,64 @@ def test_parameter_double_buffer_applied_once_between_samples():
     finally:
         g.stop()
     assert r.ctl[rl.C_STATE] == rl.STATE_STOPPED and r.st[rl.T_U_V] == 0.0
+
+
+# ------------------------------------------------------------------------------------- instability at any frequency
+SIM = C.load(ROOT / "configs" / "sim.yaml")
+SOFT = {"controller.law": "pi", "stage.mechanics.resonance_hz": 350.0, "stage.mechanics.damping_ratio": 0.02}
+TO_50UM = {"reference.kind": "step", "reference.offset_nm": 0.0, "reference.amplitude_nm": 5e4,
+           "reference.step_slewed": True}        # to 50 µm at reference.slew_nm_s (1 mm/s: 50 ms), then held
+
+
+def _before_ramp(r):
+    return (r.flags & cl.FLAG_RAMP) == 0
+
+
+def test_the_preset_pi_on_a_soft_stage_is_stopped_within_5_um():
+    """The PI tuned for the 700 Hz stage, on a 350 Hz one with ζ 0.02: its loop rings up at ~350 Hz, crossing
+    the following-error limit only near its peaks. The error's oscillation trip ends it within 5 µm."""
+    from piezo_rt.runtime import offline
+    r = offline.simulate(C.replace(SIM, **SOFT, **TO_50UM), 0.3)
+    pre = _before_ramp(r)
+    assert r.trip == cl.TRIP_ERROR_OSCILLATION
+    assert np.max(np.abs(r.e_nm[pre])) <= 5000.0
+    f, a = metrics.peak_line(r.e_nm[pre][-400:], T)                # the last 20 ms: the oscillation
+    assert 250.0 < f < 450.0
+    # the same PI and reference on the stage it was tuned for: no trip
+    ok = offline.simulate(C.replace(SIM, **{"controller.law": "pi"}, **TO_50UM), 0.3)
+    assert not ok.tripped and np.max(np.abs(ok.e_nm[_before_ramp(ok)][2000:])) < 100.0
+
+
+@pytest.mark.parametrize("law", ["tracking_smc", "pi"])
+@pytest.mark.parametrize("kind, f_hz", [("sine", 100.0), ("triangle", 50.0)])
+def test_tracking_fast_references_does_not_trip(law, kind, f_hz):
+    """40 µm at 100 Hz (sine) and at 50 Hz (triangle, a raster's line) around 50 µm: the error's content above
+    100 Hz is what the reference's content there explains; no trip."""
+    from piezo_rt.runtime import offline
+    cfg = C.replace(SIM, **{"controller.law": law, "reference.kind": kind, "reference.amplitude_nm": 4e4,
+                            "reference.offset_nm": 5e4, "reference.freqs_hz": (f_hz,)})
+    r = offline.simulate(cfg, 0.5)
+    assert not r.tripped
+    assert np.max(np.abs(r.e_nm[_before_ramp(r)][1000:])) < 5000.0     # after the first 50 ms: tracked
+
+
+def test_a_step_of_50_um_does_not_trip():
+    from piezo_rt.runtime import offline
+    cfg = C.replace(SIM, **{"reference.kind": "step", "reference.offset_nm": 0.0, "reference.amplitude_nm": 5e4,
+                            "reference.step_time_s": 0.05})
+    r = offline.simulate(cfg, 0.3)
+    assert not r.tripped and np.max(np.abs(r.e_nm)) > 4e4       # the step was taken, explained
+
+
+def test_sgn_chatter_is_reported_and_trips_when_max_chatter_s_is_set():
+    """eq. (20) with ρ2 = 0.1 V chatters at ~0.08 V rms above 1 kHz, under the 0.1 V oscillation trip."""
+    cfg = C.replace(SIM, **{"controller.law": "sgn", "controller.rho2": 0.1, "daq.clock": "virtual"})
+    r = loop.SimulatedRun(cfg, int(1.0 / T))
+    r()
+    assert r.ctl[rl.C_TRIP] == cl.TRIP_NONE
+    assert r.st[rl.T_CHATTER_MAX_S] > metrics.CHATTER_S and r.st[rl.T_UHF_MAX_V] < cfg.safety.max_u_hf_rms_v
+    r = loop.SimulatedRun(C.replace(cfg, **{"safety.max_chatter_s": 0.3}), int(1.0 / T))
+    r()
+    assert r.ctl[rl.C_TRIP] == cl.TRIP_CHATTER
+    assert r.st[rl.T_CHATTER_S] == pytest.approx(0.3, abs=T)
+    assert r.ctl[rl.C_RAMP_START] * T < 0.5

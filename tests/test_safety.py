@@ -1,13 +1,15 @@
 """Tests of piezo_rt.control.safety, kernel by kernel: each trip of check_input (NaN, sensor range, late in a
 row, late per second with its one-second window), limit_output (clamp, slew, the flags, SS_SAT_DIR),
-check_motion (following error, oscillation: the high-passed command's exponentially windowed mean square),
-and the ramp to 0 V (ramp_step's two branches, ramp_toward_zero)."""
+check_motion (following error: the envelope of |e|; oscillation: the high-passed command's exponentially
+windowed mean square, and the error's above 100 Hz beyond what the reference's explains; chatter), and the
+ramp to 0 V (ramp_step's two branches, ramp_toward_zero)."""
 
 import math
 
 import numpy as np
 import pytest
 
+from piezo_rt import metrics
 from piezo_rt.control import filters, safety
 from piezo_rt.control import layout as L
 
@@ -24,6 +26,8 @@ def _lp(period_s=T, **over):
     lp[L.LP_MAX_LATE_ROW], lp[L.LP_MAX_LATE_PER_S] = 1e9, 1e9
     lp[L.LP_MAX_ERROR_NM], lp[L.LP_MAX_ERROR_SAMPLES] = 1e4, 100.0
     lp[L.LP_UHF_MAX_MS], lp[L.LP_UHF_DECAY] = 0.1 ** 2, math.exp(-period_s / 0.02)
+    lp[L.LP_MAX_ERROR_GAP] = round(0.005 / period_s)             # the envelope holds 5 ms (half a period at 100 Hz)
+    lp[L.LP_EHF_MAX_MS], lp[L.LP_CHATTER_MS] = 500.0 ** 2, 0.05 ** 2
     for k, v in over.items():
         lp[getattr(L, "LP_" + k.upper())] = v
     return lp
@@ -32,6 +36,7 @@ def _lp(period_s=T, **over):
 def _od(period_s=T):
     od = np.zeros(L.OD_SIZE)
     od[L.OD_HP:L.OD_HP + L.BQ_SIZE] = filters.highpass(filters.U_HF_HZ, period_s)
+    od[L.OD_HP_E:L.OD_HP_E + L.BQ_SIZE] = filters.highpass(metrics.E_HF_HZ, period_s)
     return od
 
 
@@ -153,26 +158,112 @@ def test_limit_output_slew_walks_down_to_a_tightened_limit():
 
 
 # ------------------------------------------------------------------------------------- check_motion
-def test_following_error_trips_after_max_error_samples_in_a_row():
-    lp, od = _lp(max_error_nm=100.0, max_error_samples=5), _od()
+def test_following_error_with_a_one_sample_hold_is_a_run_in_a_row():
+    lp, od = _lp(max_error_nm=100.0, max_error_samples=5, max_error_gap=1, ehf_max_ms=1e30), _od()
     ss = safety.new_state(lp)
     seq = [101.0, -101.0, 150.0, 1e5] + [100.0] + [-100.5] * 4     # |e| = 100 is not above the limit: resets
-    assert [safety.check_motion(lp, od, ss, e, 0.0) for e in seq] == [L.TRIP_NONE] * 9
-    assert safety.check_motion(lp, od, ss, 100.5, 0.0) == L.TRIP_FOLLOWING
+    assert [safety.check_motion(lp, od, ss, e, 0.0, 0.0) for e in seq] == [L.TRIP_NONE] * 9
+    assert safety.check_motion(lp, od, ss, 100.5, 0.0, 0.0) == L.TRIP_FOLLOWING
     assert ss[L.SS_ERR_RUN] == 5
+
+
+def test_following_error_envelope_bridges_the_gaps_between_peaks():
+    """An error over the limit only near its peaks, every 40 samples (a 250 Hz oscillation's half period),
+    trips once the peaks span max_error_samples (a gap of 50 samples is bridged); peaks further apart do not."""
+    lp, od = _lp(max_error_nm=100.0, max_error_samples=100, max_error_gap=50, ehf_max_ms=1e30), _od()
+    for spacing, trips_at in ((40, 120), (49, 99), (51, 102), (60, None), (200, None)):
+        ss = safety.new_state(lp)
+        got = None
+        for k in range(1000):
+            e = 150.0 if k % spacing in (0, 1) else 10.0     # two samples over the limit per "peak"
+            if safety.check_motion(lp, od, ss, e, 0.0, 0.0) == L.TRIP_FOLLOWING:
+                got = k
+                break
+        assert got == trips_at, spacing
+    # one transient over the limit for fewer samples than max_error_samples, then ringing below it: no trip
+    ss = safety.new_state(lp)
+    seq = [1e4] * 99 + [50.0 * math.cos(0.3 * k) for k in range(2000)]
+    assert all(safety.check_motion(lp, od, ss, e, 0.0, 0.0) == L.TRIP_NONE for e in seq)
+    assert ss[L.SS_ERR_RUN] == 0.0
 
 
 def test_following_error_is_off_in_open_loop():
     lp, od = _lp(max_error_nm=100.0, max_error_samples=2, law=L.LAW_OPEN_LOOP), _od()
     ss = safety.new_state(lp)
-    assert all(safety.check_motion(lp, od, ss, 1e6, 0.0) == L.TRIP_NONE for _ in range(50))
+    assert all(safety.check_motion(lp, od, ss, 1e6, 0.0, 0.0) == L.TRIP_NONE for _ in range(50))
+
+
+def _error_sine(lp, od, amp_nm, f_hz, n, yr_amp_nm=0.0, period_s=T):
+    ss = safety.new_state(lp)
+    trips, ms = [], []
+    for k in range(n):
+        s = math.sin(2 * math.pi * f_hz * k * period_s)
+        trips.append(safety.check_motion(lp, od, ss, amp_nm * s, 0.0, yr_amp_nm * s))
+        ms.append(safety.e_hf_ms(ss))
+    return np.array(trips), np.array(ms)
+
+
+def test_error_oscillation_is_the_high_passed_error_and_trips_at_its_limit():
+    lp, od = _lp(max_error_nm=1e7), _od()
+    h = abs(filters.response(filters.highpass(metrics.E_HF_HZ, T), 350.0, T))
+    trips, ms = _error_sine(_lp(max_error_nm=1e7, ehf_max_ms=1e30), od, 400.0, 350.0, 8000)
+    np.testing.assert_allclose(ms[-400:], (400.0 * h) ** 2 / 2, rtol=0.02)   # below the limit: 283 nm rms
+    assert not trips.any()
+    trips, ms = _error_sine(lp, od, 1000.0, 350.0, 4000)                      # 707 nm rms: 2 x the limit's ms
+    k = int(np.argmax(trips == L.TRIP_ERROR_OSCILLATION))
+    assert trips[k] == L.TRIP_ERROR_OSCILLATION and not trips[:k].any()
+    assert k == pytest.approx(math.log(2) * 0.02 / T, rel=0.1)              # (1 - a^k) 2 limit = limit
+
+
+def test_error_oscillation_explained_by_the_reference_does_not_trip():
+    lp, od = _lp(max_error_nm=1e7), _od()
+    # the same 1 µm at 350 Hz in the error, with the reference moving 0.5 µm there: within 4 x, explained
+    trips, ms = _error_sine(lp, od, 1000.0, 350.0, 8000, yr_amp_nm=500.0)
+    assert not trips.any() and ms.max() < 1.0
+    # the reference's 0.2 µm explains 0.8 µm at most: the remaining 0.6 µm, 425 nm rms, is judged
+    h = abs(filters.response(filters.highpass(metrics.E_HF_HZ, T), 350.0, T))
+    trips, ms = _error_sine(_lp(max_error_nm=1e7, ehf_max_ms=1e30), od, 1000.0, 350.0, 8000, yr_amp_nm=200.0)
+    assert ms[-400:].mean() == pytest.approx(h ** 2 * (1000.0 ** 2 - 16 * 200.0 ** 2) / 2, rel=0.02)
+    # a slow error is not an oscillation: 20 µm at 10 Hz passes the 100 Hz high-pass at -40 dB
+    trips, ms = _error_sine(lp, od, 2e4, 10.0, 8000)
+    assert not trips.any()
+    # nor is anything in open loop
+    trips, ms = _error_sine(_lp(max_error_nm=1e7, law=L.LAW_OPEN_LOOP), od, 1e5, 350.0, 4000)
+    assert not trips.any()
+
+
+def test_chatter_is_counted_between_half_the_limit_and_the_limit_and_trips_when_set():
+    f = 5000.0
+    h = abs(filters.response(filters.highpass(1000.0, T), f, T))
+    amp = 0.07 * math.sqrt(2) / h                               # 0.07 V rms above 1 kHz: over 0.05, under 0.1
+    for chatter_samples, trip_k in ((0.0, None), (3000.0, "run")):
+        lp, od = _lp(chatter_samples=chatter_samples), _od()
+        ss = safety.new_state(lp)
+        trips = []
+        for k in range(8000):
+            trips.append(safety.check_motion(lp, od, ss, 0.0, amp * math.sin(2 * math.pi * f * k * T), 0.0))
+            if trips[-1]:
+                break
+        trips = np.array(trips)
+        if trip_k is None:
+            assert not trips.any() and ss[L.SS_CHATTER_RUN] > 7000    # above half the limit after ~0.7 window
+            assert ss[L.SS_UHF_MS] < lp[L.LP_UHF_MAX_MS]
+        else:
+            assert trips[-1] == L.TRIP_CHATTER and ss[L.SS_CHATTER_RUN] == 3000
+            assert not trips[:-1].any()
+    # a quiet command resets the count
+    lp, od = _lp(), _od()
+    ss = safety.new_state(lp)
+    ss[L.SS_CHATTER_RUN] = 100.0
+    safety.check_motion(lp, od, ss, 0.0, 0.0, 0.0)
+    assert ss[L.SS_CHATTER_RUN] == 0.0
 
 
 def _sine_ms(lp, od, amp, f_hz, n, period_s=T):
     ss = safety.new_state(lp)
     trips, ms = [], []
     for k in range(n):
-        trips.append(safety.check_motion(lp, od, ss, 0.0, amp * math.sin(2 * math.pi * f_hz * k * period_s)))
+        trips.append(safety.check_motion(lp, od, ss, 0.0, amp * math.sin(2 * math.pi * f_hz * k * period_s), 0.0))
         ms.append(ss[L.SS_UHF_MS])
     return np.array(trips), np.array(ms)
 
@@ -254,6 +345,10 @@ def test_ramp_samples_from_the_config():
     from piezo_rt.control import controller as ctl
     cfg = C.load(Path(__file__).resolve().parents[1] / "configs" / "sim.yaml")
     assert ctl.loop_params(cfg)[L.LP_RAMP_SAMPLES] == pytest.approx(0.05 * 20000)
+    lp = ctl.loop_params(C.replace(cfg, **{"safety.max_chatter_s": 0.3, "safety.max_e_hf_rms_nm": 700.0}))
+    assert lp[L.LP_MAX_ERROR_GAP] == 100 and lp[L.LP_CHATTER_SAMPLES] == 6000       # 5 ms, 0.3 s at 20 kHz
+    assert lp[L.LP_EHF_MAX_MS] == 700.0 ** 2 and lp[L.LP_CHATTER_MS] == pytest.approx(0.05 ** 2)
+    assert ctl.loop_params(cfg)[L.LP_CHATTER_SAMPLES] == 0.0                         # default: no chatter trip
     short = C.replace(cfg, **{"safety.ramp_down_s": 0.2 * cfg.period_s})
     lp = ctl.loop_params(short)
     assert lp[L.LP_RAMP_SAMPLES] == pytest.approx(0.2)

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .. import hysteresis
+from .. import hysteresis, metrics
 from ..jit import kernel
 from . import filters
 from . import observer as obs
@@ -29,9 +29,10 @@ from .layout import (CS_BUMP_V, CS_E_LAST, CS_EHAT, CS_FF_PLAY, CS_INT_V, CS_NOT
                      LP_BUMP_DECAY, LP_EPS, LP_FF_ON, LP_KI, LP_KI_SMC, LP_KP, LP_LAW, LP_MAX_ERROR_NM,
                      LP_MAX_ERROR_SAMPLES, LP_MAX_LATE_PER_S, LP_MAX_LATE_ROW, LP_NM_PER_V, LP_OFFSET_NM,
                      LP_RAMP_SAMPLES, LP_RESUME_DECAY, LP_RHO1, LP_RHO2, LP_SENSOR_MAX_V, LP_SENSOR_MIN_V, LP_SIZE,
-                     LP_SLEW_V, LP_T_S, LP_U_MAX_V, LP_U_MIN_V, LP_UHF_DECAY, LP_UHF_MAX_MS,
-                     OD_FF_GAIN, OD_FF_NPLAY, OD_FF_PREVIEW_S, OD_FF_R,
-                     OD_FF_W, OD_FF_W0, OD_HP, OD_NNOTCH, OD_NOTCH, OD_R, OD_XDC, ST_X, SS_SAT_DIR, BQ_SIZE)
+                     LP_SLEW_V, LP_T_S, LP_U_MAX_V, LP_U_MIN_V, LP_UHF_DECAY, LP_UHF_MAX_MS, LP_MAX_ERROR_GAP,
+                     LP_EHF_MAX_MS, LP_CHATTER_MS, LP_CHATTER_SAMPLES, OD_HP_E, OD_FF_GAIN, OD_FF_NPLAY,
+                     OD_FF_PREVIEW_S, OD_FF_R, OD_FF_W, OD_FF_W0, OD_HP, OD_NNOTCH, OD_NOTCH, OD_R, OD_XDC, ST_X,
+                     SS_SAT_DIR, BQ_SIZE)
 from .sensor import volts_to_nm
 from .smc import boundary_layer_law, sgn_law, sliding_variable
 
@@ -62,6 +63,10 @@ def loop_params(cfg):
     lp[LP_MAX_ERROR_SAMPLES] = max(1.0, round(s.max_error_s / T))
     lp[LP_UHF_MAX_MS] = s.max_u_hf_rms_v ** 2
     lp[LP_UHF_DECAY] = _decay(s.u_hf_window_s, T)
+    lp[LP_MAX_ERROR_GAP] = max(1.0, round(0.5 / metrics.E_HF_HZ / T))  # the envelope holds half a period
+    lp[LP_EHF_MAX_MS] = s.max_e_hf_rms_nm ** 2
+    lp[LP_CHATTER_MS] = (metrics.CHATTER_FRACTION * s.max_u_hf_rms_v) ** 2
+    lp[LP_CHATTER_SAMPLES] = round(s.max_chatter_s / T) if s.max_chatter_s > 0 else 0.0   # 0: no trip
     return lp
 
 
@@ -97,6 +102,7 @@ def design_vector(cfg, observer_design=None):
     for i, (f, depth, width) in enumerate(zip(fl.notch_hz, fl.notch_depth_db, fl.notch_width_hz)):
         od[OD_NOTCH + BQ_SIZE * i:OD_NOTCH + BQ_SIZE * (i + 1)] = filters.notch(f, depth, width, T)
     od[OD_HP:OD_HP + BQ_SIZE] = filters.highpass(filters.U_HF_HZ, T)
+    od[OD_HP_E:OD_HP_E + BQ_SIZE] = filters.highpass(metrics.E_HF_HZ, T)
     ff = cfg.controller.feedforward
     od[OD_FF_GAIN] = 1.0 / ff.gain_nm_per_v
     od[OD_FF_PREVIEW_S] = ff.preview_s

@@ -30,7 +30,7 @@ assert set(LAW_LABELS) == set(LAWS)
 (LP_LAW, LP_RHO1, LP_RHO2, LP_EPS, LP_KP, LP_KI, LP_KI_SMC, LP_T_S, LP_BUMP_DECAY, LP_RESUME_DECAY, LP_U_MIN_V,
  LP_U_MAX_V, LP_SLEW_V, LP_SENSOR_MIN_V, LP_SENSOR_MAX_V, LP_NM_PER_V, LP_OFFSET_NM, LP_MAX_LATE_ROW,
  LP_MAX_LATE_PER_S, LP_RAMP_SAMPLES, LP_FF_ON, LP_MAX_ERROR_NM, LP_MAX_ERROR_SAMPLES, LP_UHF_MAX_MS,
- LP_UHF_DECAY) = range(25)
+ LP_UHF_DECAY, LP_MAX_ERROR_GAP, LP_EHF_MAX_MS, LP_CHATTER_MS, LP_CHATTER_SAMPLES) = range(29)
 LP_SIZE = 32
 
 # ---- design vector: observer (piezo_rt.control.observer.pack), then filters and feedforward
@@ -45,7 +45,7 @@ OD_XDC = OD_LAM + MAX_R          #: observer state that a unit step of e leaves 
 BQ_SIZE = 5                      #: a biquad: b0, b1, b2, a1, a2 (a0 = 1)
 OD_NNOTCH = OD_XDC + MAX_R
 OD_NOTCH = OD_NNOTCH + 1         #: MAX_NOTCHES biquads
-OD_HP = OD_NOTCH + MAX_NOTCHES * BQ_SIZE   #: high-pass of the oscillation trip (1 kHz)
+OD_HP = OD_NOTCH + MAX_NOTCHES * BQ_SIZE   #: high-pass of the oscillation trip on the command (1 kHz)
 OD_FF_GAIN = OD_HP + BQ_SIZE     #: AO volts per nm of reference (1 / static gain)
 OD_FF_PREVIEW_S = OD_FF_GAIN + 1
 OD_FF_NPLAY = OD_FF_PREVIEW_S + 1    #: inverse hysteresis: operators (0: linear feedforward)
@@ -53,7 +53,8 @@ OD_FF_W0 = OD_FF_NPLAY + 1           #: ... weight of the linear operator
 MAX_FF_PLAY = 16
 OD_FF_R = OD_FF_W0 + 1               #: ... thresholds (AO V)
 OD_FF_W = OD_FF_R + MAX_FF_PLAY      #: ... weights
-OD_SIZE = OD_FF_W + MAX_FF_PLAY
+OD_HP_E = OD_FF_W + MAX_FF_PLAY     #: high-pass of the oscillation trip on the error and the reference (100 Hz)
+OD_SIZE = OD_HP_E + BQ_SIZE
 
 # ---- an observer state block, at an offset of a state vector (piezo_rt.control.observer.observer_step)
 ST_X, ST_SCRATCH, ST_EHAT = 0, MAX_R, 2 * MAX_R
@@ -68,19 +69,23 @@ CS_EHAT = CS_OBS + ST_EHAT                   #: the estimates Ê = [ê, ê', ...
 CS_SIZE = CS_OBS + ST_SIZE
 
 # ---- safety state
-(SS_LATE_ROW, SS_LATE_WINDOW, SS_WINDOW_LEFT, SS_FLAGS, SS_SAT_DIR, SS_ERR_RUN, SS_HP0, SS_HP1, SS_UHF_MS) = range(9)
-SS_SIZE = 12
+(SS_LATE_ROW, SS_LATE_WINDOW, SS_WINDOW_LEFT, SS_FLAGS, SS_SAT_DIR, SS_ERR_RUN, SS_HP0, SS_HP1, SS_UHF_MS,
+ SS_ERR_GAP, SS_HPE0, SS_HPE1, SS_HPR0, SS_HPR1, SS_EHF_MS, SS_RHF_MS, SS_CHATTER_RUN) = range(17)
+SS_SIZE = 20
 
 #: trip reasons (0: none). TRIP_DAQ comes with the DAQmx status in the loop's counters.
 (TRIP_NONE, TRIP_STOP, TRIP_SENSOR_RANGE, TRIP_NAN, TRIP_LATE_ROW, TRIP_LATE_RATE, TRIP_DAQ, TRIP_EXCEPTION,
- TRIP_SIGNAL, TRIP_FOLLOWING, TRIP_OSCILLATION) = range(11)
+ TRIP_SIGNAL, TRIP_FOLLOWING, TRIP_OSCILLATION, TRIP_ERROR_OSCILLATION, TRIP_CHATTER) = range(13)
 TRIP_NAMES = {
     TRIP_NONE: "none", TRIP_STOP: "stop requested", TRIP_SENSOR_RANGE: "sensor out of range",
     TRIP_NAN: "NaN in the data path", TRIP_LATE_ROW: "too many late samples in a row",
     TRIP_LATE_RATE: "too many late samples in one second", TRIP_DAQ: "DAQ driver error",
     TRIP_EXCEPTION: "exception", TRIP_SIGNAL: "signal",
-    TRIP_FOLLOWING: "following error: |e| above safety.max_error_nm for safety.max_error_s",
+    TRIP_FOLLOWING: "following error: the envelope of |e| above safety.max_error_nm for safety.max_error_s",
     TRIP_OSCILLATION: "oscillation: command rms above 1 kHz over safety.max_u_hf_rms_v",
+    TRIP_ERROR_OSCILLATION: "oscillation: the error's rms above 100 Hz that the reference does not explain over "
+                            "safety.max_e_hf_rms_nm",
+    TRIP_CHATTER: "chatter: command rms above 1 kHz over half of safety.max_u_hf_rms_v for safety.max_chatter_s",
 }
 #: trips that are a normal way out (exit 0), not a fault
 TRIPS_NORMAL = (TRIP_NONE, TRIP_STOP, TRIP_SIGNAL)

@@ -67,7 +67,7 @@ SETTABLE = {
 SAFETY_STRICTER = {
     "safety.u_max_v": +1, "safety.u_min_v": -1, "safety.slew_v_per_s": +1, "safety.sensor_max_v": +1,
     "safety.sensor_min_v": -1, "safety.max_late_in_row": +1, "safety.max_late_per_s": +1,
-    "safety.max_error_nm": +1, "safety.max_error_s": +1, "safety.max_u_hf_rms_v": +1,
+    "safety.max_error_nm": +1, "safety.max_error_s": +1, "safety.max_u_hf_rms_v": +1, "safety.max_e_hf_rms_nm": +1,
 }
 SETTABLE.update({k: "loop" for k in SAFETY_STRICTER})
 #: samples per ``trajectory`` data request (base64 of float64: about 53 kB, under the 64 KiB line limit)
@@ -433,6 +433,7 @@ class Daemon:
             "run_e_rms_nm": self._run_e_rms(),
             "run_slew_limited_fraction": float(c[rl.C_SLEW_N]) / n if n else None,
             "run_u_hf_rms_max_v": float(self.st[rl.T_UHF_MAX_V]),
+            **self._chatter(), "e_hf_rms_nm": float(self.st[rl.T_EHF_RMS_NM]),
             "output_v": float(self.st[rl.T_U_V]), "y_nm": float(self.st[rl.T_Y_NM]),
             "yr_nm": float(self.st[rl.T_YR_NM]),
             "trip": self.trip_reason(), "trip_capture": self.trip_capture,
@@ -446,6 +447,13 @@ class Daemon:
             "loop_busy_ns": int(c[rl.C_BUSY_NS]),
             "loop_busy_ns_per_sample": float(c[rl.C_BUSY_NS]) / int(c[rl.C_SAMPLES]) if c[rl.C_SAMPLES] else None,
         }
+
+    def _chatter(self):
+        """Chatter (metrics.CHATTER_*): the oscillation trip's signal, the command's rms above 1 kHz, above half
+        of ``safety.max_u_hf_rms_v`` for more than 0.5 s: ``chatter`` now, how long now, the run's longest."""
+        now_s, max_s = float(self.st[rl.T_CHATTER_S]), float(self.st[rl.T_CHATTER_MAX_S])
+        return {"chatter": now_s > metrics.CHATTER_S, "chatter_s": now_s, "run_chatter_max_s": max_s,
+                "chatter_level_v": metrics.CHATTER_FRACTION * self.cfg.safety.max_u_hf_rms_v}
 
     def _reference_status(self):
         r = self.cfg.reference
@@ -469,6 +477,7 @@ class Daemon:
         run_e = self._run_e_rms()
         span = s.get("reference_span_nm")
         s.update(state="stopped", final_output_v=final_output_v, e_rms_nm=run_e,
+                 chatter=s["run_chatter_max_s"] > metrics.CHATTER_S,       # the run chattered
                  e_percent=metrics.e_percent(run_e, span) if run_e is not None and span else None,
                  trip_capture=self.trip_capture,
                  slew_limited_fraction=s["run_slew_limited_fraction"], zero_error=self.zero_error,

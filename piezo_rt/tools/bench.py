@@ -229,7 +229,7 @@ def bench_loop_step(cfg, n, repeats):
             safety.check_input(lp, ss, v, 0)
             y, e, u_raw = ctl.control_step(lp, od, cs, ss, v, yr, ya, u, 0)
             u = safety.limit_output(lp, ss, u_raw, u)
-            safety.check_motion(lp, od, ss, e, u)
+            safety.check_motion(lp, od, ss, e, u, yr)
             sim_write(bi, bf, u)
             tl.ring_push(ring.data, ring.idx, k, k * c.period_s, y, yr, e, u, cs[cl.CS_SIGMA], 0.0, 0.0, 0.0,
                          0.0, 0.0, 0.0)
