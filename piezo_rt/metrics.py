@@ -60,6 +60,13 @@ _LC_NEIGHBOURS = 30
 LC_SLEW_FRACTION = 0.01
 #: the transient after missed samples is not a limit cycle: this long after each is left out of the verdict (s)
 LC_SETTLE_AFTER_LATE_S = 0.02
+#: ... and with less than this fraction of the window left to judge, there is no verdict (limit_cycle None)
+LC_MIN_JUDGED_FRACTION = 0.5
+#: a harmonic of the reference is its own (synchronous) only if it repeats from period to period: the power of
+#: its mean over the periods at least this fraction of its mean power (a line 0.1 Hz off the harmonic of a
+#: 1 Hz reference turns 36° a period: 0.905 over two periods; a harmonic whose amplitude changes 20 % from one
+#: period to the next: 0.992)
+LC_COHERENCE = 0.95
 
 
 def after(mask, period_s, hold_s=LC_SETTLE_AFTER_LATE_S):
@@ -121,10 +128,18 @@ def peak_line(x, period_s, f_min_hz=0.0, peak_ratio=0.0):
 def non_synchronous(e, period_s, reference_period_s, edge=None):
     """The part of the error that does not repeat with the reference.
 
-    The error minus its average over the window's whole reference periods (the
-    tracking error, hysteresis harmonics included), linear trend removed; for
-    a reference without a period or fewer than two periods in the window, the
-    error minus its mean and trend. ``edge``: the sample-clock edge of each
+    The window's whole reference periods are folded, and each harmonic of
+    the reference (a line of the per-period spectra) is subtracted where it
+    repeats: where the power of its mean over the periods is at least
+    :data:`LC_COHERENCE` of its mean power (the tracking error, hysteresis
+    harmonics included, changes little from one period to the next). A line
+    near a harmonic turns from one period to the next and is kept: 0.1 Hz off
+    a harmonic of a 1 Hz reference reads at full amplitude over two periods,
+    where subtracting the periods' mean left 31 % of it. Only a line within
+    about a twentieth of the reference's frequency of a harmonic, over two
+    periods, is taken for the reference's own. The linear trend is removed
+    before and after. For a reference without a period or fewer than two periods in the window,
+    the error minus its mean and trend. ``edge``: the sample-clock edge of each
     sample (integers; missed edges leave gaps): the periods are folded on the
     clock, and the result lies on the clock's grid with 0 at the missed edges.
     """
@@ -134,21 +149,37 @@ def non_synchronous(e, period_s, reference_period_s, edge=None):
         grid = np.full(int(edge[-1]) + 1, np.nan)
         grid[edge] = e
         e = grid
+    e = _detrend(e)                              # the creep's drift is not a change of the harmonics
     seg = e
     if reference_period_s:
         n_per = int(round(reference_period_s / period_s))
         m = e.size // n_per if n_per > 0 else 0
         if m >= 2:
             seg = e[e.size - m * n_per:].reshape(m, n_per)
-            with warnings.catch_warnings():      # a phase missed in every period: its mean is NaN, left out below
-                warnings.simplefilter("ignore", RuntimeWarning)
-                mean = np.nanmean(seg, axis=0) if np.isnan(seg).any() else seg.mean(axis=0)
-            seg = (seg - mean).ravel()
-    ok = np.isfinite(seg)
-    t = np.arange(seg.size)
+            gaps = np.isnan(seg)
+            if gaps.any():                       # a missed phase takes the other periods' mean there
+                with warnings.catch_warnings():  # a phase missed in every period: NaN, 0 below
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mean = np.nan_to_num(np.nanmean(seg, axis=0))
+                seg = np.where(gaps, mean, seg)
+            X = np.fft.rfft(seg, axis=1)
+            P = X.mean(axis=0)
+            power = np.mean(np.abs(X) ** 2, axis=0)
+            own = np.abs(P) ** 2 >= LC_COHERENCE * power
+            own[0] = True                        # each period's mean: the creep's, subtracted
+            seg = seg - np.fft.irfft(np.where(own, P, 0.0), n_per)
+            seg = np.where(gaps, np.nan, seg).ravel()
+    seg = _detrend(seg)
+    return np.where(np.isfinite(seg), seg, 0.0)
+
+
+def _detrend(x):
+    """``x`` minus its linear trend, fitted over its finite samples (NaN stays NaN)."""
+    ok = np.isfinite(x)
+    t = np.arange(x.size)
     if ok.sum() >= 2:
-        seg = seg - np.polyval(np.polyfit(t[ok], seg[ok], 1), t)
-    return np.where(ok, seg, 0.0)
+        x = x - np.polyval(np.polyfit(t[ok], x[ok], 1), t)
+    return x
 
 
 def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, span_nm=0.0, t_s=None):
@@ -170,7 +201,10 @@ def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, 
         :data:`LC_PEAK_RATIO` above its neighbourhood), and ``limit_cycle``:
         true when more than :data:`LC_SLEW_FRACTION` of the samples are
         slew-limited or the oscillation line exceeds :data:`LC_LINE_NM` or
-        :data:`LC_LINE_FRACTION` of ``span_nm``, whichever is larger.
+        :data:`LC_LINE_FRACTION` of ``span_nm``, whichever is larger; None,
+        with ``limit_cycle_reason``, when missed edges and what follows them
+        leave less than :data:`LC_MIN_JUDGED_FRACTION` of the window's clock
+        edges judged (``judged_fraction``).
     """
     e = np.asarray(e_nm, dtype=float)
     slewed = np.asarray(slewed, dtype=bool)
@@ -188,7 +222,13 @@ def judge(e_nm, u_v, slewed, period_s, reference_period_s=None, disturbed=None, 
     rem = rem * on_grid[on_grid.size - rem.size:]
     f_os, a_os = peak_line(rem, period_s, LC_MIN_HZ, LC_PEAK_RATIO)
     slew_quiet = slew_limited_fraction(slewed[quiet])
+    judged = float(np.mean(on_grid)) if on_grid.size else 0.0
+    verdict, reason = bool(slew_quiet > LC_SLEW_FRACTION or a_os > max(LC_LINE_NM, LC_LINE_FRACTION * span_nm)), None
+    if judged < LC_MIN_JUDGED_FRACTION:
+        verdict = None
+        reason = (f"missed clock edges and the {LC_SETTLE_AFTER_LATE_S * 1e3:g} ms after each left {100 * judged:.1f} "
+                  f"% of the window judged (at least {100 * LC_MIN_JUDGED_FRACTION:g} % needed)")
     return {"e_rms_nm": e_rms(e), "e_mean_nm": float(np.mean(e)) if e.size else float("nan"),
             "slew_limited_fraction": slew, "u_hf_rms_v": u_hf_rms(u_v, period_s),
             "error_peak_hz": f_pk, "error_peak_nm": a_pk, "oscillation_hz": f_os, "oscillation_nm": a_os,
-            "limit_cycle": bool(slew_quiet > LC_SLEW_FRACTION or a_os > max(LC_LINE_NM, LC_LINE_FRACTION * span_nm))}
+            "limit_cycle": verdict, "limit_cycle_reason": reason, "judged_fraction": judged}

@@ -1,5 +1,6 @@
 """Tests of piezo_rt.metrics on synthetic signals with known answers: the limit-cycle rule of judge (a 10 nm line
-at 1.3 kHz on a periodic tracking error is flagged, the tracking error alone is not), slew_limited_fraction,
+at 1.3 kHz on a periodic tracking error is flagged, the tracking error alone is not, a line 0.1 Hz off a harmonic
+reads its amplitude, no verdict on a window mostly missed), slew_limited_fraction,
 u_hf_rms of known sines, the amplitude spectrum's scaling, e_rms, e_percent and window."""
 
 import math
@@ -57,14 +58,53 @@ def test_a_line_off_the_harmonics_of_a_1hz_reference_is_flagged(f_line):
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "metrics.non_synchronous subtracts the average over whole reference periods, which removes every harmonic of "
-    "the reference: a 10 nm line at exactly 1300 Hz is the 1300th harmonic of eq. 25's 1 Hz (and the 130th of "
-    "10 Hz), so it leaves oscillation_nm = 0.07 nm (10 nm expected; LC_LINE_NM = 5) and limit_cycle False; at "
-    "1300.3 Hz it reads 7.6 nm: the rule's sensitivity falls to 0 at each harmonic of the reference"))
+    "a line exactly at a harmonic of the reference repeats with it: a 10 nm line at exactly 1300 Hz is the 1300th "
+    "harmonic of eq. 25's 1 Hz (and the 130th of 10 Hz), indistinguishable from the tracking error, so "
+    "metrics.non_synchronous takes it for the reference's own (oscillation_nm 0, limit_cycle False); 0.1 Hz off "
+    "it is seen (test_a_line_0p1hz_off_a_harmonic_reads_its_amplitude)"))
 @pytest.mark.parametrize("f_ref", [1.0, 10.0])
 def test_a_10nm_line_at_1300hz_is_flagged_on_the_papers_references(f_ref):
     j = _judge(_tracking_error(f_ref) + LINE, 1 / f_ref)
     assert j["limit_cycle"], (j["oscillation_hz"], j["oscillation_nm"])
+
+
+@pytest.mark.parametrize("f_ref, f_line", [(1.0, 700.1), (1.0, 699.9), (1.0, 15.1), (10.0, 700.1), (50.0, 700.1),
+                                           (8.0, 8 * 150 + 0.1)])
+def test_a_line_0p1hz_off_a_harmonic_reads_its_amplitude(f_ref, f_line):
+    """20 nm, 0.1 Hz off a harmonic, over the 2 s window: at least 80 % of it is read (folding the periods and
+    subtracting their mean read 4.7 nm of it at 700.1 Hz under 1 Hz)."""
+    j = _judge(_tracking_error(f_ref) + 20.0 * np.sin(2 * np.pi * f_line * t + 0.7), 1 / f_ref)
+    assert j["limit_cycle"] and j["oscillation_hz"] == pytest.approx(f_line, abs=1.0)
+    assert j["oscillation_nm"] >= 0.8 * 20.0
+
+
+def test_a_harmonic_that_changes_from_period_to_period_is_still_the_references():
+    """The tracking error's harmonics change as the creep goes on: 20 % from one period to the next, and 10°
+    of phase, is still the reference's own (not a limit cycle)."""
+    f_ref = 1.0
+    w = 2 * np.pi * f_ref * t
+    grow = 1.0 + 0.2 * np.floor(t * f_ref)
+    e = _tracking_error(f_ref) + grow * 30.0 * np.sin(40 * w + np.radians(10) * np.floor(t * f_ref))
+    j = _judge(e, 1 / f_ref)
+    assert not j["limit_cycle"] and j["oscillation_nm"] < m.LC_LINE_NM, j     # what changed: (36∠10° - 30)/2
+
+
+@pytest.mark.parametrize("every", [100, 700, 4000])
+def test_limit_cycle_is_none_when_missed_edges_leave_less_than_half_judged(every):
+    """A missed edge every 5 ms or 35 ms leaves out the 20 ms after each: nothing or 43 % is judged, and the
+    verdict is None with the reason; one every 200 ms leaves 90 % judged, and the 10 nm line is found."""
+    late = np.zeros(N, bool)
+    late[::every] = True
+    dist = m.after(late, T)
+    e = _tracking_error(7.0) + LINE
+    j = m.judge(e, np.zeros(N), np.zeros(N, bool), T, 1 / 7.0, disturbed=dist)
+    assert j["judged_fraction"] == pytest.approx(1 - dist.mean())
+    if every < 800:
+        assert j["limit_cycle"] is None and "judged" in j["limit_cycle_reason"]
+        assert j["judged_fraction"] < m.LC_MIN_JUDGED_FRACTION
+    else:
+        assert j["judged_fraction"] >= m.LC_MIN_JUDGED_FRACTION
+        assert j["limit_cycle"] is True and j["limit_cycle_reason"] is None
 
 
 @pytest.mark.parametrize("gap", [20, 160])
@@ -79,7 +119,8 @@ def test_missed_edges_do_not_shift_the_reference_periods(gap):
     j = m.judge(e, np.zeros(n), np.zeros(n, bool), T, 1 / f_ref, t_s=ts)
     assert not j["limit_cycle"] and j["oscillation_nm"] < 0.5, j
     shifted = m.judge(e, np.zeros(n), np.zeros(n, bool), T, 1 / f_ref)
-    assert shifted["limit_cycle"] and shifted["oscillation_hz"] == pytest.approx(f_ref, abs=1.0), shifted
+    assert shifted["limit_cycle"], shifted                  # the tracking error's lines, shifted, do not repeat
+    assert min(abs(shifted["oscillation_hz"] - h * f_ref) for h in (1, 2, 3)) < 1.0, shifted
     # and a line that does not repeat with the reference (1310 Hz: not a harmonic of 50 Hz) is found across the gap
     line = 10.0 * np.sin(2 * np.pi * 1310.0 * ts + 0.7)
     jl = m.judge(e + line, np.zeros(n), np.zeros(n, bool), T, 1 / f_ref, t_s=ts)
@@ -100,7 +141,8 @@ def test_judge_keys_and_e_rms():
     e = _tracking_error(7.0)
     j = _judge(e, 1 / 7.0)
     assert set(j) == {"e_rms_nm", "e_mean_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz",
-                      "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle"}
+                      "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_reason",
+                      "judged_fraction"}
     # rms of a DC, three sines and white noise
     expected = math.sqrt(99.5 ** 2 + (120 ** 2 + 25 ** 2 + 8 ** 2) / 2 + 2.0 ** 2)
     assert j["e_rms_nm"] == pytest.approx(expected, rel=2e-3)

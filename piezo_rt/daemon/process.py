@@ -361,7 +361,8 @@ class Daemon:
         verdict (:func:`piezo_rt.metrics.judge`) need whole periods of the reference to tell its own error
         from an oscillation: they are taken over at least two of them (``limit_cycle_window_s``), and
         ``limit_cycle`` is None while the ring holds fewer (early in a run, or a period longer than half of
-        ``daemon.ring_seconds``).
+        ``daemon.ring_seconds``), or while missed edges leave less than half of the window judged
+        (``judged_fraction``); ``limit_cycle_reason`` then says which.
         """
         rate = self.cfg.daq.sample_rate_hz
         cap = self.ring.data.shape[0] - 1
@@ -387,11 +388,13 @@ class Daemon:
         judged = tl.judge_records(e[ok], wide[ok, tl.F_U_V], wide[ok, tl.F_YR_NM], wide[ok, tl.F_FLAGS],
                                   wide[ok, tl.F_T_S], self.cfg.period_s, period)
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
-                                           "oscillation_hz", "oscillation_nm", "limit_cycle")})
+                                           "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_reason",
+                                           "judged_fraction")})
         t = wide[:, tl.F_T_S]
         judged_s = float(t[-1] - t[0]) + self.cfg.period_s
         if period and judged_s < 2 * period - 0.5 * self.cfg.period_s:
-            out.update(oscillation_hz=None, oscillation_nm=None, limit_cycle=None)
+            out.update(oscillation_hz=None, oscillation_nm=None, limit_cycle=None,
+                       limit_cycle_reason="the ring holds less than two reference periods of tracking yet")
         out["limit_cycle_window_s"] = judged_s
         return out
 
@@ -421,7 +424,8 @@ class Daemon:
         m = self.metrics()
         n = int(c[rl.C_TRACK_N])
         figures = ("e_rms_nm", "e_percent", "reference_span_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz",
-                   "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_window_s")
+                   "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_reason",
+                   "judged_fraction", "limit_cycle_window_s")
         return {
             "state": rl.STATE_NAMES.get(int(c[rl.C_STATE]), "?"), "pid": os.getpid(),
             "backend": self.cfg.daq.backend, "clock": self.cfg.daq.clock, "config": self.config_path,
