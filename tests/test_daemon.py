@@ -96,6 +96,9 @@ def test_cli_lifecycle_start_status_set_stop(make_cfg, daemons, base_cfg):
     assert summary["state"] == "stopped"
     assert summary["final_output_v"] == 0.0
     assert summary["trip"] is None
+    # a quiet command: no chatter (docs/safety.md), and the error above 100 Hz far below its trip
+    assert summary["chatter"] is False and 0.0 <= summary["run_chatter_max_s"] < 0.5, summary
+    assert 0.0 <= summary["e_hf_rms_nm"] < 500.0                  # safety.max_e_hf_rms_nm
     assert summary["telemetry"] == tpath
     assert wait_dead(pid), "daemon still alive after stop"
 
