@@ -72,7 +72,7 @@ SETTABLE = {
 SAFETY_STRICTER = {
     "safety.u_max_v": +1, "safety.u_min_v": -1, "safety.slew_v_per_s": +1, "safety.sensor_max_v": +1,
     "safety.sensor_min_v": -1, "safety.max_late_in_row": +1, "safety.max_late_per_s": +1,
-    "safety.max_error_nm": +1, "safety.max_error_s": +1, "safety.max_u_hf_rms_v": +1,
+    "safety.max_error_nm": +1, "safety.max_error_s": +1, "safety.max_u_hf_rms_v": +1, "safety.max_e_hf_rms_nm": +1,
 }
 SETTABLE.update({k: "loop" for k in SAFETY_STRICTER})
 #: samples per ``trajectory`` data request (base64 of float64: about 53 kB, under the 64 KiB line limit)
@@ -404,7 +404,8 @@ class Daemon:
         verdict (:func:`piezo_rt.metrics.judge`) need whole periods of the reference to tell its own error
         from an oscillation: they are taken over at least two of them (``limit_cycle_window_s``), and
         ``limit_cycle`` is None while the ring holds fewer (early in a run, or a period longer than half of
-        ``daemon.ring_seconds``).
+        ``daemon.ring_seconds``), or while missed edges leave less than half of the window judged
+        (``judged_fraction``); ``limit_cycle_reason`` then says which.
         """
         rate = self.cfg.daq.sample_rate_hz
         cap = self.ring.data.shape[0] - 1
@@ -430,11 +431,13 @@ class Daemon:
         judged = judge_records(e[ok], wide[ok, rl.F_U_V], wide[ok, rl.F_YR_NM], wide[ok, rl.F_FLAGS],
                                wide[ok, rl.F_T_S], self.cfg.period_s, period)
         out.update({k: judged[k] for k in ("slew_limited_fraction", "u_hf_rms_v", "error_peak_hz", "error_peak_nm",
-                                           "oscillation_hz", "oscillation_nm", "limit_cycle")})
+                                           "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_reason",
+                                           "judged_fraction")})
         t = wide[:, rl.F_T_S]
         judged_s = float(t[-1] - t[0]) + self.cfg.period_s
         if period and judged_s < 2 * period - 0.5 * self.cfg.period_s:
-            out.update(oscillation_hz=None, oscillation_nm=None, limit_cycle=None)
+            out.update(oscillation_hz=None, oscillation_nm=None, limit_cycle=None,
+                       limit_cycle_reason="the ring holds less than two reference periods of tracking yet")
         out["limit_cycle_window_s"] = judged_s
         return out
 
@@ -464,7 +467,8 @@ class Daemon:
         m = self.metrics()
         n = int(c[rl.C_TRACK_N])
         figures = ("e_rms_nm", "e_percent", "reference_span_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz",
-                   "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_window_s")
+                   "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_reason",
+                   "judged_fraction", "limit_cycle_window_s")
         return {
             "state": rl.STATE_NAMES.get(int(c[rl.C_STATE]), "?"), "pid": os.getpid(),
             "backend": self.cfg.daq.backend, "clock": self.cfg.daq.clock, "config": self.config_path,
@@ -478,6 +482,7 @@ class Daemon:
             "run_e_rms_nm": self._run_e_rms(),
             "run_slew_limited_fraction": float(c[rl.C_SLEW_N]) / n if n else None,
             "run_u_hf_rms_max_v": float(self.st[rl.T_UHF_MAX_V]),
+            **self._chatter(), "e_hf_rms_nm": float(self.st[rl.T_EHF_RMS_NM]),
             "output_v": float(self.st[rl.T_U_V]), "y_nm": float(self.st[rl.T_Y_NM]),
             "yr_nm": float(self.st[rl.T_YR_NM]),
             "trip": self.trip_reason(), "trip_capture": self.trip_capture,
@@ -492,6 +497,13 @@ class Daemon:
             "loop_busy_ns": int(c[rl.C_BUSY_NS]),
             "loop_busy_ns_per_sample": float(c[rl.C_BUSY_NS]) / int(c[rl.C_SAMPLES]) if c[rl.C_SAMPLES] else None,
         }
+
+    def _chatter(self):
+        """Chatter (metrics.CHATTER_*): the oscillation trip's signal, the command's rms above 1 kHz, above half
+        of ``safety.max_u_hf_rms_v`` for more than 0.5 s: ``chatter`` now, how long now, the run's longest."""
+        now_s, max_s = float(self.st[rl.T_CHATTER_S]), float(self.st[rl.T_CHATTER_MAX_S])
+        return {"chatter": now_s > metrics.CHATTER_S, "chatter_s": now_s, "run_chatter_max_s": max_s,
+                "chatter_level_v": metrics.CHATTER_FRACTION * self.cfg.safety.max_u_hf_rms_v}
 
     def _reference_status(self):
         r = self.cfg.reference
@@ -515,6 +527,7 @@ class Daemon:
         run_e = self._run_e_rms()
         span = s.get("reference_span_nm")
         s.update(state="stopped", final_output_v=final_output_v, e_rms_nm=run_e,
+                 chatter=s["run_chatter_max_s"] > metrics.CHATTER_S,       # the run chattered
                  e_percent=metrics.e_percent(run_e, span) if run_e is not None and span else None,
                  trip_capture=self.trip_capture,
                  slew_limited_fraction=s["run_slew_limited_fraction"], zero_error=self.zero_error,
