@@ -93,6 +93,8 @@ TRIP_SETTINGS = {
     TRIP_LATE_ROW: ("safety.max_late_in_row",), TRIP_LATE_RATE: ("safety.max_late_per_s",),
     TRIP_FOLLOWING: ("safety.max_error_nm", "safety.max_error_s"),
     TRIP_OSCILLATION: ("safety.max_u_hf_rms_v", "safety.u_hf_window_s"),
+    TRIP_ERROR_OSCILLATION: ("safety.max_e_hf_rms_nm", "safety.u_hf_window_s"),
+    TRIP_CHATTER: ("safety.max_u_hf_rms_v", "safety.max_chatter_s"),
 }
 
 
