@@ -102,3 +102,25 @@ def test_zero_program_after_sigkill_writes_0v(tmp_path, fake_daqmx_env):
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_the_fake_drivers_own_plant_answers_instead_of_the_config(tmp_path, fake_daqmx_env):
+    """FAKE_DAQMX_PLANT: the driver's stage, not the config's stage: (which is then only the prior)."""
+    cfg = _cfg(tmp_path, "daqmx", **{"controller.law": "pi"})
+    mean_ao = {}
+    for gain in (10000, 5000):
+        log = tmp_path / f"ao{gain}.bin"
+        own = f"resonance_hz=0,lag_hz=2000,gain_nm_per_v={gain},hyst=0,amp_hz=1e5,seed=3"
+        r, s = _run(cfg, env=fake_daqmx_env(FAKE_DAQMX_PLANT=own, FAKE_DAQMX_AO_LOG=str(log)))
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "FAKE_DAQMX_PLANT" in r.stderr and s["trip"] is None
+        ao = read_ao_log(log)
+        mean_ao[gain] = np.mean(ao[len(ao) // 2:len(ao) - 2000])
+    # the same config: holding the sine's 312.5 nm mean takes twice the command on a stage of half the gain
+    assert mean_ao[5000] / mean_ao[10000] == pytest.approx(2.0, rel=0.03)
+
+
+def test_a_bad_fake_plant_is_a_driver_error_not_a_traceback(tmp_path, fake_daqmx_env):
+    r, s = _run(_cfg(tmp_path, "daqmx"), env=fake_daqmx_env(FAKE_DAQMX_PLANT="zeta=0"))
+    assert r.returncode == 3, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr and "FAKE_DAQMX_PLANT" in r.stderr

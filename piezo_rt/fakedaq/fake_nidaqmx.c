@@ -24,6 +24,8 @@
  *   FAKE_DAQMX_DEVICE=Dev1  FAKE_DAQMX_PRODUCT_TYPE=PCIe-6346
  *   FAKE_DAQMX_AO_INITIAL=volts         DAC value at library load
  *   FAKE_DAQMX_NO_INTERNAL=1            internal channels do not exist
+ *   FAKE_DAQMX_PLANT=key=value,...      the driver's own stage (fake_plant.c), read when the AI task
+ *       starts; it answers the AI channel instead of any plant attached with FakeDAQmx_SetPlant
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -205,6 +207,12 @@ static double g_last_ao = 0.0;
 static int g_log_fd = -1;
 static char g_log_path[1024] = "";
 
+/* fake_plant.c: the driver's own stage */
+int fake_plant_init(const char *spec, double period_s);
+int fake_plant_active(void);
+double fake_plant_step(double ao_v);
+const char *fake_plant_error(void);
+
 static const char *env_or(const char *name, const char *dflt) {
     const char *v = getenv(name);
     return (v && *v) ? v : dflt;
@@ -356,12 +364,13 @@ static void clock_edge(void) {
         }
     if (ao) active = g_dac[ao->ao_index];
     double ai = 0.0;
-    if (g_plant) ai = g_plant(g_plant_p, g_plant_s, active);
+    if (fake_plant_active()) ai = fake_plant_step(active);
+    else if (g_plant) ai = g_plant(g_plant_p, g_plant_s, active);
     if (ao && ao->pending_valid) {
         g_dac[ao->ao_index] = ao->pending;
         ao->pending_valid = 0;
     }
-    if (!g_plant) ai = ao ? g_dac[ao->ao_index] : g_dac[0];
+    if (!g_plant && !fake_plant_active()) ai = ao ? g_dac[ao->ao_index] : g_dac[0];
     g_ai_sample = ai;
     g_sample_fresh = 1;
     ++g_edges;
@@ -388,6 +397,12 @@ EXPORT int32 FakeDAQmx_GetAOHistory(double *buf, int32 n) {
     long long k = n < have ? n : have;
     for (long long i = 0; i < k; ++i) buf[i] = g_hist[(g_nhist - k + i) % HIST_CAP];
     return (int32)k; /* the last k values, oldest first */
+}
+
+/* 1 when FAKE_DAQMX_PLANT gave the driver a stage of its own (known once the environment is set) */
+EXPORT int32 FakeDAQmx_OwnPlant(void) {
+    const char *v = getenv("FAKE_DAQMX_PLANT");
+    return v && *v ? 1 : 0;
 }
 
 EXPORT long long FakeDAQmx_AOCount(void) { return g_nhist; }
@@ -620,6 +635,10 @@ EXPORT int32 DAQmxStartTask(TaskHandle h) {
         g_sample_fresh = 0;
         g_period_ns = 1e9 / t->rate;
         clock_gettime(CLOCK_MONOTONIC, &g_t0);
+        if (fake_plant_init(getenv("FAKE_DAQMX_PLANT"), 1.0 / t->rate) < 0) {
+            t->started = 0;
+            return fail(E_INVALID_ATTR_VALUE, fake_plant_error(), t);
+        }
     }
     return 0;
 }

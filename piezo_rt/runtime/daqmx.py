@@ -502,7 +502,9 @@ class DaqmxBackend(Backend):
     def attach_fake_plant(self, cfg):
         """When the loaded libnidaqmx is the fake driver of CI, put the simulated stage behind its AI.
 
-        Only the fake exports ``FakeDAQmx_SetPlant``; against NI's driver this does nothing.
+        Only the fake exports ``FakeDAQmx_SetPlant``; against NI's driver this does nothing. When the
+        fake has a stage of its own (``FAKE_DAQMX_PLANT``, :file:`piezo_rt/fakedaq/fake_plant.c`) that one
+        answers, and nothing of the config's ``stage:`` is used.
         Returns whether a plant was attached.
         """
         try:
@@ -510,6 +512,11 @@ class DaqmxBackend(Backend):
         except DaqmxDriverNotFound:
             return False
         if not addr:
+            return False
+        own = _address("FakeDAQmx_OwnPlant")
+        if own and ctypes.CFUNCTYPE(ctypes.c_int32)(own)():
+            _log.warning("libnidaqmx is the fake driver of CI: its own stage (FAKE_DAQMX_PLANT) answers the AI "
+                         "channel; the config's stage: is not used")
             return False
         from ..plant import stage as stg
         model = stg.build(cfg.stage, cfg.daq, cfg.period_s)
