@@ -386,6 +386,22 @@ class IdentifyConfig:
 
 
 @dataclass(frozen=True)
+class VerifyConfig:
+    """``piezo-rt verify``: a small multi-sine on the reference of the running loop, around an operating point."""
+
+    offset_nm: float = _f(5000.0, "nm", "operating point the loop holds during the measurement", lo=-1e6, hi=1e6)
+    amplitude_nm: float = _f(20.0, "nm", "rms of the multi-sine added to the reference", lo=0.0, lo_open=True,
+                             hi=10000.0)
+    f_min_hz: float = _f(10.0, "Hz", "lowest line (and line spacing) of the multi-sine", lo=0.5, hi=1000.0)
+    f_max_fraction: float = _f(0.45, "", "highest line as a fraction of the sample rate", lo=0.01, hi=0.5,
+                               hi_open=True)
+    lines: int = _f(120, "", "lines of the multi-sine (log-spaced)", lo=8, hi=4000)
+    periods: int = _f(12, "", "measured periods (one more, faded in, is discarded)", lo=2, hi=1000)
+    ramp_s: float = _f(0.2, "s", "raised-cosine ramp from 0 nm to the operating point", lo=0.001, hi=60.0)
+    settle_s: float = _f(0.5, "s", "hold at the operating point before the multi-sine", lo=0.0, hi=60.0)
+
+
+@dataclass(frozen=True)
 class IdentifiedConfig:
     """What ``piezo-rt identify`` measured, beside the stage model it fitted (data: the controller ignores it)."""
 
@@ -431,6 +447,7 @@ class Config:
     daemon: DaemonConfig = _f(DaemonConfig())
     experiment: ExperimentConfig = _f(ExperimentConfig())
     identify: IdentifyConfig = _f(IdentifyConfig())
+    verify: VerifyConfig = _f(VerifyConfig())
     identified: IdentifiedConfig = _f(IdentifiedConfig())
 
     @property

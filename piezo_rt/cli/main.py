@@ -11,7 +11,7 @@ import sys
 
 from ..errors import EXIT_CODES, PiezoRtError
 from . import daemon as daemon_commands
-from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_identify, cmd_tune
+from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_identify, cmd_tune, cmd_verify
 
 EPILOG = EXIT_CODES + """
 presets, installed with piezo_rt (`piezo-rt configs` lists them, `piezo-rt configs NAME --out PATH` copies one):
@@ -80,6 +80,16 @@ def build_parser():
     s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="DIR", help="write the Bode plot and the hysteresis loops as PNG (matplotlib)")
     s.set_defaults(fn=cmd_identify)
+
+    s = sub.add_parser("verify", help="measure the loop's margins in closed loop (between tune and run)",
+                       epilog=EPILOG, description="Runs the controller as configured around verify.offset_nm on "
+                       "the configured backend, adds a small multi-sine to the reference through the hard loop, and "
+                       "computes the loop gain L and the sensitivity S from the telemetry (docs/verify.md): the "
+                       "measured gain and phase margins and peak sensitivity beside the model's prediction. Exit 0 "
+                       "when they meet the tuning's bars, 6 when not; the output ramps to 0 V either way.")
+    s.add_argument("config", help="YAML config (controller, safety, verify:, backend)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_verify)
 
     s = sub.add_parser("bench", help="benchmarks, each against its baseline", epilog=EPILOG)
     s.add_argument("--json", action="store_true")

@@ -286,6 +286,33 @@ def cmd_identify(args):
     return EXIT_OK
 
 
+def cmd_verify(args):
+    from ..errors import GoalNotMet
+    from ..tools import verify as V
+    cfg = load_config(args.config)
+    res = V.verify(cfg, log=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.json:
+        print_json(res)
+    else:
+        def fmt(x, unit):
+            return "none" if x is None or not np.isfinite(x) else f"{x:.1f} {unit}"
+        print(f"verified on the {res['backend']} backend, closed loop, {res['excitation']['lines_used']} lines "
+              f"{res['excitation']['f_min_hz']:g}-{res['excitation']['f_max_hz']:g} Hz around "
+              f"{res['excitation']['offset_nm']:g} nm; trip: none")
+        print(f"  gain margin   {fmt(res['gain_margin_db'], 'dB'):>9} measured, "
+              f"{fmt(res['predicted_gain_margin_db'], 'dB'):>9} on the model (bar {res['gain_margin_bar_db']:g} dB)")
+        print(f"  phase margin  {fmt(res['phase_margin_deg'], 'deg'):>9} measured, "
+              f"{fmt(res['predicted_phase_margin_deg'], 'deg'):>9} on the model (bar {res['phase_margin_bar_deg']:g} deg)")
+        print(f"  peak sensitivity {fmt(res['peak_sensitivity_db'], 'dB')}; crossover "
+              f"{fmt(res['crossover_hz'], 'Hz')}, phase crossover {fmt(res['phase_crossover_hz'], 'Hz')}")
+        print("passed" if res["passed"] else "FAILED: the measured margins are below the bars")
+    if not res["passed"]:
+        raise GoalNotMet(f"verify: measured gain margin {res['gain_margin_db']:.1f} dB, phase margin "
+                         f"{res['phase_margin_deg']:.1f} deg; the bars are {res['gain_margin_bar_db']:g} dB and "
+                         f"{res['phase_margin_bar_deg']:g} deg (the output ramped to 0 V; nothing latched)")
+    return EXIT_OK
+
+
 def cmd_bench(args):
     from ..tools import bench
     res = bench.run(quick=args.quick, soak_s=args.soak)
