@@ -21,6 +21,10 @@ from piezo_rt.daemon.lock import DeviceBusy, DeviceLock
 from piezo_rt.errors import ConfigError, SafetyTrip
 from piezo_rt.plant import model as pm
 from piezo_rt.tools import identify as I
+from piezo_rt.tools import identify_excitation as ex
+from piezo_rt.tools import identify_response as fr
+from piezo_rt.tools import identify_run as ir
+from piezo_rt.tools import identify_yaml as iy
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_YAML = ROOT / "configs" / "sim.yaml"
@@ -70,9 +74,9 @@ def _assert_safe(res, cfg):
         assert run["trip"] is None and run["trip_code"] in cl.TRIPS_NORMAL
         assert run["slew_limited"] == 0 and run["clamped"] == 0
         assert run["late"] == 0 and run["missed"] == 0
-        assert run["u_hf_rms_max_v"] <= I.HF_FRACTION * cfg.safety.max_u_hf_rms_v * 1.001
-    ex = res["excitation"]
-    assert ex["max_step_v"] <= I.SLEW_FRACTION * cfg.safety.slew_v_per_s * cfg.period_s
+        assert run["u_hf_rms_max_v"] <= ex.HF_FRACTION * cfg.safety.max_u_hf_rms_v * 1.001
+    exc = res["excitation"]
+    assert exc["max_step_v"] <= ex.SLEW_FRACTION * cfg.safety.slew_v_per_s * cfg.period_s
 
 
 # ----------------------------------------------------------------- accuracy over the box
@@ -87,8 +91,8 @@ def test_resonance_and_static_gain_across_the_box(sim_cfg, stage):
     # the model that fits the triangles better is the stage's own
     assert res["hysteresis_model"] == stage[5]
     assert res["fit_error_db"] < 0.5 and res["phase_error_deg"] < 4.0
-    assert res["coherence_min"] >= I.COHERENCE_MIN and res["lines_used"] >= 40
-    assert 0 <= res["extra_delay_samples"] <= I.MAX_DELAY
+    assert res["coherence_min"] >= fr.COHERENCE_MIN and res["lines_used"] >= 40
+    assert 0 <= res["extra_delay_samples"] <= fr.MAX_DELAY
     assert res["amplifier_bandwidth_hz"] <= res["sensor_bandwidth_hz"]
 
 
@@ -118,10 +122,10 @@ def test_extra_delay_is_found(sim_cfg):
 
 # ----------------------------------------------------------------- the excitation
 def test_multisine_design(sim_cfg):
-    ms = I.multisine(sim_cfg)
+    ms = ex.multisine(sim_cfg)
     idf = sim_cfg.identify
     f = ms.freqs_hz
-    assert len(f) >= I.MIN_LINES and len(np.unique(f)) == len(f) and np.all(np.diff(f) > 0)
+    assert len(f) >= ex.MIN_LINES and len(np.unique(f)) == len(f) and np.all(np.diff(f) > 0)
     np.testing.assert_allclose(f / idf.f_min_hz, np.round(f / idf.f_min_hz))
     assert f[0] == idf.f_min_hz and f[-1] <= idf.f_max_fraction * sim_cfg.daq.sample_rate_hz
     assert len(ms.u_v) == round(sim_cfg.daq.sample_rate_hz / idf.f_min_hz)
@@ -133,24 +137,24 @@ def test_multisine_design(sim_cfg):
     other[ms.harmonics] = False
     assert X[other].max() < 1e-9 * X[ms.harmonics].max()
     assert ms.crest_factor < 3.0      # Schroeder phases and clipping iterations (a random-phase multi-sine: ~3.5)
-    assert ms.max_step_v <= I.SLEW_FRACTION * sim_cfg.safety.slew_v_per_s * sim_cfg.period_s
-    assert I.hf_rms_peak(sim_cfg, np.tile(ms.u_v, 3)) <= I.HF_FRACTION * sim_cfg.safety.max_u_hf_rms_v
+    assert ms.max_step_v <= ex.SLEW_FRACTION * sim_cfg.safety.slew_v_per_s * sim_cfg.period_s
+    assert ex.hf_rms_peak(sim_cfg, np.tile(ms.u_v, 3)) <= ex.HF_FRACTION * sim_cfg.safety.max_u_hf_rms_v
     assert abs(ms.u_v[0]) <= ms.max_step_v          # starts near the operating point
 
 
 def test_multisine_follows_tighter_safety_limits(sim_cfg):
     tight = C.replace(sim_cfg, **{"safety.slew_v_per_s": 300.0, "safety.max_u_hf_rms_v": 0.02})
-    ms, ms0 = I.multisine(tight), I.multisine(sim_cfg)
+    ms, ms0 = ex.multisine(tight), ex.multisine(sim_cfg)
     assert ms.corner_hz < ms0.corner_hz
-    assert ms.max_step_v <= I.SLEW_FRACTION * 300.0 * tight.period_s
-    assert I.hf_rms_peak(tight, np.tile(ms.u_v, 3)) <= I.HF_FRACTION * 0.02
+    assert ms.max_step_v <= ex.SLEW_FRACTION * 300.0 * tight.period_s
+    assert ex.hf_rms_peak(tight, np.tile(ms.u_v, 3)) <= ex.HF_FRACTION * 0.02
     with pytest.raises(ConfigError, match="identify.amplitude_v"):
-        I.multisine(C.replace(sim_cfg, **{"identify.amplitude_v": 2.0, "safety.slew_v_per_s": 10.0}))
+        ex.multisine(C.replace(sim_cfg, **{"identify.amplitude_v": 2.0, "safety.slew_v_per_s": 10.0}))
 
 
 def test_excitation_refused_before_anything_runs(sim_cfg):
     with pytest.raises(ConfigError, match="identify.lines"):
-        I.multisine(C.replace(sim_cfg, **{"identify.lines": 40}))
+        ex.multisine(C.replace(sim_cfg, **{"identify.lines": 40}))
     with pytest.raises(ConfigError, match="identify.operating_point_v"):
         I.identify(C.replace(sim_cfg, **{"identify.operating_point_v": 9.95}))
     with pytest.raises(ConfigError, match="identify.large_min_v"):
@@ -164,21 +168,21 @@ def test_the_safety_chain_stays_active(sim_cfg):
     cfg = C.replace(sim_cfg, **{"safety.sensor_max_v": 1.0})
     with pytest.raises(SafetyTrip, match="sensor out of range"):
         I.identify(cfg)
-    ms = I.multisine(sim_cfg)
-    seq = I.first_sequence(sim_cfg, ms)
+    ms = ex.multisine(sim_cfg)
+    seq = ex.first_sequence(sim_cfg, ms)
     with pytest.raises(SafetyTrip):
-        I.play_sequence(cfg, seq.u_v)
+        ir.play_sequence(cfg, seq.u_v)
 
 
 def test_large_loop_stays_inside_the_sensor_range(sim_cfg):
     """On a x2 stage the large loop's top is lowered so the output stays below the sensor trip level."""
     truth = _truth(sim_cfg, 700, 0.05, 2.0, 3000, 5000, "prandtl_ishlinskii")
     creep = {"y_hold_nm": 2.0 * 15705.0}
-    top = I.large_loop_top(truth, creep, 2 * 5922.0)
+    top = ex.large_loop_top(truth, creep, 2 * 5922.0)
     assert 2.0 < top < truth.identify.large_max_v
-    g_up = I.GAIN_MARGIN * 2 * 15705.0 / 2.0
-    assert 2 * 15705.0 + g_up * (top - 2.0) <= I.SENSOR_FRACTION * 9.99 * 10000.0 * (1 + 1e-9)
-    assert I.large_loop_top(sim_cfg, {"y_hold_nm": 15705.0}, 5922.0) == sim_cfg.identify.large_max_v
+    g_up = ex.GAIN_MARGIN * 2 * 15705.0 / 2.0
+    assert 2 * 15705.0 + g_up * (top - 2.0) <= ex.SENSOR_FRACTION * 9.99 * 10000.0 * (1 + 1e-9)
+    assert ex.large_loop_top(sim_cfg, {"y_hold_nm": 15705.0}, 5922.0) == sim_cfg.identify.large_max_v
 
 
 def test_daqmx_identification_takes_the_device_lock(sim_cfg, tmp_path):
@@ -190,7 +194,7 @@ def test_daqmx_identification_takes_the_device_lock(sim_cfg, tmp_path):
 
 # ----------------------------------------------------------------- MODEL.yaml
 def test_model_yaml_drops_into_sim_yaml(sim_cfg, default_run, tmp_path):
-    text = I.model_yaml(default_run, str(SIM_YAML))
+    text = iy.model_yaml(default_run, str(SIM_YAML))
     head = text.split("\nstage:")[0]
     assert all(line.startswith("#") for line in head.strip().splitlines())
     assert "measured:" in head and str(SIM_YAML) in head and default_run["started"] in head
@@ -216,7 +220,7 @@ def test_model_yaml_drops_into_sim_yaml(sim_cfg, default_run, tmp_path):
 def test_measured_response_agrees_with_the_fitted_stage(sim_cfg, default_run):
     """plant.model.linear_model of the stage in MODEL.yaml, scaled to the small-signal gain, reproduces the
     measured response stored beside it."""
-    frag = yaml.safe_load(I.model_yaml(default_run))
+    frag = yaml.safe_load(iy.model_yaml(default_run))
     data = C.to_dict(sim_cfg)
     data.update(frag)
     cfg = C.from_dict(data)

@@ -267,6 +267,7 @@ def _print_identify(res):
 
 def cmd_identify(args):
     from ..tools import identify as I
+    from ..tools import identify_yaml as iy
     cfg = load_config(args.config)
     if args.plot:
         require_matplotlib()
@@ -274,7 +275,7 @@ def cmd_identify(args):
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: no such directory {out.parent}")
     res = I.identify(cfg, log=lambda s: print(s, file=sys.stderr, flush=True))
-    out.write_text(I.model_yaml(res, args.config))
+    out.write_text(iy.model_yaml(res, args.config))
     res["out"] = str(out)
     if args.plot:
         from ..tools import plots
