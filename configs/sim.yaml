@@ -170,6 +170,16 @@ experiment:
   derivatives_xi: 1.0e7         # ξ of that observer (paper)
   derivatives_time_unit_s: 0.3  # s, observer time unit for the derivatives experiment (NOTES §2)
 
+verify:                         # piezo-rt verify: a multi-sine on the reference of the running loop (docs/verify.md)
+  offset_nm: 5000.0             # nm, operating point held during the measurement
+  amplitude_nm: 20.0            # nm rms of the multi-sine (small: the loop's small-signal margins)
+  f_min_hz: 10.0                # Hz, lowest line and line spacing
+  f_max_fraction: 0.45          # highest line / sample rate
+  lines: 120                    # log-spaced lines
+  periods: 12                   # measured periods (one more, faded in, discarded)
+  ramp_s: 0.2                   # s, raised-cosine ramp to the operating point
+  settle_s: 0.5                 # s, hold before the multi-sine
+
 identify:                       # piezo-rt identify: open loop around an operating point (safe defaults)
   operating_point_v: 2.0        # V at the amplifier input (20 µm on this stage)
   amplitude_v: 0.05             # V rms of the multi-sine

@@ -54,7 +54,7 @@ def multisine_lines(cfg):
     return h, n_per
 
 
-def _schroeder(harmonics, amplitudes, n_per):
+def schroeder(harmonics, amplitudes, n_per):
     """One period of ``Σ a_k cos(2π n_k k/N + φ_k)`` with Schroeder's phases for an arbitrary power spectrum,
     ``φ_k = -2π Σ_{l<k} (n_k - n_l) p_l`` (``p`` the power fractions; Schroeder 1970), then clipping
     iterations that keep the amplitudes and lower the crest factor further (Van der Ouderaa et al. 1988)."""
@@ -138,7 +138,7 @@ def multisine(cfg):
 
     def design(fc):
         a = 1.0 / np.sqrt(1.0 + (f / fc) ** 2)
-        u = _schroeder(h, a, n_per)
+        u = schroeder(h, a, n_per)
         scale = idf.amplitude_v / np.sqrt(np.mean(u ** 2))
         u, a = u * scale, a * scale
         step = float(np.max(np.abs(np.diff(np.concatenate([u, u[:1]])))))

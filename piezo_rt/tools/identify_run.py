@@ -80,7 +80,17 @@ def _figures(ctl, st, flags, period_s):
 
 
 def play_sequence(cfg, u_v):
-    """Play the command sequence ``u_v`` (V, one per sample) through the hard loop on the configured backend.
+    """Play the command sequence ``u_v`` (V, one per sample) through the hard loop in open loop: :func:`play`
+    of :func:`open_loop_config`."""
+    return play(open_loop_config(cfg), u_v, "identify")
+
+
+def play(c, samples, what):
+    """Play the reference file ``samples`` (one per sample) through the hard loop of ``c`` on its backend.
+
+    ``c`` is already set up for it (``reference.kind: file`` at the sample rate; :func:`open_loop_config` for a
+    command sequence, :func:`piezo_rt.tools.verify.verify_config` for a closed-loop measurement); ``what`` names
+    the command in a trip's message.
 
     ``daq.backend: sim``: :class:`~piezo_rt.runtime.loop.SimulatedRun` on the virtual clock (a fresh stage at
     rest). ``daqmx``: :func:`~piezo_rt.runtime.loop.make_backend` and :func:`~piezo_rt.runtime.loop.run` with a
@@ -97,10 +107,9 @@ def play_sequence(cfg, u_v):
     SafetyTrip
         When the safety chain stopped the run (the output ramped to 0 V).
     """
-    c = open_loop_config(cfg)
     T = c.period_s
-    n = len(u_v)
-    samples = np.ascontiguousarray(u_v, dtype=float)
+    n = len(samples)
+    samples = np.ascontiguousarray(samples, dtype=float)
     cap = n + int(c.safety.ramp_down_s / T) + 1024
     ring = tl.Ring(cap)
     if c.daq.backend == "sim":
@@ -114,7 +123,7 @@ def play_sequence(cfg, u_v):
     u, y, flags = _on_grid(rows, n, T)
     fig = _figures(ctl, st, flags, T)
     if fig["trip"] is not None:
-        raise SafetyTrip(f"identify: the safety chain tripped ({fig['trip']}) at t = "
+        raise SafetyTrip(f"{what}: the safety chain tripped ({fig['trip']}) at t = "
                          f"{int(ctl[rl.C_RAMP_START]) * T:.4f} s of a {n * T:.3f} s sequence; the output ramped "
                          "to 0 V")
     return Recording(u_v=u, y_nm=y, flags=flags, figures=fig)

@@ -140,7 +140,8 @@ def verify(cfg, log=None):
     SafetyTrip
         When the safety chain stopped the run (ramped to 0 V).
     """
-    from .identify_run import play, schroeder
+    from .identify_excitation import schroeder
+    from .identify_run import DeviceLockFor, play
     log = log or (lambda s: None)
     v = cfg.verify
     r, start, n_per, h = reference_signal(cfg, schroeder)
@@ -148,7 +149,8 @@ def verify(cfg, log=None):
     fs = cfg.daq.sample_rate_hz
     log(f"verify: {len(h)} lines {h[0] * v.f_min_hz:g}-{h[-1] * v.f_min_hz:g} Hz, {v.amplitude_nm:g} nm rms around "
         f"{v.offset_nm:g} nm, {len(r) / fs:.2f} s on the {cfg.daq.backend} backend")
-    rec = play(c, r, "verify")
+    with DeviceLockFor(cfg):
+        rec = play(c, r, "verify")
     y = rec.y_nm
     e = y - r
     Y = line_spectra(y, start, n_per, v.periods, h)
