@@ -10,7 +10,8 @@ from the recorded reading ``y`` and error ``e`` at the excited lines, averaged o
 The gain margin, phase margin and peak sensitivity come from ``L`` interpolated between the lines
 (magnitude in log, phase unwrapped, over log frequency) with the same rule as the model's
 (:func:`piezo_rt.tools.margins.margins`), beside the model's prediction
-(:func:`piezo_rt.tools.margins.analyse`). docs/verify.md has the method and its limits.
+(:func:`piezo_rt.tools.margins.analyse`, at the stage's large-signal gain, and at its small-signal gain:
+a small excitation sees the hysteresis's small-signal slope). docs/verify.md has the method and its limits.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 
 from .. import config as C
 from ..errors import ConfigError
+from ..plant import model
 from . import margins as mg
 from . import tuning
 
@@ -164,7 +166,11 @@ def verify(cfg, log=None):
                           f"{np.count_nonzero(keep)} of {len(h)} lines are repeatable (coherence >= 0.5); raise it")
     measured, _, _ = margins_from_lines(f[keep], L[keep])
     predicted = mg.analyse(cfg)
+    f_grid = mg.frequency_grid(cfg)
+    small = mg.margins(mg.loop_response(cfg, f_grid, plant=model.linear_model(cfg, small_signal=True)), f_grid)
     out = judge(measured, predicted)
+    out["predicted_small_signal_gain_margin_db"] = small["gain_margin_db"]
+    out["predicted_small_signal_phase_margin_deg"] = small["phase_margin_deg"]
     out.update(backend=cfg.daq.backend, run=rec.figures,
                excitation={"lines": int(len(h)), "f_min_hz": float(f[0]), "f_max_hz": float(f[-1]),
                            "amplitude_nm_rms": v.amplitude_nm, "offset_nm": v.offset_nm, "periods": v.periods,
