@@ -8,8 +8,9 @@ attribute ``exit_code`` is what ``piezo-rt`` exits with. The CLI prints
 from __future__ import annotations
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DAQ, EXIT_TRIP = 0, 1, 2, 3, 4
+EXIT_GOAL = 6
 EXIT_CODES = ("exit codes: 0 ok, 1 internal error (a bug: a traceback is printed), 2 bad config or usage, "
-              "3 DAQ or driver error, 4 safety trip.")
+              "3 DAQ or driver error, 4 safety trip, 6 ran but its goal was not met (e.g. verify's margins).")
 
 
 class PiezoRtError(Exception):
@@ -163,3 +164,9 @@ class TripLatched(SafetyTrip):
     def __init__(self, message: str, latch: dict):
         self.latch = latch
         super().__init__(message)
+
+
+class GoalNotMet(PiezoRtError):
+    """The command ran to its end, but what it measured does not meet its goal (exit 6); nothing latches."""
+
+    exit_code = EXIT_GOAL
