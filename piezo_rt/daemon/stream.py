@@ -8,7 +8,7 @@ keeps every ``decimate``-th sample (``k % decimate == 0``) of the channels asked
 and queues one binary block per subscriber. The queue is bounded
 (``daemon.stream_queue_blocks``): a subscriber that does not keep up loses the oldest
 blocks, and every block it does get carries how many it lost so far. The control
-socket's io thread sends the blocks (:class:`piezo_rt.daemon.server.Subscription`).
+socket's io thread sends the blocks (:class:`piezo_rt.daemon.subscription.Subscription`).
 
 The wire format is specified in ``docs/stream.md``; :data:`HEADER` is the block header.
 """
@@ -24,7 +24,7 @@ import numpy as np
 
 from ..errors import RequestError
 from ..runtime import telemetry as tl
-from .server import Subscription
+from .subscription import Subscription
 
 log = logging.getLogger(__name__)
 
