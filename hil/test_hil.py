@@ -18,7 +18,8 @@ CONFIG = os.environ.get("PIEZO_RT_HIL_CONFIG", "hil/rig.yaml")
 def _device_present():
     if os.environ.get("PIEZO_RT_HIL") != "1" or not os.path.exists(CONFIG):
         return False
-    from piezo_rt import config as C, daqmx
+    from piezo_rt import config as C
+    from piezo_rt.runtime import daqmx
     try:
         return all(r.ok for r in daqmx.device_check(C.load(CONFIG).daq))
     except Exception:  # noqa: BLE001
