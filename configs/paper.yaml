@@ -1,10 +1,10 @@
 # piezo_rt — the paper's settings (Yeh, Pan & Shen 2023, Section 5) on the simulated rig.
-# Time unit: 1 ms (NOTES §2: seconds put the observer at 1.3 Hz, milliseconds at 1.3 kHz).
+# Time unit: 1 ms (docs/background.md#time-unit: seconds put the observer at 1.3 Hz, milliseconds at 1.3 kHz).
 # eq. (27) exactly: no feedforward, no integral action, no notch. Expect the paper's gains to chatter by
 # micrometres here (they carry units the paper does not state): the oscillation trip ends such a run.
 # Units are in the key names; each value says where it comes from:
 #   paper    = Yeh, Pan & Shen, Machines 2023, 11, 152
-#   datasheet = PI / NI product conventions (see NOTES.md §3)
+#   datasheet = PI / NI product conventions (docs/background.md#the-rig)
 #   assumed  = a plausible value where no source gives one
 #   tuned    = the PI baseline's gains from configs/sim.yaml (`piezo-rt tune pi`, docs/tuning.md)
 
@@ -59,7 +59,7 @@ observer:
   mu: 1.0                       # μ of eq. 17 (paper)
   xi: 1.0e7                     # ξ of eq. 17 (paper)
   alpha: 0.0                    # (nm/τ^4)/V, α·u term of eq. 16 (paper: model-free, 0)
-  method: bilinear              # discretisation, chosen by measurement (tests/test_observer.py, NOTES §2)
+  method: bilinear              # discretisation, chosen by measurement (tests/test_observer.py, docs/background.md#discretisation)
 
 reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5π)
   kind: sine                    # sine | multisine | step | triangle | file
@@ -79,7 +79,7 @@ safety:
   sensor_min_v: -1.0            # V, trip below (E-509 0-10 V over the travel)
   sensor_max_v: 9.99            # V, trip above (the AI clips at 10 V)
   max_late_in_row: 200          # samples missed in a row before a trip: 10 ms (assumed; this VM stalls for
-                                #   milliseconds, NOTES §6; on a PREEMPT_RT rig tighten to ~10)
+                                #   milliseconds, docs/background.md#real-time-limits; on a PREEMPT_RT rig tighten to ~10)
   max_late_per_s: 2000          # samples late within one second before a trip (10 %)
   ramp_down_s: 0.05             # s, every exit ramps the output to 0 V over this time
 
@@ -92,7 +92,7 @@ stage:                          # the simulated rig (sim backend and the fake NI
     output_max_v: 120.0         # V (datasheet)
     bandwidth_hz: 3000.0        # Hz into the piezo's capacitance (assumed)
   piezo:
-    nm_per_v: 1000.0            # nm per piezo volt (estimate, NOTES §3: 100 µm at 100 V)
+    nm_per_v: 1000.0            # nm per piezo volt (estimate, docs/background.md#the-rig: 100 µm at 100 V)
     hysteresis:                 # Prandtl-Ishlinskii: 5.4 % at 625 nm, 10.3 % over the stroke (`experiment ... stage`)
       model: prandtl_ishlinskii # prandtl_ishlinskii | bouc_wen | none
       linear_weight: 0.5        # weight of the threshold-0 operator (assumed)
@@ -107,7 +107,7 @@ stage:                          # the simulated rig (sim backend and the fake NI
       gamma: 0.01               # per decade (datasheet: PI 0.01-0.02)
       time_constants_s: [0.1, 1.0, 10.0, 100.0]  # s, one lag per decade
   mechanics:
-    resonance_hz: 700.0         # Hz (assumed, NOTES §3: 0.5-1 kHz)
+    resonance_hz: 700.0         # Hz (assumed, docs/background.md#the-rig: 0.5-1 kHz)
     damping_ratio: 0.05         # (assumed: lightly damped flexure)
   sensor:                       # PI E-509 as simulated (the truth)
     nm_per_v: 10000.0           # nm/V (assumed: 0-10 V over 100 µm)
@@ -147,4 +147,4 @@ experiment:
   window_s: 2.0                 # s, the steady-state window (whole periods of 1-100 Hz)
   derivatives_band_hz: 10.0     # Hz, band of the true derivatives (the low-pass differentiator's q/2π)
   derivatives_xi: 1.0e7         # ξ of that observer (paper)
-  derivatives_time_unit_s: 0.3  # s, observer time unit for the derivatives experiment (NOTES §2)
+  derivatives_time_unit_s: 0.3  # s, observer time unit for the derivatives experiment (docs/background.md#time-unit)

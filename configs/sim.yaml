@@ -13,7 +13,7 @@
 # so the stage: section below is the simulated truth, and the controller knows only the identified model.
 # Units are in the key names; each value says where it comes from:
 #   paper     = Yeh, Pan & Shen, Machines 2023, 11, 152
-#   datasheet = PI / NI product conventions (see NOTES.md §3)
+#   datasheet = PI / NI product conventions (docs/background.md#the-rig)
 #   assumed   = a plausible value where no source gives one
 #   tuned     = found by `piezo-rt tune` on the identified model (docs/tuning.md)
 #   identified = from `piezo-rt identify` (docs/identify.md)
@@ -44,7 +44,7 @@ sensor:                         # controller-side E-509 calibration: the one pla
 
 controller:
   law: tracking_smc             # tracking_smc (eq. 27 + feedforward + integral: the product) | boundary_layer (eq. 27) | sgn (eq. 20) | pi
-  time_unit_s: 0.0007849494395232124  # s, time unit τ of λ, δ, μ, ξ, α, ε (tuned; paper: not stated, NOTES §2)
+  time_unit_s: 0.0007849494395232124  # s, time unit τ of λ, δ, μ, ξ, α, ε (tuned; paper: not stated, docs/background.md#time-unit)
   r: 4                          # relative degree (paper)
   lambdas: [12.0, 48.0, 64.0]   # λ2, λ1, λ0 in 1/τ^k: (s+4)^3 (paper)
   rho1: 0.0                     # V per nm/τ^3 (paper: 0)
@@ -74,7 +74,7 @@ observer:
   mu: 1.0                       # μ of eq. 17 (paper)
   xi: 36548.158701842454         # ξ of eq. 17 (tuned; paper 1e7)
   alpha: 0.5561025997525075     # (nm/τ^4)/V, α·u term of eq. 16 (tuned; paper: model-free, not stated)
-  method: bilinear              # discretisation, chosen by measurement (tests/test_observer.py, NOTES §2)
+  method: bilinear              # discretisation, chosen by measurement (tests/test_observer.py, docs/background.md#discretisation)
 
 reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5π)
   kind: sine                    # sine | multisine | step | triangle | file
@@ -95,7 +95,7 @@ safety:
   sensor_min_v: -1.0            # V, trip below (E-509 0-10 V over the travel)
   sensor_max_v: 9.99            # V, trip above (the AI clips at 10 V)
   max_late_in_row: 200          # samples missed in a row before a trip: 10 ms (assumed; this VM stalls for
-                                #   milliseconds, NOTES §6; on a PREEMPT_RT rig tighten to ~10)
+                                #   milliseconds, docs/background.md#real-time-limits; on a PREEMPT_RT rig tighten to ~10)
   max_late_per_s: 2000          # samples late within one second before a trip (10 %)
   ramp_down_s: 0.05             # s, every exit ramps the output to 0 V over this time
   max_error_nm: 10000.0         # nm, following-error trip: |e| above this ... (10 % of the stroke)
@@ -113,7 +113,7 @@ stage:                          # the simulated rig (sim backend and the fake NI
     output_max_v: 120.0         # V (datasheet)
     bandwidth_hz: 3000.0        # Hz into the piezo's capacitance (assumed)
   piezo:
-    nm_per_v: 1000.0            # nm per piezo volt (estimate, NOTES §3: 100 µm at 100 V)
+    nm_per_v: 1000.0            # nm per piezo volt (estimate, docs/background.md#the-rig: 100 µm at 100 V)
     hysteresis:                 # Prandtl-Ishlinskii: 5.4 % at 625 nm, 10.3 % over the stroke (`experiment ... stage`)
       model: prandtl_ishlinskii # prandtl_ishlinskii | bouc_wen | none
       linear_weight: 0.5        # weight of the threshold-0 operator (assumed)
@@ -128,7 +128,7 @@ stage:                          # the simulated rig (sim backend and the fake NI
       gamma: 0.01               # per decade (datasheet: PI 0.01-0.02)
       time_constants_s: [0.1, 1.0, 10.0, 100.0]  # s, one lag per decade
   mechanics:
-    resonance_hz: 700.0         # Hz (assumed, NOTES §3: 0.5-1 kHz)
+    resonance_hz: 700.0         # Hz (assumed, docs/background.md#the-rig: 0.5-1 kHz)
     damping_ratio: 0.05         # (assumed: lightly damped flexure)
   sensor:                       # PI E-509 as simulated (the truth)
     nm_per_v: 10000.0           # nm/V (assumed: 0-10 V over 100 µm)
@@ -168,7 +168,7 @@ experiment:
   window_s: 2.0                 # s, the steady-state window (whole periods of 1-100 Hz)
   derivatives_band_hz: 10.0     # Hz, band of the true derivatives (the low-pass differentiator's q/2π)
   derivatives_xi: 1.0e7         # ξ of that observer (paper)
-  derivatives_time_unit_s: 0.3  # s, observer time unit for the derivatives experiment (NOTES §2)
+  derivatives_time_unit_s: 0.3  # s, observer time unit for the derivatives experiment (docs/background.md#time-unit)
 
 identify:                       # piezo-rt identify: open loop around an operating point (safe defaults)
   operating_point_v: 2.0        # V at the amplifier input (20 µm on this stage)

@@ -163,7 +163,8 @@ class ControllerConfig:
                                       "boundary_layer (eq. 27 exactly), sgn (eq. 20), pi (baseline), "
                                       "open_loop (the reference is the command in V: identification)",
                   choices=LAW_NAMES)
-    time_unit_s: float = _f(1e-3, "s", "time unit τ of λ, δ, μ, ξ, ρ, ε (paper: not stated; NOTES §2)",
+    time_unit_s: float = _f(1e-3, "s",
+                            "time unit τ of λ, δ, μ, ξ, ρ, ε (paper: not stated; docs/background.md#time-unit)",
                             lo=1e-7, hi=10.0)
     r: int = _f(4, "", "relative degree (paper: 4)", lo=1, hi=8)
     lambdas: tuple = _f((12.0, 48.0, 64.0), "1/τ^k", "λ_(r-2) ... λ_0 (paper: 12, 48, 64 = (s+4)^3)")
@@ -199,7 +200,8 @@ class ObserverConfig:
     mu: float = _f(1.0, "", "μ of eq. 17 (paper: 1)", lo=0.0, lo_open=True, hi=1e12)
     xi: float = _f(1e7, "", "ξ of eq. 17 (paper: 1e7)", lo=0.0, lo_open=True, hi=1e20)
     alpha: float = _f(0.0, "(nm/τ^r)/V", "α = C A^(r-1) B of eq. 16; 0 drops the input term", lo=-1e15, hi=1e15)
-    method: str = _f("bilinear", doc="discretisation (bilinear chosen by measurement, NOTES §2)",
+    method: str = _f("bilinear",
+                     doc="discretisation (bilinear chosen by measurement, docs/background.md#discretisation)",
                      choices=OBSERVER_METHODS)
 
 
@@ -286,7 +288,7 @@ class PiezoConfig:
 
 @dataclass(frozen=True)
 class MechanicsConfig:
-    resonance_hz: float = _f(700.0, "Hz", "first resonance (assumed, NOTES §3: 0.5-1 kHz)",
+    resonance_hz: float = _f(700.0, "Hz", "first resonance (assumed, docs/background.md#the-rig: 0.5-1 kHz)",
                              lo=0.0, lo_open=True, hi=1e6)
     damping_ratio: float = _f(0.05, "", "damping ratio of the flexure (assumed)", lo=0.0, lo_open=True, hi=10.0)
 
@@ -412,7 +414,8 @@ class ExperimentConfig:
                                     "(the paper's low-pass differentiator band, q/2π = 10 Hz)", lo=1.0, hi=10000.0)
     derivatives_xi: float = _f(1e7, "", "ξ of the observer of the derivatives experiment (paper: 1e7)",
                                lo=0.0, lo_open=True, hi=1e20)
-    derivatives_time_unit_s: float = _f(0.3, "s", "observer time unit of the derivatives experiment (NOTES §2)",
+    derivatives_time_unit_s: float = _f(0.3, "s",
+                                        "observer time unit of the derivatives experiment (docs/background.md#time-unit)",
                                         lo=1e-6, hi=100.0)
 
 

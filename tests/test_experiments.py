@@ -27,12 +27,12 @@ def table2():
 
 
 @pytest.mark.parametrize("amplitude_nm", [312.5, 5000.0, 40000.0])
-def test_table1_at_or_below_the_paper_without_a_limit_cycle(amplitude_nm):
+def test_table1_within_a_third_of_the_paper_without_a_limit_cycle(amplitude_nm):
     res = E.table1(SIM, amplitude_nm)
     assert [r["f_hz"] for r in res["rows"]] == [1.0, 10.0, 50.0, 100.0]
     for r in res["rows"]:
         assert r["trip"] is None and not r["limit_cycle"], r
-        assert r["e_percent"] <= r["paper_e_percent"], r
+        assert r["e_percent"] <= r["paper_e_percent"] / 3.0, r     # today at most 0.16x the paper
         assert r["slew_limited_fraction"] == 0.0 and r["u_hf_rms_v"] < tuning.U_HF_QUIET_V, r
     assert res["at_or_below_paper"] and not res["limit_cycle"]
 
@@ -77,7 +77,7 @@ def test_paper_preset_is_eq27_exactly():
 
 
 def test_paper_gains_chatter_and_the_oscillation_trip_stops_them():
-    """NOTES §2: with ρ2 = 0.7 V and ε = 10 (1 ms time unit) the loop is a relay on a 10 µm/V stage."""
+    """docs/background.md#time-unit: with ρ2 = 0.7 V and ε = 10 (1 ms time unit) the loop is a relay on a 10 µm/V stage."""
     res = E.table1(C.replace(PAPER, **{"experiment.window_s": 1.0}))
     for r in res["rows"]:
         assert r["trip"] and "oscillation" in r["trip"] and r["limit_cycle"], r
@@ -110,6 +110,19 @@ def test_derivatives_ltr_beats_lowpass_difference():
     assert rows[2]["ltr_rms"] < rows[2]["lpf_rms"]
     assert rows[3]["lpf_rms"] >= 10.0 * rows[3]["ltr_rms"]
     assert res["observer_time_unit_s"] == 0.3
+
+
+def test_derivatives_sweep_says_where_ltr_wins_and_where_it_loses():
+    """The headline τ is one point of a sweep; the sweep shows that other τ lose on some order."""
+    res = E.derivatives(SIM)
+    taus = [s["time_unit_s"] for s in res["sweep"]]
+    assert taus == sorted(set(E.DERIVATIVES_SWEEP_TAU_S) | {0.3})
+    at = res["sweep"][taus.index(0.3)]
+    assert at["lpf_over_ltr"] == [r["lpf_over_ltr"] for r in res["rows"]]
+    assert 0.3 in res["ltr_better_on_every_order_s"]
+    assert set(res["ltr_better_on_every_order_s"]) != set(taus)      # it does not win everywhere
+    assert res["ltr_better_on_every_order_s"] == [s["time_unit_s"] for s in res["sweep"]
+                                                  if all(x > 1.0 for x in s["lpf_over_ltr"])]
 
 
 def test_band_limited_derivatives_are_exact_for_a_sine():

@@ -1,5 +1,5 @@
 """Tests of piezo_rt.control.observer: the LTR design (eq. 17), the closed form, the
-paper's numbers (NOTES §2), the discretisation chosen by measurement, and the
+paper's numbers (docs/background.md#time-unit), the discretisation chosen by measurement, and the
 per-sample kernel against a plain numpy state-space update."""
 
 import dataclasses
@@ -10,7 +10,7 @@ import pytest
 from piezo_rt.control import observer as obs
 
 PAPER = dict(r=4, delta=1.0, mu=1.0, xi=1e7)
-TAU_S = 1e-3          # time unit: 1 ms (NOTES §2)
+TAU_S = 1e-3          # time unit: 1 ms (docs/background.md#time-unit)
 FS_HZ = 20000.0       # loop rate of the configs
 
 CASES = [
@@ -75,7 +75,7 @@ def test_paper_numbers():
     np.testing.assert_allclose(p, expected, rtol=0, atol=6e-3)
     d = obs.design(**PAPER, time_unit_s=TAU_S, sample_period_s=1 / FS_HZ)
     np.testing.assert_allclose(np.sort_complex(d.poles), expected, rtol=0, atol=6e-3)
-    # |p| / (2π τ): about 1.3 kHz in milliseconds (NOTES §2)
+    # |p| / (2π τ): about 1.3 kHz in milliseconds (docs/background.md#time-unit)
     assert 1.2e3 < d.poles_hz.max() < 1.45e3
     assert d.warnings == ()   # |pole|·T = 8.5 · 0.05 = 0.42 <= 0.5
 
@@ -139,7 +139,7 @@ def test_bilinear_third_derivative_at_1hz(sine_runs):
 
 def test_bilinear_third_derivative_at_50hz_is_the_continuous_observers_error(sine_runs):
     """At 50 Hz the e⃛ error (~0.11) is the continuous observer's own lag, not the
-    discretisation: 1e-2 is out of reach for any method (measured, NOTES §2 table).
+    discretisation: 1e-2 is out of reach for any method (measured, docs/background.md#discretisation).
     The sampled bilinear observer must reproduce the continuous observer's
     steady-state sinusoidal response (frequency response at jω) closely."""
     d, est, true, w, t = sine_runs["bilinear", 50.0]
@@ -164,7 +164,7 @@ def test_zoh_is_much_worse_on_third_derivative(sine_runs):
 
 
 def test_euler_unstable_at_long_period_raises():
-    # euler is stable only while T < 0.125 τ (NOTES §2): 0.2 τ here
+    # euler is stable only while T < 0.125 τ (docs/background.md#discretisation): 0.2 τ here
     with pytest.raises(obs.ObserverDesignError, match="unstable"):
         obs.design(**PAPER, time_unit_s=TAU_S, sample_period_s=0.2 * TAU_S, method="euler")
     # the same period with bilinear is stable (A-stable) but warns: |pole|·T = 1.7 > 0.5

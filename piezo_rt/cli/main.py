@@ -11,7 +11,7 @@ import sys
 
 from ..errors import EXIT_CODES, PiezoRtError
 from . import daemon as daemon_commands
-from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_identify, cmd_tune
+from .tools import cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_identify, cmd_report, cmd_tune
 
 EPILOG = EXIT_CODES + """
 presets, installed with piezo_rt (`piezo-rt configs` lists them, `piezo-rt configs NAME --out PATH` copies one):
@@ -86,6 +86,15 @@ def build_parser():
     s.add_argument("--quick", action="store_true", help="short runs (to check the benchmark works)")
     s.add_argument("--soak", type=float, default=5.0, metavar="S", help="memory soak duration (s)")
     s.set_defaults(fn=cmd_bench)
+
+    s = sub.add_parser("report", help="run the experiments and benchmarks, write the results page (docs/results.md)",
+                       epilog=EPILOG)
+    s.add_argument("--config", help=DEFAULT_HELP)
+    s.add_argument("--quick", action="store_true", help="only the fast tables: Table 1 at 312.5 nm and Table 2")
+    s.add_argument("--out", metavar="PATH", help="where the page goes (default: stdout), e.g. docs/results.md")
+    s.add_argument("--soak", type=float, default=5.0, metavar="S", help="the benchmark's memory soak (s)")
+    s.add_argument("--json", metavar="PATH", help="also write the raw results there (JSON)")
+    s.set_defaults(fn=cmd_report)
 
     daemon_commands.add_commands(sub, EPILOG)
     return p

@@ -1,7 +1,8 @@
-"""The tool commands of ``piezo-rt``: design, experiment, check, tune, identify, bench, configs."""
+"""The tool commands of ``piezo-rt``: design, experiment, check, tune, identify, bench, report, configs."""
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -10,7 +11,7 @@ import numpy as np
 
 from .. import metrics
 from ..errors import EXIT_DAQ, EXIT_OK, UsageError
-from .common import load_config, print_json, require_matplotlib
+from .common import clean, json_default, load_config, print_json, require_matplotlib
 
 
 # ------------------------------------------------------------------ design
@@ -119,6 +120,12 @@ def _print_derivatives(res):
     print(f"{'order':>6} {'true rms':>12} {'LTR':>12} {'LPF+diff':>12} {'LPF/LTR':>9}")
     for r in res["rows"]:
         print(f"{r['order']:6d} {r['true_rms']:12.4g} {r['ltr_rms']:12.4g} {r['lpf_rms']:12.4g} {r['lpf_over_ltr']:9.3g}")
+    print("LPF/LTR error ratio over the observer's time unit τ (> 1: LTR better)")
+    print(f"{'τ (s)':>8} {'poles Hz':>15} " + " ".join(f"{'order ' + str(k):>9}" for k in range(4)))
+    for s in res["sweep"]:
+        lo, hi = s["poles_hz"]
+        print(f"{s['time_unit_s']:8g} {f'{lo:.3g}-{hi:.3g}':>15} " + " ".join(f"{x:9.3g}" for x in s["lpf_over_ltr"]))
+    print(f"LTR better on every order at τ = {', '.join(f'{t:g}' for t in res['ltr_better_on_every_order_s']) or 'none'} s")
 
 
 def _print_stage(st):
@@ -293,6 +300,33 @@ def cmd_bench(args):
         print_json(res)
     else:
         bench.print_table(res)
+    return EXIT_OK
+
+
+def cmd_report(args):
+    """``piezo-rt report [--quick] [--out docs/results.md]``: run the experiments and benchmarks, write the page."""
+    from ..tools import report
+    if args.out and os.path.isdir(args.out):
+        raise UsageError(f"--out {args.out}: is a directory; name the file to write")
+    if args.out and not Path(args.out).resolve().parent.is_dir():
+        raise UsageError(f"--out {args.out}: no such directory {Path(args.out).parent}")
+    res = report.collect(args.config, quick=args.quick, soak_s=args.soak,
+                         log=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.json:
+        Path(args.json).write_text(json.dumps(clean(res), indent=1, default=json_default), encoding="utf-8")
+    text = report.render(res)
+    if not args.out:
+        sys.stdout.write(text)
+        return EXIT_OK
+    tmp = f"{args.out}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "x", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, args.out)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    print(f"wrote {args.out}")
     return EXIT_OK
 
 

@@ -31,7 +31,7 @@ from .discretise import METHODS, cont2discrete
 from .layout import (MAX_R, OD_AD, OD_BD, OD_CD, OD_DD, OD_LAM, OD_R, OD_SIZE,  # noqa: F401 (re-exported)
                      ST_EHAT, ST_SCRATCH, ST_SIZE, ST_X)
 
-#: The default, chosen by measurement (``tests/test_observer.py`` and ``NOTES.md`` §2):
+#: The default, chosen by measurement (``tests/test_observer.py``, ``docs/background.md#discretisation``):
 #: Tustin keeps ë and e⃛ right for a *sampled* error signal; ZOH assumes a staircase.
 DEFAULT_METHOD = "bilinear"
 #: Fastest observer pole times the sample period above which the estimates of the
@@ -243,7 +243,7 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
     delta, mu, xi : float
         δ, μ, ξ of eq. (17), in the time unit τ.
     time_unit_s : float
-        τ in seconds (NOTES §2: seconds put the paper's observer at 1.3 Hz,
+        τ in seconds (docs/background.md#time-unit: seconds put the paper's observer at 1.3 Hz,
         milliseconds at 1.3 kHz).
     sample_period_s : float
         Sample period in seconds.

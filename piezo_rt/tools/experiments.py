@@ -224,8 +224,26 @@ def band_limited_derivatives(x, period_s, band_hz, orders=4):
     return np.stack([np.fft.irfft(X * w**k, n) for k in range(orders)], axis=1)
 
 
-def derivatives(cfg):
-    """Fig. 7 against Fig. 8: derivative estimates of the noisy 1 Hz tracking error.
+#: the observer time units τ of the derivatives sweep (s); the config's
+#: ``experiment.derivatives_time_unit_s`` is added to them
+DERIVATIVES_SWEEP_TAU_S = (0.01, 0.03, 0.1, 0.2, 0.3, 0.5, 1.0, 3.0)
+
+
+def _derivative_errors(cfg, e_nm, m, truth, tau, xi):
+    """Rows of one τ: rms of each estimate's error against ``truth`` over the mask ``m``, and the estimates."""
+    ltr, lpf = estimate_derivatives(cfg, e_nm, tau, xi)
+    rows = []
+    for k in range(4):
+        true = truth[:, k]
+        row = {"order": k, "true_rms": metrics.e_rms(true),
+               "ltr_rms": metrics.e_rms(ltr[m, k] - true), "lpf_rms": metrics.e_rms(lpf[m, k] - true)}
+        row["lpf_over_ltr"] = row["lpf_rms"] / row["ltr_rms"] if row["ltr_rms"] > 0 else math.inf
+        rows.append(row)
+    return rows, ltr, lpf
+
+
+def derivatives(cfg, taus_s=DERIVATIVES_SWEEP_TAU_S):
+    """Fig. 7 against Fig. 8: derivative estimates of the noisy 1 Hz tracking error, over a sweep of τ.
 
     The error is that of the 1 Hz tracking run (noise on) of the paper's law,
     eq. (27) alone (the config's observer and gains, law ``boundary_layer``,
@@ -238,28 +256,37 @@ def derivatives(cfg):
     third derivative (~1e12 nm/s³) no estimator of a 20 kHz sampled signal
     recovers and the control does not need; both estimators are scored against
     the same truth.
+
+    The LTR observer (eqs. 16-17, the paper's δ, μ and ``experiment.derivatives_xi``)
+    depends on its time unit τ (``docs/background.md#time-unit``): ``rows`` are
+    at the config's ``experiment.derivatives_time_unit_s``, ``sweep`` gives, for
+    every τ of ``taus_s`` and the config's, the error ratio low-pass / LTR of each
+    derivative order (> 1: LTR is better). ``ltr_better_on_every_order_s`` lists
+    the τ at which LTR wins on all four.
     """
     c = sine_config(C.replace(cfg, **{"controller.law": "boundary_layer", "controller.feedforward.enabled": False}),
                     [1.0])
     r = Simulation(c).run(run_duration(c))
     tau = cfg.experiment.derivatives_time_unit_s
-    ltr, lpf = estimate_derivatives(cfg, r.e_nm, tau)
+    xi = cfg.experiment.derivatives_xi
     t0, t1 = steady_window(c)
     m = r.window(t0, t1)
     e_clean = clean_position(r) - r.yr_nm       # the simulator's noise-free error
     truth = band_limited_derivatives(e_clean[m], cfg.period_s, cfg.experiment.derivatives_band_hz)
-    rows = []
-    for k in range(4):
-        true = truth[:, k]
-        rows.append({"order": k, "true_rms": metrics.e_rms(true),
-                     "ltr_rms": metrics.e_rms(ltr[m, k] - true), "lpf_rms": metrics.e_rms(lpf[m, k] - true)})
-    for row in rows:
-        row["lpf_over_ltr"] = row["lpf_rms"] / row["ltr_rms"] if row["ltr_rms"] > 0 else math.inf
-    xi = cfg.experiment.derivatives_xi
+    rows, ltr, lpf = _derivative_errors(cfg, r.e_nm, m, truth, tau, xi)
+    sweep = []
+    for t in sorted(set(taus_s) | {tau}):
+        t_rows = rows if t == tau else _derivative_errors(cfg, r.e_nm, m, truth, t, xi)[0]
+        d = obs.design(4, cfg.observer.delta, cfg.observer.mu, xi, t, cfg.period_s)
+        sweep.append({"time_unit_s": t, "poles_hz": [round(float(np.min(d.poles_hz)), 3),
+                                                     round(float(np.max(d.poles_hz)), 3)],
+                      "ltr_rms": [x["ltr_rms"] for x in t_rows],
+                      "lpf_over_ltr": [x["lpf_over_ltr"] for x in t_rows]})
     d = obs.design(4, cfg.observer.delta, cfg.observer.mu, xi, tau, cfg.period_s)
     return {"experiment": "derivatives", "units": "nm/s^k", "window_s": [t0, t1],
             "observer_time_unit_s": tau, "observer_xi": xi, "observer_poles_hz": sorted(set(np.round(d.poles_hz, 3).tolist())),
             "tracking_time_unit_s": cfg.controller.time_unit_s, "lpf_q_rad_s": LPF_Q_RAD_S,
             "error_rms_nm": metrics.e_rms(r.e_nm[m]), "truth_band_hz": cfg.experiment.derivatives_band_hz,
-            "rows": rows,
+            "rows": rows, "sweep": sweep,
+            "ltr_better_on_every_order_s": [s["time_unit_s"] for s in sweep if min(s["lpf_over_ltr"]) > 1.0],
             "_series": {"t_s": r.t_s, "e_nm": r.e_nm, "e_clean_nm": e_clean, "ltr": ltr, "lpf": lpf}}

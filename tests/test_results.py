@@ -1,0 +1,66 @@
+"""docs/results.md is written by `piezo-rt report`: its fast tables regenerate here to the printed digit.
+
+The simulations are deterministic, so a stale page (the code or a preset changed and the page was not
+regenerated) or a hand-edited table fails; so does a Table 1 that got worse. The machine, date, commit
+and benchmark lines are outside the compared sections.
+"""
+
+import copy
+import difflib
+from pathlib import Path
+
+import pytest
+
+from piezo_rt.tools import report
+
+PAGE = Path(__file__).resolve().parents[1] / "docs" / "results.md"
+REGENERATE = "piezo-rt report --out docs/results.md"
+
+
+@pytest.fixture(scope="module")
+def quick():
+    return report.collect(None, quick=True)
+
+
+@pytest.fixture(scope="module")
+def committed():
+    return report.read_sections(PAGE.read_text(encoding="utf-8"))
+
+
+def _mismatch(name, fresh, page):
+    diff = "\n".join(difflib.unified_diff(page.splitlines(), fresh.splitlines(), "docs/results.md", "regenerated",
+                                          lineterm=""))
+    return f"docs/results.md section {name} is stale or edited by hand; regenerate: {REGENERATE}\n{diff}"
+
+
+def test_the_page_has_every_section(committed):
+    want = {f"table1-{a:g}" for a in report.AMPLITUDES_NM} | {"table2", "paper", "robustness", "derivatives", "bench"}
+    assert want <= set(committed), sorted(want - set(committed))
+
+
+def test_the_fast_tables_regenerate_to_the_printed_digit(quick, committed):
+    fresh = report.sections(quick)
+    assert set(report.QUICK) <= set(fresh)
+    for name in report.QUICK:
+        assert fresh[name] == committed[name], _mismatch(name, fresh[name], committed[name])
+
+
+def test_table1_is_within_a_third_of_the_paper_at_every_frequency(quick):
+    rows = quick["table1-312.5"]["rows"]
+    assert [r["f_hz"] for r in rows] == [1.0, 10.0, 50.0, 100.0]
+    for r in rows:
+        assert r["e_percent"] <= r["paper_e_percent"] / 3.0, r
+
+
+def test_a_table1_one_and_a_half_times_worse_does_not_match_the_page(quick, committed):
+    worse = copy.deepcopy(quick)
+    for r in worse["table1-312.5"]["rows"]:
+        r["e_rms_nm"] *= 1.5
+        r["e_percent"] *= 1.5
+    assert report.sections(worse)["table1-312.5"] != committed["table1-312.5"]
+
+
+def test_the_page_reads_back_what_it_wrote(quick):
+    page = report.render(quick)
+    assert report.read_sections(page) == report.sections(quick)
+    assert "--quick" in page and quick["meta"]["commit"] in page
