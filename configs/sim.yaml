@@ -1,5 +1,5 @@
 # piezo_rt — the simulated rig with the product's controller (the default config).
-# The controller was made as a lab makes it on a new rig (README, "Identify, tune, track"):
+# The controller was made as a lab makes it on a new rig (docs/tuning.md, "The whole procedure"):
 #   piezo-rt identify configs/sim.yaml --out model.yaml
 #       resonance 699.2 Hz, ζ 0.0533, static gain 10005 nm/V,
 #       fit 0.23 dB rms (truth: 700 Hz, 0.05, 10000 nm/V)

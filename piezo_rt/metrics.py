@@ -34,7 +34,7 @@ def window(t_s, t0_s, t1_s=np.inf):
 
 
 # ---- what e_rms hides: slew limiting, the command's high-frequency content, the error's spectrum, limit cycles
-#: the limit-cycle rule (README, "What e_rms hides"): a line of the error that the reference does not explain,
+#: the limit-cycle rule (docs/safety.md, "What e_rms hides"): a line of the error that the reference does not explain,
 #: this large (amplitude, nm), or this fraction of the reference's span if that is larger (the creep and the
 #: hysteresis let a large motion's error drift from one period to the next) ...
 LC_LINE_NM = 5.0

@@ -7,6 +7,7 @@ and benchmark lines are outside the compared sections.
 
 import copy
 import difflib
+import re
 from pathlib import Path
 
 import pytest
@@ -64,3 +65,50 @@ def test_the_page_reads_back_what_it_wrote(quick):
     page = report.render(quick)
     assert report.read_sections(page) == report.sections(quick)
     assert "--quick" in page and quick["meta"]["commit"] in page
+
+
+# ------------------------------------------------------------------ the documentation around the page
+ROOT = PAGE.parents[1]
+_LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def _slug(heading):
+    """GitHub's anchor of a markdown heading."""
+    s = re.sub(r"[^\w\- ]", "", heading.strip().lower().replace("`", ""))
+    return s.replace(" ", "-")
+
+
+def _anchors(path):
+    return {_slug(h) for h in re.findall(r"^#+ (.+)$", path.read_text(encoding="utf-8"), re.M)}
+
+
+def test_the_readme_is_short_and_starts_with_the_two_commands():
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert len(text.encode()) <= 16 * 1024
+    first_screen = "\n".join(text.splitlines()[:40])
+    assert ".venv/bin/piezo-rt run configs/sim.yaml --duration 5" in first_screen
+    assert ".venv/bin/python -m pytest -q" in first_screen
+
+
+@pytest.mark.parametrize("page", ["README.md"] + sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs").glob("*.md")))
+def test_every_relative_link_and_anchor_resolves(page):
+    path = ROOT / page
+    for target in _LINK.findall(path.read_text(encoding="utf-8")):
+        if "://" in target or target.startswith("mailto:"):
+            continue
+        file, _, anchor = target.partition("#")
+        dest = (path.parent / file).resolve() if file else path
+        assert dest.exists(), f"{page}: {target}"
+        if anchor and dest.suffix == ".md":
+            assert anchor in _anchors(dest), f"{page}: {target}: no heading with that anchor"
+
+
+def test_nothing_points_at_notes_outside_the_project():
+    needle = "NO" + "TES"                       # not spelled out: this file would find itself
+    hits = []
+    for p in list(ROOT.glob("*.md")) + [q for d in ("docs", "configs", "hil", "piezo_rt", "tests", "systemd")
+                                        for q in (ROOT / d).rglob("*") if q.is_file()]:
+        if p.suffix in (".md", ".py", ".yaml", ".c", ".service", ".conf", ".sh", ".txt"):
+            hits += [f"{p.relative_to(ROOT)}:{i}" for i, ln in enumerate(p.read_text(errors="replace").splitlines(), 1)
+                     if needle in ln]
+    assert not hits, hits

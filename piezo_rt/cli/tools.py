@@ -65,7 +65,7 @@ def cmd_design(args):
 
 
 # ------------------------------------------------------------------ experiment
-#: the figures beside every e_rms (README, "What e_rms hides")
+#: the figures beside every e_rms (docs/safety.md, "What e_rms hides")
 _JUDGE_HEAD = f"{'slew %':>7} {'u_hf mV':>8} {'peak Hz':>8} {'peak nm':>8} {'LC':>4}  trip"
 
 

@@ -69,7 +69,7 @@ class Status:
     (clock edges), ``resumes``, ``warnings`` (DAQmx). Last sample: ``output_v``, ``y_nm``, ``yr_nm``.
     ``latency_us``: p50/p99/p99_9/max (µs, clock edge to written command). ``loop_busy_ns``: the loop's
     own work summed over the run (ns; ``loop_busy_ns_per_sample`` its mean). ``telemetry``: the current
-    file; ``telemetry_writer``: its writer's state (README, Telemetry). ``trip``: the reason or None;
+    file; ``telemetry_writer``: its writer's state (docs/telemetry.md). ``trip``: the reason or None;
     ``trip_capture``: the file a trip left. ``reference``: kind, offset, amplitude, frequencies, slew and
     whether a transition runs; ``trajectory``: the sampled trajectory playing (or None). ``streams``:
     telemetry subscribers now. Keys a newer daemon sends that this class does not know are in ``extra``.

@@ -534,12 +534,16 @@ def bench_subscriber(cfg, seconds, rounds, warmup_s=3.0):
 
 
 # ------------------------------------------------------------------ driver
+#: the benchmarks :func:`run` runs, in order (``only`` picks some of them)
+ENTRIES = ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
+
+
 def run(quick=False, soak_s=5.0, config=None, only=None):
     """Run every benchmark; returns ``{"machine": ..., "results": [...]}``."""
     cfg = C.load(config or C.default_config())
     reps = 3 if quick else 7
     res = []
-    todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
+    todo = only or ENTRIES
     if "step" in todo:
         res.append(bench_step(cfg, 20000 if quick else 2_000_000, reps))
     if "sim_closed_loop" in todo:
@@ -577,7 +581,7 @@ def _fmt(v):
 
 
 def markdown(res):
-    """The README's performance table from a ``bench --json`` result."""
+    """The benchmark table (docs/results.md, docs/performance.md) from a ``bench --json`` result."""
     m = res["machine"]
     lines = [f"Measured with `{res['command']}` on {m['cpu']} ({m['cores']} cores), Linux {m['kernel']}"
              f"{' PREEMPT_RT' if m.get('preempt_rt') else ''}, Python {m['python']}, numba {m['numba']}, "

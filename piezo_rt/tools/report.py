@@ -64,25 +64,45 @@ def collect(config=None, quick=False, soak_s=5.0, log=None):
         log(f"report: {name} in {time.monotonic() - t:.0f} s")
     from . import bench
     if not quick:
-        t = time.monotonic()
-        res["bench"] = bench.run(soak_s=soak_s, config=path)
-        log(f"report: bench in {time.monotonic() - t:.0f} s")
+        res["bench"] = _bench(bench, path, soak_s, log)
     res["meta"] = {"config": str(path), "quick": quick, "machine": bench.machine_info(),
                    "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "commit": commit(),
                    "stage": res["table2"]["stage"]}
     return res
 
 
+def _bench(bench, path, soak_s, log):
+    """``piezo-rt bench`` entry by entry: one that fails (a daemon not ready in time on a loaded machine)
+    is listed with its error instead of losing the page."""
+    out, failed = None, []
+    for name in bench.ENTRIES:
+        t = time.monotonic()
+        try:
+            r = bench.run(soak_s=soak_s, config=path, only=(name,))
+        except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
+            failed.append({"name": name, "error": str(exc).strip().splitlines()[-1][:300]})
+            log(f"report: bench {name} failed: {failed[-1]['error']}")
+            continue
+        log(f"report: bench {name} in {time.monotonic() - t:.0f} s")
+        if out is None:
+            out = dict(r, results=[])
+        out["results"] += r["results"]
+    out = out or {"machine": bench.machine_info(), "results": [], "repeats": 0, "command": "piezo-rt bench --json"}
+    out["command"] = f"piezo-rt bench --json --soak {soak_s:g}"
+    out["failed"] = failed
+    return out
+
+
 def commit():
-    """The checkout's commit (``+ local changes`` when tracked files differ), or ``unknown`` outside git."""
+    """The checkout's commit (``+ local changes`` when the code, configs or pyproject.toml differ), or ``unknown``."""
     here = Path(__file__).resolve().parent
 
     def git(*a):
         return subprocess.run(["git", *a], cwd=here, capture_output=True, text=True, timeout=30, check=True).stdout
     try:
         sha = git("rev-parse", "--short=10", "HEAD").strip()
-        dirty = [ln for ln in git("status", "--porcelain", "--untracked-files=no").splitlines()
-                 if not ln.endswith("docs/results.md")]
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", "piezo_rt", "configs",
+                    "pyproject.toml").strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown (not a git checkout)"
     return sha + (" + local changes" if dirty else "")
@@ -259,6 +279,7 @@ def sections(res):
     if "bench" in res:
         from . import bench
         out["bench"] = bench.markdown(res["bench"]).splitlines()
+        out["bench"] += [f"- `{f['name']}` did not run: {f['error']}" for f in res["bench"].get("failed", [])]
     return {k: "\n".join(v) + "\n" for k, v in out.items()}
 
 
@@ -304,7 +325,9 @@ def render(res):
         f"**In-sample.** The tuner that made the config's controller scored its candidates on {TUNER_REFERENCES}. "
         "Table 2 is therefore in-sample, and Table 1's four sines are that multi-sine's components; the robustness "
         "table replays the tuner's own family. The Table 1 amplitudes of 5 and 40 µm, the derivatives and the "
-        "benchmarks were not optimised against.", ""]
+        "benchmarks were not optimised against.", "",
+        "Each table's command prints the same figures (`--json` for the machine-readable result, `--plot DIR` for "
+        "the paper's Figs. 7–10 as PNG, with `pip install -e '.[plot]'`).", ""]
     body = []
     for name, text in secs.items():
         body += [f"## {_TITLES[name]}", "", f"<!-- results:{name} -->", text.rstrip("\n"), f"<!-- /results:{name} -->",
