@@ -112,3 +112,9 @@ def test_nothing_points_at_notes_outside_the_project():
             hits += [f"{p.relative_to(ROOT)}:{i}" for i, ln in enumerate(p.read_text(errors="replace").splitlines(), 1)
                      if needle in ln]
     assert not hits, hits
+
+
+def test_report_refuses_an_out_it_cannot_write_before_running_anything(tmp_path):
+    from piezo_rt.cli.main import main
+    assert main(["report", "--quick", "--out", str(tmp_path)]) == 2                      # a directory
+    assert main(["report", "--quick", "--out", str(tmp_path / "no" / "page.md")]) == 2   # no such directory
