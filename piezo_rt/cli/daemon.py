@@ -144,9 +144,13 @@ def _exited(proc, rc, log_fd, ident, ready):
     return rc or EXIT_DAQ
 
 
+#: how often ``start`` asks a starting daemon for its status (one request at a time)
+POLL_S = 0.2
+
+
 def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
     """Start the daemon; return once it has run ``settle_s`` (``daemon.start_settle_s``), or with its exit."""
-    from ..errors import DaemonNotRunning
+    from ..errors import DaemonNotRunning, NoReply, RequestError
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_fd, stderr=log_fd, start_new_session=True)
     deadline = time.monotonic() + args.timeout
     said_compiling, ready, log_start = False, False, os.fstat(log_fd).st_size   # this start's lines come after
@@ -160,8 +164,13 @@ def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
             said_compiling = True
         try:
             s = client.status()
-        except (DaemonNotRunning, OSError):
-            time.sleep(0.05)
+        except (DaemonNotRunning, NoReply, OSError):
+            time.sleep(POLL_S)
+            continue
+        except RequestError as exc:     # a busy daemon on a loaded machine: ask again, one request at a time
+            if "too many clients" not in str(exc):
+                raise
+            time.sleep(POLL_S)
             continue
         ready = ready or s.state in ("running", "ramping to 0 V", "stopped")
         if s.state in ("ramping to 0 V", "stopped"):       # a trip, a stop or the end of --duration: its exit says
@@ -175,7 +184,7 @@ def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
                 print(f"piezo-rt started: pid {s.pid}, {s.backend} backend, socket "
                       f"{client.socket_path}, telemetry {s.telemetry}, log {log_path}")
             return EXIT_OK
-        time.sleep(0.05)
+        time.sleep(POLL_S)
     proc.terminate()
     print(f"piezo-rt: error: the daemon was not ready within {args.timeout:g} s (log {log_path})", file=sys.stderr)
     return EXIT_DAQ

@@ -364,11 +364,12 @@ def bench_startup(cfg):
         times = []
         for _ in range(5):                      # one cold start, then four warm ones (median)
             t = time.perf_counter()
-            r = _cli("start", str(path), "--duration", "600", env=env)
-            times.append(time.perf_counter() - t)
+            r = _cli("start", str(path), "--duration", "600", "--timeout", "900", env=env)   # a cold compile
+            times.append(time.perf_counter() - t)                                             # on a busy PC
             _cli("stop", "--socket", str(Path(tmp) / "control.sock"), env=env)
-            if r.returncode != 0:
-                raise RuntimeError(f"startup bench: start failed: {r.stderr[-500:]}")
+            if r.returncode != 0:          # reported, not raised: the other entries still run
+                last = (r.stderr.strip().splitlines() or ["(no output)"])[-1]
+                return _entry("startup", None, "s", "cold numba cache", error=f"start exited {r.returncode}: {last}")
     cold, warm = times[0], statistics.median(times[1:])
     return _entry("startup", round(warm, 3), "s", "cold numba cache", round(cold, 3), round(cold / warm, 2),
                   cold_s=round(cold, 3), warm_s=round(warm, 3), limit=3.0)
@@ -649,7 +650,7 @@ def print_table(res):
         for k in ("cold_s", "rss_growth_kib", "telemetry_max_dir_bytes", "telemetry_cap_bytes", "telemetry_files_seen",
                   "records_lost", "records_dropped", "ring_overruns", "p50_us", "p99_9_us", "max_us", "late", "missed",
                   "skipped", "streamed_samples", "lost_blocks", "late_with", "late_without", "windows_with_ns",
-                  "windows_without_ns"):
+                  "windows_without_ns", "error"):
             if k in r:
                 print(f"{'':>18}{k} = {r[k]}")
 
