@@ -124,8 +124,10 @@ def _print_derivatives(res):
     print(f"{'τ (s)':>8} {'poles Hz':>15} " + " ".join(f"{'order ' + str(k):>9}" for k in range(4)))
     for s in res["sweep"]:
         lo, hi = s["poles_hz"]
-        print(f"{s['time_unit_s']:8g} {f'{lo:.3g}-{hi:.3g}':>15} " + " ".join(f"{x:9.3g}" for x in s["lpf_over_ltr"]))
-    print(f"LTR better on every order at τ = {', '.join(f'{t:g}' for t in res['ltr_better_on_every_order_s']) or 'none'} s")
+        poles = f"{lo:.3g}-{hi:.3g}"
+        print(f"{s['time_unit_s']:8g} {poles:>15} " + " ".join(f"{x:9.3g}" for x in s["lpf_over_ltr"]))
+    wins = ", ".join(f"{t:g}" for t in res["ltr_better_on_every_order_s"]) or "none"
+    print(f"LTR better on every order at τ = {wins} s")
 
 
 def _print_stage(st):
