@@ -66,7 +66,8 @@ class Status:
     ``oscillation_hz``/``oscillation_nm``, ``limit_cycle`` (None until the ring holds two periods). Over
     the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
     ``run_slew_limited_fraction``, ``run_u_hf_rms_max_v``. Counters: ``samples``, ``late``, ``missed``
-    (clock edges), ``resumes``, ``warnings`` (DAQmx). Last sample: ``output_v``, ``y_nm``, ``yr_nm``.
+    (clock edges), ``resumes``, ``warnings`` (DAQmx); ``missed_warning``: above 1 % of the clock edges
+    missed, what caused it and what to do (None below). Last sample: ``output_v``, ``y_nm``, ``yr_nm``.
     ``latency_us``: p50/p99/p99_9/max (µs, clock edge to written command). ``loop_busy_ns``: the loop's
     own work summed over the run (ns; ``loop_busy_ns_per_sample`` its mean). ``telemetry``: the current
     file; ``telemetry_writer``: its writer's state (README, Telemetry). ``trip``: the reason or None;
@@ -87,6 +88,7 @@ class Status:
     missed: Optional[int] = None
     resumes: Optional[int] = None
     warnings: Optional[int] = None
+    missed_warning: Optional[str] = None
     e_rms_nm: Optional[float] = None
     e_percent: Optional[float] = None
     reference_span_nm: Optional[float] = None
