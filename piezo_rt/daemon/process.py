@@ -437,7 +437,7 @@ class Daemon:
             "run_e_rms_nm": self._run_e_rms(),
             "run_slew_limited_fraction": float(c[rl.C_SLEW_N]) / n if n else None,
             "run_u_hf_rms_max_v": float(self.st[rl.T_UHF_MAX_V]),
-            **self._chatter(), "e_hf_rms_nm": float(self.st[rl.T_EHF_RMS_NM]),
+            **self._chatter(), "e_hf_rms_nm": float(np.sqrt(self.st[rl.T_EHF_MS_NM2])),
             "output_v": float(self.st[rl.T_U_V]), "y_nm": float(self.st[rl.T_Y_NM]),
             "yr_nm": float(self.st[rl.T_YR_NM]),
             "trip": self.trip_reason(), "trip_capture": self.trip_capture,

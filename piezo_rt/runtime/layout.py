@@ -35,9 +35,9 @@ STATE_NAMES = {STATE_INIT: "starting", STATE_RUNNING: "running", STATE_RAMPING: 
 # ---- st: float64 last values, and the run's sums: e² and e over the tracking samples after C_SETTLE_EDGES
 # (C_TRACK_N of them), the command's rms above 1 kHz now and its largest
 T_U_V, T_Y_NM, T_YR_NM, T_E_NM, T_SIGMA, T_T_S, T_LAT_MAX_US, T_E2_SUM, T_E_SUM, T_UHF_RMS_V, T_UHF_MAX_V = range(11)
-#: ... how long that rms has stayed above the chatter level (s) and the run's longest such time, and the error's rms
-#: above 100 Hz that the reference does not explain (nm; piezo_rt.control.safety.check_motion)
-T_CHATTER_S, T_CHATTER_MAX_S, T_EHF_RMS_NM = range(11, 14)
+#: ... how long that rms has stayed above the chatter level (s) and the run's longest such time, and the error's mean
+#: square above 100 Hz that the reference does not explain (nm²; piezo_rt.control.safety.check_motion)
+T_CHATTER_S, T_CHATTER_MAX_S, T_EHF_MS_NM2 = range(11, 14)
 T_SIZE = 16
 
 # ---- tbuf: int64 clock scratch

@@ -42,7 +42,7 @@ from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_BUSY_NS, C_DAQ_ERRORS, C_EDG
                      C_RAMP_START, C_RESUMES, C_SAMPLES, C_SETTLE_EDGES, C_SIZE, C_SLEW_N, C_STATE, C_STOP,
                      C_TELEMETRY, C_TRACK_N, C_TRIP, C_TRIP_STATUS, C_WARNINGS, HIST_BINS, IO_EDGE_NS, IO_LATE,
                      IO_STATUS, MAX_DAQ_ERRORS, STATE_RAMPING, STATE_RUNNING, STATE_STOPPED, T_CHATTER_MAX_S,
-                     T_CHATTER_S, T_E2_SUM, T_E_NM, T_E_SUM, T_EHF_RMS_NM, T_LAT_MAX_US, T_SIGMA, T_SIZE, T_T_S,
+                     T_CHATTER_S, T_E2_SUM, T_E_NM, T_E_SUM, T_EHF_MS_NM2, T_LAT_MAX_US, T_SIGMA, T_SIZE, T_T_S,
                      T_U_V, T_UHF_MAX_V, T_UHF_RMS_V, T_Y_NM, T_YR_NM, TB_FN, TB_NSEC, TB_SEC, TB_SIZE)
 from .simdaq import SimBackend, sim_read, sim_wait, sim_write
 
@@ -193,7 +193,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
             st[T_CHATTER_S] = chatter_s
             if chatter_s > st[T_CHATTER_MAX_S]:
                 st[T_CHATTER_MAX_S] = chatter_s
-            st[T_EHF_RMS_NM] = np.sqrt(safety.e_hf_ms(ss))
+            st[T_EHF_MS_NM2] = safety.e_hf_ms(ss)
         if ramping:
             if ctl[C_STATE] != STATE_RAMPING:
                 ctl[C_STATE] = STATE_RAMPING
