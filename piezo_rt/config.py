@@ -75,10 +75,12 @@ def default_config():
     return preset_path(DEFAULT_PRESET)
 
 
-def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False, choices=None, required=False):
-    """A config field with its unit, documentation and allowed range; ``required``: a file must state it."""
+def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False, choices=None, required=False,
+       nullable=False):
+    """A config field with its unit, documentation and allowed range; ``required``: a file must state it;
+    ``nullable``: ``null`` is allowed too (the thing is absent: no resonance, no lag)."""
     meta = dict(unit=unit, doc=doc, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices,
-                required=required)
+                required=required, nullable=nullable)
     if isinstance(default, (list, tuple)):
         return field(default=tuple(default), metadata=meta)
     if dataclasses.is_dataclass(default):
@@ -249,8 +251,8 @@ class AmplifierConfig:
     gain: float = _f(10.0, "V/V", "voltage gain (PI: 10)", lo=0.0, lo_open=True, hi=1000.0)
     output_min_v: float = _f(-20.0, "V", "output clamp low (PI: -20 V)", lo=-1000.0, hi=1000.0)
     output_max_v: float = _f(120.0, "V", "output clamp high (PI: 120 V)", lo=-1000.0, hi=1000.0)
-    bandwidth_hz: float = _f(3000.0, "Hz", "small-signal bandwidth into the piezo (assumed)",
-                             lo=0.0, lo_open=True, hi=1e6)
+    bandwidth_hz: typing.Optional[float] = _f(3000.0, "Hz", "small-signal bandwidth into the piezo (assumed); "
+                                              "null: no lag", lo=0.0, lo_open=True, hi=1e6, nullable=True)
 
 
 @dataclass(frozen=True)
@@ -286,9 +288,19 @@ class PiezoConfig:
 
 @dataclass(frozen=True)
 class MechanicsConfig:
-    resonance_hz: float = _f(700.0, "Hz", "first resonance (assumed, NOTES §3: 0.5-1 kHz)",
-                             lo=0.0, lo_open=True, hi=1e6)
+    """The flexure: up to two lightly damped modes in parallel, ``(1 - g) M_1 + g M_2`` (``M_i`` of unit static
+    gain, ``g`` = ``second_gain_fraction``); a second mode above the first with ``0 < g < 1`` makes an
+    anti-resonance between them."""
+
+    resonance_hz: typing.Optional[float] = _f(700.0, "Hz", "first resonance (assumed, NOTES §3: 0.5-1 kHz); "
+                                              "null: none (the mechanics is a unit gain: no notch)",
+                                              lo=0.0, lo_open=True, hi=1e6, nullable=True)
     damping_ratio: float = _f(0.05, "", "damping ratio of the flexure (assumed)", lo=0.0, lo_open=True, hi=10.0)
+    second_resonance_hz: typing.Optional[float] = _f(None, "Hz", "second mode; null: none",
+                                                     lo=0.0, lo_open=True, hi=1e6, nullable=True)
+    second_damping_ratio: float = _f(0.05, "", "damping ratio of the second mode", lo=0.0, lo_open=True, hi=10.0)
+    second_gain_fraction: float = _f(0.0, "", "the second mode's share g of the static gain", lo=-1.0, hi=1.0,
+                                     hi_open=True)
 
 
 @dataclass(frozen=True)
@@ -298,7 +310,8 @@ class StageSensorConfig:
     nm_per_v: float = _f(10000.0, "nm/V", "E-509 output scale (assumed: 0-10 V over 100 µm)",
                          lo=0.0, lo_open=True, hi=1e7)
     offset_v: float = _f(0.0, "V", "output at 0 nm", lo=-10.0, hi=10.0)
-    bandwidth_hz: float = _f(5000.0, "Hz", "sensor bandwidth (assumed)", lo=0.0, lo_open=True, hi=1e6)
+    bandwidth_hz: typing.Optional[float] = _f(5000.0, "Hz", "sensor bandwidth (assumed); null: no lag",
+                                              lo=0.0, lo_open=True, hi=1e6, nullable=True)
     noise_nm_rms: float = _f(2.0, "nm", "white noise at the sample rate (issue: >= 2 nm)", lo=0.0, hi=1e5)
 
 
@@ -489,6 +502,10 @@ def _check_number(path, v, meta, typ):
 
 
 def _convert(path, v, typ, meta):
+    if meta.get("nullable"):                      # Optional[X]: null, or a value of X
+        if v is None:
+            return None
+        typ = next(a for a in typing.get_args(typ) if a is not type(None))
     if dataclasses.is_dataclass(typ):
         return _load_section(typ, v, path)
     if typ is bool:
@@ -555,6 +572,10 @@ def _cross_checks(cfg):
     if s.sensor_min_v >= s.sensor_max_v:
         raise ConfigError(f"safety.sensor_min_v: {s.sensor_min_v} is not allowed: "
                           f"must be < safety.sensor_max_v ({s.sensor_max_v})")
+    m = cfg.stage.mechanics
+    if m.second_resonance_hz is not None and m.resonance_hz is None:
+        raise ConfigError(f"stage.mechanics.second_resonance_hz: {m.second_resonance_hz} is not allowed: "
+                          "stage.mechanics.resonance_hz is null (a second mode needs a first)")
     if len(c.lambdas) != c.r - 1:
         raise ConfigError(f"controller.lambdas: {_short(list(c.lambdas))} is not allowed: must have "
                           f"r - 1 = {c.r - 1} entries (λ_(r-2) ... λ_0)")

@@ -252,3 +252,63 @@ def test_sim_yaml_hysteresis_figures(sim_cfg):
     # and without hysteresis and creep the measured loop width collapses
     quiet = C.replace(sim_cfg, **ideal, **{"stage.piezo.hysteresis.model": "none", "stage.piezo.creep.gamma": 0.0})
     assert experiments.hysteresis_percent(quiet, 625.0) < 0.2
+
+
+# ----------------------------------------------------------------- structures: no mode, two modes, no lag
+STRUCTURES = {
+    "no-mode": {"stage.mechanics.resonance_hz": None},
+    "two-modes": {"stage.mechanics.second_resonance_hz": 1900.0, "stage.mechanics.second_damping_ratio": 0.02,
+                  "stage.mechanics.second_gain_fraction": 0.04},
+    "anti-resonance-first": {"stage.mechanics.second_resonance_hz": 2500.0, "stage.mechanics.second_gain_fraction": -0.3},
+    "no-lags": {"stage.amplifier.bandwidth_hz": None, "stage.sensor.bandwidth_hz": None, "stage.substeps": 3},
+}
+
+
+def _kernel_response(cfg, u):
+    """The stage kernel cycle by cycle (HWTSP: the command written in cycle k is active from edge k + 1), the
+    reading in calibrated nm."""
+    m = stg.build(cfg.stage, cfg.daq, cfg.period_s)
+    p, s = m.params, m.new_state()
+    y = np.empty(u.size)
+    for k, uk in enumerate(u):
+        v = stg.stage_tick(p, s) if k else stg.sample_ai(p, s)
+        y[k] = cfg.sensor.offset_nm + v * cfg.sensor.nm_per_v
+        stg.stage_write(p, s, uk)
+    return y
+
+
+@pytest.mark.parametrize("name", list(STRUCTURES))
+def test_linear_model_follows_the_kernel_for_every_structure(sim_cfg, name):
+    """plant.model.linear_model and the kernel are the same linear system, whatever the mechanics' structure."""
+    from scipy import signal
+    from piezo_rt.plant import model as pm
+    ideal = {**QUIET, "daq.ai_bits": 0, "daq.ao_bits": 0, "stage.sensor.offset_v": 0.0, "sensor.offset_nm": 0.0}
+    cfg = C.replace(sim_cfg, **ideal, **STRUCTURES[name])
+    rng = np.random.default_rng(3)
+    u = np.concatenate([rng.uniform(-1, 1, 1500), np.full(400, 0.6)])
+    y = _kernel_response(cfg, u)
+    lm = pm.linear_model(cfg)
+    _, yl, _ = signal.dlsim((lm.A, lm.B, lm.C, np.zeros((1, 1)), cfg.period_s), u)
+    np.testing.assert_allclose(y, yl[:, 0], rtol=0, atol=1e-9 * np.max(np.abs(y)))
+    # the static gain is the configured one whatever the modes' shares
+    assert lm.frequency_response(0.0).real == pytest.approx(
+        cfg.stage.amplifier.gain * cfg.stage.piezo.nm_per_v * cfg.sensor.nm_per_v / cfg.stage.sensor.nm_per_v, rel=1e-9)
+
+
+def test_no_mode_has_no_resonance_and_two_modes_have_two(sim_cfg):
+    from piezo_rt.plant import model as pm
+    f = np.geomspace(50, 9000, 400)
+    base = {**QUIET, "stage.amplifier.bandwidth_hz": None, "stage.sensor.bandwidth_hz": None}
+    flat = np.abs(pm.linear_model(C.replace(sim_cfg, **base, **STRUCTURES["no-mode"])).frequency_response(f))
+    assert np.all(np.diff(flat) <= 1e-9 * flat[0])            # ZOH and delay only: falls monotonically
+    two = np.abs(pm.linear_model(C.replace(sim_cfg, **base, **STRUCTURES["two-modes"])).frequency_response(f))
+    peaks = [f[i] for i in range(1, len(f) - 1) if two[i] > two[i - 1] and two[i] > two[i + 1]]
+    assert len(peaks) == 2
+    assert peaks[0] == pytest.approx(700.0, rel=0.03) and peaks[1] == pytest.approx(1900.0, rel=0.03)
+
+
+def test_a_second_mode_needs_a_first(sim_cfg):
+    with pytest.raises(C.ConfigError, match="stage.mechanics.second_resonance_hz"):
+        C.replace(sim_cfg, **{"stage.mechanics.resonance_hz": None, "stage.mechanics.second_resonance_hz": 900.0})
+    with pytest.raises(C.ConfigError, match="stage.mechanics.resonance_hz"):
+        C.replace(sim_cfg, **{"stage.mechanics.resonance_hz": "none"})

@@ -3,7 +3,7 @@
 From the command ``u_k`` written in cycle ``k`` to the reading ``y_k`` of cycle
 ``k`` (nm, through the controller's calibration), with the HWTSP timing of the
 simulator (:mod:`piezo_rt.plant.stage`): amplifier lag, the hysteresis as a
-gain, the mechanics, the sensor lag, integrated ``substeps`` times per sample
+gain, the mechanics (no mode, one, or two in parallel), the sensor lag, integrated ``substeps`` times per sample
 exactly as the kernel does, one sample of AO delay plus
 ``stage.extra_delay_samples``. Creep (0.1-100 s) is left out.
 """
@@ -13,9 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg
-
 from .. import lti
+from . import stage as stg
 
 
 def hysteresis_gain(h, small_signal=False):
@@ -65,38 +64,46 @@ def linear_model(cfg, gain_scale=1.0, small_signal=False):
     st, T = cfg.stage, cfg.period_s
     sub = int(st.substeps)
     h = T / sub
-    a = np.exp(-2 * np.pi * st.amplifier.bandwidth_hz * h)
-    sd = np.exp(-2 * np.pi * st.sensor.bandwidth_hz * h)
-    wn = 2 * np.pi * st.mechanics.resonance_hz
-    zeta = st.mechanics.damping_ratio
-    Am = np.array([[0.0, 1.0], [-wn**2, -2 * zeta * wn]])
-    M = linalg.expm(np.block([[Am, np.array([[0.0], [wn**2]])], [np.zeros((1, 3))]]) * h)
-    phi, gam = M[:2, :2], M[:2, 2]
+    a = stg.lag_decay(st.amplifier.bandwidth_hz, h)
+    sd = stg.lag_decay(st.sensor.bandwidth_hz, h)
+    m = st.mechanics
+    modes = [stg.mode_step(m.resonance_hz, m.damping_ratio, h)]
+    g2 = 0.0
+    if m.second_resonance_hz is not None:
+        g2 = m.second_gain_fraction
+        modes.append(stg.mode_step(m.second_resonance_hz, m.second_damping_ratio, h))
+    shares = (1.0 - g2, g2)
     k_h = st.piezo.nm_per_v * hysteresis_gain(st.piezo.hysteresis, small_signal) * gain_scale
     G = st.amplifier.gain
-    # one substep on z = [va, x, xd, ps], the kernel's order: amplifier, then mechanics on the new va, then sensor
-    Ms = np.zeros((4, 4))
-    Ns = np.zeros(4)
+    # one substep on z = [va, x, xd, (x2, xd2,) ps], the kernel's order: amplifier, then the modes on the new va,
+    # then the sensor on their sum
+    ns = 2 + 2 * len(modes)
+    ips = ns - 1
+    Ms = np.zeros((ns, ns))
+    Ns = np.zeros(ns)
     Ms[0, 0], Ns[0] = a, (1 - a) * G
-    Ms[1:3, 0] = gam * k_h * a
-    Ms[1:3, 1:3] = phi
-    Ns[1:3] = gam * k_h * (1 - a) * G
-    Ms[3, :] = (1 - sd) * Ms[1, :]
-    Ms[3, 3] += sd
-    Ns[3] = (1 - sd) * Ns[1]
-    A1, B1 = np.eye(4), np.zeros(4)
+    for i, (phi, gam) in enumerate(modes):
+        j = 1 + 2 * i
+        g = gam * shares[i]
+        Ms[j:j + 2, 0] = g * k_h * a
+        Ms[j:j + 2, j:j + 2] = phi
+        Ns[j:j + 2] = g * k_h * (1 - a) * G
+        Ms[ips, :] += (1 - sd) * Ms[j, :]
+        Ns[ips] += (1 - sd) * Ns[j]
+    Ms[ips, ips] += sd
+    A1, B1 = np.eye(ns), np.zeros(ns)
     for _ in range(sub):
         A1, B1 = Ms @ A1, Ms @ B1 + Ns
     # the command written in cycle k acts over [k+1+d, k+2+d]: d + 1 delay states in front
     nd = 1 + int(st.extra_delay_samples)
-    n = 4 + nd
+    n = ns + nd
     A = np.zeros((n, n))
     B = np.zeros((n, 1))
-    A[:4, :4] = A1
-    A[:4, 4] = B1                 # the oldest delayed command drives the stage
-    for i in range(4, n - 1):
+    A[:ns, :ns] = A1
+    A[:ns, ns] = B1               # the oldest delayed command drives the stage
+    for i in range(ns, n - 1):
         A[i, i + 1] = 1.0         # the delay line shifts toward the stage
     B[n - 1, 0] = 1.0
     C = np.zeros((1, n))
-    C[0, 3] = cfg.sensor.nm_per_v / st.sensor.nm_per_v
+    C[0, ips] = cfg.sensor.nm_per_v / st.sensor.nm_per_v
     return DiscreteModel(A=A, B=B, C=C, period_s=T)

@@ -11,7 +11,7 @@ Signal chain per sample (period ``T``, ``substeps`` integration steps)::
     AO volts --quantise/clamp--> amplifier (gain, first-order lag, output clamp)
       --> hysteresis (Prandtl-Ishlinskii play operators, or Bouc-Wen)
       --> creep (log-like, sum of first-order lags) --> nm (nm per piezo volt)
-      --> mechanics (second order: resonance, damping)
+      --> mechanics (second order: resonance, damping; none, or a second mode in parallel)
       --> E-509 (first-order lag, nm per volt, noise) --quantise/clamp--> AI volts
 
 Timing of a hardware-timed single-point loop: at each clock edge the AI is
@@ -49,6 +49,8 @@ P_PLAY_W0 = P_PLAY_W + MAX_PLAY
 P_CREEP_G = P_PLAY_W0 + 1
 P_CREEP_DECAY = P_CREEP_G + MAX_CREEP
 P_INV_H = P_CREEP_DECAY + MAX_CREEP
+P_MODE2 = P_INV_H + 1             # 1.0: a second mode, in parallel with the first
+(P_PHI2_00, P_PHI2_01, P_PHI2_10, P_PHI2_11, P_GAM2_0, P_GAM2_1) = range(P_MODE2 + 1, P_MODE2 + 7)
 P_NOISE_TABLE = P_INV_H + 8
 NOISE_TABLE_BITS = 12
 NOISE_TABLE_SIZE = 1 << NOISE_TABLE_BITS
@@ -58,6 +60,7 @@ P_SIZE = P_NOISE_TABLE + NOISE_TABLE_SIZE
 (S_AO_ACTIVE_V, S_AO_PENDING_V, S_AMP_V, S_HYST_IN_V, S_BW_H, S_YH_NM, S_X_NM, S_XDOT_NM_S,
  S_PS_NM, S_AI_V, S_T_S, S_RNG) = range(12)
 S_FIFO_POS = 12
+S_X2_NM, S_X2DOT_NM_S = 13, 14    # the second mode's state
 S_PLAY = 16
 S_CREEP = S_PLAY + MAX_PLAY
 S_FIFO = S_CREEP + MAX_CREEP      # the AO path's extra delay
@@ -67,6 +70,25 @@ S_SIZE = S_FIFO + MAX_DELAY
 def quantise_lsb(range_min_v, range_max_v, bits):
     """LSB of a ``bits``-bit converter over ``[range_min_v, range_max_v]``, in V."""
     return (range_max_v - range_min_v) / (2**bits)
+
+
+def lag_decay(bandwidth_hz, h):
+    """A first-order lag's decay per step ``h`` (s), ``exp(-2π f h)``; ``None`` (no lag): 0, the output follows."""
+    return 0.0 if bandwidth_hz is None else float(np.exp(-2 * np.pi * bandwidth_hz * h))
+
+
+def mode_step(resonance_hz, damping_ratio, h):
+    """One step ``h`` (s) of a mode of unit static gain, ``[x, ẋ] ← Φ [x, ẋ] + Γ f`` (ZOH on ``f``).
+
+    ``resonance_hz`` None (no mode): ``Φ = 0``, ``Γ = [1, 0]``: ``x`` follows ``f``.
+    """
+    if resonance_hz is None:
+        return np.zeros((2, 2)), np.array([1.0, 0.0])
+    wn = 2 * np.pi * resonance_hz
+    A = np.array([[0.0, 1.0], [-wn**2, -2 * damping_ratio * wn]])
+    B = np.array([[0.0], [wn**2]])
+    M = linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * h)
+    return M[:2, :2], M[:2, 2]
 
 
 @dataclass(frozen=True)
@@ -115,7 +137,7 @@ def build(cfg, daq, period_s):
     a = cfg.amplifier
     p[P_AMP_GAIN] = a.gain
     p[P_AMP_MIN_V], p[P_AMP_MAX_V] = a.output_min_v, a.output_max_v
-    p[P_AMP_DECAY] = np.exp(-2 * np.pi * a.bandwidth_hz * h)
+    p[P_AMP_DECAY] = lag_decay(a.bandwidth_hz, h)
     pz = cfg.piezo
     p[P_NM_PER_V] = pz.nm_per_v
     hy = pz.hysteresis
@@ -136,17 +158,20 @@ def build(cfg, daq, period_s):
         p[P_CREEP_G:P_CREEP_G + len(taus)] = cr.gamma
         p[P_CREEP_DECAY:P_CREEP_DECAY + len(taus)] = np.exp(-h / taus)
     m = cfg.mechanics
-    wn = 2 * np.pi * m.resonance_hz
-    zeta = m.damping_ratio
-    A = np.array([[0.0, 1.0], [-wn**2, -2 * zeta * wn]])
-    B = np.array([[0.0], [wn**2]])
-    M = linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * h)
-    p[P_PHI00], p[P_PHI01], p[P_PHI10], p[P_PHI11] = M[0, 0], M[0, 1], M[1, 0], M[1, 1]
-    p[P_GAM0], p[P_GAM1] = M[0, 2], M[1, 2]
-    p[P_OMEGA_N], p[P_ZETA] = wn, zeta
+    (phi, gam), modes2 = mode_step(m.resonance_hz, m.damping_ratio, h), m.second_resonance_hz is not None
+    g2 = m.second_gain_fraction if modes2 else 0.0
+    p[P_PHI00], p[P_PHI01], p[P_PHI10], p[P_PHI11] = phi[0, 0], phi[0, 1], phi[1, 0], phi[1, 1]
+    p[P_GAM0], p[P_GAM1] = (1.0 - g2) * gam[0], (1.0 - g2) * gam[1]
+    if modes2:
+        phi2, gam2 = mode_step(m.second_resonance_hz, m.second_damping_ratio, h)
+        p[P_MODE2] = 1.0
+        p[P_PHI2_00], p[P_PHI2_01], p[P_PHI2_10], p[P_PHI2_11] = phi2[0, 0], phi2[0, 1], phi2[1, 0], phi2[1, 1]
+        p[P_GAM2_0], p[P_GAM2_1] = g2 * gam2[0], g2 * gam2[1]
+    p[P_OMEGA_N] = 0.0 if m.resonance_hz is None else 2 * np.pi * m.resonance_hz
+    p[P_ZETA] = m.damping_ratio
     s = cfg.sensor
-    p[P_OMEGA_S] = 2 * np.pi * s.bandwidth_hz
-    p[P_SENS_DECAY] = np.exp(-2 * np.pi * s.bandwidth_hz * h)
+    p[P_OMEGA_S] = 0.0 if s.bandwidth_hz is None else 2 * np.pi * s.bandwidth_hz
+    p[P_SENS_DECAY] = lag_decay(s.bandwidth_hz, h)
     p[P_SENS_NM_PER_V] = s.nm_per_v
     p[P_SENS_OFFSET_V] = s.offset_v
     p[P_NOISE_NM] = s.noise_nm_rms
@@ -237,7 +262,14 @@ def stage_advance(p, s):
         xd = s[S_XDOT_NM_S]
         s[S_X_NM] = p[P_PHI00] * x + p[P_PHI01] * xd + p[P_GAM0] * yh_nm
         s[S_XDOT_NM_S] = p[P_PHI10] * x + p[P_PHI11] * xd + p[P_GAM1] * yh_nm
-        s[S_PS_NM] = sd * s[S_PS_NM] + (1.0 - sd) * s[S_X_NM]
+        pos = s[S_X_NM]
+        if p[P_MODE2] != 0.0:
+            x = s[S_X2_NM]
+            xd = s[S_X2DOT_NM_S]
+            s[S_X2_NM] = p[P_PHI2_00] * x + p[P_PHI2_01] * xd + p[P_GAM2_0] * yh_nm
+            s[S_X2DOT_NM_S] = p[P_PHI2_10] * x + p[P_PHI2_11] * xd + p[P_GAM2_1] * yh_nm
+            pos += s[S_X2_NM]
+        s[S_PS_NM] = sd * s[S_PS_NM] + (1.0 - sd) * pos
     s[S_T_S] += p[P_T_S]
 
 
