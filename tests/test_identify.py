@@ -22,7 +22,7 @@ from piezo_rt.errors import ConfigError, SafetyTrip
 from piezo_rt.plant import model as pm
 from piezo_rt.tools import identify as I
 from piezo_rt.tools import identify_excitation as ex
-from piezo_rt.tools import identify_response as fr
+from piezo_rt.tools import identify_linear as lf
 from piezo_rt.tools import identify_run as ir
 from piezo_rt.tools import identify_yaml as iy
 
@@ -91,9 +91,11 @@ def test_resonance_and_static_gain_across_the_box(sim_cfg, stage):
     # the model that fits the triangles better is the stage's own
     assert res["hysteresis_model"] == stage[5]
     assert res["fit_error_db"] < 0.5 and res["phase_error_deg"] < 4.0
-    assert res["coherence_min"] >= fr.COHERENCE_MIN and res["lines_used"] >= 40
-    assert 0 <= res["extra_delay_samples"] <= fr.MAX_DELAY
-    assert res["amplifier_bandwidth_hz"] <= res["sensor_bandwidth_hz"]
+    assert res["coherence_min"] >= lf.COHERENCE_MIN and res["lines_used"] >= 40
+    assert 0 <= res["extra_delay_samples"] <= lf.MAX_DELAY
+    assert res["structure"]["modes"] == 1
+    lags = [b for b in (res["amplifier_bandwidth_hz"], res["sensor_bandwidth_hz"]) if b is not None]
+    assert lags == sorted(lags)
 
 
 def test_default_stage(sim_cfg, default_run):
@@ -104,13 +106,79 @@ def test_default_stage(sim_cfg, default_run):
     assert res["damping_ratio"] == pytest.approx(st.mechanics.damping_ratio, rel=0.2)
     assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(sim_cfg), rel=0.02)
     assert res["extra_delay_samples"] == st.extra_delay_samples
-    assert res["creep_gamma"] == pytest.approx(st.piezo.creep.gamma, rel=0.05)
+    # the creep model fitted on the hold leaves the noise: 0.1-100 s lags, measured over a 2 s hold
     assert res["noise_nm_rms"] == pytest.approx(st.sensor.noise_nm_rms, rel=0.1)
+    assert 1 <= res["structure"]["creep_lags"] <= 2 and res["creep_gamma"] > 0
+    # one mode, found on held-out lines, with its uncertainty
+    assert res["structure"]["modes"] == 1 and res["second_resonance_hz"] is None
+    assert abs(res["resonance_hz"] - 700.0) <= 3 * res["sigma"]["resonance_hz"] + 1e-9
+    # what was not measured is listed with its reason; everything else was measured, with a σ
+    assert {"amplifier.gain", "substeps", "seed", "sensor.nm_per_v"} <= set(res["from_prior"])
+    assert "piezo.creep.time_constants_s" in res["measured"] and "piezo.creep.time_constants_s" not in res["from_prior"]
+    for key, m in res["measured"].items():
+        assert key not in res["from_prior"]
+        if isinstance(m["value"], float):
+            assert m["sigma"] is not None and m["sigma"] >= 0.0, key
     assert res["hysteresis_model"] == "prandtl_ishlinskii"
     # the minor loop: sized by the small-signal gain, its width as the fitted model predicts it
     assert res["minor_span_nm"] == pytest.approx(sim_cfg.identify.minor_span_nm, rel=0.15)
     assert res["hysteresis_percent"] == pytest.approx(res["hysteresis_percent_model"], abs=0.5)
     assert 0.0 < res["hysteresis_percent"] < 20.0
+
+
+def _within(res, key, truth, n=3.0):
+    m = res["measured"][key]
+    assert abs(m["value"] - truth) <= n * m["sigma"], f"{key}: {m['value']} ± {m['sigma']} against {truth}"
+
+
+@pytest.fixture(scope="module")
+def first_order_stage(sim_cfg):
+    """A plain first-order 2 kHz stage: no resonance, one lag."""
+    return C.replace(sim_cfg, **{"stage.mechanics.resonance_hz": None, "stage.amplifier.bandwidth_hz": 2000.0,
+                                 "stage.sensor.bandwidth_hz": None})
+
+
+def test_first_order_stage_has_no_mode(first_order_stage, tmp_path):
+    truth = first_order_stage
+    res = I.identify(truth)
+    _assert_safe(res, truth)
+    assert res["structure"]["modes"] == 0 and res["resonance_hz"] is None
+    assert res["measured"]["mechanics.resonance_hz"] == {"value": None, "sigma": None}
+    assert "mechanics.damping_ratio" in res["from_prior"]             # unused: no mode
+    assert res["structure"]["lags"] == 1 and res["sensor_bandwidth_hz"] is None
+    # the Prandtl-Ishlinskii stage's best linear approximation lags more than its linear part (docs/identify.md)
+    assert res["amplifier_bandwidth_hz"] == pytest.approx(2000.0, rel=0.15)
+    assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(truth), rel=0.01)
+    # MODEL.yaml says so in the schema a tuner reads: resonance_hz null
+    frag = yaml.safe_load(iy.model_yaml(res))
+    assert frag["stage"]["mechanics"]["resonance_hz"] is None
+    assert C.from_dict({**frag, "daq": {"backend": "sim"}}).stage.mechanics.resonance_hz is None
+
+
+def test_two_mode_bouc_wen_stage_with_one_creep_lag(sim_cfg):
+    """A second mode at 3 x the first with 4 % of the gain, Bouc-Wen hysteresis, creep of one 0.3 s lag: two
+    modes chosen, the modes, the Bouc-Wen parameters and the creep within 3 σ."""
+    truth = C.replace(sim_cfg, **{"stage.mechanics.second_resonance_hz": 2100.0,
+                                  "stage.mechanics.second_damping_ratio": 0.02,
+                                  "stage.mechanics.second_gain_fraction": 0.04,
+                                  "stage.piezo.hysteresis.model": "bouc_wen",
+                                  "stage.piezo.creep.time_constants_s": [0.3], "stage.piezo.creep.gamma": 0.03})
+    res = I.identify(truth)
+    _assert_safe(res, truth)
+    assert res["structure"]["modes"] == 2
+    m = truth.stage.mechanics
+    _within(res, "mechanics.resonance_hz", m.resonance_hz)
+    _within(res, "mechanics.second_resonance_hz", m.second_resonance_hz)
+    _within(res, "mechanics.second_gain_fraction", m.second_gain_fraction)
+    assert res["hysteresis_model"] == "bouc_wen"
+    h = truth.stage.piezo.hysteresis
+    _within(res, "piezo.hysteresis.bw_a", h.bw_a / h.bw_dp)          # written with d_p = 1
+    assert res["stage"]["piezo"]["hysteresis"]["bw_dp"] == 1.0
+    assert res["structure"]["creep_lags"] == 1
+    _within(res, "piezo.creep.gamma", 0.03)
+    m = res["measured"]["piezo.creep.time_constants_s"]
+    assert abs(m["value"][0] - 0.3) <= 3 * m["sigma"][0]
+    _within(res, "static_gain_nm_per_v", pm.static_gain_nm_per_v(truth))
 
 
 def test_extra_delay_is_found(sim_cfg):

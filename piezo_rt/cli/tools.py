@@ -249,9 +249,10 @@ def _print_identify(res):
     ex = res["excitation"]
     print(f"identified on the {res['backend']} backend: {ex['lines']} lines {ex['f_min_hz']:g}-{ex['f_max_hz']:g} Hz, "
           f"{ex['amplitude_v_rms']:g} V rms around {ex['operating_point_v']:g} V, {ex['duration_s']:.2f} s; trip: none")
-    print(f"  resonance {res['resonance_hz']:.2f} Hz, damping {res['damping_ratio']:.4g}, amplifier "
-          f"{res['amplifier_bandwidth_hz']:.0f} Hz, sensor {res['sensor_bandwidth_hz']:.0f} Hz (interchangeable), "
-          f"extra delay {res['extra_delay_samples']} samples")
+    from ..tools import identify_yaml as iy
+    lags = [f"{b:.0f} Hz" for b in (res["amplifier_bandwidth_hz"], res["sensor_bandwidth_hz"]) if b is not None]
+    print(f"  {iy.modes_text(res)}; lags {', '.join(lags) or 'none'} (interchangeable), extra delay "
+          f"{res['extra_delay_samples']} samples (structure chosen on held-out lines)")
     print(f"  static gain {res['dc_gain_nm_per_v']:.6g} nm/V, small-signal {res['small_signal_gain_nm_per_v']:.6g} "
           f"nm/V; fit {res['fit_error_db']:.3f} dB, {res['phase_error_deg']:.2f} deg rms over {res['lines_used']} "
           f"lines (coherence >= 0.9, min {res['coherence_min']:.3f})")

@@ -9,6 +9,7 @@ from scipy import optimize
 from ..hysteresis import play
 from ..jit import kernel
 from . import identify_creep as cr
+from . import identify_stats as st
 
 PLAY_OPERATORS = 16             #: thresholds of the Prandtl-Ishlinskii grid (plus the linear operator)
 FIT_EVERY = 4                   #: the hysteresis fits' residuals on every 4th sample (the triangles are slow)
@@ -57,49 +58,61 @@ def _wrms(weights, r):
     return float(np.sqrt(np.sum(weights * r * r) / np.sum(weights)))
 
 
-def fit_prandtl_ishlinskii(cfg, v, y_nm, weights, gamma, thresholds, every=FIT_EVERY):
+def fit_prandtl_ishlinskii(cfg, v, y_nm, weights, creep, thresholds, every=FIT_EVERY):
     """Prandtl-Ishlinskii weights by non-negative least squares: ``y = Σ θ_i (1 + γ S)[play_{r_i}(v)]``
-    (``r_0 = 0``: the linear operator; ``S`` the creep lags), on every ``every``-th sample.
+    (``r_0 = 0``: the linear operator; ``S`` the creep lags of ``creep``), on every ``every``-th sample.
+    1-σ of ``Σ θ`` and of the linear weight from the residuals (``s² (AᵀA)⁻¹`` on the operators kept, x the
+    residual's correlation time: :func:`~piezo_rt.tools.identify_stats.covariance`).
 
     Returns
     -------
     dict
         ``nm_per_v`` (``Σ θ``: the slope with every operator moving, nm per piezo V), ``linear_weight`` and
         ``weights`` (``θ / Σ θ``), ``thresholds_v``, ``fit_nm`` (the model's output), ``residual_rms_nm``
-        (weighted as the fit).
+        (weighted as the fit), ``sigma``.
     """
     r = np.concatenate([[0.0], thresholds])
     P = np.zeros((len(v), len(r)))
     _plays(np.ascontiguousarray(v), r, P)
-    Q = np.column_stack([cr.with_creep(cfg, gamma, P[:, j]) for j in range(len(r))])
+    Q = np.column_stack([cr.with_creep(creep, cfg.period_s, P[:, j]) for j in range(len(r))])
     sw = np.sqrt(weights[::every])
     scale = np.max(np.abs(Q), axis=0) + 1e-300
-    theta, _ = optimize.nnls((Q[::every] / scale) * sw[:, None], y_nm[::every] * sw, maxiter=50 * len(r))
+    A = (Q[::every] / scale) * sw[:, None]
+    theta, _ = optimize.nnls(A, y_nm[::every] * sw, maxiter=50 * len(r))
     theta = theta / scale
     fit = np.sum(Q * theta, axis=1)
     total = float(np.sum(theta))
     keep = theta[1:] > 1e-9 * total
+    active = np.concatenate([[True], keep])
+    cov = st.covariance((Q[::every] * sw[:, None])[:, active], (y_nm[::every] - fit[::every]) * sw)
+    ones = np.ones(int(np.count_nonzero(active)))
+    g = -theta[0] / total ** 2 * ones                    # d(θ_0 / Σθ)/dθ
+    g[0] += 1.0 / total
+    sigma = {"nm_per_v": float(np.sqrt(max(ones @ cov @ ones, 0.0))),
+             "linear_weight": float(np.sqrt(max(g @ cov @ g, 0.0)))}
     return {"model": "prandtl_ishlinskii", "nm_per_v": total, "linear_weight": float(theta[0] / total),
             "thresholds_v": [float(x) for x in thresholds[keep]],
             "weights": [float(x) for x in theta[1:][keep] / total], "fit_nm": fit,
-            "residual_rms_nm": _wrms(weights, y_nm - fit)}
+            "residual_rms_nm": _wrms(weights, y_nm - fit), "sigma": sigma}
 
 
-def fit_bouc_wen(cfg, v, y_nm, weights, gamma, every=FIT_EVERY):
-    """Bouc-Wen (n = 1) with ``d_p`` fixed at the config's: ``y = c (1 + γ S)[v - h/d_p]``. The output depends
-    on A only through ``A/d_p`` (h scales with A), so ``c`` (nm per piezo V), ``A/d_p``, B and Γ are fitted:
-    ``c`` by linear least squares inside, the others by bounded nonlinear least squares from the best two
-    points of a grid (the model runs on every sample, the residual on every ``every``-th).
+def fit_bouc_wen(cfg, v, y_nm, weights, creep, every=FIT_EVERY):
+    """Bouc-Wen (n = 1): ``y = c (1 + γ S)[v - h/d_p]``. The output depends on A and d_p only through
+    ``A/d_p`` (h scales with A), so the model is written with ``d_p = 1`` and ``A = A/d_p``: every parameter of
+    it is measured. ``c`` (nm per piezo V) by linear least squares inside, ``A/d_p``, B and Γ by bounded
+    nonlinear least squares from the best two points of a grid (the model runs on every sample, the residual on
+    every ``every``-th); 1-σ from the Jacobian and the residuals.
 
     Returns
     -------
     dict
-        ``nm_per_v`` (c), ``bw_a`` (``A/d_p x d_p``), ``bw_b``, ``bw_gamma``, ``bw_dp``, ``fit_nm``,
-        ``residual_rms_nm``.
+        ``nm_per_v`` (c), ``bw_a`` (``A/d_p``), ``bw_b``, ``bw_gamma``, ``bw_dp`` (1), ``fit_nm``,
+        ``residual_rms_nm``, ``sigma``.
     """
     v = np.ascontiguousarray(v, dtype=float)
-    taus = np.asarray(cfg.stage.piezo.creep.time_constants_s, dtype=float)
-    decays = np.exp(-cfg.period_s / taus)
+    gamma = creep["gamma"]
+    taus = np.asarray(creep["time_constants_s"], dtype=float)
+    decays = np.exp(-cfg.period_s / taus) if gamma > 0 else np.zeros(0)
     w = weights[::every]
     yd = y_nm[::every]
     x = np.zeros(len(v))
@@ -132,9 +145,13 @@ def fit_bouc_wen(cfg, v, y_nm, weights, gamma, every=FIT_EVERY):
     s = shape(best.x).copy()
     c = float(np.sum(weights * s * y_nm) / np.sum(weights * s * s))
     fit = c * s
-    dp = cfg.stage.piezo.hysteresis.bw_dp
-    return {"model": "bouc_wen", "nm_per_v": c, "bw_a": float(a * dp), "bw_b": float(b), "bw_gamma": float(g),
-            "bw_dp": float(dp), "fit_nm": fit, "residual_rms_nm": _wrms(weights, y_nm - fit)}
+    # 1-σ of (c, A/d_p, B, Γ): the Jacobian of the weighted residual in all four, s² from the residual
+    sd = s[::every]
+    J = np.column_stack([np.sqrt(w) * sd, best.jac])
+    var = np.diag(st.covariance(J, best.fun))
+    sig = dict(zip(("nm_per_v", "bw_a", "bw_b", "bw_gamma"), map(float, np.sqrt(np.maximum(var, 0.0)))))
+    return {"model": "bouc_wen", "nm_per_v": c, "bw_a": float(a), "bw_b": float(b), "bw_gamma": float(g),
+            "bw_dp": 1.0, "fit_nm": fit, "residual_rms_nm": _wrms(weights, y_nm - fit), "sigma": sig}
 
 
 def loop_branches(u_v, y_nm, first, n, bins=200):

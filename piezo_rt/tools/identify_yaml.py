@@ -9,31 +9,76 @@ import typing
 import numpy as np
 
 from .. import config as C
-from .identify_response import COHERENCE_MIN
+from .identify_linear import COHERENCE_MIN
 
 
-#: where each value of the written ``stage:`` comes from (dotted keys under ``stage``)
-PROVENANCE = {
-    "substeps": "the config's (simulator detail)", "seed": "the config's (simulator detail)",
-    "extra_delay_samples": "fitted (0..3)",
-    "amplifier.gain": "the config's (E-503 datasheet; not identifiable apart from piezo.nm_per_v)",
-    "amplifier.output_min_v": "the config's (datasheet)", "amplifier.output_max_v": "the config's (datasheet)",
-    "amplifier.bandwidth_hz": "fitted: the lower of the two lags (interchangeable with the sensor's)",
-    "piezo.nm_per_v": "fitted: the slope with every operator moving",
+#: what the excitation cannot measure, kept from the config's ``stage:`` (or assumed), and why (dotted keys
+#: under ``stage``): the one list MODEL.yaml's comments and the JSON's ``from_prior`` print
+FROM_PRIOR = {
+    "substeps": "simulator detail (integration steps), not a property of the stage",
+    "seed": "simulator detail (noise seed), not a property of the stage",
+    "amplifier.gain": "not separable from piezo.nm_per_v: only their product is measured; it is folded into "
+                      "piezo.nm_per_v (measured / this gain), the gain only sets the piezo-volt scale",
+    "amplifier.output_min_v": "the amplifier's clamp (datasheet): the excitation stays inside it",
+    "amplifier.output_max_v": "the amplifier's clamp (datasheet): the excitation stays inside it",
+    "piezo.hysteresis.rate_s_per_v": "assumed 0: the triangles run at one rate",
+    "sensor.nm_per_v": "the config's sensor: calibration (identification sees calibrated nm; a calibration error "
+                       "ends up in piezo.nm_per_v)",
+    "sensor.offset_v": "the config's sensor: calibration",
+}
+
+#: how each measured value of the written ``stage:`` was found
+MEASURED = {
+    "extra_delay_samples": "chosen on held-out lines (0..3)",
+    "amplifier.bandwidth_hz": "fitted: the lower lag (interchangeable with the sensor's); null: the structure "
+                              "chosen has no lag",
+    "piezo.nm_per_v": "fitted on the triangles: the slope with every operator moving / amplifier.gain",
     "piezo.hysteresis.model": "the better of the two fits",
-    "piezo.hysteresis.rate_s_per_v": "not identified (one triangle rate)",
-    "piezo.creep.gamma": "fitted on the hold", "piezo.creep.time_constants_s": "the config's",
-    "mechanics.resonance_hz": "fitted", "mechanics.damping_ratio": "fitted",
-    "sensor.nm_per_v": "the config's sensor: calibration (identification sees calibrated nm)",
-    "sensor.offset_v": "from the config's sensor: calibration",
-    "sensor.bandwidth_hz": "fitted: the higher of the two lags",
+    "piezo.creep.gamma": "fitted on the hold", "piezo.creep.time_constants_s": "fitted on the hold (lags chosen "
+                                                                              "on its last 40 %)",
+    "mechanics.resonance_hz": "fitted; null: no mode below the Nyquist frequency (no notch)",
+    "mechanics.damping_ratio": "fitted",
+    "mechanics.second_resonance_hz": "fitted; null: no second mode (chosen on held-out lines)",
+    "mechanics.second_damping_ratio": "fitted", "mechanics.second_gain_fraction": "fitted",
+    "sensor.bandwidth_hz": "fitted: the higher lag; null: the structure chosen has fewer lags",
     "sensor.noise_nm_rms": "fitted: the hold's residual without the AI quantisation",
 }
 
 
+def from_prior(stage):
+    """``{dotted key: reason}`` of the written ``stage:``'s values that were not measured: :data:`FROM_PRIOR`,
+    and the parameters the chosen structure has no use for (kept from the config, unused)."""
+    out = dict(FROM_PRIOR)
+    m, h = stage["mechanics"], stage["piezo"]["hysteresis"]
+    if m["resonance_hz"] is None:
+        out["mechanics.damping_ratio"] = "unused: no mode (the config's value)"
+    if m["second_resonance_hz"] is None:
+        out["mechanics.second_damping_ratio"] = "unused: no second mode (the config's value)"
+    unused = ("bw_a", "bw_b", "bw_gamma", "bw_dp") if h["model"] == "prandtl_ishlinskii" else \
+        ("linear_weight", "thresholds_v", "weights")
+    for k in unused:
+        out[f"piezo.hysteresis.{k}"] = f"unused: the model is {h['model']} (the config's value)"
+    return out
+
+
+def _provenance(stage):
+    out = dict(MEASURED)
+    model = stage["piezo"]["hysteresis"]["model"]
+    for k in (("linear_weight", "thresholds_v", "weights") if model == "prandtl_ishlinskii" else
+              ("bw_a", "bw_b", "bw_gamma")):
+        out[f"piezo.hysteresis.{k}"] = "fitted on the triangles" + (" (NNLS, thresholds on a grid)"
+                                                                    if model == "prandtl_ishlinskii" else "")
+    if model == "bouc_wen":
+        out["piezo.hysteresis.bw_dp"] = "1: only A/d_p is identifiable, written as A with d_p = 1"
+    out.update({k: "from the config: " + v for k, v in from_prior(stage).items()})
+    return out
+
+
 def yaml_number(x):
     """A number as YAML that every loader reads back exactly: ints as ints, floats by ``repr`` with a
-    decimal point (``1e-05`` → ``1.0e-05``, which YAML 1.1 would otherwise read as a string)."""
+    decimal point (``1e-05`` → ``1.0e-05``, which YAML 1.1 would otherwise read as a string); None as null."""
+    if x is None:
+        return "null"
     if isinstance(x, (bool, np.bool_)):
         return "true" if x else "false"
     if isinstance(x, (int, np.integer)):
@@ -95,21 +140,16 @@ def _emit(lines, data, cls, prefix, indent, provenance):
             lines.append(f"{line:<40} # {comment}" if comment else line)
 
 
-def _provenance(stage):
-    out = dict(PROVENANCE)
-    model = stage["piezo"]["hysteresis"]["model"]
-    fitted = ("linear_weight", "thresholds_v", "weights") if model == "prandtl_ishlinskii" else \
-        ("bw_a", "bw_b", "bw_gamma")
-    unused = ("bw_a", "bw_b", "bw_gamma", "bw_dp") if model == "prandtl_ishlinskii" else \
-        ("linear_weight", "thresholds_v", "weights")
-    for k in unused:
-        out[f"piezo.hysteresis.{k}"] = f"the config's (unused: the model is {model})"
-    for k in fitted:
-        out[f"piezo.hysteresis.{k}"] = "fitted on the triangles" + (" (NNLS, thresholds on a grid)"
-                                                                    if model == "prandtl_ishlinskii" else "")
-    if model == "bouc_wen":
-        out["piezo.hysteresis.bw_dp"] = "the config's (fixed: only A/d_p is identifiable)"
-    return out
+def modes_text(res):
+    if res["resonance_hz"] is None:
+        return "no resonance below the Nyquist frequency"
+    sig = res.get("sigma", {}).get("resonance_hz")
+    text = f"resonance {res['resonance_hz']:.6g} Hz" + (f" ± {sig:.2g}" if sig is not None else "") + \
+        f", damping {res['damping_ratio']:.4g}"
+    if res.get("second_resonance_hz") is not None:
+        text += (f", second mode {res['second_resonance_hz']:.6g} Hz, damping {res['second_damping_ratio']:.4g}, "
+                 f"share {res['second_gain_fraction']:.4g}")
+    return text
 
 
 def model_yaml(res, config_path=None):
@@ -133,8 +173,10 @@ def model_yaml(res, config_path=None):
         f"large {ex['large_loop_v'][0]:g}-{ex['large_loop_v'][1]:.4g} V; {ex['duration_s']:.2f} s in all",
         f"#   trip: none; slew-limited samples: {slew}; largest step {ex['max_step_v']:.4g} V "
         f"(limit {ex['slew_step_limit_v']:.4g} V); rms above 1 kHz {uhf:.4g} V (trip {ex['hf_rms_limit_v']:g} V)",
-        f"# fit: resonance {res['resonance_hz']:.6g} Hz, damping {res['damping_ratio']:.4g}, static gain "
-        f"{res['dc_gain_nm_per_v']:.6g} nm/V (sensor nm per AO V),",
+        f"# structure (chosen on held-out lines: {res['structure']['rule']}): {res['structure']['modes']} mode(s), "
+        f"{res['structure']['lags']} lag(s), {res['structure']['extra_delay_samples']} extra delay sample(s); "
+        f"creep {res['structure']['creep_lags']} lag(s)",
+        f"# fit: {modes_text(res)}, static gain {res['dc_gain_nm_per_v']:.6g} nm/V (sensor nm per AO V),",
         f"#   small-signal gain {res['small_signal_gain_nm_per_v']:.6g} nm/V; {res['fit_error_db']:.3g} dB and "
         f"{res['phase_error_deg']:.3g} deg rms over {res['lines_used']} lines with coherence >= {COHERENCE_MIN:g} "
         f"(min {res['coherence_min']:.3f});",
@@ -146,6 +188,8 @@ def model_yaml(res, config_path=None):
         "amplifier's.",
         f"# feedforward: controller.feedforward.gain_nm_per_v: {yaml_number(res['dc_gain_nm_per_v'])}",
     ]
+    head += ["# from the config's stage:, not measured (key: reason):"]
+    head += [f"#   {k}: {v}" for k, v in res["from_prior"].items()]
     lines = head + ["", "stage:"]
     _emit(lines, res["stage"], C.StageConfig, (), 2, _provenance(res["stage"]))
     lines += ["", "identified:                             # what was measured (the controller ignores it)"]

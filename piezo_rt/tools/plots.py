@@ -31,6 +31,7 @@ from .. import metrics
 from ..control.layout import LAW_LABELS
 from ..runtime.offline import Simulation
 from . import experiments as E
+from . import identify_yaml as iy
 
 MAX_POINTS = 20000          # per plotted line
 TRUTH_CLIP = 4.0            # y axis at most this × the truth's peak (an estimate beyond it is noted)
@@ -249,8 +250,8 @@ def plot_identification(res, out_dir):
     fig = _figure(figsize=(9, 9), layout="constrained")
     ax_m, ax_p, ax_c = fig.subplots(3, 1, sharex=True)
     fig.suptitle(f"identify: {res['backend']} backend, {len(f)} lines, {res['excitation']['amplitude_v_rms']:g} V rms "
-                 f"around {res['excitation']['operating_point_v']:g} V\nfit: {res['resonance_hz']:.1f} Hz, "
-                 f"ζ = {res['damping_ratio']:.3g}, small-signal gain {res['small_signal_gain_nm_per_v']:.4g} nm/V, "
+                 f"around {res['excitation']['operating_point_v']:g} V\nfit: {iy.modes_text(res)}, "
+                 f"small-signal gain {res['small_signal_gain_nm_per_v']:.4g} nm/V, "
                  f"{res['fit_error_db']:.2f} dB / {res['phase_error_deg']:.2f}° rms over {res['lines_used']} lines")
     ax_m.loglog(fd, np.abs(Hd), color="k", lw=1.2, label="model (plant.model.linear_model)")
     ax_m.loglog(f[used], np.abs(H[used]), "o", ms=3.5, color="tab:blue", label="measured, coherence ≥ 0.9")
