@@ -77,8 +77,7 @@ def default_config():
 
 def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False, choices=None, required=False,
        nullable=False):
-    """A config field with its unit, documentation and allowed range; ``required``: a file must state it;
-    ``nullable``: ``null`` is allowed too (the thing is absent: no resonance, no lag)."""
+    """A config field with its unit, documentation and allowed range; ``required``: a file must state it."""
     meta = dict(unit=unit, doc=doc, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, choices=choices,
                 required=required, nullable=nullable)
     if isinstance(default, (list, tuple)):
@@ -89,6 +88,7 @@ def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False,
 
 
 # ------------------------------------------------------------------ sections
+_HZ_OR_NULL = dict(lo=0.0, lo_open=True, hi=1e6, nullable=True)     #: a frequency, or null: the thing is absent
 @dataclass(frozen=True)
 class DaqConfig:
     """The NI 6346 (or the simulated backend)."""
@@ -251,8 +251,7 @@ class AmplifierConfig:
     gain: float = _f(10.0, "V/V", "voltage gain (PI: 10)", lo=0.0, lo_open=True, hi=1000.0)
     output_min_v: float = _f(-20.0, "V", "output clamp low (PI: -20 V)", lo=-1000.0, hi=1000.0)
     output_max_v: float = _f(120.0, "V", "output clamp high (PI: 120 V)", lo=-1000.0, hi=1000.0)
-    bandwidth_hz: typing.Optional[float] = _f(3000.0, "Hz", "small-signal bandwidth into the piezo (assumed); "
-                                              "null: no lag", lo=0.0, lo_open=True, hi=1e6, nullable=True)
+    bandwidth_hz: typing.Optional[float] = _f(3000.0, "Hz", "into the piezo (assumed); null: no lag", **_HZ_OR_NULL)
 
 
 @dataclass(frozen=True)
@@ -288,19 +287,12 @@ class PiezoConfig:
 
 @dataclass(frozen=True)
 class MechanicsConfig:
-    """The flexure: up to two lightly damped modes in parallel, ``(1 - g) M_1 + g M_2`` (``M_i`` of unit static
-    gain, ``g`` = ``second_gain_fraction``); a second mode above the first with ``0 < g < 1`` makes an
-    anti-resonance between them."""
-
     resonance_hz: typing.Optional[float] = _f(700.0, "Hz", "first resonance (assumed, NOTES §3: 0.5-1 kHz); "
-                                              "null: none (the mechanics is a unit gain: no notch)",
-                                              lo=0.0, lo_open=True, hi=1e6, nullable=True)
+                                              "null: none (a unit gain: no notch)", **_HZ_OR_NULL)
     damping_ratio: float = _f(0.05, "", "damping ratio of the flexure (assumed)", lo=0.0, lo_open=True, hi=10.0)
-    second_resonance_hz: typing.Optional[float] = _f(None, "Hz", "second mode; null: none",
-                                                     lo=0.0, lo_open=True, hi=1e6, nullable=True)
+    second_resonance_hz: typing.Optional[float] = _f(None, "Hz", "second mode; null: none", **_HZ_OR_NULL)
     second_damping_ratio: float = _f(0.05, "", "damping ratio of the second mode", lo=0.0, lo_open=True, hi=10.0)
-    second_gain_fraction: float = _f(0.0, "", "the second mode's share g of the static gain", lo=-1.0, hi=1.0,
-                                     hi_open=True)
+    second_gain_fraction: float = _f(0.0, "", "its share g: (1 - g) M_1 + g M_2", lo=-1.0, hi=1.0, hi_open=True)
 
 
 @dataclass(frozen=True)
@@ -310,8 +302,7 @@ class StageSensorConfig:
     nm_per_v: float = _f(10000.0, "nm/V", "E-509 output scale (assumed: 0-10 V over 100 µm)",
                          lo=0.0, lo_open=True, hi=1e7)
     offset_v: float = _f(0.0, "V", "output at 0 nm", lo=-10.0, hi=10.0)
-    bandwidth_hz: typing.Optional[float] = _f(5000.0, "Hz", "sensor bandwidth (assumed); null: no lag",
-                                              lo=0.0, lo_open=True, hi=1e6, nullable=True)
+    bandwidth_hz: typing.Optional[float] = _f(5000.0, "Hz", "sensor bandwidth (assumed); null: no lag", **_HZ_OR_NULL)
     noise_nm_rms: float = _f(2.0, "nm", "white noise at the sample rate (issue: >= 2 nm)", lo=0.0, hi=1e5)
 
 
@@ -572,10 +563,9 @@ def _cross_checks(cfg):
     if s.sensor_min_v >= s.sensor_max_v:
         raise ConfigError(f"safety.sensor_min_v: {s.sensor_min_v} is not allowed: "
                           f"must be < safety.sensor_max_v ({s.sensor_max_v})")
-    m = cfg.stage.mechanics
-    if m.second_resonance_hz is not None and m.resonance_hz is None:
-        raise ConfigError(f"stage.mechanics.second_resonance_hz: {m.second_resonance_hz} is not allowed: "
-                          "stage.mechanics.resonance_hz is null (a second mode needs a first)")
+    if cfg.stage.mechanics.second_resonance_hz is not None and cfg.stage.mechanics.resonance_hz is None:
+        raise ConfigError(f"stage.mechanics.second_resonance_hz: {cfg.stage.mechanics.second_resonance_hz} is not "
+                          "allowed: stage.mechanics.resonance_hz is null (a second mode needs a first)")
     if len(c.lambdas) != c.r - 1:
         raise ConfigError(f"controller.lambdas: {_short(list(c.lambdas))} is not allowed: must have "
                           f"r - 1 = {c.r - 1} entries (λ_(r-2) ... λ_0)")

@@ -105,8 +105,8 @@ def _surrogate(f_hz, x, structure, period_s):
     model; corrected to :func:`~piezo_rt.plant.model.linear_model` by its ratio at the start)."""
     p = unpack(x, structure)
     s = 2j * np.pi * f_hz
-    H = p["gain_nm_per_v"] * np.exp(-s * (1 + structure[2]) * period_s) * (1.0 - np.exp(-s * period_s)) / (s * period_s) \
-        * np.exp(-1j * p["hysteresis_phase_rad"])
+    zoh = (1.0 - np.exp(-s * period_s)) / (s * period_s)
+    H = p["gain_nm_per_v"] * np.exp(-s * (1 + structure[2]) * period_s) * zoh * np.exp(-1j * p["hysteresis_phase_rad"])
     for fb in (p["amplifier_bandwidth_hz"], p["sensor_bandwidth_hz"]):
         if fb is not None:
             H = H / (1 + s / (2 * np.pi * fb))
@@ -292,10 +292,10 @@ def fit_linear(cfg, f_hz, H, coherence):
     :data:`COHERENCE_MIN` (magnitude in nepers and phase in radians weigh alike). Every structure (0-2 modes,
     0-2 lags, 0-:data:`MAX_DELAY` delay samples; the delays whose one-mode, two-lag fit costs within
     :data:`DELAY_COST` x the best) is fitted on a fast continuous-time form of the model corrected to
-    ``linear_model`` at the start, with a constant phase lag of the hysteresis as a nuisance; each is scored by its rms error on lines it did not see (two folds,
-    every other line, :func:`_holdout_rms`), the structure kept by :func:`choose_structure`; it is refined on
-    ``linear_model`` itself over all the lines. The amplifier and the sensor lag are interchangeable in the
-    response: the lower bandwidth is the amplifier's.
+    ``linear_model`` at the start, with a constant phase lag of the hysteresis as a nuisance; each is scored
+    by its rms error on lines it did not see (two folds, every other line, :func:`_holdout_rms`), the structure
+    kept by :func:`choose_structure`; it is refined on ``linear_model`` itself over all the lines. The amplifier
+    and the sensor lag are interchangeable in the response: the lower bandwidth is the amplifier's.
 
     Returns
     -------
