@@ -302,7 +302,8 @@ def fit_linear(cfg, f_hz, H, coherence):
     dict
         The parameters (:func:`unpack`), ``structure`` (``modes``, ``lags``, ``extra_delay_samples``),
         ``sigma`` (1-σ of each fitted parameter), ``holdout_rms`` (per structure ``"m,l,d"``), ``lines_used``,
-        ``fit_error_db`` (rms of ``20 log10 |H_model / H|``), ``phase_error_deg`` (rms), ``coherence_min``,
+        ``fit_error_db`` (rms of ``20 log10 |H_model / H|``), ``phase_error_deg`` (rms, with the hysteresis'
+        constant phase lag), ``coherence_min``,
         ``model_response`` (at ``f_hz``).
     """
     f = np.asarray(f_hz, dtype=float)
@@ -331,7 +332,7 @@ def fit_linear(cfg, f_hz, H, coherence):
         for a, b in (("resonance_hz", "second_resonance_hz"), ("damping_ratio", "second_damping_ratio")):
             sigma[a], sigma[b] = sigma[b], sigma[a]
     Hm = model_response(cfg, p, f)
-    err = np.log(Hm[use] / Hu)
+    err = np.log(Hm[use] / Hu) - 1j * p["hysteresis_phase_rad"]     # the phase as fitted: with the hysteresis' lag
     p.update(structure={"modes": structure[0], "lags": structure[1], "extra_delay_samples": structure[2]},
              sigma=sigma, holdout_rms={f"{k[0]},{k[1]},{k[2]}": v for k, v in sorted(scores.items())},
              holdout_rule=f"a richer structure only below {HOLDOUT_GAIN:g} x the simpler one's held-out rms",
