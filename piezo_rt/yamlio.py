@@ -231,7 +231,9 @@ def _kind(x):
 def number(x):
     """A number as YAML that every loader reads back exactly: ints as ints, floats by ``repr`` with a
     decimal point (``1e-05`` -> ``1.0e-05``, which YAML 1.1 would otherwise read as a string), and
-    ``.inf``/``-.inf``/``.nan``."""
+    ``.inf``/``-.inf``/``.nan``; None as ``null``."""
+    if x is None:
+        return "null"
     kind = _kind(x)
     if kind == "b":
         return "true" if x else "false"
