@@ -52,11 +52,12 @@ def installed(wheel, tmp_path_factory):
     target, work = base / "site", base / "work"
     _pip("install", "--no-deps", "--target", str(target), str(wheel))
     work.mkdir()
-    for d in ("run", "state", "numba"):
+    for d in ("run", "state", "numba", "system"):
         (base / d).mkdir(mode=0o700)
+    os.chmod(base / "system", 0o1777)          # the machine-wide lock directory, of this test's own
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "FAKE_DAQMX", "PIEZO_RT"))}
     env.update(PYTHONPATH=str(target), RUNTIME_DIRECTORY=str(base / "run"), STATE_DIRECTORY=str(base / "state"),
-               NUMBA_CACHE_DIR=str(base / "numba"))
+               NUMBA_CACHE_DIR=str(base / "numba"), PIEZO_RT_SYSTEM_DIR=str(base / "system"))
     return target, env, work
 
 
