@@ -360,7 +360,7 @@ def test_daqmx_backend_on_the_fake_driver(tmp_path, fake_daqmx_env, default_run)
     out = tmp_path / "MODEL.yaml"
     r = _cli("identify", str(cfg), "--out", str(out), "--json", env=fake_daqmx_env())
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "fake driver" in r.stderr and "locked device Dev1" in r.stderr
+    assert "fake driver" in r.stderr and "locked device ni-" in r.stderr     # the board's serial, machine-wide
     d = json.loads(r.stdout)
     assert d["backend"] == "daqmx" and d["trip"] is None
     assert all(run["slew_limited"] == 0 and run["trip"] is None for run in d["runs"])

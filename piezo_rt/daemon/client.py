@@ -64,7 +64,11 @@ class Status:
     the window, %; None for a constant reference). Over ``limit_cycle_window_s`` (that window or two
     periods of the reference after ``experiment.settle_s``, whichever is longer): ``slew_limited_fraction``,
     ``u_hf_rms_v`` (command rms above 1 kHz), ``error_peak_hz``/``error_peak_nm``,
-    ``oscillation_hz``/``oscillation_nm``, ``limit_cycle`` (None until the ring holds two periods). Over
+    ``oscillation_hz``/``oscillation_nm``, ``limit_cycle`` (None until the ring holds two periods, or while
+    missed edges leave less than half the window judged: ``limit_cycle_reason`` says which, ``judged_fraction``
+    how much). ``chatter``: the command's rms above 1 kHz over ``chatter_level_v`` (half the oscillation
+    trip's) for more than 0.5 s (``chatter_s`` now, ``run_chatter_max_s`` the run's longest);
+    ``e_hf_rms_nm``: the error's rms above 100 Hz that the reference does not explain. Over
     the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
     ``run_slew_limited_fraction``, ``run_u_hf_rms_max_v``. Counters: ``samples``, ``late``, ``missed``
     (clock edges), ``resumes``, ``warnings`` (DAQmx); ``missed_warning``: above 1 % of the clock edges
@@ -102,6 +106,13 @@ class Status:
     oscillation_hz: Optional[float] = None
     oscillation_nm: Optional[float] = None
     limit_cycle: Optional[bool] = None
+    limit_cycle_reason: Optional[str] = None
+    judged_fraction: Optional[float] = None
+    chatter: Optional[bool] = None
+    chatter_s: Optional[float] = None
+    run_chatter_max_s: Optional[float] = None
+    chatter_level_v: Optional[float] = None
+    e_hf_rms_nm: Optional[float] = None
     window_s: Optional[float] = None
     run_e_rms_nm: Optional[float] = None
     run_slew_limited_fraction: Optional[float] = None
