@@ -402,6 +402,14 @@ class IdentifiedConfig:
 
 
 @dataclass(frozen=True)
+class TunedOnConfig:
+    """The stage model ``piezo-rt tune`` tuned the controller on: ``set`` checks a new controller on it."""
+
+    recorded: bool = _f(False, doc="true: tune recorded its model in stage: below (false: set checks on stage:)")
+    stage: StageConfig = _f(StageConfig())
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """Offline experiments (``piezo-rt experiment``)."""
 
@@ -432,6 +440,7 @@ class Config:
     experiment: ExperimentConfig = _f(ExperimentConfig())
     identify: IdentifyConfig = _f(IdentifyConfig())
     identified: IdentifiedConfig = _f(IdentifiedConfig())
+    tuned_on: TunedOnConfig = _f(TunedOnConfig())
 
     @property
     def period_s(self):

@@ -38,3 +38,11 @@ class SafetyTrip(PiezoRtError):
     """The safety chain stopped the loop (exit 4)."""
 
     exit_code = EXIT_TRIP
+
+
+class TuneFailed(UsageError):
+    """``piezo-rt tune`` found no controller that passes; the message names the check and by how much (exit 2)."""
+
+
+class BudgetSpent(PiezoRtError):
+    """A search spent its time budget (``tune --budget-s``); the search catches it and keeps its best."""

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from piezo_rt import config as C
+from piezo_rt.errors import TuneFailed
 from piezo_rt.control import filters
 from piezo_rt.plant import model
 from piezo_rt.tools import margins as M
@@ -65,6 +66,103 @@ def test_linear_screen_refuses_the_old_tuning_and_the_preset_keeps_its_margins()
     assert info["spectral_radius"] < 1.0 and min(info["member_gm_db"].values()) > 0.5, info
 
 
+#: the issue's stiffer stage (resonance 1100 Hz, gain x1.3) and a first-order 2 kHz one (no resonance to notch)
+STIFF = C.replace(SIM, **{"stage.mechanics.resonance_hz": 1100.0, "stage.piezo.nm_per_v": 1300.0})
+FIRST_ORDER = C.replace(SIM, **{"stage.amplifier.bandwidth_hz": 2048.0, "stage.mechanics.resonance_hz": 9990.0,
+                                "stage.mechanics.damping_ratio": 0.7})
+
+
+def test_the_triangle_asks_each_member_for_a_stroke_it_can_follow_inside_its_sensor_range():
+    # issue 14: the gain-x2 member of the stiffer stage was asked for -5 to 94 µm, 6 µm from the sensor's
+    # limit, and tripped on it whatever the controller; now every member keeps the following-error limit inside
+    s = STIFF.safety
+    sensor = (s.sensor_min_v * STIFF.sensor.nm_per_v, s.sensor_max_v * STIFF.sensor.nm_per_v)
+    for name, c in M.family(STIFF):
+        lo, hi = tuning.stroke_nm(c)
+        assert sensor[0] + s.max_error_nm <= lo < hi <= sensor[1] - s.max_error_nm, name
+        assert hi - lo > 0.5 * (sensor[1] - sensor[0]), name       # still most of the stroke
+    half = dict(M.family(STIFF))["gain x0.5"]                      # and a weak member within its own reach
+    assert tuning.stroke_nm(half)[1] < 0.95 * 10.0 * 650.0 * 10.0
+
+
+def test_the_search_follows_the_model():
+    assert tuning.mode_hz(SIM) == 700.0 and tuning.mode_hz(FIRST_ORDER) is None
+    assert tuning.mode_hz(C.replace(SIM, **{"stage.mechanics.resonance_hz": 9500.0})) is None   # at the fit's limit
+    names = [s.name for s in tuning.structures(FIRST_ORDER)]
+    assert names == ["tracking_smc, no notch", "pi + feedforward, no notch"]         # nothing to notch
+    assert all(not s.base.filters.notch_hz for s in tuning.structures(FIRST_ORDER))
+    assert [s.name for s in tuning.structures(SIM)][0] == "tracking_smc + notch"
+    # the box moves with the static gain and the bandwidth: 1.3x the gain, 1100/700 the bandwidth
+    base, stiff = (dict((p.key, p) for p in tuning.structures(c)[0].params) for c in (SIM, STIFF))
+    kf = tuning.bandwidth_hz(STIFF) / tuning.bandwidth_hz(SIM)
+    assert kf == pytest.approx(1100 / 700)
+    assert stiff["controller.time_unit_s"].hi == pytest.approx(base["controller.time_unit_s"].hi / kf)
+    assert stiff["gain"].hi == pytest.approx(base["gain"].hi / 1.3)
+    assert stiff["controller.ki_v_per_nm_s"].hi == pytest.approx(base["controller.ki_v_per_nm_s"].hi * kf / 1.3)
+    assert tuning.bandwidth_hz(FIRST_ORDER) == pytest.approx(2000.0, rel=0.15)
+
+
+def test_observer_poles_above_nyquist_are_refused_naming_the_key_and_range():
+    from piezo_rt.control import controller as ctl
+    bad = C.replace(SIM, **{"controller.time_unit_s": 4.6e-5, "observer.xi": 1e10})
+    with pytest.raises(C.ConfigError, match=r"controller.time_unit_s: 4.6e-05 is not allowed: must be > [0-9.e-]+ \(s\)"):
+        ctl.design_observer(bad)
+    assert tuning.LinearScreen(SIM)(bad)[0] is False             # the tuner never proposes it
+
+
+def test_check_refuses_observer_poles_above_nyquist(tmp_path):
+    src = tmp_path / "fast.yaml"
+    text = open("configs/sim.yaml").read()
+    assert "  time_unit_s: 0.0007849494395232124" in text
+    src.write_text(text.replace("  time_unit_s: 0.0007849494395232124", "  time_unit_s: 4.6e-5"))   # the issue's τ
+    r = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "check", str(src)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "controller.time_unit_s" in r.stderr and "Nyquist" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_the_screen_names_the_check_that_fails_and_by_how_much():
+    ok, info = tuning.LinearScreen(SIM)(OLD_SMC)
+    check, value, bar = info["failed"]
+    assert not ok and check.startswith("closed-loop poles on") and bar == "< 1"
+    assert float(value.split()[-1]) > 1.0
+    # the preset was tuned on the identified model (699.2 Hz); on the truth's family it misses one bar by a
+    # little, and the screen says which and by how much
+    ok, info = tuning.LinearScreen(SIM)(SIM)
+    assert ok == (info["failed"] is None)
+    if not ok:
+        check, value, bar = info["failed"]
+        assert check.startswith("peak sensitivity on") and bar == "<= 12.0 dB"
+        assert 12.0 < float(value.split()[0]) < 13.0
+
+
+def test_a_failing_tune_falls_back_then_names_each_structures_failed_check(monkeypatch):
+    def never(self, cand):
+        return False, {"violation": 1.0, "failed": ("gain margin on the model", "2.50 dB", ">= 6 dB")}
+    monkeypatch.setattr(tuning.LinearScreen, "__call__", never)
+    lines = []
+    with pytest.raises(TuneFailed) as ei:
+        tuning.tune(C.replace(SIM, **{"controller.law": "tracking_smc"}), log=lines.append, n_screen=8, workers=1)
+    msg = str(ei.value)
+    for name in ("tracking_smc + notch", "tracking_smc, no notch", "pi + feedforward, no notch"):
+        assert f"{name}: the best candidate fails the gain margin on the model: 2.50 dB (bar >= 6 dB)" in msg
+    assert any("falling back" in ln for ln in lines)
+    texts = [ln.split("] ", 1)[1] for ln in lines]
+    assert len(texts) == len(set(texts))                          # no line repeated
+
+
+def test_progress_repeats_no_line_and_estimates_the_time_left():
+    lines = []
+    p = tuning.Progress(lines.append, budget_s=100.0)
+    p.say("screen")
+    p.say("screen")
+    assert len(lines) == 1
+    p.batch_s.extend([2.0, 4.0])
+    p.say("scoring", batches_left=5)
+    assert lines[-1].endswith("at most 15 s left")
+    assert p.left_for(10) and not p.left_for(60)
+
+
 def test_family_is_the_issues():
     names = [n for n, _ in M.family(SIM)]
     assert names == ["model", "gain x0.5", "gain x2", "resonance -20 %", "resonance +20 %", "damping x0.5",
@@ -95,6 +193,22 @@ def test_tune_on_an_unseen_stage_meets_its_margins_and_holds_the_family():
     assert {r["test"].split(": ", 1)[1].split(" ")[0] for r in rep["verification"]} == {"step", "triangle"}
     assert best.filters.notch_hz == (1300.0,)
     assert rep["wall_s"] > 0 and rep["family_worst_e_rms_nm"] == max(r["e_rms_nm"] for r in rep["family"])
+    assert 0 < rep["closed_loop_bandwidth_hz"] < 0.5 / SIM.period_s
+
+
+@pytest.mark.slow
+def test_tune_falls_back_and_tunes_a_first_order_stage():
+    # issue 14: "no candidate passes the linear margin checks on this stage"; a PI holds it to 3.8 nm
+    best, rep = tuning.tune(FIRST_ORDER, log=lambda s: None, n_screen=64, n_score=3, maxiter=12)
+    assert not best.filters.notch_hz
+    assert rep["gain_margin_db"] >= tuning.GM_MIN_DB and rep["phase_margin_deg"] >= tuning.PM_MIN_DEG
+    assert all(r["trip"] is None and not r["limit_cycle"] for r in rep["verification"])
+
+
+@pytest.mark.slow
+def test_tune_stops_at_its_budget_and_says_so():
+    with pytest.raises(TuneFailed, match="budget"):
+        tuning.tune(STIFF, log=lambda s: None, n_screen=32, n_score=3, maxiter=4, budget_s=1e-3)
 
 
 @pytest.mark.slow
@@ -113,3 +227,13 @@ def test_cli_tune_writes_a_whole_config_with_its_margins(tmp_path):
     assert tuned.controller.pi.kp_v_per_nm == pytest.approx(rep["values"]["controller.pi.kp_v_per_nm"])
     assert tuned.filters == SIM.filters and tuned.stage == SIM.stage
     assert "# E-509 sensor monitor output" in text              # the input's comments are kept
+
+
+@pytest.mark.slow
+def test_robustness_fails_a_known_bad_controller_and_passes_the_preset():
+    # the preset's controller on a stage with 3x its gain: no 6 dB on that model, unstable members
+    bad = tuning.robustness(C.replace(SIM, **{"stage.piezo.nm_per_v": 3 * SIM.stage.piezo.nm_per_v}))
+    assert not bad["passed"] and bad["failed"], bad["failed"]
+    assert any(r["member"] == "gain x2 + delay +1" for r in bad["rows"])      # members the tuner never scored
+    good = tuning.robustness(SIM)
+    assert good["passed"], good["failed"]

@@ -60,6 +60,8 @@ def build_parser():
                    help="keep the config's notch filters (tune a second law on the first one's)")
     s.add_argument("--workers", type=int, help="processes (default: every core)")
     s.add_argument("--quick", action="store_true", help="a small search budget (for checks, not for presets)")
+    s.add_argument("--budget-s", type=float, default=600.0, metavar="S",
+                   help="stop the search after S seconds with the best verified candidate (default 600)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_tune)
 
@@ -85,6 +87,7 @@ def build_parser():
     s.add_argument("--json", action="store_true")
     s.add_argument("--quick", action="store_true", help="short runs (to check the benchmark works)")
     s.add_argument("--soak", type=float, default=5.0, metavar="S", help="memory soak duration (s)")
+    s.add_argument("--tune", action="store_true", help="also time a whole tune of the config (minutes)")
     s.set_defaults(fn=cmd_bench)
 
     daemon_commands.add_commands(sub, EPILOG)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import metrics
-from ..errors import EXIT_DAQ, EXIT_OK, UsageError
+from ..errors import EXIT_DAQ, EXIT_OK, TuneFailed, UsageError
 from .common import load_config, print_json, require_matplotlib
 
 
@@ -110,6 +110,7 @@ def _print_robustness(res):
         print(f"{r['member']:>20} {gm} {pm} {st:>6} {r['e_rms_nm']:9.2f} " + _judge_cells(r))
     print(f"worst e_rms {res['worst_e_rms_nm']:.2f} nm; limit cycle in any row: {res['limit_cycle']}; "
           f"tripped: {', '.join(res['tripped']) or 'none'}")
+    print(f"{res['note']}; the check " + ("passed" if res["passed"] else "FAILED: " + "; ".join(res["failed"])))
 
 
 def _print_derivatives(res):
@@ -176,6 +177,22 @@ def cmd_check(args):
     return EXIT_OK
 
 
+def _with_tuned_on(text, stage):
+    """``text`` with its top-level ``tuned_on:`` section (if any) replaced by the model the controller was
+    tuned on (``recorded: true`` and that ``stage:``), what ``set`` checks against (docs/tuning.md §7)."""
+    import yaml
+    lines = text.splitlines(keepends=True)
+    start = next((i for i, ln in enumerate(lines) if ln.startswith("tuned_on:")), None)
+    if start is not None:
+        end = next((j for j in range(start + 1, len(lines)) if lines[j][:1] not in ("", " ", "\n", "#")),
+                   len(lines))
+        lines = lines[:start] + lines[end:]
+    body = yaml.safe_dump({"recorded": True, "stage": stage}, default_flow_style=None, sort_keys=False)
+    block = ("\ntuned_on:                       # the stage model piezo-rt tune tuned the controller on (set checks "
+             "a new controller on it)\n" + "".join(f"  {ln}\n" for ln in body.splitlines()))
+    return "".join(lines).rstrip("\n") + "\n" + block
+
+
 def cmd_tune(args):
     """``piezo-rt tune [LAW] CONFIG [--stage MODEL.yaml] [--out TUNED.yaml]``: the robust tuning."""
     import time as _time
@@ -195,11 +212,14 @@ def cmd_tune(args):
         cfg = C.replace(cfg, **{"controller.law": law})
     if args.out and os.path.isdir(args.out):
         raise UsageError(f"--out {args.out}: is a directory; name the file to write")
+    if not args.budget_s > 0:
+        raise UsageError(f"--budget-s: {args.budget_s:g} is not allowed: must be > 0 (s)")
     log = (lambda s: print(s, file=sys.stderr, flush=True))
     budget = dict(n_screen=64, maxiter=15, n_score=3) if args.quick else {}
     try:
-        best, report = tuning.tune(cfg, log=log, workers=args.workers, fixed_filters=args.fixed_filters, **budget)
-    except RuntimeError as exc:
+        best, report = tuning.tune(cfg, log=log, workers=args.workers, fixed_filters=args.fixed_filters,
+                                   budget_s=args.budget_s, **budget)
+    except TuneFailed as exc:
         raise UsageError(f"tune: {exc}") from None
     report["config"] = path
     report["stage_from"] = args.stage
@@ -209,16 +229,19 @@ def cmd_tune(args):
             values["controller.law"] = best.controller.law
         else:       # a second law tuned on the config's: its gains, not its law or its feedforward
             values = {k: v for k, v in values.items() if not k.startswith("controller.feedforward.")}
+        full = C.to_dict(best)
         if args.stage and not args.keep_stage:
-            full = C.to_dict(best)
             values.update(C.flatten({"stage": full["stage"], "identified": full["identified"]}))
         text = yamledit.replace_values(open(path, encoding="utf-8").read(), values)
+        text = _with_tuned_on(text, full["stage"])
         head = (f"# tuned by `piezo-rt tune {' '.join(sys.argv[2:])}` on {_time.strftime('%Y-%m-%d %H:%M')}: "
                 f"law {best.controller.law}, gain margin {report['gain_margin_db']:.1f} dB, phase margin "
-                f"{report['phase_margin_deg']:.1f} deg, crossover {report['crossover_hz'] or 0:.0f} Hz;\n"
-                f"# worst multi-sine e_rms over the family {report['family_worst_e_rms_nm']:.2f} nm; "
+                f"{report['phase_margin_deg']:.1f} deg, crossover {report['crossover_hz'] or 0:.0f} Hz, closed-loop "
+                f"bandwidth {report['closed_loop_bandwidth_hz'] or 0:.0f} Hz ({report['structure']});\n"
+                f"# worst objective e_rms over the family {report['family_worst_e_rms_nm']:.2f} nm; "
                 f"no trip or limit cycle on the family's steps and full-stroke triangle; {report['wall_s']:g} s on "
-                f"{report['workers']} cores\n")
+                f"{report['workers']} cores{' (stopped by --budget-s)' if report['stopped_by_budget'] else ''}"
+                "\n")
         tmp = f"{args.out}.tmp-{os.getpid()}"
         try:
             with open(tmp, "x", encoding="utf-8") as f:
@@ -232,9 +255,13 @@ def cmd_tune(args):
     if args.json:
         print_json(report)
     else:
-        print(f"{best.controller.law}: gain margin {report['gain_margin_db']:.1f} dB, phase margin "
-              f"{report['phase_margin_deg']:.1f} deg, crossover {report['crossover_hz'] or 0:.0f} Hz; worst "
-              f"multi-sine e_rms over the family {report['family_worst_e_rms_nm']:.2f} nm; {report['wall_s']:g} s")
+        for fb in report["fallbacks"]:
+            print(f"  fell back from {fb['structure']}: {fb['failed']}")
+        print(f"{report['structure']}: gain margin {report['gain_margin_db']:.1f} dB, phase margin "
+              f"{report['phase_margin_deg']:.1f} deg, crossover {report['crossover_hz'] or 0:.0f} Hz, closed-loop "
+              f"bandwidth {report['closed_loop_bandwidth_hz'] or 0:.0f} Hz; worst objective e_rms over the family "
+              f"{report['family_worst_e_rms_nm']:.2f} nm; {report['wall_s']:g} s"
+              + (" (stopped by --budget-s)" if report["stopped_by_budget"] else ""))
         for row in report["family"]:
             print(f"  {row['member']:>20}: e_rms {row['e_rms_nm']:8.2f} nm, limit cycle "
                   f"{'yes' if row['limit_cycle'] else 'no'}, trip {row['trip'] or 'none'}")
@@ -288,7 +315,7 @@ def cmd_identify(args):
 
 def cmd_bench(args):
     from ..tools import bench
-    res = bench.run(quick=args.quick, soak_s=args.soak)
+    res = bench.run(quick=args.quick, soak_s=args.soak, tune=args.tune)
     if args.json:
         print_json(res)
     else:

@@ -35,7 +35,9 @@ from .layout import (MAX_R, OD_AD, OD_BD, OD_CD, OD_DD, OD_LAM, OD_R, OD_SIZE,  
 #: Tustin keeps ë and e⃛ right for a *sampled* error signal; ZOH assumes a staircase.
 DEFAULT_METHOD = "bilinear"
 #: Fastest observer pole times the sample period above which the estimates of the
-#: higher derivatives degrade (warning); a discrete observer that is not stable is an error.
+#: higher derivatives degrade (warning); a discrete observer that is not stable is an error,
+#: and so is one whose fastest continuous pole lies at or above the Nyquist frequency (the
+#: discretisation folds it back: the observer no longer estimates the derivatives it designs).
 WARN_POLE_PERIOD = 0.5
 
 
@@ -233,7 +235,8 @@ def discretise(L, alpha, r, period, method=DEFAULT_METHOD):
     return tuple(np.ascontiguousarray(m, dtype=np.float64) for m in cont2discrete(A, B, C, D, period, method))
 
 
-def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEFAULT_METHOD):
+def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEFAULT_METHOD,
+           time_unit_key="controller.time_unit_s"):
     """Design the LTR observer and discretise it at the sample period.
 
     Parameters
@@ -251,6 +254,8 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
         α of eq. (16) in (nm/τ^r)/V.
     method : str, optional
         Discretisation method, default :data:`DEFAULT_METHOD`.
+    time_unit_key : str, optional
+        The config key of τ, named in the error.
 
     Returns
     -------
@@ -259,7 +264,8 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
     Raises
     ------
     ObserverDesignError
-        When the discrete observer is not stable at this sample period.
+        When the discrete observer is not stable at this sample period, or its fastest
+        continuous pole is at or above the Nyquist frequency (``τ <= |p|·T/π``).
     """
     Q = riccati_q(r, delta, mu, xi)
     L = (Q[:, 0] / mu).copy()                      # L_r = Q C_r^T / μ
@@ -278,6 +284,13 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
             f"fastest pole {fast_hz:.4g} Hz, |pole|·T = {fastest * period:.3g}, "
             f"discrete spectral radius {rad:.4g} >= 1; raise daq.sample_rate_hz, "
             "lengthen controller.time_unit_s or lower observer.xi")
+    nyquist_hz = 0.5 / sample_period_s
+    if fast_hz >= nyquist_hz:
+        tau_min = fastest * sample_period_s / np.pi        # fast_hz < nyquist_hz  <=>  τ > |pole|·T_s/π
+        raise ObserverDesignError(
+            f"{time_unit_key}: {time_unit_s:g} is not allowed: must be > {tau_min:.4g} (s) with observer.xi "
+            f"{xi:g}: the observer's fastest pole {fast_hz:.4g} Hz is above the Nyquist frequency "
+            f"{nyquist_hz:g} Hz (lengthen {time_unit_key}, lower observer.xi or raise daq.sample_rate_hz)")
     if fastest * period > WARN_POLE_PERIOD:
         warns.append(
             f"sample period {sample_period_s:g} s is long for the observer: fastest pole "

@@ -43,6 +43,7 @@ from ..control import safety
 from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
 from ..runtime import layout as rl
 from ..runtime import loop as L
+from ..runtime import loopcheck
 from ..runtime import telemetry as tl
 from . import sched, sdnotify
 from . import ipc
@@ -710,6 +711,12 @@ class Daemon:
                     raise RequestError(f"{key}: {now!r} is not allowed: safety limits may only get stricter at run "
                                        f"time: must be {bound} {limit!r}, the limit in force (restart with a "
                                        f"config to loosen it)", key=key, allowed=f"{bound} {limit!r}")
+        changed = [k for k in values if k.startswith(("controller.", "filters."))]
+        why = loopcheck.check_controller(new) if changed else None      # docs/tuning.md §7
+        if why:
+            raise RequestError(f"{changed[0]}: {values[changed[0]]!r} is not allowed: {why}; the running controller "
+                               "is kept", key=changed[0], allowed=f"margins >= {loopcheck.GM_MIN_DB:g} dB, "
+                               f"{loopcheck.PM_MIN_DEG:g} deg on the controller's model")
         start, n = self._active_window()
         if up is not None:
             start, n = up["bank"] * self.bank_len, up["samples"]

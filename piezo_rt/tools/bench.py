@@ -534,12 +534,29 @@ def bench_subscriber(cfg, seconds, rounds, warmup_s=3.0):
 
 
 # ------------------------------------------------------------------ driver
-def run(quick=False, soak_s=5.0, config=None, only=None):
-    """Run every benchmark; returns ``{"machine": ..., "results": [...]}``."""
+def bench_tune(cfg, quick=False):
+    """The wall time of a whole ``piezo-rt tune`` of the config's law for its ``stage:`` (reported, not judged;
+    opt-in: minutes), with the load average it ran under (the machine may be shared)."""
+    from . import tuning
+    load0 = os.getloadavg()[0]
+    t = time.perf_counter()
+    budget = dict(n_screen=32, maxiter=4, n_score=2, n_starts=1) if quick else {}
+    _, rep = tuning.tune(cfg, log=lambda s: None, **budget)
+    wall = time.perf_counter() - t
+    return _entry("tune", round(wall, 1), "s", note="piezo-rt tune of the config's law, on every core",
+                  structure=rep["structure"], converged=rep["converged"], stopped_by_budget=rep["stopped_by_budget"],
+                  nonlinear_evaluations=rep["nonlinear_evaluations"],
+                  load_average=[round(load0, 2), round(os.getloadavg()[0], 2)])
+
+
+def run(quick=False, soak_s=5.0, config=None, only=None, tune=False):
+    """Run every benchmark (``tune``: also a whole tune); returns ``{"machine": ..., "results": [...]}``."""
     cfg = C.load(config or C.default_config())
     reps = 3 if quick else 7
     res = []
     todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
+    if tune and "tune" not in todo:
+        todo = (*todo, "tune")
     if "step" in todo:
         res.append(bench_step(cfg, 20000 if quick else 2_000_000, reps))
     if "sim_closed_loop" in todo:
@@ -562,6 +579,8 @@ def run(quick=False, soak_s=5.0, config=None, only=None):
         res.extend(bench_pacing(cfg, 0.2 if quick else 3.0))
     if "subscriber" in todo:
         res.append(bench_subscriber(cfg, 0.5 if quick else 3.0, 1 if quick else 4, warmup_s=1.0 if quick else 3.0))
+    if "tune" in todo:
+        res.append(bench_tune(cfg, quick))
     return {"machine": machine_info(), "quick": quick, "repeats": reps,
             "command": "piezo-rt bench --json" + (" --quick" if quick else f" --soak {soak_s:g}"), "results": res}
 
@@ -619,7 +638,7 @@ def print_table(res):
         if r.get("baseline"):
             base = f"   vs {r['baseline']}: {_fmt(r['baseline_value'])}  (ratio {_fmt(r['ratio'])})"
         print(f"{r['name']:>16}: {_fmt(r['value'])} {r['unit']}{base}")
-        for k in ("cold_s", "rss_growth_kib", "telemetry_max_dir_bytes", "telemetry_cap_bytes", "telemetry_files_seen",
+        for k in ("cold_s", "structure", "converged", "load_average", "rss_growth_kib", "telemetry_max_dir_bytes", "telemetry_cap_bytes", "telemetry_files_seen",
                   "records_lost", "records_dropped", "ring_overruns", "p50_us", "p99_9_us", "max_us", "late", "missed",
                   "skipped", "streamed_samples", "lost_blocks", "late_with", "late_without", "windows_with_ns",
                   "windows_without_ns"):
