@@ -206,9 +206,12 @@ def test_tune_falls_back_and_tunes_a_first_order_stage():
 
 
 @pytest.mark.slow
-def test_tune_stops_at_its_budget_and_says_so():
-    with pytest.raises(TuneFailed, match="budget"):
-        tuning.tune(STIFF, log=lambda s: None, n_screen=32, n_score=3, maxiter=4, budget_s=1e-3)
+def test_tune_stops_at_its_budget_with_a_verified_candidate_and_says_so():
+    lines = []
+    best, rep = tuning.tune(STIFF, log=lines.append, n_screen=32, n_score=3, maxiter=4, budget_s=1e-3)
+    assert rep["stopped_by_budget"] and not rep["converged"] and rep["nonlinear_evaluations"] == 1
+    assert any("budget of 0.001 s reached" in ln for ln in lines)
+    assert all(r["trip"] is None and not r["limit_cycle"] for r in rep["verification"])   # it passed
 
 
 @pytest.mark.slow

@@ -50,10 +50,10 @@ U_HF_QUIET_V = 0.01        #: the command's rms above 1 kHz on the model (100 mV
 STEPS_NM = (1000.0, 3000.0, 10000.0)
 NOTCH_DEPTH_DB = 20.0
 #: the objective's multi-sine (Hz): disjoint from Table 1's sines and Table 2's y_m (1, 10, 50, 100 Hz),
-#: which are evaluation only; a 0.5 s period, so the 1 s window holds two (the limit-cycle rule's)
-OBJECTIVE_HZ = (2.0, 14.0, 62.0, 118.0)
-OBJECTIVE_SETTLE_S = 0.5
-OBJECTIVE_WINDOW_S = 1.0
+#: which are evaluation only; a 0.25 s period, so the 0.5 s window holds two (the limit-cycle rule's)
+OBJECTIVE_HZ = (4.0, 16.0, 64.0, 124.0)
+OBJECTIVE_SETTLE_S = 0.25
+OBJECTIVE_WINDOW_S = 0.5
 #: a mode is notched when it lies below this fraction of the Nyquist frequency with a damping below
 #: MODE_MAX_DAMPING (a resonance peak of 4.4 dB or more); otherwise the stage has none to notch
 MODE_MAX_NYQUIST = 0.9
@@ -62,9 +62,9 @@ MODE_MAX_DAMPING = 0.3
 BOX_GAIN_NM_PER_V = 1.0e4
 BOX_BANDWIDTH_HZ = 700.0
 DEFAULT_BUDGET_S = 600.0   #: ``--budget-s``: the search stops here with the best verified candidate
-#: Nelder-Mead's convergence: the simplex within this in log space (5 %) and its scores within this
+#: Nelder-Mead's convergence: the simplex within this in log space (10 %) and its scores within this
 #: fraction of the best scored before it
-NM_XATOL = 0.05
+NM_XATOL = 0.1
 NM_FATOL = 0.005
 NM_RESTART_WITHIN = 1.5     #: a further start only from a point within this factor of the best found
 MAX_VERIFY_PER_STRUCTURE = 4   #: candidates verified per structure before it falls back to the next
