@@ -170,3 +170,13 @@ class GoalNotMet(PiezoRtError):
     """The command ran to its end, but what it measured does not meet its goal (exit 6); nothing latches."""
 
     exit_code = EXIT_GOAL
+
+
+# -- tuning (piezo_rt.tools.tuning) ----------------------------------------------------------
+
+class TuneFailed(UsageError):
+    """``piezo-rt tune`` found no controller that passes; the message names the check and by how much (exit 2)."""
+
+
+class BudgetSpent(PiezoRtError):
+    """A search spent its time budget (``tune --budget-s``); the search catches it and keeps its best."""

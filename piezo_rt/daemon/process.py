@@ -49,6 +49,7 @@ from ..runtime.ring import Ring
 from ..runtime.summary import judge_records, window_metrics
 from ..runtime.writer import TelemetryWriter, write_capture
 from . import latch as lt
+from ..runtime import loopcheck
 from . import sched, sdnotify
 from .lock import device_lock
 from .peer import resolve_groups, resolve_users
@@ -770,6 +771,12 @@ class Daemon:
                     raise RequestError(f"{key}: {now!r} is not allowed: safety limits may only get stricter at run "
                                        f"time: must be {bound} {limit!r}, the limit in force (restart with a "
                                        f"config to loosen it)", key=key, allowed=f"{bound} {limit!r}")
+        changed = [k for k in values if k.startswith(("controller.", "filters."))]
+        why = loopcheck.check_controller(new) if changed else None      # docs/tuning.md §7
+        if why:
+            raise RequestError(f"{changed[0]}: {values[changed[0]]!r} is not allowed: {why}; the running controller "
+                               "is kept", key=changed[0], allowed=f"margins >= {loopcheck.GM_MIN_DB:g} dB, "
+                               f"{loopcheck.PM_MIN_DEG:g} deg on the controller's model")
         start, n = self._active_window()
         if up is not None:
             start, n = up["bank"] * self.bank_len, up["samples"]
