@@ -156,6 +156,20 @@ class FeedforwardConfig:
 
 
 @dataclass(frozen=True)
+class LearningConfig:
+    """A learned feedforward for periodic references: one period of command correction, learned each period."""
+
+    enabled: bool = _f(False, doc="learn the periodic error (piezo_rt.control.learning_design; docs/learning.md)")
+    gain: float = _f(0.5, "", "learning gain α of L = α G⁻¹ (1: the model's inverse in one period)", lo=0.0,
+                     lo_open=True, hi=2.0)
+    cutoff_hz: float = _f(1500.0, "Hz", "-3 dB frequency of the zero-phase Q filter (learns below it)", lo=1.0,
+                          hi=1e5)
+    periods: int = _f(1, "", "periods of error averaged into one update", lo=1, hi=100)
+    bound_fraction: float = _f(0.1, "", "the table's bound, a fraction of safety.u_min_v..u_max_v", lo=0.0,
+                               lo_open=True, hi=1.0)
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Sliding surface (eq. 19) and law (eq. 20 / 27), the product's tracking law on it, or the PI baseline."""
 
@@ -174,6 +188,7 @@ class ControllerConfig:
                                                "(anti-windup on the output limits)", lo=0.0, hi=1e4)
     feedforward: FeedforwardConfig = _f(FeedforwardConfig(), doc="feedforward (tracking_smc and pi)")
     pi: PIGains = _f(PIGains(), doc="PI baseline gains")
+    learning: LearningConfig = _f(LearningConfig(), doc="learned feedforward for periodic references")
     bump_time_s: float = _f(0.01, "s", "time constant over which an output step from a parameter change fades",
                             lo=0.0, hi=10.0)
     resume_time_s: float = _f(0.003, "s", "after missed samples, the command blends from the held value to the "

@@ -53,7 +53,15 @@ OD_FF_W0 = OD_FF_NPLAY + 1           #: ... weight of the linear operator
 MAX_FF_PLAY = 16
 OD_FF_R = OD_FF_W0 + 1               #: ... thresholds (AO V)
 OD_FF_W = OD_FF_R + MAX_FF_PLAY      #: ... weights
-OD_SIZE = OD_FF_W + MAX_FF_PLAY
+# ... the learned feedforward (piezo_rt.control.learning_design.pack; off when OD_L_ON = 0)
+MAX_HARMONICS = 48                   #: most harmonics of the period a learned table holds
+(OD_L_ON, OD_L_NH, OD_L_DX, OD_L_BOUND_V, OD_L_PERIODS) = range(OD_FF_W + MAX_FF_PLAY, OD_FF_W + MAX_FF_PLAY + 5)
+OD_L_RP = OD_L_PERIODS + 1           #: the reference it learns (an rp; another one resets and stops it)
+OD_L_HARM = OD_L_RP + 24             #: per harmonic: its number m (24: piezo_rt.control.reference.RP_SIZE)
+OD_L_W = OD_L_HARM + MAX_HARMONICS   #: ... its rotation per sample e^{j 2π m T / period} (re, im)
+OD_L_Q = OD_L_W + 2 * MAX_HARMONICS  #: ... the Q filter's (zero-phase: real) gain
+OD_L_H = OD_L_Q + MAX_HARMONICS      #: ... the learning filter's gain -α Q / G_model (re, im)
+OD_SIZE = OD_L_H + 2 * MAX_HARMONICS
 
 # ---- an observer state block, at an offset of a state vector (piezo_rt.control.observer.observer_step)
 ST_X, ST_SCRATCH, ST_EHAT = 0, MAX_R, 2 * MAX_R
@@ -65,7 +73,14 @@ CS_NOTCH = 8                                 #: two states per notch (direct for
 CS_FF_PLAY = CS_NOTCH + 2 * MAX_NOTCHES      #: the inverse hysteresis's play operators
 CS_OBS = CS_FF_PLAY + MAX_FF_PLAY            #: the observer's block
 CS_EHAT = CS_OBS + ST_EHAT                   #: the estimates Ê = [ê, ê', ..., ê^(r-1)] (nm/τ^k)
-CS_SIZE = CS_OBS + ST_SIZE
+# ... the learned feedforward's state (piezo_rt.control.learning)
+(CS_L_X, CS_L_INIT, CS_L_ACTIVE, CS_L_VALID, CS_L_GROUP, CS_L_NS, CS_L_PERIODS, CS_L_E2, CS_L_NE, CS_L_LAST_E_NM,
+ CS_L_RESETS, CS_L_CLEARED, CS_L_CORR_V) = range(CS_OBS + ST_SIZE, CS_OBS + ST_SIZE + 13)
+CS_L_LP = CS_L_CORR_V + 1            #: the controller's parameters it learned with (LP_LAW .. LP_KI_SMC)
+CS_L_TAB = CS_L_LP + 8               #: the table: per harmonic its complex amplitude (re, im), V
+CS_L_Z = CS_L_TAB + 2 * MAX_HARMONICS    #: ... e^{j 2π m x} at this sample's phase x
+CS_L_E = CS_L_Z + 2 * MAX_HARMONICS      #: ... the error's accumulated line (re, im), nm
+CS_SIZE = CS_L_E + 2 * MAX_HARMONICS
 
 # ---- safety state
 (SS_LATE_ROW, SS_LATE_WINDOW, SS_WINDOW_LEFT, SS_FLAGS, SS_SAT_DIR, SS_ERR_RUN, SS_HP0, SS_HP1, SS_UHF_MS) = range(9)

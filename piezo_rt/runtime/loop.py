@@ -31,6 +31,7 @@ import numpy as np
 
 from ..control import controller as ctl_
 from ..control import layout as cl
+from ..control import learning
 from ..control import reference as ref
 from ..control import safety
 from ..jit import kernel
@@ -150,6 +151,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         if seq != ctl[C_PARAM_APPLIED] and not ramping:
             ctl_.bumpless_apply(lp, pend_lp, cs, nlp)
             ref.reference_apply(rp, pend_rp, rs, samples)
+            learning.learning_apply(lp, od, cs, rp)     # a new reference or controller clears the learned table
             atomic.store_release(ctl, C_PARAM_APPLIED, seq)
         # ---- stop requests
         if not ramping:
@@ -177,6 +179,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
                 ramping = True
         if ai_v == ai_v:
             y, e, u = ctl_.control_step(lp, od, cs, ss, ai_v, yr, yr_ahead, u_prev, skipped)
+            u += learning.learning_step(lp, od, cs, e, skipped, ramping, ctl[C_TRIP])   # learned feedforward
         else:
             y, e, u = np.nan, np.nan, np.nan
         if not ramping and u != u:

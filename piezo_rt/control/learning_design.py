@@ -1,0 +1,206 @@
+"""The learned feedforward's design (outside the loop): its harmonics, its filters, and the proof that it converges.
+
+Iterative learning control on one period of the reference. The correction
+``c`` (V) is a table over the reference's phase, held as the period's
+harmonics ``C_m`` (:mod:`piezo_rt.control.learning`), added to the
+**command** after the notch filters. From there to the error the loop
+responds with ``G = P S = P / (1 + L)`` (``L = -K P``, the loop of
+:mod:`piezo_rt.tools.margins`): ``e_j = G c_j + d`` with ``d`` the error
+without learning. Once per period every harmonic ``f_m = m / period``
+becomes::
+
+    C_{j+1,m} = Q_m (C_{j,m} - α E_{j,m} / G_model(f_m))      (L = α G_model⁻¹)
+
+``Q_m = 1 / sqrt(1 + (f_m / f_c)^(2·Q_ORDER))`` is real: a zero-phase
+low-pass, exactly, on the harmonics; the inverse's phase lead previews the
+loop's delay. The learning converges on a stage with response ``G`` iff
+``ρ = max_m |Q_m (1 - α G(f_m) / G_model(f_m))| < 1``: the operator is
+diagonal in the harmonics, so this is the condition itself, not a bound.
+:func:`check` refuses ``ρ > 1 - MIN_MARGIN`` naming the margin it has.
+
+The harmonics learned are the multiples of each line of the reference (a
+sine's, a multi-sine's, a triangle's frequency; every multiple of ``1 /
+period`` for a trajectory) up to where ``Q`` falls below :data:`Q_MIN`,
+the lower orders first (every line, then every second harmonic, ...), at most
+:data:`MAX_HARMONICS`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import ConfigError
+from . import reference as ref
+from .layout import (MAX_HARMONICS, OD_L_BOUND_V, OD_L_DX, OD_L_H, OD_L_HARM, OD_L_NH, OD_L_ON, OD_L_PERIODS,
+                     OD_L_Q, OD_L_RP, OD_L_W)
+
+assert OD_L_HARM - OD_L_RP >= ref.RP_SIZE
+#: the learning is refused when ρ = max |Q (1 - L G)| exceeds 1 - MIN_MARGIN on the model
+MIN_MARGIN = 0.1
+#: order of the Q filter's zero-phase Butterworth magnitude
+Q_ORDER = 4
+#: harmonics where Q is below this are not learned
+Q_MIN = 0.02
+
+
+@dataclass(frozen=True)
+class LearningDesign:
+    """One period's harmonics and filters.
+
+    Attributes
+    ----------
+    period_s : float
+        The reference's period.
+    harmonics : ndarray of int
+        The harmonic numbers learned (``f = m / period``).
+    f_hz, q_m, h_m : ndarray
+        Their frequencies, the Q filter's gains and the learning filter's ``-α Q / G_model``.
+    bound_v : float
+        The table's bound, V.
+    """
+
+    period_s: float
+    harmonics: np.ndarray
+    f_hz: np.ndarray
+    q_m: np.ndarray
+    h_m: np.ndarray
+    bound_v: float
+
+
+def error_response(cfg, f_hz, plant=None, ctrl=None):
+    """``G = P S``: the error's response to a command correction at ``f_hz`` (nm/V), on the model of ``cfg``."""
+    from ..plant import model
+    from . import linear
+    plant = plant or model.linear_model(cfg)
+    ctrl = ctrl or linear.linear_controller(cfg)
+    P = plant.frequency_response(f_hz)
+    loop = -ctrl.frequency_response(f_hz) * P
+    return P / (1.0 + loop)
+
+
+def q_filter(f_hz, cutoff_hz):
+    """The Q filter's zero-phase gain at ``f_hz``."""
+    return 1.0 / np.sqrt(1.0 + (np.asarray(f_hz) / cutoff_hz) ** (2 * Q_ORDER))
+
+
+def learning_harmonics(cfg, cutoff_hz):
+    """``(period_s, harmonics)`` of the reference of ``cfg``, or a reason (str) why it cannot learn."""
+    r = cfg.reference
+    if r.kind == "step":
+        return "a step is not periodic"
+    try:
+        period = ref.period_s(r)
+    except ConfigError as exc:
+        return str(exc)
+    if not period or not math.isfinite(period):
+        return "the reference has no period"
+    f_edge = cutoff_hz * (Q_MIN ** -2 - 1.0) ** (1.0 / (2 * Q_ORDER))      # where Q = Q_MIN
+    f_edge = min(f_edge, 0.5 / cfg.period_s)
+    lines = [1] if r.kind == "file" else sorted({max(1, int(round(f * period))) for f in r.freqs_hz if f > 0})
+    cand = sorted((k, k * m) for m in lines for k in range(1, int(f_edge * period / m) + 1))   # by order, then f
+    harm = []
+    for _, m in cand:
+        if m not in harm and len(harm) < MAX_HARMONICS:
+            harm.append(m)
+    if not harm:
+        return f"its lines lie above the Q filter's band ({f_edge:g} Hz)"
+    return period, np.asarray(sorted(harm), dtype=int)
+
+
+def design(cfg, gain=None, cutoff_hz=None):
+    """The :class:`LearningDesign` of ``cfg`` (``controller.learning``; ``gain``/``cutoff_hz`` override it).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``controller.learning.enabled`` when the reference cannot learn.
+    """
+    lc = cfg.controller.learning
+    alpha = lc.gain if gain is None else gain
+    fc = lc.cutoff_hz if cutoff_hz is None else cutoff_hz
+    per = learning_harmonics(cfg, fc)
+    if isinstance(per, str):
+        raise ConfigError(f"controller.learning.enabled: true is not allowed for this reference: {per}")
+    period, harm = per
+    f = harm / period
+    q = q_filter(f, fc)
+    h = -alpha * q / error_response(cfg, f)
+    bound = lc.bound_fraction * (cfg.safety.u_max_v - cfg.safety.u_min_v)
+    return LearningDesign(period_s=period, harmonics=harm, f_hz=f, q_m=q, h_m=h, bound_v=bound)
+
+
+def convergence(cfg, d, stage_cfg=None):
+    """``(ρ, f_hz)``: the largest ``|Q + H G|`` over the harmonics and where, ``G`` of ``stage_cfg`` (default ``cfg``).
+
+    ``stage_cfg`` is the stage the learning runs on (a member of the tuning's family), with the controller of ``cfg``.
+    """
+    from ..plant import model
+    G = error_response(cfg, d.f_hz, plant=model.linear_model(stage_cfg or cfg))
+    rho = np.abs(d.q_m + d.h_m * G)
+    i = int(np.argmax(rho))
+    return float(rho[i]), float(d.f_hz[i])
+
+
+def check(cfg, family=(), gain=None, cutoff_hz=None, key="controller.learning.gain"):
+    """Refuse learning that does not converge on the model with :data:`MIN_MARGIN`; report the family.
+
+    Parameters
+    ----------
+    family : sequence of (name, Config)
+        The stages it should also converge on (:func:`piezo_rt.tools.margins.family`).
+
+    Returns
+    -------
+    dict
+        ``rho``, ``margin`` and where on the model, ``period_s``, ``harmonics``, and ``family``: per member
+        ``rho``, ``margin``, ``admitted``. None when learning is off.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` with the margin it has, when the model's ρ exceeds ``1 - MIN_MARGIN``.
+    """
+    lc = cfg.controller.learning
+    if not lc.enabled:
+        return None
+    d = design(cfg, gain, cutoff_hz)
+    rho, f_at = convergence(cfg, d)
+    if rho > 1.0 - MIN_MARGIN:
+        raise ConfigError(f"{key}: gain {lc.gain if gain is None else gain:g} with cutoff_hz "
+                          f"{lc.cutoff_hz if cutoff_hz is None else cutoff_hz:g} is not allowed: the learning's "
+                          f"|Q(1 - L G)| reaches {rho:.3f} at {f_at:g} Hz on the model (margin {1 - rho:+.3f}, "
+                          f"at least {MIN_MARGIN:g} needed): lower the gain or the cutoff")
+    fam = []
+    for name, member in family:
+        r, fr = convergence(cfg, d, member)
+        fam.append({"name": name, "rho": round(r, 4), "margin": round(1.0 - r, 4), "at_hz": round(fr, 2),
+                    "admitted": bool(r <= 1.0 - MIN_MARGIN)})
+    return {"rho": round(rho, 4), "margin": round(1.0 - rho, 4), "at_hz": round(f_at, 2), "period_s": d.period_s,
+            "harmonics": len(d.harmonics), "family": fam}
+
+
+def pack(cfg, od):
+    """Write the learning block of ``od`` (``OD_L_*``) for ``cfg``: off unless enabled on a periodic reference."""
+    od[OD_L_ON] = 0.0
+    lc = cfg.controller.learning
+    if not lc.enabled or cfg.controller.law == "open_loop":
+        return od
+    d = design(cfg)
+    nh = len(d.harmonics)
+    dx = cfg.period_s / d.period_s
+    od[OD_L_NH] = nh
+    od[OD_L_DX] = dx
+    od[OD_L_BOUND_V] = d.bound_v
+    od[OD_L_PERIODS] = lc.periods
+    od[OD_L_HARM:OD_L_HARM + nh] = d.harmonics
+    w = np.exp(2j * np.pi * d.harmonics * dx)
+    od[OD_L_W:OD_L_W + 2 * nh:2], od[OD_L_W + 1:OD_L_W + 2 * nh:2] = w.real, w.imag
+    od[OD_L_Q:OD_L_Q + nh] = d.q_m
+    od[OD_L_H:OD_L_H + 2 * nh:2], od[OD_L_H + 1:OD_L_H + 2 * nh:2] = d.h_m.real, d.h_m.imag
+    rp = ref.params(cfg.reference, cfg.period_s)
+    od[OD_L_RP:OD_L_RP + ref.RP_SIZE] = rp
+    od[OD_L_ON] = 1.0
+    return od
