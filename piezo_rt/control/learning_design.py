@@ -188,6 +188,7 @@ def pack(cfg, od):
     lc = cfg.controller.learning
     if not lc.enabled or cfg.controller.law == "open_loop":
         return od
+    check(cfg)                          # a learning that does not converge on the model never runs
     d = design(cfg)
     nh = len(d.harmonics)
     dx = cfg.period_s / d.period_s

@@ -263,3 +263,49 @@ def derivatives(cfg):
             "error_rms_nm": metrics.e_rms(r.e_nm[m]), "truth_band_hz": cfg.experiment.derivatives_band_hz,
             "rows": rows,
             "_series": {"t_s": r.t_s, "e_nm": r.e_nm, "e_clean_nm": e_clean, "ltr": ltr, "lpf": lpf}}
+
+
+# ----------------------------------------------------------------- the learned feedforward (controller.learning)
+def synchronous_error(e_nm, samples_per_period):
+    """The error averaged over its whole periods (sensor noise averages out): one period, nm."""
+    n = int(samples_per_period)
+    k = len(e_nm) // n * n
+    return np.asarray(e_nm[:k]).reshape(-1, n).mean(axis=0)
+
+
+def period_errors(record, period_s, t0_s=0.0):
+    """RMS of the error of each whole period from ``t0_s`` on (a period of whole samples), nm."""
+    n = int(round(period_s / record.cfg.period_s))
+    e = record.e_nm[record.window(t0_s)]
+    k = len(e) // n * n
+    return np.sqrt((e[:k].reshape(-1, n) ** 2).mean(axis=1))
+
+
+def learning_row(cfg, duration_s=6.0, last_s=1.0):
+    """The same periodic run without and with ``controller.learning``: the last second's errors, and the periods.
+
+    Returns the synchronous error's rms (:func:`synchronous_error`) and the raw e_rms of the last ``last_s`` of
+    both runs, their ratio, and ``periods_to_settle``: the whole periods after which the period error stays within
+    1.1x its final level (the median of the last ``last_s``).
+    """
+    from ..control import layout as cl
+    from ..control import reference as ref
+    period = ref.period_s(cfg.reference)
+    n = int(round(period / cfg.period_s))
+    out = {}
+    for tag, on in (("without", False), ("with", True)):
+        r = Simulation(C.replace(cfg, **{"controller.learning.enabled": on})).run(duration_s)
+        m = r.window(duration_s - last_s, duration_s)
+        sync = synchronous_error(r.e_nm[m], n)
+        out[tag] = {"sync_e_rms_nm": round(float(np.sqrt(np.mean(sync ** 2))), 4),
+                    "e_rms_nm": round(r.e_rms_nm(duration_s - last_s, duration_s), 4),
+                    "trip": r.tripped, "slew_samples": int(((r.flags & cl.FLAG_SLEW) != 0).sum())}
+        if on:
+            pe = period_errors(r, period)
+            final = float(np.median(pe[-max(1, int(last_s / period)):]))
+            above = np.nonzero(pe > 1.1 * final)[0]
+            out["periods_to_settle"] = int(above[-1] + 1) if len(above) else 0
+    w, wo = out["with"]["sync_e_rms_nm"], out["without"]["sync_e_rms_nm"]
+    out["sync_ratio"] = round(w / wo, 4) if wo > 0 else None
+    out["period_s"] = period
+    return out

@@ -1,0 +1,139 @@
+"""The learned feedforward (controller.learning) on the virtual clock: convergence proven, then measured."""
+
+import numpy as np
+import pytest
+
+from piezo_rt import config as C
+from piezo_rt.control import controller as ctl
+from piezo_rt.control import layout as cl
+from piezo_rt.control import learning
+from piezo_rt.control import reference as ref
+from piezo_rt.control import learning_design as LD
+from piezo_rt.errors import ConfigError
+from piezo_rt.runtime.loop import SimulatedRun
+from piezo_rt.runtime.offline import simulate
+from piezo_rt.tools import experiments as E
+from piezo_rt.tools import margins as M
+
+SIM = C.replace(C.load("configs/sim.yaml"), **{"daq.clock": "virtual"})
+
+
+def _on(cfg, **over):
+    return C.replace(cfg, **{"controller.learning.enabled": True, **over})
+
+
+def _sync_rms(rec, f_hz, t0, t1):
+    n = int(round(1.0 / (f_hz * rec.cfg.period_s)))
+    return float(np.sqrt(np.mean(E.synchronous_error(rec.e_nm[rec.window(t0, t1)], n) ** 2)))
+
+
+def test_off_by_default_and_the_design_vector_unchanged_when_off():
+    assert not SIM.controller.learning.enabled
+    od = ctl.design_vector(E.sine_config(SIM, [100.0]))
+    assert od[cl.OD_L_ON] == 0.0
+
+
+@pytest.mark.parametrize("f_hz, amp_nm, most", [(100.0, 312.5, 0.1), (50.0, 5000.0, 0.1), (100.0, 40000.0, 0.2)])
+def test_learning_cuts_the_synchronous_error(f_hz, amp_nm, most):
+    runs = {}
+    for on in (False, True):
+        c = E.sine_config(SIM, [f_hz], amp_nm, **{"controller.learning.enabled": on})
+        r = simulate(c, 6.0)
+        assert not r.tripped
+        assert not np.any(r.flags[r.window(0.0)] & cl.FLAG_SLEW)
+        j = r.judge(5.0, 6.0)
+        assert not j["limit_cycle"], j
+        runs[on] = _sync_rms(r, f_hz, 5.0, 6.0)
+    assert runs[True] <= most * runs[False], runs
+
+
+def test_the_check_admits_the_nominal_and_names_the_members_it_refuses():
+    c = _on(E.sine_config(SIM, [100.0]))
+    res = LD.check(c, M.family(c))
+    assert res["margin"] >= LD.MIN_MARGIN
+    fam = {m["name"]: m for m in res["family"]}
+    assert fam["model"]["admitted"]
+    for m in res["family"]:
+        assert m["admitted"] == (m["rho"] <= 1.0 - LD.MIN_MARGIN)
+
+
+def test_a_gain_that_does_not_converge_is_refused_with_its_margin():
+    c = _on(E.sine_config(SIM, [100.0]), **{"controller.learning.gain": 1.95})
+    with pytest.raises(ConfigError, match=r"controller.learning.gain: .*margin -?\+?0\.\d+"):
+        LD.check(c)
+    with pytest.raises(ConfigError, match="controller.learning.gain"):
+        ctl.design_vector(c)             # nothing runs with it
+
+
+def test_a_step_cannot_learn():
+    c = _on(C.replace(SIM, **{"reference.kind": "step"}))
+    with pytest.raises(ConfigError, match="controller.learning.enabled"):
+        LD.design(c)
+
+
+def test_on_every_admitted_member_the_period_error_falls_and_never_grows_three_periods_in_a_row():
+    base = _on(E.sine_config(SIM, [100.0], 312.5, **{"stage.sensor.noise_nm_rms": 0.0}))
+    res = LD.check(base, M.family(base))
+    admitted = [m["name"] for m in res["family"] if m["admitted"]]
+    assert "model" in admitted
+    for name, member in M.family(base):
+        if name not in admitted:
+            continue
+        off = E.period_errors(simulate(C.replace(member, **{"controller.learning.enabled": False}), 5.0), 0.01)
+        pe = E.period_errors(simulate(member, 5.0), 0.01)
+        assert pe[-1] <= off[-1] / 3.0, (name, pe[-1], off[-1])
+        # while it learns (above twice the floor it settles on: below, the AI's quantisation makes it wander)
+        floor = np.median(pe[-100:])
+        learning_ = pe[1:np.nonzero(pe > 2.0 * floor)[0][-1] + 2]
+        grows = np.diff(learning_) > 0.0
+        run = max((len(s) for s in "".join("1" if g else "0" for g in grows).split("0")), default=0)
+        assert run <= 2, (name, run, learning_)
+
+
+def test_a_multisine_and_a_triangle_learn_too():
+    for c, f in ((E.sine_config(SIM, [50.0, 100.0], 312.5), 50.0),
+                 (C.replace(E.sine_config(SIM, [50.0], 2500.0), **{"reference.kind": "triangle"}), 50.0)):
+        off, on = simulate(c, 4.0), simulate(_on(c), 4.0)
+        assert not on.tripped
+        assert _sync_rms(on, f, 3.0, 4.0) <= 0.25 * _sync_rms(off, f, 3.0, 4.0)
+
+
+def test_a_changed_reference_resets_and_stops_the_table():
+    c = _on(E.sine_config(SIM, [100.0]))
+    run = SimulatedRun(c, 4000)
+    run()
+    assert run.cs[cl.CS_L_PERIODS] > 5 and run.cs[cl.CS_L_RESETS] == 0
+    rp = run.rp.copy()
+    rp[ref.RP_AMPLITUDE_NM] *= 1.01         # another amplitude
+    learning.learning_apply(run.lp, run.od, run.cs, rp)
+    assert run.cs[cl.CS_L_PERIODS] == 0 and run.cs[cl.CS_L_RESETS] == 1 and run.cs[cl.CS_L_ACTIVE] == 0
+    assert np.all(run.cs[cl.CS_L_TAB:cl.CS_L_TAB + 2 * int(run.od[cl.OD_L_NH])] == 0.0)
+
+
+def test_the_table_is_bounded():
+    c = _on(E.sine_config(SIM, [100.0], 40000.0), **{"controller.learning.bound_fraction": 0.001})
+    run = SimulatedRun(c, 20000)
+    run()
+    nh = int(run.od[cl.OD_L_NH])
+    tab = run.cs[cl.CS_L_TAB:cl.CS_L_TAB + 2 * nh]
+    total = np.abs(tab[0::2] + 1j * tab[1::2]).sum()
+    assert total <= run.od[cl.OD_L_BOUND_V] * (1 + 1e-9) and total > 0.5 * run.od[cl.OD_L_BOUND_V]
+
+
+def test_missed_samples_freeze_the_learning():
+    c = _on(E.sine_config(SIM, [100.0]))
+    clean = SimulatedRun(c, 4000)
+    clean()
+    drilled = SimulatedRun(c, 4000, faults="missed@1000:3")
+    drilled()
+    # the periods around the missed edges are not learned from
+    assert drilled.cs[cl.CS_L_PERIODS] < clean.cs[cl.CS_L_PERIODS]
+
+
+def test_a_trip_clears_the_table():
+    c = _on(E.sine_config(SIM, [100.0]))
+    run = SimulatedRun(c, 8000, faults="nan@6000")
+    run()
+    from piezo_rt.runtime import layout as rl
+    assert run.ctl[rl.C_TRIP] == cl.TRIP_NAN
+    assert run.cs[cl.CS_L_PERIODS] == 0 and run.cs[cl.CS_L_RESETS] == 1
