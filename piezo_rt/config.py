@@ -157,16 +157,12 @@ class FeedforwardConfig:
 
 @dataclass(frozen=True)
 class LearningConfig:
-    """A learned feedforward for periodic references: one period of command correction, learned each period."""
-
-    enabled: bool = _f(False, doc="learn the periodic error (piezo_rt.control.learning_design; docs/learning.md)")
-    gain: float = _f(0.5, "", "learning gain α of L = α G⁻¹ (1: the model's inverse in one period)", lo=0.0,
-                     lo_open=True, hi=2.0)
-    cutoff_hz: float = _f(1500.0, "Hz", "-3 dB frequency of the zero-phase Q filter (learns below it)", lo=1.0,
-                          hi=1e5)
+    """Learned feedforward for periodic references (docs/learning.md): a period's command correction, learned."""
+    enabled: bool = _f(False, doc="learn the periodic error (piezo_rt.control.learning_design)")
+    gain: float = _f(0.5, "", "learning gain α of L = α G⁻¹", lo=0.0, lo_open=True, hi=2.0)
+    cutoff_hz: float = _f(1500.0, "Hz", "-3 dB frequency of the zero-phase Q filter", lo=1.0, hi=1e5)
     periods: int = _f(1, "", "periods of error averaged into one update", lo=1, hi=100)
-    bound_fraction: float = _f(0.1, "", "the table's bound, a fraction of safety.u_min_v..u_max_v", lo=0.0,
-                               lo_open=True, hi=1.0)
+    bound_fraction: float = _f(0.1, "", "table bound: fraction of u_max_v - u_min_v", lo=0.0, lo_open=True, hi=1.0)
 
 
 @dataclass(frozen=True)

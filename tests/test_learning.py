@@ -137,3 +137,59 @@ def test_a_trip_clears_the_table():
     from piezo_rt.runtime import layout as rl
     assert run.ctl[rl.C_TRIP] == cl.TRIP_NAN
     assert run.cs[cl.CS_L_PERIODS] == 0 and run.cs[cl.CS_L_RESETS] == 1
+
+
+def _learning_cfg(make_cfg, name, learning, **dotted):
+    """A test config (harness.make_cfg) with a controller.learning section (the preset has none: all defaults)."""
+    import yaml
+    path = make_cfg(name, **dotted)
+    data = yaml.safe_load(path.read_text())
+    data["controller"]["learning"] = learning
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def test_the_daemon_reports_learning_saves_its_table_and_a_changed_reference_resets_it(make_cfg, daemons, tmp_path):
+    from harness import cli, realtime_overrides, status, wait_samples
+    from piezo_rt.daemon.client import Client
+    from piezo_rt.daemon.ipc import RequestError
+    cfg = _learning_cfg(make_cfg, "learn", {"enabled": True}, **realtime_overrides(),
+                        **{"reference.freqs_hz": [50.0]})
+    sock, _ = daemons.start(cfg)
+    wait_samples(sock, 3000)
+    s = status(sock)["learning"]
+    assert s["active"] and s["table_harmonics"] > 0 and s["resets"] == 0
+    client = Client(socket=sock)
+    saved = client.save_learning_table(tmp_path / "table.json")
+    assert len(saved["table_v"]) == s["table_harmonics"]
+    assert client.load_learning_table(tmp_path / "table.json")["loaded"]        # the same reference: loaded
+    assert cli("set", "--socket", sock, "reference.amplitude_nm=300").returncode == 0
+    s = status(sock)["learning"]
+    assert s["resets"] == 1 and not s["active"] and s["periods_learned"] == 0
+    with pytest.raises(RequestError, match="another reference"):
+        client.load_learning_table(tmp_path / "table.json")
+    assert cli("set", "--socket", sock, "controller.learning.gain=0.4").returncode == 2   # fixed while running
+
+
+def test_check_reports_the_learning_and_refuses_a_gain_that_diverges(make_cfg):
+    from harness import cli
+    ok = cli("check", _learning_cfg(make_cfg, "chk", {"enabled": True}, **{"reference.freqs_hz": [100.0]}))
+    assert ok.returncode == 0 and "learning: margin" in ok.stdout, ok
+    assert "resonance" in ok.stderr                     # the family members it refuses are named
+    bad = cli("check", _learning_cfg(make_cfg, "chkbad", {"enabled": True, "gain": 1.95},
+                                     **{"reference.freqs_hz": [100.0]}))
+    assert bad.returncode == 2 and "controller.learning.gain" in bad.stderr and "margin" in bad.stderr, bad
+    assert "Traceback" not in bad.stderr
+
+
+def test_a_reference_change_then_many_periods_does_not_upset_the_loop():
+    """After another reference stops the learning, its periods go on ending without a table update (no 0/0)."""
+    c = _on(E.sine_config(SIM, [100.0]))
+    run = SimulatedRun(c, 2000)
+    run()
+    rp = run.rp.copy()
+    rp[ref.RP_AMPLITUDE_NM] *= 1.01
+    learning.learning_apply(run.lp, run.od, run.cs, rp)
+    for k in range(2000):               # 10 periods of the kernel alone, inactive
+        assert learning.learning_step(run.lp, run.od, run.cs, 1.0, 0, False, 0) == 0.0
+    assert run.cs[cl.CS_L_PERIODS] == 0

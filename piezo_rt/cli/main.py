@@ -41,6 +41,8 @@ def build_parser():
     s.add_argument("--plot", metavar="DIR", help="write PNG figures (needs matplotlib)")
     s.add_argument("--amplitude-nm", type=float, metavar="A",
                    help="table1: eq. (25) scaled to A (offset = amplitude = A; default 312.5)")
+    s.add_argument("--learning", action="store_true",
+                   help="table1/table2: the error with controller.learning beside without, and the periods it took")
     s.set_defaults(fn=cmd_experiment)
 
     s = sub.add_parser("check", help="validate a config (exit 0 or 2)", epilog=EPILOG)

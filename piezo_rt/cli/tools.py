@@ -135,6 +135,19 @@ def cmd_experiment(args):
         require_matplotlib()
     if args.amplitude_nm is not None and args.name != "table1":
         raise UsageError("--amplitude-nm goes with table1")
+    if getattr(args, "learning", False):
+        if args.name not in ("table1", "table2") or args.plot:
+            raise UsageError("--learning goes with table1 or table2, without --plot")
+        res = E.learning_table(cfg, args.name, args.amplitude_nm if args.amplitude_nm is not None else 312.5)
+        if args.json:
+            print_json(res)
+        else:
+            for r in res["rows"]:
+                print(f"{r['label']:>10}: synchronous error {r['without']['sync_e_rms_nm']:9.3f} nm without, "
+                      f"{r['with']['sync_e_rms_nm']:9.3f} nm with learning (x{r['sync_ratio']:.4f}); e_rms "
+                      f"{r['without']['e_rms_nm']:.3f} / {r['with']['e_rms_nm']:.3f} nm; 90 % learned after "
+                      f"{r['periods_to_settle']} periods")
+        return EXIT_OK
     if args.name == "table1":
         res = E.table1(cfg, args.amplitude_nm if args.amplitude_nm is not None else 312.5)
     else:
@@ -162,6 +175,17 @@ def cmd_check(args):
     from ..control import controller as ctl
     from ..control import reference as ref
     ref.check_reach(cfg)                        # what the daemon refuses at start
+    if cfg.controller.learning.enabled:         # the learning's convergence, on the model and the tuning's family
+        from ..control import learning_design
+        from ..tools import margins
+        lr = learning_design.check(cfg, margins.family(cfg))
+        print(f"learning: margin {lr['margin']:.3f} on the model ({lr['harmonics']} harmonics of "
+              f"{lr['period_s']:g} s)")
+        for m in lr["family"]:
+            if not m["admitted"]:
+                print(f"warning: learning does not converge with margin on family member {m['name']!r}: "
+                      f"|Q(1 - L G)| {m['rho']:.3f} at {m['at_hz']:g} Hz (margin {m['margin']:+.3f})",
+                      file=sys.stderr)
     d = ctl.design_observer(cfg)
     for w in d.warnings:
         print(f"warning: {w}", file=sys.stderr)

@@ -58,6 +58,8 @@ def _phasors(od, cs, x):
 def _update(od, cs):
     """``C_m ← Q_m C_m + H_m E_m`` with ``E_m`` the lines of the samples accumulated, then the bound."""
     nh = int(od[OD_L_NH])
+    if cs[CS_L_NS] <= 0.0:
+        return
     scale = 2.0 / cs[CS_L_NS]
     total = 0.0
     for i in range(nh):
@@ -70,7 +72,7 @@ def _update(od, cs):
         cs[CS_L_TAB + 2 * i + 1] = ci
         total += np.sqrt(cr * cr + ci * ci)
     bound = od[OD_L_BOUND_V]
-    if total > bound:                     # |c(x)| <= Σ|C_m| <= bound
+    if total > bound and total > 0.0:     # |c(x)| <= Σ|C_m| <= bound
         f = bound / total
         for i in range(2 * nh):
             cs[CS_L_TAB + i] *= f
@@ -83,7 +85,8 @@ def _period_end(od, cs):
     cs[CS_L_LAST_E_NM] = np.sqrt(cs[CS_L_E2] / ne) if ne > 0 else 0.0
     cs[CS_L_E2] = 0.0
     cs[CS_L_NE] = 0.0
-    g = cs[CS_L_GROUP] + 1.0 if cs[CS_L_VALID] != 0.0 else 0.0
+    learned = cs[CS_L_VALID] != 0.0 and cs[CS_L_ACTIVE] != 0.0 and cs[CS_L_NS] > 0.0
+    g = cs[CS_L_GROUP] + 1.0 if learned else 0.0
     if g >= od[OD_L_PERIODS]:
         _update(od, cs)
         cs[CS_L_PERIODS] += 1.0

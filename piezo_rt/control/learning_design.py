@@ -182,6 +182,28 @@ def check(cfg, family=(), gain=None, cutoff_hz=None, key="controller.learning.ga
             "harmonics": len(d.harmonics), "family": fam}
 
 
+def check_running(cfg, new_cfg, key):
+    """Refuse a controller change (``new_cfg``) under which the running learning (designed for ``cfg``) diverges.
+
+    The filters stay those of ``cfg`` (the design vector is fixed while running); ``ρ`` is theirs on the model
+    with the new controller. Returns ``ρ``.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` with the margin it would leave.
+    """
+    if not cfg.controller.learning.enabled or isinstance(learning_harmonics(cfg, cfg.controller.learning.cutoff_hz),
+                                                          str):
+        return None
+    rho, f_at = convergence(new_cfg, design(cfg))
+    if rho > 1.0 - MIN_MARGIN:
+        raise ConfigError(f"{key}: this change is not allowed while learning: the learning's |Q(1 - L G)| would "
+                          f"reach {rho:.3f} at {f_at:g} Hz on the model (margin {1 - rho:+.3f}, at least "
+                          f"{MIN_MARGIN:g} needed)")
+    return rho
+
+
 def pack(cfg, od):
     """Write the learning block of ``od`` (``OD_L_*``) for ``cfg``: off unless enabled on a periodic reference."""
     od[OD_L_ON] = 0.0

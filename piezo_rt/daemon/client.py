@@ -444,6 +444,28 @@ class Client:
         """
         return Status.from_reply(self._call({"cmd": "status"}))
 
+    def learning_table(self) -> dict:
+        """The learned feedforward's table (controller.learning): ``harmonics``, ``table_v`` ([re, im] per
+        harmonic, V), ``reference`` (the parameters it was learned for), ``period_s``, ``periods_learned``."""
+        return self._call({"cmd": "learning"})
+
+    def save_learning_table(self, path) -> dict:
+        """Write :meth:`learning_table` to ``path`` (JSON); returns it."""
+        import json
+        t = self.learning_table()
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump({k: t[k] for k in ("reference", "harmonics", "period_s", "table_v", "periods_learned")}, f)
+        return t
+
+    def load_learning_table(self, path) -> dict:
+        """Load a table saved by :meth:`save_learning_table` back into the running loop: only for the same
+        reference and learning design (:class:`~piezo_rt.daemon.ipc.RequestError` otherwise); it plays from the
+        next sample and learning goes on from it."""
+        import json
+        with open(path, encoding="utf-8") as f:
+            saved = json.load(f)
+        return self._call({"cmd": "learning", "load": saved})
+
     def set(self, changes: Optional[dict] = None, /, **kw) -> dict:
         """Change parameters while running, validated and applied between two samples (bumpless).
 

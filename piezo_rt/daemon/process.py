@@ -38,6 +38,7 @@ from .. import config as C
 from .. import metrics, paths
 from ..control import controller as ctl
 from ..control import layout as cl
+from ..control import learning_design
 from ..control import reference as ref
 from ..control import safety
 from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
@@ -443,9 +444,48 @@ class Daemon:
             "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
             "reference": self._reference_status(), "trajectory": self._trajectory_status(),
             "streams": self.hub.subscribers if self.hub else 0,
+            "learning": self._learning_status(),
             "loop_busy_ns": int(c[rl.C_BUSY_NS]),
             "loop_busy_ns_per_sample": float(c[rl.C_BUSY_NS]) / int(c[rl.C_SAMPLES]) if c[rl.C_SAMPLES] else None,
         }
+
+    def _learning_status(self):
+        """The learned feedforward (controller.learning): None when off."""
+        od = getattr(self, "od", None)
+        if od is None or od[cl.OD_L_ON] == 0.0 or getattr(self, "cs", None) is None:
+            return None
+        cs = self.cs
+        return {"active": bool(cs[cl.CS_L_ACTIVE]), "periods_learned": int(cs[cl.CS_L_PERIODS]),
+                "last_period_e_rms_nm": float(cs[cl.CS_L_LAST_E_NM]), "table_harmonics": int(self.od[cl.OD_L_NH]),
+                "resets": int(cs[cl.CS_L_RESETS]), "correction_v": float(cs[cl.CS_L_CORR_V])}
+
+    def learning_table(self, load=None):
+        """``learning``: the learned table (harmonics and their amplitudes, V) with the reference it belongs to;
+        with ``load`` (such a reply), the table is written back for the same reference (refused otherwise)."""
+        od, cs = self.od, self.cs
+        if od[cl.OD_L_ON] == 0.0:
+            raise RequestError("learning: controller.learning is not enabled", key="controller.learning.enabled")
+        nh = int(od[cl.OD_L_NH])
+        sig = [float(v) for v in od[cl.OD_L_RP:cl.OD_L_RP + ref.RP_SIZE]]
+        harm = [int(v) for v in od[cl.OD_L_HARM:cl.OD_L_HARM + nh]]
+        if load is not None:
+            try:
+                ok = (list(map(float, load["reference"])) == sig and list(map(int, load["harmonics"])) == harm)
+                tab = np.asarray(load["table_v"], dtype=float).reshape(nh, 2)
+            except (KeyError, TypeError, ValueError):
+                raise RequestError("learning: load needs the reply of a learning request (reference, harmonics, "
+                                   "table_v)", key="load") from None
+            if not ok or not cs[cl.CS_L_ACTIVE]:
+                raise RequestError("learning: the table is for another reference or tuning: not loaded", key="load",
+                                   allowed="a table saved for this reference")
+            total = float(np.abs(tab[:, 0] + 1j * tab[:, 1]).sum())
+            if not np.all(np.isfinite(tab)) or total > od[cl.OD_L_BOUND_V]:
+                raise RequestError(f"learning: the table's Σ|C| {total:g} V is not allowed: must be finite and <= "
+                                   f"{od[cl.OD_L_BOUND_V]:g} V (controller.learning.bound_fraction)", key="load")
+            cs[cl.CS_L_TAB:cl.CS_L_TAB + 2 * nh] = tab.ravel()
+        return {"reference": sig, "harmonics": harm, "period_s": float(self.cfg.period_s / od[cl.OD_L_DX]),
+                "table_v": cs[cl.CS_L_TAB:cl.CS_L_TAB + 2 * nh].reshape(nh, 2).tolist(),
+                "periods_learned": int(cs[cl.CS_L_PERIODS]), "loaded": load is not None}
 
     def _reference_status(self):
         r = self.cfg.reference
@@ -489,6 +529,8 @@ class Daemon:
             return self.set_values(req.get("values"), trajectory=req.get("trajectory"))
         if cmd == "trajectory":
             return self.trajectory_upload(req)
+        if cmd == "learning":
+            return self.learning_table(req.get("load"))
         if cmd == "stream":
             return self.subscribe(req)
         if cmd == "stop":
@@ -500,7 +542,7 @@ class Daemon:
                     "records_written": self.writer.records_written if self.writer else 0,
                     "sample_rate_hz": self.cfg.daq.sample_rate_hz,
                     "telemetry_writer": self.writer.status() if self.writer else None}
-        raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record, stream, trajectory")
+        raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record, stream, trajectory, learning")
 
     def _stopped(self):
         """The reply of ``stop``: the summary, once the loop has ramped to 0 V and the main thread wrote it."""
@@ -701,6 +743,12 @@ class Daemon:
             text = str(exc)
             raise RequestError(text, key=key, allowed=text.split("is not allowed: ", 1)[1]
                                if "is not allowed: " in text else None) from None
+        ctl_key = next((k for k in values if k.startswith("controller.") or k.startswith("filters.")), None)
+        if ctl_key is not None:                  # the running learning must still converge (controller.learning)
+            try:
+                learning_design.check_running(self.cfg, new, ctl_key)
+            except C.ConfigError as exc:
+                raise RequestError(str(exc), key=ctl_key, allowed=str(exc).split("not allowed", 1)[1]) from None
         for key, direction in SAFETY_STRICTER.items():
             if key in values:
                 sec, name = key.split(".")

@@ -246,6 +246,21 @@ def bench_loop_step(cfg, n, repeats):
                   limit=200.0, total_ns=round(t_loop / n * 1e9, 1), stage_ns=round(t_stage / n * 1e9, 1))
 
 
+def bench_learning(cfg, n, repeats):
+    """loop_step with ``controller.learning`` against without, on the same 100 Hz sine of 5 µm: reported.
+
+    The issue's bar is a ratio of at most 1.3 in the same run (reported, not judged here).
+    """
+    from . import experiments as E
+    c = E.sine_config(cfg, [100.0], 5000.0)
+    off = bench_loop_step(c, n, repeats)
+    on = bench_loop_step(C.replace(c, **{"controller.learning.enabled": True}), n, repeats)
+    return _entry("loop_step_learning", on["value"], "ns/sample", "the same loop without learning", off["value"],
+                  round(on["value"] / off["value"], 2), limit_ratio=1.3,
+                  note="controller.learning on a 100 Hz sine: the harmonics' phasors, the table's sum and the "
+                       "error's lines each sample, the update once a period")
+
+
 @kernel
 def _ticks(p, s, n):
     acc = 0.0
@@ -539,7 +554,7 @@ def run(quick=False, soak_s=5.0, config=None, only=None):
     cfg = C.load(config or C.default_config())
     reps = 3 if quick else 7
     res = []
-    todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
+    todo = only or ("step", "sim_closed_loop", "loop_step", "loop_step_learning", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
     if "step" in todo:
         res.append(bench_step(cfg, 20000 if quick else 2_000_000, reps))
     if "sim_closed_loop" in todo:
@@ -552,6 +567,8 @@ def run(quick=False, soak_s=5.0, config=None, only=None):
                           "eq. (27) alone: no notch, no feedforward, no integral", paper["value"],
                           round(product["value"] / paper["value"], 2),
                           note="the config's law against the paper's on the same hard loop; ratio = cost ratio"))
+    if "loop_step_learning" in todo:
+        res.append(bench_learning(cfg, 20000 if quick else 2_000_000, reps))
     if "daqmx_loop" in todo:
         res.append(bench_daqmx(20000 if quick else 200_000))
     if "startup" in todo:

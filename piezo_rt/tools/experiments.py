@@ -285,8 +285,8 @@ def learning_row(cfg, duration_s=6.0, last_s=1.0):
     """The same periodic run without and with ``controller.learning``: the last second's errors, and the periods.
 
     Returns the synchronous error's rms (:func:`synchronous_error`) and the raw e_rms of the last ``last_s`` of
-    both runs, their ratio, and ``periods_to_settle``: the whole periods after which the period error stays within
-    1.1x its final level (the median of the last ``last_s``).
+    both runs, their ratio, and ``periods_to_settle``: the first whole period whose error has come 90 % of the way
+    from the first period's to the final level (the median over the last ``last_s``; None if it did not fall).
     """
     from ..control import layout as cl
     from ..control import reference as ref
@@ -303,9 +303,24 @@ def learning_row(cfg, duration_s=6.0, last_s=1.0):
         if on:
             pe = period_errors(r, period)
             final = float(np.median(pe[-max(1, int(last_s / period)):]))
-            above = np.nonzero(pe > 1.1 * final)[0]
-            out["periods_to_settle"] = int(above[-1] + 1) if len(above) else 0
+            done = np.nonzero(pe <= final + 0.1 * (pe[0] - final))[0]
+            out["periods_to_settle"] = int(done[0]) if len(done) and pe[0] > final else None
     w, wo = out["with"]["sync_e_rms_nm"], out["without"]["sync_e_rms_nm"]
     out["sync_ratio"] = round(w / wo, 4) if wo > 0 else None
     out["period_s"] = period
     return out
+
+
+def learning_table(cfg, name, amplitude_nm=312.5, duration_s=6.0):
+    """``table1`` (each of its frequencies at ``amplitude_nm``) or ``table2`` (the multi-sine y_m), each row a
+    :func:`learning_row`: the last second's synchronous error and e_rms with and without learning."""
+    if name == "table1":
+        cases = [(f"{f:g} Hz", sine_config(cfg, [f], amplitude_nm)) for f in PAPER_TABLE1]
+    else:
+        law = cfg.controller.law if cfg.controller.law not in ("pi", "open_loop") else "tracking_smc"
+        cases = [("y_m", C.replace(sine_config(cfg, MULTISINE_HZ), **{"controller.law": law}))]
+    rows = [dict(learning_row(c, duration_s), label=label) for label, c in cases]
+    lc = cfg.controller.learning
+    return {"experiment": f"{name} --learning", "amplitude_nm": amplitude_nm if name == "table1" else None,
+            "duration_s": duration_s, "window_s": [duration_s - 1.0, duration_s], "rows": rows,
+            "learning": {"gain": lc.gain, "cutoff_hz": lc.cutoff_hz, "periods": lc.periods}}
