@@ -158,7 +158,7 @@ class FeedforwardConfig:
 @dataclass(frozen=True)
 class LearningConfig:
     """Learned feedforward for periodic references (docs/learning.md): a period's command correction, learned."""
-    enabled: bool = _f(False, doc="learn the periodic error (piezo_rt.control.learning_design)")
+    enabled: bool = _f(False, doc="learn the periodic error (piezo_rt.runtime.learning_design)")
     gain: float = _f(0.5, "", "learning gain α of L = α G⁻¹", lo=0.0, lo_open=True, hi=2.0)
     cutoff_hz: float = _f(1500.0, "Hz", "-3 dB frequency of the zero-phase Q filter", lo=1.0, hi=1e5)
     periods: int = _f(1, "", "periods of error averaged into one update", lo=1, hi=100)

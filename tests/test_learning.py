@@ -8,8 +8,8 @@ from piezo_rt.control import controller as ctl
 from piezo_rt.control import layout as cl
 from piezo_rt.control import learning
 from piezo_rt.control import reference as ref
-from piezo_rt.control import learning_design as LD
 from piezo_rt.errors import ConfigError
+from piezo_rt.runtime import learning_design as LD
 from piezo_rt.runtime.loop import SimulatedRun
 from piezo_rt.runtime.offline import simulate
 from piezo_rt.tools import experiments as E
@@ -29,8 +29,9 @@ def _sync_rms(rec, f_hz, t0, t1):
 
 def test_off_by_default_and_the_design_vector_unchanged_when_off():
     assert not SIM.controller.learning.enabled
-    od = ctl.design_vector(E.sine_config(SIM, [100.0]))
+    od = LD.design_vector(E.sine_config(SIM, [100.0]))
     assert od[cl.OD_L_ON] == 0.0
+    assert np.array_equal(od, ctl.design_vector(E.sine_config(SIM, [100.0])))
 
 
 @pytest.mark.parametrize("f_hz, amp_nm, most", [(100.0, 312.5, 0.1), (50.0, 5000.0, 0.1), (100.0, 40000.0, 0.2)])
@@ -62,7 +63,7 @@ def test_a_gain_that_does_not_converge_is_refused_with_its_margin():
     with pytest.raises(ConfigError, match=r"controller.learning.gain: .*margin -?\+?0\.\d+"):
         LD.check(c)
     with pytest.raises(ConfigError, match="controller.learning.gain"):
-        ctl.design_vector(c)             # nothing runs with it
+        LD.design_vector(c)              # nothing runs with it
 
 
 def test_a_step_cannot_learn():

@@ -176,7 +176,7 @@ def cmd_check(args):
     from ..control import reference as ref
     ref.check_reach(cfg)                        # what the daemon refuses at start
     if cfg.controller.learning.enabled:         # the learning's convergence, on the model and the tuning's family
-        from ..control import learning_design
+        from ..runtime import learning_design
         from ..tools import margins
         lr = learning_design.check(cfg, margins.family(cfg))
         print(f"learning: margin {lr['margin']:.3f} on the model ({lr['harmonics']} harmonics of "

@@ -23,7 +23,6 @@ import numpy as np
 from .. import hysteresis
 from ..jit import kernel
 from . import filters
-from . import learning_design
 from . import observer as obs
 from .layout import (CS_BUMP_V, CS_E_LAST, CS_EHAT, CS_FF_PLAY, CS_INT_V, CS_NOTCH, CS_OBS, CS_RESUME_V,
                      CS_SIGMA, CS_SIZE, CS_U_FF, CS_U_PRE, LAW_OPEN_LOOP, LAW_PI, LAW_SGN, LAW_TRACKING_SMC, LAWS,
@@ -107,7 +106,6 @@ def design_vector(cfg, observer_design=None):
         od[OD_FF_W0] = w0
         od[OD_FF_R:OD_FF_R + len(r_inv)] = r_inv
         od[OD_FF_W:OD_FF_W + len(w_inv)] = w_inv
-    learning_design.pack(cfg, od)      # the learned feedforward's table size and filters (off unless enabled)
     return od
 
 

@@ -5,7 +5,7 @@ reference's phase in periods (a period need not be a whole number of samples: th
 added to the **command**, after the notch filters and before the safety chain (the output and slew limits hold
 it). Each sample the error's lines are accumulated, ``E_m += e·e^{-j2π m x}``; at the end of a clean period
 (``OD_L_PERIODS`` of them) every harmonic is updated at once, ``C_m ← Q_m C_m + H_m E_m`` (``H_m = -α Q_m /
-G_model(f_m)``, :mod:`piezo_rt.control.learning_design`), and the table is bounded: ``Σ|C_m| ≤ OD_L_BOUND_V``.
+G_model(f_m)``, :mod:`piezo_rt.runtime.learning_design`), and the table is bounded: ``Σ|C_m| ≤ OD_L_BOUND_V``.
 The phasors ``e^{j2π m x}`` advance by one complex product a sample and are recomputed from ``x`` at each
 period boundary and after missed samples (no drift).
 

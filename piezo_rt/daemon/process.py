@@ -38,11 +38,11 @@ from .. import config as C
 from .. import metrics, paths
 from ..control import controller as ctl
 from ..control import layout as cl
-from ..control import learning_design
 from ..control import reference as ref
 from ..control import safety
 from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
 from ..runtime import layout as rl
+from ..runtime import learning_design
 from ..runtime import loop as L
 from ..runtime import telemetry as tl
 from . import sched, sdnotify
@@ -136,7 +136,7 @@ class Daemon:
         self.design = ctl.design_observer(cfg)           # raises on an unusable design, before any I/O
         for w in self.design.warnings:
             log.warning("observer: %s", w)
-        self.od = ctl.design_vector(cfg, self.design)
+        self.od = learning_design.design_vector(cfg, self.design)     # with controller.learning's block
         self._socket_access()                            # unknown users/groups fail here, before any I/O
         self.lp = ctl.loop_params(cfg)
         # two banks of daemon.max_trajectory_samples: one plays, the next trajectory is written into the other

@@ -35,7 +35,7 @@ from ..control import learning
 from ..control import reference as ref
 from ..control import safety
 from ..jit import kernel
-from . import atomic, clock
+from . import atomic, clock, learning_design
 from . import telemetry as tl
 from .daqmx import DaqmxBackend, daqmx_read, daqmx_wait, daqmx_write
 from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_BUSY_NS, C_DAQ_ERRORS, C_EDGES, C_HEARTBEAT, C_LAST_WARNING,
@@ -320,7 +320,7 @@ class SimulatedRun:
     ring : telemetry.Ring, optional
         Telemetry ring; default a small one, with telemetry off.
     od : ndarray, optional
-        Design vector (default: :func:`~piezo_rt.control.controller.design_vector` of ``cfg``).
+        Design vector (default: :func:`~piezo_rt.runtime.learning_design.design_vector` of ``cfg``).
     faults : str, optional
         Fault drills of the simulated backend (``PIEZO_RT_SIM_FAULTS`` syntax); default none.
     samples : ndarray, optional
@@ -334,7 +334,7 @@ class SimulatedRun:
         self.cfg = C.replace(cfg, **{"daq.backend": "sim"})
         self.backend = SimBackend(self.cfg, faults=faults)
         self.kind, self.bi, self.bf = self.backend.open()
-        self.od = ctl_.design_vector(self.cfg) if od is None else od
+        self.od = learning_design.design_vector(self.cfg) if od is None else od
         self.lp = ctl_.loop_params(self.cfg)
         self.rp, self.rs, smp = ref.arrays(self.cfg.reference, self.cfg.period_s, samples=samples)
         self.samples = smp

@@ -139,9 +139,9 @@ class Simulation:
     """
 
     def __init__(self, cfg, observer_design=None):
-        from ..control import controller as ctl
+        from .learning_design import design_vector
         self.cfg = cfg
-        self.od = ctl.design_vector(cfg, observer_design)
+        self.od = design_vector(cfg, observer_design)
 
     def run(self, duration_s, seed=None, faults="", samples=None):
         """Simulate ``duration_s`` seconds from rest. Returns a :class:`Record`."""

@@ -186,8 +186,9 @@ def bench_sim(cfg, seconds, repeats):
 def bench_loop_step(cfg, n, repeats):
     """The hard loop's own cost per sample, telemetry on, on the virtual simulated backend minus the stage."""
     from ..runtime.simdaq import SimBackend
+    from ..runtime.learning_design import design_vector
     c = C.replace(cfg, **{"daq.backend": "sim", "daq.clock": "virtual"})
-    od = ctl.design_vector(c)
+    od = design_vector(c)              # with controller.learning's block (off unless enabled)
 
     # a ring of the daemon's size (2 s at 20 kHz = 40000 rows), touched as mlockall leaves it, and runs
     # short enough that it never fills (no consumer here)

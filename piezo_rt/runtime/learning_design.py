@@ -32,9 +32,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..control import controller as ctl
+from ..control import reference as ref
 from ..errors import ConfigError
-from . import reference as ref
-from .layout import (MAX_HARMONICS, OD_L_BOUND_V, OD_L_DX, OD_L_H, OD_L_HARM, OD_L_NH, OD_L_ON, OD_L_PERIODS,
+from ..plant import model
+from ..control.layout import (MAX_HARMONICS, OD_L_BOUND_V, OD_L_DX, OD_L_H, OD_L_HARM, OD_L_NH, OD_L_ON, OD_L_PERIODS,
                      OD_L_Q, OD_L_RP, OD_L_W)
 
 assert OD_L_HARM - OD_L_RP >= ref.RP_SIZE
@@ -72,8 +74,7 @@ class LearningDesign:
 
 def error_response(cfg, f_hz, plant=None, ctrl=None):
     """``G = P S``: the error's response to a command correction at ``f_hz`` (nm/V), on the model of ``cfg``."""
-    from ..plant import model
-    from . import linear
+    from ..control import linear
     plant = plant or model.linear_model(cfg)
     ctrl = ctrl or linear.linear_controller(cfg)
     P = plant.frequency_response(f_hz)
@@ -137,7 +138,6 @@ def convergence(cfg, d, stage_cfg=None):
 
     ``stage_cfg`` is the stage the learning runs on (a member of the tuning's family), with the controller of ``cfg``.
     """
-    from ..plant import model
     G = error_response(cfg, d.f_hz, plant=model.linear_model(stage_cfg or cfg))
     rho = np.abs(d.q_m + d.h_m * G)
     i = int(np.argmax(rho))
@@ -202,6 +202,12 @@ def check_running(cfg, new_cfg, key):
                           f"reach {rho:.3f} at {f_at:g} Hz on the model (margin {1 - rho:+.3f}, at least "
                           f"{MIN_MARGIN:g} needed)")
     return rho
+
+
+def design_vector(cfg, observer_design=None):
+    """:func:`piezo_rt.control.controller.design_vector` of ``cfg`` with its learning block (:func:`pack`): the
+    design vector every run of the loop uses (the simulated runs, the daemon)."""
+    return pack(cfg, ctl.design_vector(cfg, observer_design))
 
 
 def pack(cfg, od):
