@@ -254,10 +254,14 @@ def bench_learning(cfg, n, repeats):
     """
     from . import experiments as E
     c = E.sine_config(cfg, [100.0], 5000.0)
-    off = bench_loop_step(c, n, repeats)
-    on = bench_loop_step(C.replace(c, **{"controller.learning.enabled": True}), n, repeats)
-    return _entry("loop_step_learning", on["value"], "ns/sample", "the same loop without learning", off["value"],
-                  round(on["value"] / off["value"], 2), limit_ratio=1.3,
+    c_on = C.replace(c, **{"controller.learning.enabled": True})
+    offs, ons = [], []
+    for _ in range(3):                       # alternated: a machine shared with other work drifts between runs
+        offs.append(bench_loop_step(c, n, repeats)["value"])
+        ons.append(bench_loop_step(c_on, n, repeats)["value"])
+    off, on = statistics.median(offs), statistics.median(ons)
+    return _entry("loop_step_learning", on, "ns/sample", "the same loop without learning", off,
+                  round(on / off, 2), limit_ratio=1.3, rounds_on=ons, rounds_off=offs,
                   note="controller.learning on a 100 Hz sine: the harmonics' phasors, the table's sum and the "
                        "error's lines each sample, the update once a period")
 
