@@ -159,6 +159,16 @@ class FeedforwardConfig:
 
 
 @dataclass(frozen=True)
+class LearningConfig:
+    """Learned feedforward for periodic references (docs/learning.md): a period's command correction, learned."""
+    enabled: bool = _f(False, doc="learn the periodic error (piezo_rt.runtime.learning_design)")
+    gain: float = _f(0.5, "", "learning gain α of L = α G⁻¹", lo=0.0, lo_open=True, hi=2.0)
+    cutoff_hz: float = _f(1500.0, "Hz", "-3 dB frequency of the zero-phase Q filter", lo=1.0, hi=1e5)
+    periods: int = _f(1, "", "periods of error averaged into one update", lo=1, hi=100)
+    bound_fraction: float = _f(0.1, "", "table bound: fraction of u_max_v - u_min_v", lo=0.0, lo_open=True, hi=1.0)
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Sliding surface (eq. 19) and law (eq. 20 / 27), the product's tracking law on it, or the PI baseline."""
 
@@ -178,6 +188,7 @@ class ControllerConfig:
                                                "(anti-windup on the output limits)", lo=0.0, hi=1e4)
     feedforward: FeedforwardConfig = _f(FeedforwardConfig(), doc="feedforward (tracking_smc and pi)")
     pi: PIGains = _f(PIGains(), doc="PI baseline gains")
+    learning: LearningConfig = _f(LearningConfig(), doc="learned feedforward for periodic references")
     bump_time_s: float = _f(0.01, "s", "time constant over which an output step from a parameter change fades",
                             lo=0.0, hi=10.0)
     resume_time_s: float = _f(0.003, "s", "after missed samples, the command blends from the held value to the "

@@ -31,10 +31,11 @@ import numpy as np
 
 from ..control import controller as ctl_
 from ..control import layout as cl
+from ..control import learning
 from ..control import reference as ref
 from ..control import safety
 from ..jit import kernel
-from . import atomic, clock
+from . import atomic, clock, learning_design
 from .daqmx import DaqmxBackend, daqmx_read, daqmx_wait, daqmx_write
 from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_BUSY_NS, C_DAQ_ERRORS, C_EDGES, C_HEARTBEAT, C_LAST_WARNING,
                      C_LAST_WRITE_OK, C_LATE, C_MAX_SAMPLES, C_MISSED, C_PARAM_APPLIED, C_PARAM_SEQ,
@@ -150,6 +151,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         if seq != ctl[C_PARAM_APPLIED] and not ramping:
             ctl_.bumpless_apply(lp, pend_lp, cs, nlp)
             ref.reference_apply(rp, pend_rp, rs, samples)
+            learning.learning_apply(lp, od, cs, rp)     # a new reference or controller clears the learned table
             atomic.store_release(ctl, C_PARAM_APPLIED, seq)
         # ---- stop requests
         if not ramping:
@@ -177,6 +179,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
                 ramping = True
         if ai_v == ai_v:
             y, e, u = ctl_.control_step(lp, od, cs, ss, ai_v, yr, yr_ahead, u_prev, skipped)
+            u += learning.learning_step(lp, od, cs, e, skipped, ramping, ctl[C_TRIP])   # learned feedforward
         else:
             y, e, u = np.nan, np.nan, np.nan
         if not ramping and u != u:
@@ -322,7 +325,7 @@ class SimulatedRun:
     ring : piezo_rt.runtime.ring.Ring, optional
         Telemetry ring; default a small one, with telemetry off.
     od : ndarray, optional
-        Design vector (default: :func:`~piezo_rt.control.controller.design_vector` of ``cfg``).
+        Design vector (default: :func:`~piezo_rt.runtime.learning_design.design_vector` of ``cfg``).
     faults : str, optional
         Fault drills of the simulated backend (``PIEZO_RT_SIM_FAULTS`` syntax); default none.
     samples : ndarray, optional
@@ -336,7 +339,7 @@ class SimulatedRun:
         self.cfg = C.replace(cfg, **{"daq.backend": "sim"})
         self.backend = SimBackend(self.cfg, faults=faults)
         self.kind, self.bi, self.bf = self.backend.open()
-        self.od = ctl_.design_vector(self.cfg) if od is None else od
+        self.od = learning_design.design_vector(self.cfg) if od is None else od
         self.lp = ctl_.loop_params(self.cfg)
         self.rp, self.rs, smp = ref.arrays(self.cfg.reference, self.cfg.period_s, samples=samples)
         self.samples = smp

@@ -188,8 +188,9 @@ def bench_sim(cfg, seconds, repeats):
 def bench_loop_step(cfg, n, repeats):
     """The hard loop's own cost per sample, telemetry on, on the virtual simulated backend minus the stage."""
     from ..runtime.simdaq import SimBackend
+    from ..runtime.learning_design import design_vector
     c = C.replace(cfg, **{"daq.backend": "sim", "daq.clock": "virtual"})
-    od = ctl.design_vector(c)
+    od = design_vector(c)              # with controller.learning's block (off unless enabled)
 
     # a ring of the daemon's size (2 s at 20 kHz = 40000 rows), touched as mlockall leaves it, and runs
     # short enough that it never fills (no consumer here)
@@ -246,6 +247,25 @@ def bench_loop_step(cfg, n, repeats):
                   round(per_py, 1), round(per_py / per, 1),
                   note="hard loop incl. telemetry and two clock reads, without the wait and the simulated stage",
                   limit=200.0, total_ns=round(t_loop / n * 1e9, 1), stage_ns=round(t_stage / n * 1e9, 1))
+
+
+def bench_learning(cfg, n, repeats):
+    """loop_step with ``controller.learning`` against without, on the same 100 Hz sine of 5 µm: reported.
+
+    The issue's bar is a ratio of at most 1.3 in the same run (reported, not judged here).
+    """
+    from . import experiments as E
+    c = E.sine_config(cfg, [100.0], 5000.0)
+    c_on = C.replace(c, **{"controller.learning.enabled": True})
+    offs, ons = [], []
+    for _ in range(3):                       # alternated: a machine shared with other work drifts between runs
+        offs.append(bench_loop_step(c, n, repeats)["value"])
+        ons.append(bench_loop_step(c_on, n, repeats)["value"])
+    off, on = statistics.median(offs), statistics.median(ons)
+    return _entry("loop_step_learning", on, "ns/sample", "the same loop without learning", off,
+                  round(on / off, 2), limit_ratio=1.3, rounds_on=ons, rounds_off=offs,
+                  note="controller.learning on a 100 Hz sine: the harmonics' phasors, the table's sum and the "
+                       "error's lines each sample, the update once a period")
 
 
 @kernel
@@ -555,7 +575,7 @@ def bench_tune(cfg, quick=False):
 
 
 #: the benchmarks :func:`run` runs, in order (``only`` picks some of them)
-ENTRIES = ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
+ENTRIES = ("step", "sim_closed_loop", "loop_step", "loop_step_learning", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
 
 
 def run(quick=False, soak_s=5.0, config=None, only=None, tune=False):
@@ -597,6 +617,8 @@ def _run(quick, soak_s, config, only, tune=False):
                           "eq. (27) alone: no notch, no feedforward, no integral", paper["value"],
                           round(product["value"] / paper["value"], 2),
                           note="the config's law against the paper's on the same hard loop; ratio = cost ratio"))
+    if "loop_step_learning" in todo:
+        res.append(bench_learning(cfg, 20000 if quick else 2_000_000, reps))
     if "daqmx_loop" in todo:
         res.append(bench_daqmx(20000 if quick else 200_000))
     if "startup" in todo:

@@ -290,3 +290,64 @@ def derivatives(cfg, taus_s=DERIVATIVES_SWEEP_TAU_S):
             "rows": rows, "sweep": sweep,
             "ltr_better_on_every_order_s": [s["time_unit_s"] for s in sweep if min(s["lpf_over_ltr"]) > 1.0],
             "_series": {"t_s": r.t_s, "e_nm": r.e_nm, "e_clean_nm": e_clean, "ltr": ltr, "lpf": lpf}}
+
+
+# ----------------------------------------------------------------- the learned feedforward (controller.learning)
+def synchronous_error(e_nm, samples_per_period):
+    """The error averaged over its whole periods (sensor noise averages out): one period, nm."""
+    n = int(samples_per_period)
+    k = len(e_nm) // n * n
+    return np.asarray(e_nm[:k]).reshape(-1, n).mean(axis=0)
+
+
+def period_errors(record, period_s, t0_s=0.0):
+    """RMS of the error of each whole period from ``t0_s`` on (a period of whole samples), nm."""
+    n = int(round(period_s / record.cfg.period_s))
+    e = record.e_nm[record.window(t0_s)]
+    k = len(e) // n * n
+    return np.sqrt((e[:k].reshape(-1, n) ** 2).mean(axis=1))
+
+
+def learning_row(cfg, duration_s=6.0, last_s=1.0):
+    """The same periodic run without and with ``controller.learning``: the last second's errors, and the periods.
+
+    Returns the synchronous error's rms (:func:`synchronous_error`) and the raw e_rms of the last ``last_s`` of
+    both runs, their ratio, and ``periods_to_settle``: the first whole period whose error has come 90 % of the way
+    from the first period's to the final level (the median over the last ``last_s``; None if it did not fall).
+    """
+    from ..control import layout as cl
+    from ..control import reference as ref
+    period = ref.period_s(cfg.reference)
+    n = int(round(period / cfg.period_s))
+    out = {}
+    for tag, on in (("without", False), ("with", True)):
+        r = Simulation(C.replace(cfg, **{"controller.learning.enabled": on})).run(duration_s)
+        m = r.window(duration_s - last_s, duration_s)
+        sync = synchronous_error(r.e_nm[m], n)
+        out[tag] = {"sync_e_rms_nm": round(float(np.sqrt(np.mean(sync ** 2))), 4),
+                    "e_rms_nm": round(r.e_rms_nm(duration_s - last_s, duration_s), 4),
+                    "trip": r.tripped, "slew_samples": int(((r.flags & cl.FLAG_SLEW) != 0).sum())}
+        if on:
+            pe = period_errors(r, period)
+            final = float(np.median(pe[-max(1, int(last_s / period)):]))
+            done = np.nonzero(pe <= final + 0.1 * (pe[0] - final))[0]
+            out["periods_to_settle"] = int(done[0]) if len(done) and pe[0] > final else None
+    w, wo = out["with"]["sync_e_rms_nm"], out["without"]["sync_e_rms_nm"]
+    out["sync_ratio"] = round(w / wo, 4) if wo > 0 else None
+    out["period_s"] = period
+    return out
+
+
+def learning_table(cfg, name, amplitude_nm=312.5, duration_s=6.0):
+    """``table1`` (each of its frequencies at ``amplitude_nm``) or ``table2`` (the multi-sine y_m), each row a
+    :func:`learning_row`: the last second's synchronous error and e_rms with and without learning."""
+    if name == "table1":
+        cases = [(f"{f:g} Hz", sine_config(cfg, [f], amplitude_nm)) for f in PAPER_TABLE1]
+    else:
+        law = cfg.controller.law if cfg.controller.law not in ("pi", "open_loop") else "tracking_smc"
+        cases = [("y_m", C.replace(sine_config(cfg, MULTISINE_HZ), **{"controller.law": law}))]
+    rows = [dict(learning_row(c, duration_s), label=label) for label, c in cases]
+    lc = cfg.controller.learning
+    return {"experiment": f"{name} --learning", "amplitude_nm": amplitude_nm if name == "table1" else None,
+            "duration_s": duration_s, "window_s": [duration_s - 1.0, duration_s], "rows": rows,
+            "learning": {"gain": lc.gain, "cutoff_hz": lc.cutoff_hz, "periods": lc.periods}}
