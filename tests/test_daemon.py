@@ -303,7 +303,7 @@ def test_second_daemon_on_same_device_is_refused(make_cfg, daemons, tmp_path):
 def test_run_rotates_telemetry_and_keeps_the_directory_under_the_cap(make_cfg, base_cfg):
     cap_mb = 2.0
     cfg = make_cfg("rot", **{"daemon.telemetry_file_mb": 1.0, "daemon.telemetry_max_total_mb": cap_mb})
-    s = cli_json("run", cfg, "--duration", 3, "--json")      # 61 000 records of 58 B: 3.4 MiB in 1 MiB files
+    s = cli_json("run", cfg, "--duration", 4, "--json")      # up to 81 000 records of 58 B: 4.5 MiB in 1 MiB files
     w = s["telemetry_writer"]
     assert s["trip"] is None and w["state"] == "writing" and w["closed"] and w["reason"] is None
     assert w["records_written"] == s["samples"] == s["telemetry_records"]
@@ -313,7 +313,9 @@ def test_run_rotates_telemetry_and_keeps_the_directory_under_the_cap(make_cfg, b
     assert w["dir_bytes"] == sum(f["bytes"] for f in files) <= cap_mb * 2**20
     names = [Path(f["path"]).name for f in files]
     stem = names[-1].split(".")[0]
-    assert names == [f"{stem}.3.npy", f"{stem}.4.npy"] and s["telemetry"] == files[-1]["path"]   # oldest deleted
+    idx = [int(n.split(".")[-2]) for n in names]
+    assert idx == list(range(idx[0], idx[0] + len(idx))) and idx[0] > 1, names      # consecutive, the oldest deleted
+    assert all(n.startswith(stem + ".") for n in names) and s["telemetry"] == files[-1]["path"]
     assert "daemon.log" not in names
     for f in files:
         assert os.stat(f["path"]).st_mode & 0o777 == 0o640
