@@ -475,7 +475,7 @@ def bench_memory(cfg, soak_s):
 
 def bench_pacing(cfg, seconds):
     """Realtime pacing of the simulated backend at 10 and 20 kHz: reported, not judged."""
-    from ..daemon.process import latency_percentiles
+    from ..daemon.report import latency_percentiles
     from ..runtime.simdaq import BI_MISSED
     rows = []
     for rate in (10000.0, 20000.0):
