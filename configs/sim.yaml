@@ -77,7 +77,7 @@ observer:
   method: bilinear              # discretisation, chosen by measurement (tests/test_observer.py, NOTES §2)
 
 reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5π)
-  kind: sine                    # sine | multisine | step | triangle | file
+  kind: sine                    # sine | multisine | step | triangle | file | move | raster (docs/motion.md)
   offset_nm: 312.5              # nm (paper)
   amplitude_nm: 312.5           # nm (paper)
   freqs_hz: [1.0]               # Hz (paper: 1, 10, 50, 100)
@@ -87,6 +87,15 @@ reference:                      # eq. 25: y_r = 312.5 + 312.5 sin(2π f t + 1.5�
   file: ""                      # samples file (kind file), one value per line, × amplitude_nm
   file_rate_hz: 0.0             # Hz (kind file)
   slew_nm_s: 1.0e6              # nm/s: amplitude/offset changes applied at this rate (bumpless)
+  raster_shape: triangle        # kind raster: triangle | sawtooth lines
+  raster_lines: 0               # kind raster: lines, then a hold (0: continuous)
+  raster_usable: 0.8            # kind raster: fraction of a line at constant speed (telemetry flag line)
+
+motion:                         # piezo-rt move, Client.move (docs/motion.md)
+  max_speed_nm_s: 2.0e5         # nm/s, top speed of a move (assumed; <= the slew limits)
+  max_accel_nm_s2: 5.0e8        # nm/s², acceleration bound of moves and raster turnarounds (assumed)
+  on_target_nm: 10.0            # nm, on target: |e| at most this (assumed: 5 x the 2 nm rms sensor noise)
+  settle_s: 0.01                # s, ... for this long (PI's settle window; assumed)
 
 safety:
   u_min_v: -1.0                 # V, lowest amplifier input (datasheet: E-503 accepts -2 V)

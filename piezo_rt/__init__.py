@@ -7,15 +7,10 @@ drives a PI E-503 amplifier through an NI 6346, the stage position comes from a
 PI E-509 sensor module. See README.md.
 
 ``from piezo_rt import Client`` talks to a running daemon (:class:`piezo_rt.daemon.client.Client`);
-it is imported on first use, so ``import piezo_rt`` stays cheap.
+it is imported on first use, so ``import piezo_rt`` stays cheap; the client itself loads the standard
+library and numpy only, and changes no environment variable (the command line limits BLAS threads:
+:data:`piezo_rt.cli.SINGLE_THREAD_ENV`).
 """
-
-import os as _os
-
-# The kernels and the design math use small matrices: a BLAS thread pool only costs (expm of a 3x3 took
-# 8-12 ms instead of 0.2 ms on a loaded 2-core machine) and spins beside the hard loop. Set before numpy loads.
-for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    _os.environ.setdefault(_var, "1")
 
 __version__ = "0.1.0"
 __all__ = ["Client", "__version__"]

@@ -30,7 +30,7 @@ from .errors import ConfigError  # noqa: F401 (re-exported: config errors are ra
 
 #: names the config accepts, each defined here once (the compiled code's integer codes derive from these)
 LAW_NAMES = ("tracking_smc", "boundary_layer", "sgn", "pi", "open_loop")
-REFERENCE_KINDS = ("sine", "multisine", "step", "triangle", "file")
+REFERENCE_KINDS, RASTER_SHAPES = ("sine", "multisine", "step", "triangle", "file", "move", "raster"), ("triangle", "sawtooth")
 HYSTERESIS_MODELS = ("none", "prandtl_ishlinskii", "bouc_wen")
 OBSERVER_METHODS = ("bilinear", "foh", "zoh", "euler")
 MAX_NOTCHES = 2
@@ -207,7 +207,7 @@ class ObserverConfig:
 class ReferenceConfig:
     """Reference trajectory (eq. 25 by default)."""
 
-    kind: str = _f("sine", doc="sine, multisine, step, triangle or file", choices=REFERENCE_KINDS)
+    kind: str = _f("sine", doc="sine, multisine, step, triangle, file, move or raster (docs/motion.md)", choices=REFERENCE_KINDS)
     offset_nm: float = _f(312.5, "nm", "offset (eq. 25: 312.5)", lo=-1e6, hi=1e6)
     amplitude_nm: float = _f(312.5, "nm", "amplitude of each component (eq. 25: 312.5)", lo=-1e6, hi=1e6)
     freqs_hz: tuple = _f((1.0,), "Hz", "frequency; several for a multi-sine (paper: 1, 10, 50, 100)",
@@ -219,6 +219,19 @@ class ReferenceConfig:
     slew_nm_s: float = _f(1e6, "nm/s", "rate at which amplitude/offset changes are applied (bumpless)",
                           lo=0.0, lo_open=True, hi=1e12)
     step_slewed: bool = _f(False, doc="kind step: move at slew_nm_s instead of jumping")
+    raster_shape: str = _f("triangle", doc="kind raster: triangle or sawtooth lines (docs/motion.md)", choices=RASTER_SHAPES)
+    raster_lines: int = _f(0, "lines", "kind raster: lines, then a hold (0: continuous)", lo=0, hi=10**9)
+    raster_usable: float = _f(0.8, "", "kind raster: fraction of a line at constant speed (flag line)", lo=0.05, hi=0.98)
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Moves (reference kind move, ``piezo-rt move``) and on target (docs/motion.md)."""
+
+    max_speed_nm_s: float = _f(2e5, "nm/s", "top speed of a move (<= the slew limits)", lo=0.0, lo_open=True, hi=1e9)
+    max_accel_nm_s2: float = _f(5e8, "nm/s^2", "acceleration bound of moves and rasters", lo=0.0, lo_open=True, hi=1e13)
+    on_target_nm: float = _f(10.0, "nm", "on target: |e| at most this (PI's settle window)", lo=0.0, lo_open=True, hi=1e6)
+    settle_s: float = _f(0.01, "s", "on target: |e| within on_target_nm this long", lo=0.0, hi=100.0)
 
 
 @dataclass(frozen=True)
@@ -425,6 +438,7 @@ class Config:
     controller: ControllerConfig = _f(ControllerConfig())
     observer: ObserverConfig = _f(ObserverConfig())
     reference: ReferenceConfig = _f(ReferenceConfig())
+    motion: MotionConfig = _f(MotionConfig())
     filters: FiltersConfig = _f(FiltersConfig())
     safety: SafetyConfig = _f(SafetyConfig())
     stage: StageConfig = _f(StageConfig())

@@ -6,8 +6,9 @@ attribute ``exit_code`` is what ``piezo-rt`` exits with. The CLI prints
 """
 
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DAQ, EXIT_TRIP = 0, 1, 2, 3, 4
+EXIT_GOAL = 6
 EXIT_CODES = ("exit codes: 0 ok, 1 internal error (a bug: a traceback is printed), 2 bad config or usage, "
-              "3 DAQ or driver error, 4 safety trip.")
+              "3 DAQ or driver error, 4 safety trip, 6 ran but its goal was not met (e.g. a move not on target).")
 
 
 class PiezoRtError(Exception):
@@ -38,3 +39,9 @@ class SafetyTrip(PiezoRtError):
     """The safety chain stopped the loop (exit 4)."""
 
     exit_code = EXIT_TRIP
+
+
+class GoalNotMet(PiezoRtError):
+    """The command ran but did not reach its goal, e.g. a move not on target in time (exit 6)."""
+
+    exit_code = EXIT_GOAL

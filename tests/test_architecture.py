@@ -125,5 +125,5 @@ def test_every_exception_class_is_a_piezo_rt_error():
             if issubclass(obj, BaseException) and obj.__module__ == m.__name__:
                 found.append(obj)
                 assert issubclass(obj, errors.PiezoRtError), f"{m.__name__}.{obj.__name__}"
-                assert obj.exit_code in (errors.EXIT_USAGE, errors.EXIT_DAQ, errors.EXIT_TRIP, errors.EXIT_ERROR)
+                assert obj.exit_code in (errors.EXIT_USAGE, errors.EXIT_DAQ, errors.EXIT_TRIP, errors.EXIT_ERROR, errors.EXIT_GOAL)
     assert len(found) >= 8

@@ -186,6 +186,39 @@ def cmd_set(args):
     return EXIT_OK
 
 
+def cmd_move(args):
+    """``piezo-rt move NM [--wait] [--timeout S]``: exit 0 once on target (or sent), 6 if not on target in time."""
+    c = _client(args)
+    if args.stop:
+        reply = _calling(c.stop_motion)
+    else:
+        if args.wait and not args.timeout > 0:
+            raise UsageError(f"--timeout {args.timeout:g}: must be > 0 (s)")
+        reply = _calling(lambda: c.move(args.target_nm, wait=args.wait, timeout_s=args.timeout, relative=args.by))
+    if args.json:
+        print_json(reply)
+    elif reply.get("already_on_target"):
+        print(f"already on target at {reply['target_nm']:g} nm: nothing to wait for")
+    elif "readback_nm" in reply:
+        print(f"on target at {reply['target_nm']:g} nm: readback {reply['readback_nm']:.2f} nm "
+              f"(error {reply['error_nm']:+.2f} nm) after {reply['waited_s']:.3f} s")
+    else:
+        print(f"moving to {reply['target_nm']:g} nm from sample {reply['sample']}")
+    return EXIT_OK
+
+
+def cmd_scan(args):
+    """``piezo-rt scan``: start a raster; prints its duration (continuous: until changed)."""
+    reply = _calling(lambda: _client(args).scan(args.amplitude_nm, args.line_rate_hz, args.lines, args.shape,
+                                                args.offset_nm, args.usable))
+    if args.json:
+        print_json(reply)
+    else:
+        d = reply.get("duration_s")
+        print(f"raster from sample {reply['sample']}: " + (f"{d:.3f} s" if d else "continuous"))
+    return EXIT_OK
+
+
 def _record_out(out):
     """``record --out``: the sink (created now, so an unwritable destination fails before any wait) and the target.
 
@@ -338,6 +371,31 @@ def add_commands(sub, epilog):
     s.add_argument("--socket")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_set)
+
+    s = sub.add_parser("move", help="move to NM (nm) along a bounded profile and hold; --wait: until on target "
+                       "(exit 6 if not within --timeout)", epilog=epilog)
+    s.add_argument("target_nm", type=float, metavar="NM")
+    s.add_argument("--by", action="store_true", help="NM is relative to the setpoint")
+    s.add_argument("--wait", action="store_true", help="return once on target (motion.on_target_nm for settle_s)")
+    s.add_argument("--timeout", type=float, default=10.0, metavar="S", help="bound on --wait (s, default 10)")
+    s.add_argument("--stop", action="store_true", help="ignore NM: hold where the reference can stop")
+    s.add_argument("--config")
+    s.add_argument("--socket")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_move)
+
+    s = sub.add_parser("scan", help="start a raster now (reference kind raster): lines of --amplitude-nm at "
+                       "--line-rate-hz", epilog=epilog)
+    s.add_argument("--amplitude-nm", type=float, metavar="NM", help="the usable part's span (nm)")
+    s.add_argument("--line-rate-hz", type=float, metavar="HZ", help="lines per second (Hz)")
+    s.add_argument("--lines", type=int, metavar="N", help="lines, then a hold (0: continuous)")
+    s.add_argument("--shape", choices=("triangle", "sawtooth"))
+    s.add_argument("--offset-nm", type=float, metavar="NM", help="where a line starts (nm)")
+    s.add_argument("--usable", type=float, metavar="F", help="fraction of a line at constant speed")
+    s.add_argument("--config")
+    s.add_argument("--socket")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_scan)
 
     s = sub.add_parser("record", help="print the telemetry file, copy the next --seconds into --out, or keep the "
                        "samples around the next --trigger event", epilog=epilog)

@@ -87,5 +87,6 @@ TRIPS_NORMAL = (TRIP_NONE, TRIP_STOP, TRIP_SIGNAL)
 
 #: telemetry flag bits of a sample
 FLAG_LATE, FLAG_CLAMPED, FLAG_SLEW, FLAG_RAMP, FLAG_TRIP, FLAG_RESUME = 1, 2, 4, 8, 16, 32
+FLAG_LINE = 64      #: in the usable (constant-speed) part of a raster line (reference kind raster)
 FLAG_NAMES = {"late": FLAG_LATE, "clamped": FLAG_CLAMPED, "slew": FLAG_SLEW, "ramp": FLAG_RAMP, "trip": FLAG_TRIP,
-              "resume": FLAG_RESUME}
+              "resume": FLAG_RESUME, "line": FLAG_LINE}

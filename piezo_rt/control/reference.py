@@ -13,20 +13,28 @@ playing). A new ``RP_GENERATION`` in the parameters :func:`reference_apply` take
 restarts the reference: its state goes back to t = 0 and, first, a transition
 moves ``y_r`` from where the old reference was to the new one's start at
 ``RP_SLEW_NM_S`` (the new reference's time stands still meanwhile).
+
+Kind ``move`` (docs/motion.md) is generated here, sample by sample: from where ``y_r`` was and how fast it
+moved (no transition: bumpless in position and speed), toward ``offset_nm`` with the speed and the
+acceleration bounded, then a hold. Kind ``raster`` is lines at constant speed joined by constant-acceleration
+turnarounds (triangle) or a cubic retrace (sawtooth), after a run-in from rest and, for a number of lines,
+a run-out to rest. :func:`reference_track` times how long ``|e|`` has stayed within ``RP_ON_TARGET_NM``
+while the reference holds (on target); :func:`reference_in_line` says whether a sample is in a line's usable part.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..config import REFERENCE_KINDS
+from ..config import REFERENCE_KINDS, MotionConfig
 from ..errors import ConfigError
 from ..jit import kernel
 from . import sensor
 
-SINE, STEP, TRIANGLE, SAMPLES = 0, 1, 2, 3
+SINE, STEP, TRIANGLE, SAMPLES, MOVE, RASTER = 0, 1, 2, 3, 4, 5
 #: the config's reference kinds (piezo_rt.config.REFERENCE_KINDS) and the shape each one is
-KINDS = {"sine": SINE, "multisine": SINE, "step": STEP, "triangle": TRIANGLE, "file": SAMPLES}
+KINDS = {"sine": SINE, "multisine": SINE, "step": STEP, "triangle": TRIANGLE, "file": SAMPLES, "move": MOVE,
+         "raster": RASTER}
 assert set(KINDS) == set(REFERENCE_KINDS)
 MAX_FREQS = 8
 
@@ -39,7 +47,11 @@ RP_SAMPLES_START = RP_FREQ0 + MAX_FREQS
 RP_SAMPLES_N = RP_SAMPLES_START + 1
 #: a value other than the state's restarts the reference through a transition (reference_apply)
 RP_GENERATION = RP_SAMPLES_N + 1
-RP_SIZE = 24
+#: kind move: speed and acceleration bounds (motion.*); every kind: the on-target window (motion.on_target_nm)
+RP_MOVE_SPEED_NM_S, RP_MOVE_ACCEL_NM_S2, RP_ON_TARGET_NM = RP_GENERATION + 1, RP_GENERATION + 2, RP_GENERATION + 3
+#: kind raster: usable fraction of a line, number of lines (0: continuous), 1 for a sawtooth
+RP_RASTER_USABLE, RP_RASTER_LINES, RP_RASTER_SAW = RP_GENERATION + 4, RP_GENERATION + 5, RP_GENERATION + 6
+RP_SIZE = 32
 # rs layout
 RS_T_S, RS_AMPLITUDE_NM, RS_OFFSET_NM, RS_INDEX, RS_STEP_NM = range(5)
 RS_PHASE0 = 5
@@ -47,12 +59,16 @@ RS_K = RS_PHASE0 + MAX_FREQS     # sample counter: t = k T, not a sum of T (no d
 RS_GENERATION = RS_K + 1         #: the rp generation this state belongs to
 RS_TRANSITION = RS_K + 2         #: 1 while y_r moves from the previous reference to this one's start
 RS_TRANSITION_NM = RS_K + 3      #: y_r of the transition, nm
-RS_SIZE = RS_K + 4
+RS_MOVE_NM = RS_K + 4            #: kind move: y_r, nm
+RS_MOVE_V = RS_K + 5             #: kind move: its speed, nm/s
+RS_ONT_S = RS_K + 6              #: time |e| has stayed within RP_ON_TARGET_NM while the reference holds, s
+RS_SIZE = RS_K + 8
 
 
 def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
                 slew_nm_s=np.inf, step_time_s=0.0, sample_rate_hz=0.0, step_slewed=False,
-                samples_start=0, samples_n=0, generation=0):
+                samples_start=0, samples_n=0, generation=0, motion=None, raster_usable=0.8, raster_lines=0,
+                raster_saw=False):
     """Pack a reference into its parameter vector ``rp``.
 
     Parameters
@@ -79,6 +95,10 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
         (``samples_n = 0``: the whole samples vector).
     generation : int
         A change of it between two parameter sets restarts the reference (:func:`reference_apply`).
+    motion : piezo_rt.config.MotionConfig, optional
+        Kind move: speed and acceleration bounds; every kind: the on-target window (default: the defaults).
+    raster_usable, raster_lines, raster_saw
+        Kind raster: the fraction of a line at constant speed, the lines (0: continuous), sawtooth or triangle.
     """
     rp = np.zeros(RP_SIZE)
     rp[RP_KIND] = KINDS[kind]
@@ -93,6 +113,13 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     rp[RP_SAMPLES_START] = samples_start
     rp[RP_SAMPLES_N] = samples_n
     rp[RP_GENERATION] = generation
+    motion = motion or MotionConfig()
+    rp[RP_MOVE_SPEED_NM_S] = motion.max_speed_nm_s
+    rp[RP_MOVE_ACCEL_NM_S2] = motion.max_accel_nm_s2
+    rp[RP_ON_TARGET_NM] = motion.on_target_nm
+    rp[RP_RASTER_USABLE] = raster_usable
+    rp[RP_RASTER_LINES] = raster_lines
+    rp[RP_RASTER_SAW] = 1.0 if raster_saw else 0.0
     freqs = list(freqs_hz)
     if len(freqs) > MAX_FREQS:
         raise ValueError(f"at most {MAX_FREQS} frequencies, got {len(freqs)}")
@@ -101,12 +128,14 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     return rp
 
 
-def params(rcfg, period_s, samples_start=0, samples_n=0, generation=0):
+def params(rcfg, period_s, samples_start=0, samples_n=0, generation=0, motion=None):
     """``rp`` of a :class:`~piezo_rt.config.ReferenceConfig` at the sample period (no file is read)."""
     return make_params(rcfg.kind, rcfg.offset_nm, rcfg.amplitude_nm, rcfg.freqs_hz, rcfg.phase_rad,
                        period_s, slew_nm_s=rcfg.slew_nm_s, step_time_s=rcfg.step_time_s,
                        sample_rate_hz=rcfg.file_rate_hz, step_slewed=rcfg.step_slewed,
-                       samples_start=samples_start, samples_n=samples_n, generation=generation)
+                       samples_start=samples_start, samples_n=samples_n, generation=generation, motion=motion,
+                       raster_usable=rcfg.raster_usable, raster_lines=rcfg.raster_lines,
+                       raster_saw=rcfg.raster_shape == "sawtooth")
 
 
 def read_samples(path):
@@ -124,7 +153,7 @@ def read_samples(path):
                           f"{getattr(exc, 'strerror', None) or exc}") from None
 
 
-def arrays(rcfg, period_s, samples=None):
+def arrays(rcfg, period_s, samples=None, motion=None):
     """``(rp, rs, samples)`` for a :class:`~piezo_rt.config.ReferenceConfig` at the sample period.
 
     ``samples`` (kind ``file``) replaces reading ``reference.file``.
@@ -132,7 +161,7 @@ def arrays(rcfg, period_s, samples=None):
     if samples is None:
         samples = read_samples(rcfg.file) if rcfg.kind == "file" else np.zeros(1)
     samples = np.ascontiguousarray(samples, dtype=float)
-    rp = params(rcfg, period_s, samples_n=samples.shape[0] if rcfg.kind == "file" else 0)
+    rp = params(rcfg, period_s, samples_n=samples.shape[0] if rcfg.kind == "file" else 0, motion=motion)
     return rp, make_state(rp), samples
 
 
@@ -140,8 +169,11 @@ def period_s(rcfg):
     """The reference's period (s), or None for a step: 1 / gcd of its frequencies, a file's length / rate."""
     from fractions import Fraction
     from math import gcd
-    if rcfg.kind == "step":
+    if rcfg.kind in ("step", "move"):
         return None
+    if rcfg.kind == "raster":
+        f = rcfg.freqs_hz[0] if rcfg.freqs_hz else 0.0
+        return (2.0 if rcfg.raster_shape == "triangle" else 1.0) / f if f > 0 else None
     if rcfg.kind == "file":
         return len(read_samples(rcfg.file)) / rcfg.file_rate_hz
     fr = [Fraction(f).limit_denominator(1000) for f in rcfg.freqs_hz if f > 0]
@@ -166,6 +198,11 @@ def extent_nm(rcfg, samples=None, points_per_cycle=100, max_points=2_000_000):
     o, a = rcfg.offset_nm, rcfg.amplitude_nm
     if rcfg.kind == "step":
         return min(o, o + a), max(o, o + a)
+    if rcfg.kind == "move":
+        return o, o
+    if rcfg.kind == "raster":
+        y = raster_figures(rcfg)["y_nm"]
+        return float(y.min()), float(y.max())
     if rcfg.kind == "file":
         y = o + a * (read_samples(rcfg.file) if samples is None else np.asarray(samples, dtype=float))
         return float(y.min()), float(y.max())
@@ -209,9 +246,38 @@ def check_reach(cfg, key="reference.offset_nm", samples=None):
     """
     if cfg.controller.law == "open_loop":
         return None
+    check_raster(cfg)
     y_min, y_max = extent_nm(cfg.reference, samples)
     check_within_stroke(cfg, y_min, y_max, key)
     return y_min, y_max
+
+
+def check_raster(cfg, key="reference.freqs_hz"):
+    """Refuse a move's top speed (``motion.max_speed_nm_s``) or a raster (kind raster) faster than the slew limits,
+    a raster accelerating beyond ``motion.max_accel_nm_s2``; the raster's figures (:func:`raster_figures`).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key``, the raster's figure and the bound.
+    """
+    r, v_max = cfg.reference, min(cfg.reference.slew_nm_s, cfg.safety.slew_v_per_s * cfg.controller.feedforward.gain_nm_per_v)
+    if cfg.motion.max_speed_nm_s > v_max:
+        raise ConfigError(f"motion.max_speed_nm_s: {cfg.motion.max_speed_nm_s:g} is not allowed: must be <= {v_max:g} "
+                          "nm/s (reference.slew_nm_s, safety.slew_v_per_s x controller.feedforward.gain_nm_per_v)")
+    if r.kind != "raster":
+        return None
+    if len(r.freqs_hz) != 1 or r.freqs_hz[0] <= 0.0:
+        raise ConfigError(f"reference.freqs_hz: {list(r.freqs_hz)} is not allowed: a raster needs one line rate > 0 Hz")
+    f = raster_figures(r)
+    if f["max_speed_nm_s"] > v_max:
+        raise ConfigError(f"{key}: the raster moves at up to {f['max_speed_nm_s']:g} nm/s, is not allowed: must be <= "
+                          f"{v_max:g} nm/s (reference.slew_nm_s, safety.slew_v_per_s x feedforward gain)")
+    if f["max_accel_nm_s2"] > cfg.motion.max_accel_nm_s2:
+        raise ConfigError(f"{key}: the raster accelerates at up to {f['max_accel_nm_s2']:g} nm/s^2, is not allowed: "
+                          f"must be <= motion.max_accel_nm_s2 ({cfg.motion.max_accel_nm_s2:g}): a lower line rate or "
+                          "amplitude, a smaller reference.raster_usable, or a triangle")
+    return f
 
 
 def make_state(rp):
@@ -222,6 +288,7 @@ def make_state(rp):
     n = int(rp[RP_NFREQ])
     rs[RS_PHASE0:RS_PHASE0 + n] = rp[RP_PHASE_RAD]
     rs[RS_GENERATION] = rp[RP_GENERATION]
+    rs[RS_MOVE_NM] = rp[RP_OFFSET_NM]
     return rs
 
 
@@ -266,6 +333,10 @@ def _shape_ahead(rp, rs, samples, ahead_s):
             return off + _slew(rs[RS_STEP_NM], target, rp[RP_SLEW_NM_S] * ahead_s)
         # half a sample of tolerance: the step lands on the sample nearest step_time_s
         return off + (amp if rs[RS_T_S] + ahead_s >= rp[RP_STEP_TIME_S] - 0.5 * rp[RP_PERIOD_S] else 0.0)
+    if kind == MOVE:
+        return _move_ahead(rp, rs, ahead_s)
+    if kind == RASTER:
+        return _raster(rp, rs, ahead_s)[0]
     if kind == TRIANGLE:
         # phase measured like the sine: 1.5π is the bottom, 0.5π the top
         ph = (rs[RS_PHASE0] + 2.0 * np.pi * rp[RP_FREQ0] * ahead_s - 1.5 * np.pi) / (2 * np.pi)
@@ -315,6 +386,8 @@ def reference_advance(rp, rs, samples):
         if v == target:
             rs[RS_TRANSITION] = 0.0
         return
+    if int(rp[RP_KIND]) == MOVE:
+        _move_advance(rp, rs)
     two_pi = 2.0 * np.pi
     for i in range(int(rp[RP_NFREQ])):
         ph = rs[RS_PHASE0 + i] + two_pi * rp[RP_FREQ0 + i] * T
@@ -355,12 +428,21 @@ def reference_apply(rp, new_rp, rs, samples):
     """
     restart = new_rp[RP_GENERATION] != rp[RP_GENERATION]
     y_from = 0.0
+    v_from = 0.0
     if restart:
         y_from = reference_value(rp, rs, samples)
+        T = rp[RP_PERIOD_S]
+        v_from = (reference_ahead(rp, rs, samples, T) - y_from) / T    # the speed it has now (a move keeps it)
+    if new_rp[RP_OFFSET_NM] != rp[RP_OFFSET_NM]:
+        rs[RS_ONT_S] = 0.0              # a new target: not on target before the loop has judged it
     for i in range(rp.shape[0]):
         rp[i] = new_rp[i]
     if restart:
         reference_restart(rp, rs, y_from)
+        if int(rp[RP_KIND]) == MOVE:   # a move starts where y_r is, at its speed: no transition
+            rs[RS_TRANSITION] = 0.0
+            rs[RS_MOVE_NM] = y_from
+            rs[RS_MOVE_V] = v_from
 
 
 @kernel
@@ -369,3 +451,159 @@ def reference_step(rp, rs, samples):
     y = reference_value(rp, rs, samples)
     reference_advance(rp, rs, samples)
     return y
+
+
+# ---------------------------------------------------------------- kind move: a bounded profile, then a hold
+@kernel
+def _move_advance(rp, rs):
+    """One sample of a move toward ``RP_OFFSET_NM``: the speed from which braking at the acceleration bound
+    stops on the target (counted in whole samples), at most ``RP_MOVE_SPEED_NM_S``, reached by a change of speed
+    of at most the bound per sample; on the target (within half a sample of braking) it holds exactly there.
+    """
+    T = rp[RP_PERIOD_S]
+    a = rp[RP_MOVE_ACCEL_NM_S2]
+    aT = a * T
+    x = rs[RS_MOVE_NM]
+    v = rs[RS_MOVE_V]
+    d = rp[RP_OFFSET_NM] - x
+    if abs(d) <= 0.5 * aT * T and abs(v) <= aT:
+        rs[RS_MOVE_NM] = rp[RP_OFFSET_NM]
+        rs[RS_MOVE_V] = 0.0
+        return
+    vs = -0.5 * aT + np.sqrt(0.25 * aT * aT + 2.0 * a * abs(d))
+    vd = min(rp[RP_MOVE_SPEED_NM_S], vs)
+    if d < 0.0:
+        vd = -vd
+    v = _slew(v, vd, aT)
+    rs[RS_MOVE_V] = v
+    rs[RS_MOVE_NM] = x + v * T
+
+
+@kernel
+def _move_ahead(rp, rs, ahead_s):
+    """Where the move will be ``ahead_s`` on (at its present speed, not past the target), nm."""
+    x = rs[RS_MOVE_NM]
+    y = x + rs[RS_MOVE_V] * ahead_s
+    target = rp[RP_OFFSET_NM]
+    if (x <= target < y) or (y < target <= x):
+        return target
+    return y
+
+
+# ---------------------------------------------------------------- kind raster: lines, turnarounds, run-in/out
+@kernel
+def _raster_at(t, x0, span, line_hz, usable, lines, saw):
+    """``(y_r, in_line, done)`` of a raster at its time ``t`` (s): line ``j`` starts at ``R/2 + j P``.
+
+    ``P = 1/line_hz``, ``U = usable P`` at the constant speed ``v = span / U`` (the usable part), ``R = P - U``
+    to turn around: a triangle reverses at the constant acceleration ``2v/R`` (a parabola), a sawtooth
+    retraces along the cubic that leaves and rejoins the line at speed ``v`` (acceleration at most
+    ``6 v P / R²``). A run-in from rest (``R/2`` at ``2v/R``) precedes the first line; after ``lines``
+    lines (0: never) a run-out to rest and a hold.
+    """
+    P = 1.0 / line_hz
+    U = usable * P
+    R = P - U
+    v = span / U
+    h = 0.5 * R
+    if t < h:                                   # run-in, from rest, to (x0, v)
+        s = t / h
+        return x0 - 0.5 * v * h + 0.5 * v * h * s * s, False, False
+    tau = t - h
+    j = np.floor(tau / P)
+    ph = tau - j * P
+    if lines > 0 and (j > lines - 1 or (j == lines - 1 and ph >= U)):
+        sgn = 1.0
+        if saw == 0.0 and (lines - 1) % 2 == 1:
+            sgn = -1.0
+        xe = x0 + span if sgn > 0.0 else x0
+        sig = tau - ((lines - 1) * P + U)
+        if sig >= h:
+            return xe + sgn * 0.5 * v * h, False, True
+        s = sig / h
+        return xe + sgn * v * h * (s - 0.5 * s * s), False, False
+    if saw != 0.0:
+        if ph < U:
+            return x0 + v * ph, True, False
+        s = (ph - U) / R
+        s2 = s * s
+        s3 = s2 * s
+        return ((2 * s3 - 3 * s2 + 1) * (x0 + span) + (s3 - 2 * s2 + s) * v * R + (-2 * s3 + 3 * s2) * x0
+                + (s3 - s2) * v * R), False, False
+    sgn = 1.0 if j % 2 == 0 else -1.0
+    start = x0 if sgn > 0.0 else x0 + span
+    if ph < U:
+        return start + sgn * v * ph, True, False
+    s = (ph - U) / R
+    return start + sgn * span + sgn * v * R * (s - s * s), False, False
+
+
+@kernel
+def _raster(rp, rs, ahead_s):
+    return _raster_at(rs[RS_T_S] + ahead_s, rs[RS_OFFSET_NM], rs[RS_AMPLITUDE_NM], rp[RP_FREQ0],
+                      rp[RP_RASTER_USABLE], rp[RP_RASTER_LINES], rp[RP_RASTER_SAW])
+
+
+def raster_figures(rcfg, points_per_line=400):
+    """A raster's figures: ``line_speed_nm_s``, ``max_speed_nm_s``, ``max_accel_nm_s2`` (of the profile in
+    :func:`_raster_at`), ``duration_s`` (None: continuous) and ``y_nm`` (run-in, two lines, run-out, sampled).
+    """
+    f, u, span = rcfg.freqs_hz[0], rcfg.raster_usable, rcfg.amplitude_nm
+    saw = 1.0 if rcfg.raster_shape == "sawtooth" else 0.0
+    P = 1.0 / f
+    U, R = u * P, (1.0 - u) * P
+    v = abs(span) / U
+    acc = 6.0 * v * P / R ** 2 if saw else 2.0 * v / R
+    vmax = max(v, 1.5 * abs(span) / R + 0.5 * v) if saw else v
+    at = _raster_at.py_func
+    lines = rcfg.raster_lines
+    n = 2 if lines == 0 else min(lines, 2)
+    t = np.linspace(0.0, 0.5 * R + n * P + R, int(points_per_line * (n + 1)))
+    y = np.array([at(ti, rcfg.offset_nm, span, f, u, n, saw)[0] for ti in t])
+    return {"line_speed_nm_s": v, "max_speed_nm_s": vmax, "max_accel_nm_s2": acc, "y_nm": y,
+            "duration_s": None if lines == 0 else 0.5 * R + (lines - 1) * P + U + 0.5 * R}
+
+
+# ---------------------------------------------------------------- on target, usable part
+@kernel
+def reference_holds(rp, rs):
+    """True while the reference holds still: a move on its target, a raster after its last line."""
+    if rs[RS_TRANSITION] != 0.0:
+        return False
+    kind = int(rp[RP_KIND])
+    if kind == MOVE:
+        return rs[RS_MOVE_NM] == rp[RP_OFFSET_NM] and rs[RS_MOVE_V] == 0.0
+    if kind == RASTER:
+        return _raster(rp, rs, 0.0)[2]
+    return False
+
+
+def holds(rp, rs):
+    """:func:`reference_holds` in plain Python (the daemon's status; no compilation there)."""
+    if rs[RS_TRANSITION] != 0.0:
+        return False
+    kind = int(rp[RP_KIND])
+    if kind == MOVE:
+        return bool(rs[RS_MOVE_NM] == rp[RP_OFFSET_NM] and rs[RS_MOVE_V] == 0.0)
+    if kind == RASTER:
+        return bool(_raster_at.py_func(rs[RS_T_S], rs[RS_OFFSET_NM], rs[RS_AMPLITUDE_NM], rp[RP_FREQ0],
+                                       rp[RP_RASTER_USABLE], rp[RP_RASTER_LINES], rp[RP_RASTER_SAW])[2])
+    return False
+
+
+@kernel
+def reference_in_line(rp, rs):
+    """True when this sample is in the usable (constant-speed) part of a raster line (telemetry FLAG_LINE)."""
+    if rs[RS_TRANSITION] != 0.0 or int(rp[RP_KIND]) != RASTER:
+        return False
+    return _raster(rp, rs, 0.0)[1]
+
+
+@kernel
+def reference_track(rp, rs, e):
+    """Time on target: ``RS_ONT_S`` grows by a period while the reference holds and ``|e| <= RP_ON_TARGET_NM``,
+    else it is 0 (a NaN error included)."""
+    if reference_holds(rp, rs) and abs(e) <= rp[RP_ON_TARGET_NM]:
+        rs[RS_ONT_S] += rp[RP_PERIOD_S]
+    else:
+        rs[RS_ONT_S] = 0.0

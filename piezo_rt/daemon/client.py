@@ -4,7 +4,7 @@ Everything ``piezo-rt status/set/record/stop`` does, from a notebook, plus the t
 stream (``docs/stream.md``), triggered captures and trajectories uploaded at run time::
 
     from piezo_rt import Client
-    with Client("configs/sim.yaml") as c:        # or Client(socket="/run/piezo-rt/control.sock")
+    with Client() as c:        # the default preset's daemon; Client("paper"), Client(path), Client(socket=...)
         print(c.status().e_rms_nm)
         c.set({"reference.freqs_hz": 10, "controller.pi.kp_v_per_nm": 1e-6})
         d = c.record(2.0)                         # numpy structured array, telemetry dtype
@@ -35,13 +35,21 @@ from typing import Any, Iterator, Optional
 
 import numpy as np
 
-from ..control.layout import FLAG_LATE, FLAG_TRIP
-from ..errors import ConfigError, UsageError
-from ..runtime import telemetry as tl
+from ..errors import ConfigError, GoalNotMet, UsageError
 from . import ipc
-from .stream import FLAG_END, HEADER, HEADER_FIELDS, MAGIC, VERSION
 
 __all__ = ["Client", "Status", "Summary", "Capture", "Stream", "Recording", "Trigger", "NoEvent", "trusted_uids"]
+
+
+def _tl():
+    """The telemetry module, imported on first use: ``import piezo_rt`` and the client load no numba."""
+    from ..runtime import telemetry
+    return telemetry
+
+
+def _stream_format():
+    from . import stream
+    return stream
 
 
 class NoEvent(UsageError):
@@ -71,7 +79,10 @@ class Status:
     own work summed over the run (ns; ``loop_busy_ns_per_sample`` its mean). ``telemetry``: the current
     file; ``telemetry_writer``: its writer's state (README, Telemetry). ``trip``: the reason or None;
     ``trip_capture``: the file a trip left. ``reference``: kind, offset, amplitude, frequencies, slew and
-    whether a transition runs; ``trajectory``: the sampled trajectory playing (or None). ``streams``:
+    whether a transition runs; ``trajectory``: the sampled trajectory playing (or None). Motion
+    (docs/motion.md): ``setpoint_nm`` (a move's target, else y_r), ``readback_nm``, ``moving``, ``on_target``
+    (|e| <= motion.on_target_nm for motion.settle_s while the reference holds; ``on_target_s`` so far),
+    ``raster`` (a scan's error in its lines' usable part: max, rms, % of the span). ``streams``:
     telemetry subscribers now. Keys a newer daemon sends that this class does not know are in ``extra``.
     """
 
@@ -118,6 +129,12 @@ class Status:
     streams: Optional[int] = None
     loop_busy_ns: Optional[int] = None
     loop_busy_ns_per_sample: Optional[float] = None
+    setpoint_nm: Optional[float] = None
+    readback_nm: Optional[float] = None
+    on_target: Optional[bool] = None
+    moving: Optional[bool] = None
+    on_target_s: Optional[float] = None
+    raster: Optional[dict] = None
     extra: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
@@ -197,6 +214,7 @@ class Trigger:
             raise UsageError(f"trigger {text!r}: must be trip, late or FIELD<OP>NUMBER (e.g. e_nm>50)")
         self.text = text.strip()
         if self.text in ("trip", "late"):
+            from ..control.layout import FLAG_LATE, FLAG_TRIP
             self.field, self.op, self.value = "flags", self.text, FLAG_TRIP if self.text == "trip" else FLAG_LATE
             return
         m = _CONDITION.match(text)
@@ -204,8 +222,9 @@ class Trigger:
             raise UsageError(f"trigger {text!r} is not allowed: must be trip, late or FIELD<OP>NUMBER with one of "
                              f"{' '.join(_OPS)} (e.g. e_nm>50)")
         name, op, num = m.groups()
-        if name not in tl.FIELDS:
-            raise UsageError(f"trigger {text!r}: field {name!r} is not allowed: must be one of {', '.join(tl.FIELDS)}")
+        fields = _tl().FIELDS
+        if name not in fields:
+            raise UsageError(f"trigger {text!r}: field {name!r} is not allowed: must be one of {', '.join(fields)}")
         value = float(num)
         if not math.isfinite(value):
             raise UsageError(f"trigger {text!r}: the number must be finite")
@@ -263,6 +282,9 @@ class Stream:
         if self.ended:
             return None
         t = self.timeout_s if timeout_s is None else timeout_s
+        fmt = _stream_format()
+        HEADER, HEADER_FIELDS, MAGIC, VERSION, FLAG_END = fmt.HEADER, fmt.HEADER_FIELDS, fmt.MAGIC, fmt.VERSION, \
+            fmt.FLAG_END
         raw = self._conn.read_exact(HEADER.size, t)
         if raw is None:
             self.ended = True
@@ -326,7 +348,7 @@ class Recording:
         self._client = client
         first = client.telemetry_info()
         self.path, w = first.get("telemetry"), first.get("telemetry_writer") or {}
-        if w.get("state") == tl.STOPPED:
+        if w.get("state") == _tl().STOPPED:
             raise UsageError(_stopped_text(w) + "; nothing to record")
         if not self.path:
             raise UsageError(_stopped_text(w) if w else "the daemon records no telemetry (daemon.telemetry: false)")
@@ -337,7 +359,7 @@ class Recording:
         self.count = 0
         self.why = None
         try:
-            self._reader = tl.TelemetryReader(self.path)
+            self._reader = _tl().TelemetryReader(self.path)
         except (OSError, ValueError) as exc:
             raise UsageError(f"{self.path}: cannot read the telemetry: {getattr(exc, 'strerror', None) or exc}") \
                 from None
@@ -364,7 +386,7 @@ class Recording:
                     daemon_gone, self.why = True, "the daemon stopped"
                 elif s:
                     tw = s.get("telemetry_writer") or {}
-                    if tw.get("state") == tl.STOPPED:
+                    if tw.get("state") == _tl().STOPPED:
                         self.why = _stopped_text(tw)
                         break
                     daemon_gone = s.get("state") != "running"
@@ -384,7 +406,7 @@ class Client:
     Parameters
     ----------
     config : str, os.PathLike or piezo_rt.config.Config, optional
-        The daemon's config: its ``daemon.socket_path`` (empty: the default runtime directory,
+        The daemon's config (a file, or a preset's name such as ``"sim"``): its ``daemon.socket_path`` (empty: the default runtime directory,
         :mod:`piezo_rt.paths`) and whose daemon to believe (``daemon.allowed_uids``/``allowed_users``).
         Default: the packaged preset ``sim.yaml``, as ``piezo-rt status`` without ``--config``.
     socket : str or os.PathLike, optional
@@ -405,6 +427,9 @@ class Client:
         if socket is not None and config is None:
             self.socket_path, self.trusted_uids, self.config = os.fspath(socket), (), None
         else:
+            if config is not None and not isinstance(config, C.Config) and not os.path.exists(config) \
+                    and os.sep not in os.fspath(config):
+                config = C.preset_path(config)     # a preset's name ("sim"), from any directory
             cfg = config if isinstance(config, C.Config) else C.load(config or C.default_config())
             self.config = cfg
             self.socket_path = os.fspath(socket) if socket is not None else str(paths.socket_path(cfg.daemon))
@@ -520,6 +545,64 @@ class Client:
             time.sleep(0.05)                # the connection's request rate (daemon.max_requests_per_s)
         raise ipc.refusal(reply)
 
+    # -- motion (docs/motion.md) ---------------------------------------------------
+    def move(self, target_nm: float, wait: bool = True, timeout_s: Optional[float] = None,
+             relative: bool = False, poll_s: float = 0.005) -> dict:
+        """Move to ``target_nm`` (nm) along a profile bounded by ``motion.max_speed_nm_s`` and
+        ``motion.max_accel_nm_s2``, bumpless from what the reference was doing, then hold there.
+
+        ``wait``: return once on target (|e| <= ``motion.on_target_nm`` for ``motion.settle_s``); a move to
+        where it already holds on target returns at once (``already_on_target`` True). ``timeout_s``
+        (default: the client's) bounds the wait: then :class:`~piezo_rt.errors.GoalNotMet` names the
+        residual error. Returns the daemon's reply plus, waited, ``readback_nm``, ``error_nm`` and ``waited_s``.
+        """
+        t0 = time.monotonic()
+        out = self._call({"cmd": "move", "target_nm": float(target_nm), "relative": bool(relative)})
+        if not wait or out.get("already_on_target"):
+            return {**out, "waited_s": 0.0}
+        return self.wait_on_target(out["target_nm"], self.timeout_s if timeout_s is None else timeout_s, t0,
+                                   poll_s, out)
+
+    def move_by(self, delta_nm: float, wait: bool = True, timeout_s: Optional[float] = None) -> dict:
+        """:meth:`move` by ``delta_nm`` from the setpoint (a move's target, else the reference now)."""
+        return self.move(delta_nm, wait=wait, timeout_s=timeout_s, relative=True)
+
+    def wait_on_target(self, target_nm: float, timeout_s: float, t0: Optional[float] = None,
+                       poll_s: float = 0.005, reply: Optional[dict] = None) -> dict:
+        """Wait until the daemon reports on target at ``target_nm``; GoalNotMet after ``timeout_s``."""
+        t0 = time.monotonic() if t0 is None else t0
+        while True:
+            s = self._call({"cmd": "status"})
+            if s.get("on_target") and s.get("setpoint_nm") == target_nm:
+                return {**(reply or {}), "on_target": True, "readback_nm": s["readback_nm"],
+                        "error_nm": s["readback_nm"] - target_nm, "waited_s": time.monotonic() - t0}
+            if s.get("state") != "running":
+                raise GoalNotMet(f"move to {target_nm:g} nm: the daemon is {s.get('state')} (trip: {s.get('trip')})")
+            if time.monotonic() - t0 > timeout_s:
+                y = s.get("readback_nm")
+                raise GoalNotMet(f"move to {target_nm:g} nm: not on target after {timeout_s:g} s: readback {y:g} nm, "
+                                 f"residual error {y - target_nm:+g} nm (motion.on_target_nm for motion.settle_s)")
+            time.sleep(poll_s)
+
+    def stop_motion(self) -> dict:
+        """Hold where the reference can stop (braking at ``motion.max_accel_nm_s2``); the reply names the target."""
+        return self._call({"cmd": "stop_motion"})
+
+    def scan(self, amplitude_nm: Optional[float] = None, line_rate_hz: Optional[float] = None,
+             lines: Optional[int] = None, shape: Optional[str] = None, offset_nm: Optional[float] = None,
+             usable: Optional[float] = None) -> dict:
+        """Start a raster (reference kind raster) now: ``lines`` lines (0: continuous) of ``amplitude_nm`` from
+        ``offset_nm`` at ``line_rate_hz``, ``shape`` triangle or sawtooth, ``usable`` the fraction of a line at
+        constant speed (telemetry flag ``line``); unnamed ones keep the daemon's values. Returns the reply
+        with ``duration_s`` (None: continuous); ``status().raster`` gives the error in the lines' usable part.
+        """
+        req = {"cmd": "scan"}
+        for k, v in (("amplitude_nm", amplitude_nm), ("line_rate_hz", line_rate_hz), ("lines", lines),
+                     ("shape", shape), ("offset_nm", offset_nm), ("usable", usable)):
+            if v is not None:
+                req[k] = v
+        return self._call(req)
+
     def stop(self, timeout_s: float = 60.0) -> Summary:
         """Stop the daemon: it ramps the output to 0 V, flushes telemetry and exits; returns its :class:`Summary`."""
         return Summary.from_reply(self._call({"cmd": "stop"}, timeout_s=timeout_s))
@@ -546,7 +629,7 @@ class Client:
         """
         rec = self.recording(seconds)
         chunks = list(rec)
-        data = np.concatenate(chunks) if chunks else np.empty(0, tl.RECORD_DTYPE)
+        data = np.concatenate(chunks) if chunks else np.empty(0, _tl().RECORD_DTYPE)
         n = rec.k1 - rec.k0
         if len(data) < n:
             warnings.warn(f"record: {n - len(data)} of {n} samples missing"
@@ -644,8 +727,8 @@ class Client:
         else:
             data = np.concatenate(list(pre) + after)
             data = data[(data["k"] >= trig_k - n_pre) & (data["k"] <= trig_k + n_post)]
-        out = np.zeros(len(data), tl.RECORD_DTYPE)
-        for f in tl.FIELDS:
+        out = np.zeros(len(data), _tl().RECORD_DTYPE)
+        for f in _tl().FIELDS:
             out[f] = data[f]
         complete = trig_k is not None and len(out) > 0 and out["k"][0] <= trig_k - n_pre and \
             out["k"][-1] >= trig_k + n_post

@@ -25,6 +25,7 @@ from __future__ import annotations
 import base64
 import binascii
 import logging
+import math
 import os
 import secrets
 import signal
@@ -38,6 +39,7 @@ from .. import config as C
 from .. import metrics, paths
 from ..control import controller as ctl
 from ..control import layout as cl
+from ..control import motion
 from ..control import reference as ref
 from ..control import safety
 from ..errors import EXIT_DAQ, EXIT_OK, EXIT_TRIP
@@ -56,7 +58,8 @@ log = logging.getLogger("piezo_rt.daemon")
 SETTABLE = {
     "reference.freqs_hz": "reference", "reference.amplitude_nm": "reference", "reference.offset_nm": "reference",
     "reference.slew_nm_s": "reference", "reference.kind": "reference", "reference.file": "reference",
-    "reference.file_rate_hz": "reference",
+    "reference.file_rate_hz": "reference", "reference.raster_shape": "reference", "reference.raster_lines": "reference",
+    "reference.raster_usable": "reference", "motion.on_target_nm": "reference", "motion.settle_s": "reference",
     "controller.rho1": "loop", "controller.rho2": "loop", "controller.eps": "loop",
     "controller.ki_v_per_nm_s": "loop", "controller.feedforward.enabled": "loop",
     "controller.pi.kp_v_per_nm": "loop", "controller.pi.ki_v_per_nm_s": "loop", "controller.law": "loop",
@@ -127,6 +130,7 @@ class Daemon:
         self.trajectory = None          # the sampled trajectory playing (kind file), reported in status
         self._upload = None             # the trajectory being uploaded (into the bank not playing)
         self._ref_gen = 0               # the reference's generation (rp RP_GENERATION): a new one restarts it
+        self._scan_k = 0                # the sample the raster playing started at (status: its lines' figures)
 
     # ---------------------------------------------------------------- setup
     def prepare(self):
@@ -146,7 +150,7 @@ class Daemon:
             n = self._load_start_file(cfg)
         else:
             ref.check_reach(cfg)                         # a ConfigError before any hardware is touched
-        self.rp = ref.params(cfg.reference, cfg.period_s, samples_start=0, samples_n=n, generation=0)
+        self.rp = ref.params(cfg.reference, cfg.period_s, samples_start=0, samples_n=n, generation=0, motion=cfg.motion)
         self.rs = ref.make_state(self.rp)
         self.cs = ctl.new_state()
         self.ss = safety.new_state(self.lp)
@@ -441,7 +445,7 @@ class Daemon:
             "telemetry_writer": self.writer.status() if self.writer else None,
             "latency_us": latency_percentiles(self.hist), "rt_warnings": self.rt_warnings,
             "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
-            "reference": self._reference_status(), "trajectory": self._trajectory_status(),
+            "reference": self._reference_status(), "trajectory": self._trajectory_status(), **self._motion_status(),
             "streams": self.hub.subscribers if self.hub else 0,
             "loop_busy_ns": int(c[rl.C_BUSY_NS]),
             "loop_busy_ns_per_sample": float(c[rl.C_BUSY_NS]) / int(c[rl.C_SAMPLES]) if c[rl.C_SAMPLES] else None,
@@ -489,6 +493,8 @@ class Daemon:
             return self.set_values(req.get("values"), trajectory=req.get("trajectory"))
         if cmd == "trajectory":
             return self.trajectory_upload(req)
+        if cmd in ("move", "stop_motion", "scan"):
+            return getattr(self, cmd)(req)
         if cmd == "stream":
             return self.subscribe(req)
         if cmd == "stop":
@@ -500,7 +506,8 @@ class Daemon:
                     "records_written": self.writer.records_written if self.writer else 0,
                     "sample_rate_hz": self.cfg.daq.sample_rate_hz,
                     "telemetry_writer": self.writer.status() if self.writer else None}
-        raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record, stream, trajectory")
+        raise RequestError(f"unknown command {cmd!r}: allowed status, set, stop, record, stream, trajectory, "
+                           "move, stop_motion, scan")
 
     def _stopped(self):
         """The reply of ``stop``: the summary, once the loop has ramped to 0 V and the main thread wrote it."""
@@ -511,6 +518,82 @@ class Daemon:
                 break
             time.sleep(0.01)
         return dict(self.summary or self.status())
+
+    # ---------------------------------------------------------------- motion (docs/motion.md)
+    def _on_target(self):
+        """On target: the reference holds and |e| <= motion.on_target_nm for motion.settle_s (the loop's timer)."""
+        t = float(self.rs[ref.RS_ONT_S])
+        return t > 0.0 and t >= self.cfg.motion.settle_s - 0.5 * self.cfg.period_s
+
+    def _setpoint_nm(self):
+        """Where the reference is going: a move's target, a finished raster's rest, else y_r now."""
+        if self.cfg.reference.kind == "move":
+            return float(self.rp[ref.RP_OFFSET_NM])
+        return float(self.st[rl.T_YR_NM])
+
+    def _motion_status(self):
+        return {"setpoint_nm": self._setpoint_nm(), "readback_nm": float(self.st[rl.T_Y_NM]),
+                "on_target": self._on_target(), "moving": not ref.holds(self.rp, self.rs),
+                "on_target_s": float(self.rs[ref.RS_ONT_S]),
+                "raster": self._raster_status() if self.cfg.reference.kind == "raster" else None}
+
+    def _raster_status(self):
+        """The scan's error in its lines' usable part (FLAG_LINE) since it started, from the ring."""
+        rows = self.ring.tail(self.ring.capacity - 1)
+        rows = rows[rows[:, tl.F_K] >= self._scan_k]
+        return {**motion.line_figures(rows[:, tl.F_E_NM], rows[:, tl.F_FLAGS], self.cfg.reference.amplitude_nm),
+                "since_sample": int(self._scan_k)}
+
+    def _number(self, req, key, lo=-math.inf, hi=math.inf, integer=False):
+        v = req.get(key)
+        ok = isinstance(v, int) if integer else isinstance(v, (int, float))
+        if isinstance(v, bool) or not ok or not (math.isfinite(v) and lo <= v <= hi):
+            raise RequestError(f"{req['cmd']}: {key} {v!r} is not allowed: must be a finite "
+                               f"{'integer' if integer else 'number'} in [{lo:g}, {hi:g}]", key=key,
+                               allowed=f"in [{lo:g}, {hi:g}]")
+        return v
+
+    def move(self, req):
+        """``move``: ``{"target_nm": X, "relative": bool}``: a bounded move there, then a hold (kind move); to the
+        target it holds, on target for ``motion.settle_s``, it changes nothing (``already_on_target``)."""
+        target = float(self._number(req, "target_nm"))
+        target += self._setpoint_nm() if req.get("relative") else 0.0
+        self._check_within_stroke(self.cfg, target, target, "target_nm")
+        if self.cfg.reference.kind == "move" and self.rp[ref.RP_OFFSET_NM] == target and self._on_target():
+            return {"target_nm": target, "already_on_target": True, "on_target": True,
+                    "sample": int(self.ctl[rl.C_SAMPLES])}
+        out = self.set_values({"reference.kind": "move", "reference.offset_nm": target})
+        return {"target_nm": target, "already_on_target": False, "on_target": False, "sample": out["sample"]}
+
+    def stop_motion(self, req):
+        """``stop_motion``: hold where the reference can stop (braking at motion.max_accel_nm_s2), within the stroke."""
+        if self.cfg.reference.kind == "move":
+            x, v = float(self.rs[ref.RS_MOVE_NM]), float(self.rs[ref.RS_MOVE_V])
+        else:
+            x, v = float(self.st[rl.T_YR_NM]), 0.0
+        lo, hi = ref.stroke_nm(self.cfg)
+        target = min(max(x + v * abs(v) / (2.0 * self.cfg.motion.max_accel_nm_s2), lo), hi)
+        out = self.set_values({"reference.kind": "move", "reference.offset_nm": target})
+        return {"target_nm": target, "sample": out["sample"]}
+
+    def scan(self, req):
+        """``scan``: ``{"amplitude_nm", "line_rate_hz", "lines", "shape", "offset_nm", "usable"}``: a raster from
+        its run-in on (kind raster, restarted through a transition); unnamed ones keep the config's values."""
+        r = self.cfg.reference
+        values = {"reference.kind": "raster",
+                  "reference.amplitude_nm": float(self._number(req, "amplitude_nm")) if "amplitude_nm" in req
+                  else r.amplitude_nm,
+                  "reference.freqs_hz": [float(self._number(req, "line_rate_hz", 0.0))] if "line_rate_hz" in req
+                  else list(r.freqs_hz)[:1]}
+        for name, key, lo, hi, integer in (("offset_nm", "offset_nm", -math.inf, math.inf, False),
+                                           ("lines", "raster_lines", 0, 10 ** 9, True),
+                                           ("usable", "raster_usable", 0.0, 1.0, False)):
+            if name in req:
+                values["reference." + key] = self._number(req, name, lo, hi, integer)
+        if "shape" in req:
+            values["reference.raster_shape"] = req["shape"]
+        out = self.set_values(values, restart=True)
+        return {**out, "duration_s": ref.raster_figures(self.cfg.reference)["duration_s"]}
 
     # ---------------------------------------------------------------- streams
     def subscribe(self, req):
@@ -660,7 +743,7 @@ class Daemon:
                  int(rows[-1, tl.F_K]), k_trip, path)
 
     # ---------------------------------------------------------------- set
-    def set_values(self, values, trajectory=None):
+    def set_values(self, values, trajectory=None, restart=False):
         """Validate ``{key: value}`` and hand the new parameters to the loop (bumpless).
 
         ``trajectory``: the id of a complete upload (:meth:`trajectory_upload`); the reference becomes that
@@ -719,15 +802,20 @@ class Daemon:
         elif any(k.startswith("reference.") for k in values):
             key = next(k for k in values if k.startswith("reference."))
             if new.controller.law != "open_loop":               # as ref.check_reach
+                try:
+                    ref.check_raster(new, key)
+                except C.ConfigError as exc:
+                    raise RequestError(str(exc), key=key, allowed=str(exc).split("is not allowed: ", 1)[-1]) from None
                 self._check_within_stroke(new, *ref.extent_nm(new.reference), key)
-        restart = up is not None or new.reference.kind != self.cfg.reference.kind
+        restart = restart or up is not None or new.reference.kind != self.cfg.reference.kind
         gen = self._ref_gen + 1 if restart else self._ref_gen
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
             raise RequestError(f"not running ({rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]))})")
         with self._stop_lock:
             seq = int(self.ctl[rl.C_PARAM_SEQ])
             self.pend_lp[:] = ctl.loop_params(new)
-            self.pend_rp[:] = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen)
+            self.pend_rp[:] = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen,
+                                         motion=new.motion)
             self.ctl[rl.C_PARAM_SEQ] = seq + 1       # publish after the buffers are written
             deadline = time.monotonic() + 5.0
             while self.ctl[rl.C_PARAM_APPLIED] != seq + 1:
@@ -736,6 +824,8 @@ class Daemon:
                 time.sleep(0.0005)
         k = int(self.ctl[rl.C_SAMPLES])
         self.cfg, self._ref_gen = new, gen
+        if restart and new.reference.kind == "raster":
+            self._scan_k = k
         if up is not None:
             self._upload = None
             self.trajectory = dict(info, source=new.reference.file, bank=up["bank"], loaded_k=k)

@@ -164,7 +164,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         yr_ahead = yr
         if lp[cl.LP_FF_ON] != 0.0 and od[cl.OD_FF_PREVIEW_S] > 0.0:
             yr_ahead = ref.reference_ahead(rp, rs, samples, od[cl.OD_FF_PREVIEW_S])
-        flags = 0
+        flags = cl.FLAG_LINE if ref.reference_in_line(rp, rs) else 0
         if late > 0:
             flags |= cl.FLAG_LATE
         if skipped > 0:
@@ -179,6 +179,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
             y, e, u = ctl_.control_step(lp, od, cs, ss, ai_v, yr, yr_ahead, u_prev, skipped)
         else:
             y, e, u = np.nan, np.nan, np.nan
+        ref.reference_track(rp, rs, e)          # on target: |e| within motion.on_target_nm while it holds
         if not ramping and u != u:
             ctl[C_TRIP] = cl.TRIP_NAN
             ramping = True
@@ -333,7 +334,8 @@ class SimulatedRun:
         self.kind, self.bi, self.bf = self.backend.open()
         self.od = ctl_.design_vector(self.cfg) if od is None else od
         self.lp = ctl_.loop_params(self.cfg)
-        self.rp, self.rs, smp = ref.arrays(self.cfg.reference, self.cfg.period_s, samples=samples)
+        self.rp, self.rs, smp = ref.arrays(self.cfg.reference, self.cfg.period_s, samples=samples,
+                                           motion=self.cfg.motion)
         self.samples = smp
         self.cs, self.ss = ctl_.new_state(), safety.new_state(self.lp)
         self.ctl, self.st, self.hist, self.tbuf = new_control()

@@ -370,6 +370,19 @@ def bench_startup(cfg):
                   cold_s=round(cold, 3), warm_s=round(warm, 3), limit=3.0)
 
 
+def bench_client_import(repeats):
+    """``from piezo_rt import Client`` in a fresh interpreter (median of ``repeats``), against ``import numpy``."""
+    def once(code):
+        r = subprocess.run([sys.executable, "-c", "import time; t = time.perf_counter(); " + code +
+                            "; print(time.perf_counter() - t)"], capture_output=True, text=True, timeout=120,
+                           cwd=tempfile.gettempdir())
+        return float(r.stdout.split()[-1])
+    client = statistics.median(once("from piezo_rt import Client") for _ in range(repeats))
+    numpy = statistics.median(once("import numpy") for _ in range(repeats))
+    return _entry("client_import", round(client, 3), "s", "import numpy alone", round(numpy, 3),
+                  round(client / numpy, 2), limit=0.3, note="issue 17: the client loads the standard library and numpy")
+
+
 def _rss_kb(pid):
     out = {}
     with open(f"/proc/{pid}/status") as f:
@@ -539,7 +552,8 @@ def run(quick=False, soak_s=5.0, config=None, only=None):
     cfg = C.load(config or C.default_config())
     reps = 3 if quick else 7
     res = []
-    todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber")
+    todo = only or ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing", "subscriber",
+                    "client_import")
     if "step" in todo:
         res.append(bench_step(cfg, 20000 if quick else 2_000_000, reps))
     if "sim_closed_loop" in todo:
@@ -562,6 +576,8 @@ def run(quick=False, soak_s=5.0, config=None, only=None):
         res.extend(bench_pacing(cfg, 0.2 if quick else 3.0))
     if "subscriber" in todo:
         res.append(bench_subscriber(cfg, 0.5 if quick else 3.0, 1 if quick else 4, warmup_s=1.0 if quick else 3.0))
+    if "client_import" in todo:
+        res.append(bench_client_import(reps))
     return {"machine": machine_info(), "quick": quick, "repeats": reps,
             "command": "piezo-rt bench --json" + (" --quick" if quick else f" --soak {soak_s:g}"), "results": res}
 
