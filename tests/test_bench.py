@@ -17,7 +17,7 @@ def test_bench_quick_reports_every_entry():
         assert key in res["machine"]
     by_name = {e["name"]: e for e in res["results"]}
     for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing_10khz",
-                 "pacing_20khz", "loop_step_subscriber", "loop_step_notch_ff"):
+                 "pacing_20khz", "loop_step_subscriber", "loop_step_notch_ff", "client_import"):
         assert name in by_name, name
         e = by_name[name]
         assert set(("name", "value", "unit", "baseline", "baseline_value", "ratio")) <= set(e)

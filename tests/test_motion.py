@@ -167,7 +167,7 @@ def test_a_raster_of_20_lines_at_50_hz_over_10_um_tracks_its_lines(make_cfg, dae
     c.move(20000, wait=True, timeout_s=10)
     r = c.scan(amplitude_nm=10000.0, line_rate_hz=50.0, lines=20, shape="triangle", offset_nm=20000.0)
     assert r["restart"] and r["duration_s"] == pytest.approx(0.4)
-    k0 = r["sample"]
+    k0 = r["start_sample"]                               # the raster's t = 0 (its run-in from rest)
     s = c.status()
     while s.moving:
         assert s.state == "running" and s.trip is None, s
@@ -183,7 +183,7 @@ def test_a_raster_of_20_lines_at_50_hz_over_10_um_tracks_its_lines(make_cfg, dae
     print(f"raster 20 lines, 50 Hz, 10 um: in-line |e| max {e_max:.1f} nm ({100 * e_max / span:.2f} % of the span), "
           f"rms {rep['line_e_rms_nm']:.1f} nm")
     assert not np.any(f & FLAG_TRIP) and not np.any(f & FLAG_SLEW)
-    assert np.count_nonzero(np.diff(inl.astype(int)) == 1) + inl[0] == 20
+    assert not inl[0] and np.count_nonzero(np.diff(inl.astype(int)) == 1) == 20
     assert e_max <= 0.02 * span
     assert rep["line_samples"] == np.count_nonzero(inl) and rep["line_e_max_nm"] == pytest.approx(e_max)  # the ring: all
     assert rep["line_e_percent"] <= 2.0 and rep["line_slew_samples"] == 0

@@ -593,7 +593,7 @@ class Daemon:
         if "shape" in req:
             values["reference.raster_shape"] = req["shape"]
         out = self.set_values(values, restart=True)
-        return {**out, "duration_s": ref.raster_figures(self.cfg.reference)["duration_s"]}
+        return {**out, "start_sample": self._scan_k, "duration_s": ref.raster_figures(self.cfg.reference)["duration_s"]}
 
     # ---------------------------------------------------------------- streams
     def subscribe(self, req):
@@ -824,8 +824,8 @@ class Daemon:
                 time.sleep(0.0005)
         k = int(self.ctl[rl.C_SAMPLES])
         self.cfg, self._ref_gen = new, gen
-        if restart and new.reference.kind == "raster":
-            self._scan_k = k
+        if restart and new.reference.kind == "raster":     # its t = 0: k is read first, the reference's clock runs on
+            self._scan_k = k - int(self.rs[ref.RS_K])
         if up is not None:
             self._upload = None
             self.trajectory = dict(info, source=new.reference.file, bank=up["bank"], loaded_k=k)
