@@ -17,10 +17,12 @@ stdlib = set(sys.stdlib_module_names)
 third = sorted({m.split('.')[0] for m in set(sys.modules) - loaded} - stdlib - {'piezo_rt', 'numpy'})
 c = Client()
 c2 = Client("paper")
+c3 = Client("configs/sim.yaml")     # the README's example, outside the repository: the preset
 print(json.dumps({"third": third, "env_changed": sorted(k for k in set(before) | set(after)
                                                      if before.get(k) != after.get(k)),
                   "heavy": [m for m in ("numba", "scipy", "nidaqmx", "llvmlite") if m in sys.modules],
-                  "socket": c.socket_path, "paper": c2.socket_path}))
+                  "socket": c.socket_path, "paper": c2.socket_path,
+                  "readme": c3.socket_path}))
 """
 
 
@@ -31,7 +33,7 @@ def test_the_client_imports_numpy_and_the_standard_library_only_and_keeps_the_en
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["third"] == [] and out["env_changed"] == [], out
-    assert out["socket"].endswith(".sock") and out["paper"].endswith(".sock")
+    assert out["socket"].endswith(".sock") and out["paper"].endswith(".sock") and out["readme"] == out["socket"]
 
 
 def test_the_command_line_still_limits_blas_threads_before_numpy():

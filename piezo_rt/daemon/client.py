@@ -427,9 +427,10 @@ class Client:
         if socket is not None and config is None:
             self.socket_path, self.trusted_uids, self.config = os.fspath(socket), (), None
         else:
-            if config is not None and not isinstance(config, C.Config) and not os.path.exists(config) \
-                    and os.sep not in os.fspath(config):
-                config = C.preset_path(config)     # a preset's name ("sim"), from any directory
+            if config is not None and not isinstance(config, C.Config) and not os.path.exists(config):
+                name = os.path.basename(os.fspath(config))     # "sim", or configs/sim.yaml outside the repository
+                if os.sep not in os.fspath(config) or (name.endswith(".yaml") and name in C.presets()):
+                    config = C.preset_path(name)
             cfg = config if isinstance(config, C.Config) else C.load(config or C.default_config())
             self.config = cfg
             self.socket_path = os.fspath(socket) if socket is not None else str(paths.socket_path(cfg.daemon))
@@ -564,12 +565,12 @@ class Client:
                                    poll_s, out)
 
     def move_by(self, delta_nm: float, wait: bool = True, timeout_s: Optional[float] = None) -> dict:
-        """:meth:`move` by ``delta_nm`` from the setpoint (a move's target, else the reference now)."""
+        """:meth:`move` by ``delta_nm`` (nm) from the setpoint (a move's target, else the reference now)."""
         return self.move(delta_nm, wait=wait, timeout_s=timeout_s, relative=True)
 
     def wait_on_target(self, target_nm: float, timeout_s: float, t0: Optional[float] = None,
                        poll_s: float = 0.005, reply: Optional[dict] = None) -> dict:
-        """Wait until the daemon reports on target at ``target_nm``; GoalNotMet after ``timeout_s``."""
+        """Wait until the daemon reports on target at ``target_nm`` (nm); GoalNotMet after ``timeout_s`` (s)."""
         t0 = time.monotonic() if t0 is None else t0
         while True:
             s = self._call({"cmd": "status"})
@@ -585,14 +586,14 @@ class Client:
             time.sleep(poll_s)
 
     def stop_motion(self) -> dict:
-        """Hold where the reference can stop (braking at ``motion.max_accel_nm_s2``); the reply names the target."""
+        """Hold where the reference can stop (braking at ``motion.max_accel_nm_s2``); the reply's ``target_nm`` (nm)."""
         return self._call({"cmd": "stop_motion"})
 
     def scan(self, amplitude_nm: Optional[float] = None, line_rate_hz: Optional[float] = None,
              lines: Optional[int] = None, shape: Optional[str] = None, offset_nm: Optional[float] = None,
              usable: Optional[float] = None) -> dict:
         """Start a raster (reference kind raster) now: ``lines`` lines (0: continuous) of ``amplitude_nm`` from
-        ``offset_nm`` at ``line_rate_hz``, ``shape`` triangle or sawtooth, ``usable`` the fraction of a line at
+        ``offset_nm`` (nm) at ``line_rate_hz`` (Hz), ``shape`` triangle or sawtooth, ``usable`` the fraction of a line at
         constant speed (telemetry flag ``line``); unnamed ones keep the daemon's values. Returns the reply
         with ``duration_s`` (None: continuous); ``status().raster`` gives the error in the lines' usable part.
         """
