@@ -187,3 +187,14 @@ def test_a_raster_of_20_lines_at_50_hz_over_10_um_tracks_its_lines(make_cfg, dae
     assert e_max <= 0.02 * span
     assert rep["line_samples"] == np.count_nonzero(inl) and rep["line_e_max_nm"] == pytest.approx(e_max)  # the ring: all
     assert rep["line_e_percent"] <= 2.0 and rep["line_slew_samples"] == 0
+
+
+def test_stop_motion_during_a_raster_brakes_from_its_speed():
+    cfg = C.load(C.default_config())
+    rc = dataclasses.replace(cfg.reference, kind="raster", offset_nm=20000.0, amplitude_nm=10000.0, freqs_hz=(50.0,))
+    rp = ref.params(rc, 1 / RATE_HZ, motion=cfg.motion)
+    rs = ref.make_state(rp)
+    _play(rp, rs, 200)                                   # in the first line, at the line's speed
+    x, v = ref.position_speed(rp, rs, 0.0)
+    assert x == ref.reference_value(rp, rs, np.zeros(1))
+    assert v == pytest.approx(ref.raster_figures(rc)["line_speed_nm_s"], rel=1e-6)

@@ -261,7 +261,8 @@ def check_raster(cfg, key="reference.freqs_hz"):
     ConfigError
         Naming ``key``, the raster's figure and the bound.
     """
-    r, v_max = cfg.reference, min(cfg.reference.slew_nm_s, cfg.safety.slew_v_per_s * cfg.controller.feedforward.gain_nm_per_v)
+    r = cfg.reference
+    v_max = min(r.slew_nm_s, cfg.safety.slew_v_per_s * cfg.controller.feedforward.gain_nm_per_v)
     if cfg.motion.max_speed_nm_s > v_max:
         raise ConfigError(f"motion.max_speed_nm_s: {cfg.motion.max_speed_nm_s:g} is not allowed: must be <= {v_max:g} "
                           "nm/s (reference.slew_nm_s, safety.slew_v_per_s x controller.feedforward.gain_nm_per_v)")
@@ -589,6 +590,19 @@ def holds(rp, rs):
         return bool(_raster_at.py_func(rs[RS_T_S], rs[RS_OFFSET_NM], rs[RS_AMPLITUDE_NM], rp[RP_FREQ0],
                                        rp[RP_RASTER_USABLE], rp[RP_RASTER_LINES], rp[RP_RASTER_SAW])[2])
     return False
+
+
+def position_speed(rp, rs, y_nm):
+    """``(y_r, speed)`` now in plain Python (nm, nm/s): a move's state, a raster's profile; other kinds: ``y_nm``, 0."""
+    kind = int(rp[RP_KIND])
+    if rs[RS_TRANSITION] == 0.0 and kind == MOVE:
+        return float(rs[RS_MOVE_NM]), float(rs[RS_MOVE_V])
+    if rs[RS_TRANSITION] == 0.0 and kind == RASTER:
+        T = rp[RP_PERIOD_S]
+        y0, y1 = (_raster_at.py_func(rs[RS_T_S] + dt, rs[RS_OFFSET_NM], rs[RS_AMPLITUDE_NM], rp[RP_FREQ0], rp[RP_RASTER_USABLE],
+                                     rp[RP_RASTER_LINES], rp[RP_RASTER_SAW])[0] for dt in (0.0, T))
+        return float(y0), float((y1 - y0) / T)
+    return float(y_nm), 0.0
 
 
 @kernel

@@ -567,10 +567,7 @@ class Daemon:
 
     def stop_motion(self, req):
         """``stop_motion``: hold where the reference can stop (braking at motion.max_accel_nm_s2), within the stroke."""
-        if self.cfg.reference.kind == "move":
-            x, v = float(self.rs[ref.RS_MOVE_NM]), float(self.rs[ref.RS_MOVE_V])
-        else:
-            x, v = float(self.st[rl.T_YR_NM]), 0.0
+        x, v = ref.position_speed(self.rp, self.rs, float(self.st[rl.T_YR_NM]))
         lo, hi = ref.stroke_nm(self.cfg)
         target = min(max(x + v * abs(v) / (2.0 * self.cfg.motion.max_accel_nm_s2), lo), hi)
         out = self.set_values({"reference.kind": "move", "reference.offset_nm": target})
