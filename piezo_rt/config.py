@@ -228,7 +228,7 @@ class ReferenceConfig:
 class MotionConfig:
     """Moves (reference kind move, ``piezo-rt move``) and on target (docs/motion.md)."""
 
-    max_speed_nm_s: float = _f(2e5, "nm/s", "top speed of a move (<= the slew limits)", lo=0.0, lo_open=True, hi=1e9)
+    max_speed_nm_s: float = _f(2e5, "nm/s", "top speed of a move (at most reference.slew_nm_s)", lo=0.0, lo_open=True, hi=1e9)
     max_accel_nm_s2: float = _f(5e8, "nm/s^2", "acceleration bound of moves and rasters", lo=0.0, lo_open=True, hi=1e13)
     on_target_nm: float = _f(10.0, "nm", "on target: |e| at most this (PI's settle window)", lo=0.0, lo_open=True, hi=1e6)
     settle_s: float = _f(0.01, "s", "on target: |e| within on_target_nm this long", lo=0.0, hi=100.0)

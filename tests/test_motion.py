@@ -109,8 +109,8 @@ def test_a_raster_beyond_the_acceleration_bound_is_refused_naming_the_key(make_c
     p = cli("check", make_cfg("fast", **{"reference.kind": "raster", "reference.freqs_hz": [400.0],
                                          "reference.amplitude_nm": 10000.0, "reference.offset_nm": 20000.0}))
     assert p.returncode == 2 and "reference.freqs_hz: the raster moves at up to" in p.stderr, p.stderr
-    p = cli("check", make_cfg("slow", **{"motion.max_speed_nm_s": 5e6}))
-    assert p.returncode == 2 and "motion.max_speed_nm_s" in p.stderr, p.stderr
+    slow = C.replace(C.load(C.default_config()), **{"reference.slew_nm_s": 5000.0, "reference.kind": "move"})
+    assert ref.params(slow.reference, 1 / RATE_HZ, motion=slow.motion)[ref.RP_MOVE_SPEED_NM_S] == 5000.0   # clamped
 
 
 # ----------------------------------------------------------------------------- against a daemon

@@ -114,7 +114,7 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     rp[RP_SAMPLES_N] = samples_n
     rp[RP_GENERATION] = generation
     motion = motion or MotionConfig()
-    rp[RP_MOVE_SPEED_NM_S] = motion.max_speed_nm_s
+    rp[RP_MOVE_SPEED_NM_S] = min(motion.max_speed_nm_s, slew_nm_s)     # within the reference's slew limit
     rp[RP_MOVE_ACCEL_NM_S2] = motion.max_accel_nm_s2
     rp[RP_ON_TARGET_NM] = motion.on_target_nm
     rp[RP_RASTER_USABLE] = raster_usable
@@ -253,8 +253,8 @@ def check_reach(cfg, key="reference.offset_nm", samples=None):
 
 
 def check_raster(cfg, key="reference.freqs_hz"):
-    """Refuse a move's top speed (``motion.max_speed_nm_s``) or a raster (kind raster) faster than the slew limits,
-    a raster accelerating beyond ``motion.max_accel_nm_s2``; the raster's figures (:func:`raster_figures`).
+    """Refuse a raster (kind raster) faster than the slew limits or accelerating beyond ``motion.max_accel_nm_s2``;
+    the raster's figures (:func:`raster_figures`). (A move's speed is clamped to ``reference.slew_nm_s``.)
 
     Raises
     ------
@@ -263,9 +263,6 @@ def check_raster(cfg, key="reference.freqs_hz"):
     """
     r = cfg.reference
     v_max = min(r.slew_nm_s, cfg.safety.slew_v_per_s * cfg.controller.feedforward.gain_nm_per_v)
-    if cfg.motion.max_speed_nm_s > v_max:
-        raise ConfigError(f"motion.max_speed_nm_s: {cfg.motion.max_speed_nm_s:g} is not allowed: must be <= {v_max:g} "
-                          "nm/s (reference.slew_nm_s, safety.slew_v_per_s x controller.feedforward.gain_nm_per_v)")
     if r.kind != "raster":
         return None
     if len(r.freqs_hz) != 1 or r.freqs_hz[0] <= 0.0:
