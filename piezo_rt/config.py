@@ -29,8 +29,8 @@ from pathlib import Path
 from .config_sections import (  # noqa: F401 (re-exported: the sections are the config's public surface)
     AmplifierConfig, Config, ControllerConfig, CreepConfig, DaemonConfig, DaqConfig, ExperimentConfig,
     FeedforwardConfig, FiltersConfig, HYSTERESIS_MODELS, HysteresisConfig, IdentifiedConfig, IdentifyConfig,
-    LAW_NAMES, LearningConfig, MAX_NOTCHES, MechanicsConfig, OBSERVER_METHODS, ObserverConfig, PIGains,
-    PiezoConfig, REFERENCE_KINDS, ReferenceConfig, SafetyConfig, SensorCalibration, StageConfig,
+    LAW_NAMES, LearningConfig, MAX_NOTCHES, MechanicsConfig, MotionConfig, OBSERVER_METHODS, ObserverConfig,
+    PIGains, PiezoConfig, RASTER_SHAPES, REFERENCE_KINDS, ReferenceConfig, SafetyConfig, SensorCalibration, StageConfig,
     StageSensorConfig, TunedOnConfig, VerifyConfig)
 from .errors import ConfigError  # noqa: F401 (re-exported: config errors are raised from here)
 from .yamlio import (MAX_CONFIG_BYTES, MAX_INT_DIGITS, flatten, overlay, parse, parse_value,  # noqa: F401

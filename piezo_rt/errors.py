@@ -10,7 +10,7 @@ from __future__ import annotations
 EXIT_OK, EXIT_ERROR, EXIT_USAGE, EXIT_DAQ, EXIT_TRIP = 0, 1, 2, 3, 4
 EXIT_GOAL = 6
 EXIT_CODES = ("exit codes: 0 ok, 1 internal error (a bug: a traceback is printed), 2 bad config or usage, "
-              "3 DAQ or driver error, 4 safety trip, 6 ran but its goal was not met (e.g. verify's margins).")
+              "3 DAQ or driver error, 4 safety trip, 6 ran but its goal was not met (verify's margins, a move not on target).")
 
 
 class PiezoRtError(Exception):

@@ -58,7 +58,7 @@ OD_HP_E = OD_FF_W + MAX_FF_PLAY     #: high-pass of the oscillation trip on the 
 MAX_HARMONICS = 48                   #: most harmonics of the period a learned table holds
 (OD_L_ON, OD_L_NH, OD_L_DX, OD_L_BOUND_V, OD_L_PERIODS) = range(OD_HP_E + BQ_SIZE, OD_HP_E + BQ_SIZE + 5)
 OD_L_RP = OD_L_PERIODS + 1           #: the reference it learns (an rp; another one resets and stops it)
-OD_L_HARM = OD_L_RP + 24             #: per harmonic: its number m (24: piezo_rt.control.reference.RP_SIZE)
+OD_L_HARM = OD_L_RP + 32             #: per harmonic: its number m (32 >= reference.RP_SIZE: learning_design asserts it)
 OD_L_W = OD_L_HARM + MAX_HARMONICS   #: ... its rotation per sample e^{j 2π m T / period} (re, im)
 OD_L_Q = OD_L_W + 2 * MAX_HARMONICS  #: ... the Q filter's (zero-phase: real) gain
 OD_L_H = OD_L_Q + MAX_HARMONICS      #: ... the learning filter's gain -α Q / G_model (re, im)
@@ -129,5 +129,6 @@ TRIPS_NORMAL = (TRIP_NONE, TRIP_STOP, TRIP_SIGNAL)
 
 #: telemetry flag bits of a sample
 FLAG_LATE, FLAG_CLAMPED, FLAG_SLEW, FLAG_RAMP, FLAG_TRIP, FLAG_RESUME = 1, 2, 4, 8, 16, 32
+FLAG_LINE = 64      #: in the usable (constant-speed) part of a raster line (reference kind raster)
 FLAG_NAMES = {"late": FLAG_LATE, "clamped": FLAG_CLAMPED, "slew": FLAG_SLEW, "ramp": FLAG_RAMP, "trip": FLAG_TRIP,
-              "resume": FLAG_RESUME}
+              "resume": FLAG_RESUME, "line": FLAG_LINE}

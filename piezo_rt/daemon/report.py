@@ -145,7 +145,7 @@ class Report:
             "telemetry_writer": self.writer.status() if self.writer else None,
             "latency_us": latency_percentiles(self.hist), "rt_warnings": self.rt_warnings,
             "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
-            "reference": self._reference_status(), "trajectory": self._trajectory_status(),
+            "reference": self._reference_status(), "trajectory": self._trajectory_status(), **self._motion_status(),
             "streams": self.hub.subscribers if self.hub else 0,
             "stream_queues": self.hub.queues() if self.hub else [],
             "learning": self._learning_status(),
