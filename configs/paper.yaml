@@ -45,6 +45,12 @@ controller:
   resume_time_s: 0.003          # s, after missed samples the command blends from its held value
   feedforward:
     enabled: false              # paper: none
+  learning:                     # a learned feedforward for periodic references (docs/learning.md; off)
+    enabled: false
+    gain: 0.5                   # learning gain α of L = α G⁻¹
+    cutoff_hz: 1500.0           # Hz, -3 dB of the zero-phase Q filter
+    periods: 1                  # periods of error averaged into one update
+    bound_fraction: 0.1         # the table's bound: fraction of u_max_v - u_min_v
   pi:                           # PI baseline (Table 2): the gains of configs/sim.yaml, tuned there
     kp_v_per_nm: 9.999999999999996e-11  # V/nm (tuned; paper 2.7 in unstated units)
     ki_v_per_nm_s: 0.05681298150661348  # V/(nm·s) (tuned; paper 0.42 in unstated units)
@@ -111,6 +117,9 @@ stage:                          # the simulated rig (sim backend and the fake NI
   mechanics:
     resonance_hz: 700.0         # Hz (assumed, docs/background.md#the-rig: 0.5-1 kHz)
     damping_ratio: 0.05         # (assumed: lightly damped flexure)
+    second_resonance_hz: null   # Hz, a second mode in parallel (null: none)
+    second_damping_ratio: 0.05  # its damping ratio
+    second_gain_fraction: 0.0   # its share of the static gain
   sensor:                       # PI E-509 as simulated (the truth)
     nm_per_v: 10000.0           # nm/V (assumed: 0-10 V over 100 µm)
     offset_v: 0.0               # V
@@ -144,6 +153,7 @@ daemon:
   stream_queue_blocks: 64       # blocks queued per subscriber; a slower one loses the oldest (and is told)
   trip_capture_s: 0.5           # s before a trip (and the ramp) kept in a file of its own; <= ring_seconds
   max_trajectory_samples: 262144  # longest trajectory loaded at run time (two banks preallocated, 16 B/sample)
+  start_settle_s: 1.0           # s, piezo-rt start returns once the daemon has run this long (a trip in it: exit 4)
 
 experiment:
   settle_s: 1.0                 # s discarded before the e_rms window

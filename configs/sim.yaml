@@ -60,6 +60,12 @@ controller:
     linear_weight: 0.39353115253768084  # the identified hysteresis, normalised (Σ weights = 1), thresholds in AO volts
     thresholds_v: [0.005193818699694695, 0.05449987789546823, 0.13955937848763553, 0.22332676521496317, 0.5718791629741609, 0.9151368037381689, 1.464427144365026, 2.3434166917918895, 3.75, 5.625]
     weights: [0.15461798581532293, 0.09148186633395208, 0.0009986600014532535, 0.058160160671805655, 0.08364989234578996, 0.04068865965678125, 0.051385961912157066, 0.0849329309314727, 0.03932294982296305, 0.0012297799706213475]
+  learning:                     # a learned feedforward for periodic references (docs/learning.md; off)
+    enabled: false
+    gain: 0.5                   # learning gain α of L = α G⁻¹
+    cutoff_hz: 1500.0           # Hz, -3 dB of the zero-phase Q filter
+    periods: 1                  # periods of error averaged into one update
+    bound_fraction: 0.1         # the table's bound: fraction of u_max_v - u_min_v
   pi:                           # PI baseline (Table 2), tuned by the same robust rule: `piezo-rt tune pi --fixed-filters`
     kp_v_per_nm: 9.999999999999996e-11  # V/nm (tuned; paper 2.7 in unstated units)
     ki_v_per_nm_s: 0.05681298150661348  # V/(nm·s) (tuned; paper 0.42 in unstated units)
@@ -113,6 +119,8 @@ safety:
   max_error_s: 0.005            # s, ... for this long (servo off on motion error)
   max_u_hf_rms_v: 0.1           # V, oscillation trip: the command's rms above 1 kHz (10 x the tuning's quiet bound)
   u_hf_window_s: 0.02           # s, window of that rms
+  max_e_hf_rms_nm: 500.0        # nm, oscillation trip: the error's rms above 100 Hz the reference does not explain
+  max_chatter_s: 0.0            # s, chatter trip: command above 1 kHz over half max_u_hf_rms_v this long (0: off)
 
 stage:                          # the simulated rig (sim backend and the fake NI-DAQmx driver)
   substeps: 2                   # integration steps per sample
@@ -141,6 +149,9 @@ stage:                          # the simulated rig (sim backend and the fake NI
   mechanics:
     resonance_hz: 700.0         # Hz (assumed, docs/background.md#the-rig: 0.5-1 kHz)
     damping_ratio: 0.05         # (assumed: lightly damped flexure)
+    second_resonance_hz: null   # Hz, a second mode in parallel (null: none)
+    second_damping_ratio: 0.05  # its damping ratio
+    second_gain_fraction: 0.0   # its share of the static gain
   sensor:                       # PI E-509 as simulated (the truth)
     nm_per_v: 10000.0           # nm/V (assumed: 0-10 V over 100 µm)
     offset_v: 0.0               # V
@@ -174,6 +185,7 @@ daemon:
   stream_queue_blocks: 64       # blocks queued per subscriber; a slower one loses the oldest (and is told)
   trip_capture_s: 0.5           # s before a trip (and the ramp) kept in a file of its own; <= ring_seconds
   max_trajectory_samples: 262144  # longest trajectory loaded at run time (two banks preallocated, 16 B/sample)
+  start_settle_s: 1.0           # s, piezo-rt start returns once the daemon has run this long (a trip in it: exit 4)
 
 experiment:
   settle_s: 1.0                 # s discarded before the e_rms window
