@@ -128,3 +128,23 @@ def test_every_exception_class_is_a_piezo_rt_error():
                 assert obj.exit_code in (errors.EXIT_USAGE, errors.EXIT_DAQ, errors.EXIT_TRIP, errors.EXIT_ERROR,
                                      errors.EXIT_GOAL)
     assert len(found) >= 8
+
+
+def test_every_exception_class_is_defined_in_errors():
+    """One home for the hierarchy: no module but piezo_rt.errors defines an exception class."""
+    elsewhere = []
+    for mod in pkgutil.walk_packages(piezo_rt.__path__, "piezo_rt."):
+        if mod.name.endswith("__main__") or mod.name == "piezo_rt.errors":
+            continue
+        m = importlib.import_module(mod.name)
+        elsewhere += [f"{m.__name__}.{obj.__name__}" for _, obj in inspect.getmembers(m, inspect.isclass)
+                      if issubclass(obj, BaseException) and obj.__module__ == m.__name__]
+    assert elsewhere == []
+
+
+def test_no_module_over_900_lines():
+    """One topic per module: none of the package's modules is longer than 900 lines."""
+    root = Path(piezo_rt.__file__).parent
+    long = {str(p.relative_to(root)): n for p in root.rglob("*.py")
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > 900}
+    assert long == {}
