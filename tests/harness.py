@@ -85,6 +85,15 @@ def alive(pid):
     return state not in ("Z", "X")
 
 
+def poll(cond, what, timeout_s=POLL_TIMEOUT_S, every_s=0.05):
+    """Wait until ``cond()``; fail the test naming ``what`` after ``timeout_s`` (a hang guard, not a timing test)."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(every_s)
+
+
 def wait_dead(pid, timeout_s=POLL_TIMEOUT_S):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

@@ -10,11 +10,10 @@ subscribers' few MB, so only a leak of tens of MB trips it).
 import json
 import os
 import socket
-import time
 
 import pytest
 
-from harness import POLL_TIMEOUT_S, cli, status, wait_samples
+from harness import POLL_TIMEOUT_S, cli, poll as _poll, status, wait_samples
 from piezo_rt.daemon.connection import request
 
 
@@ -24,14 +23,6 @@ def _rss_mib(pid):
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     raise AssertionError("no VmRSS")
-
-
-def _poll(cond, what):
-    deadline = time.monotonic() + POLL_TIMEOUT_S          # a hang guard, never a timing expectation
-    while not cond():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 def _silent_subscriber(sock_path):

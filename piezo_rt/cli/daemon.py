@@ -525,6 +525,14 @@ def cmd_scope(args):
     return EXIT_OK
 
 
+def _daemon_options(s, json=True):
+    """The options of a command that talks to a running daemon: how to find it, and JSON output."""
+    s.add_argument("--config", help="config whose daemon.socket_path to use (default: the packaged preset sim.yaml)")
+    s.add_argument("--socket", help="control socket path")
+    if json:
+        s.add_argument("--json", action="store_true")
+
+
 def add_commands(sub, epilog, config_help="YAML config"):
     """Register the daemon commands on the ``piezo-rt`` sub-parser; ``config_help`` describes a config argument."""
     s = sub.add_parser("run", help="run the daemon in the foreground (what systemd runs)", epilog=epilog)
@@ -548,19 +556,14 @@ def add_commands(sub, epilog, config_help="YAML config"):
     for name, fn, hlp in (("stop", cmd_stop, "ramp to 0 V, flush telemetry, print the final summary"),
                           ("status", cmd_status, "state, counters, e_rms, latency")):
         s = sub.add_parser(name, help=hlp, epilog=epilog)
-        s.add_argument("--config", help="config whose daemon.socket_path to use (default: the packaged preset "
-                       "sim.yaml)")
-        s.add_argument("--socket", help="control socket path")
-        s.add_argument("--json", action="store_true")
+        _daemon_options(s)
         s.set_defaults(fn=fn)
 
     s = sub.add_parser("set", help="change parameters while running (validated, bumpless)", epilog=epilog)
     s.add_argument("assignments", nargs="+", metavar="KEY=VALUE",
                    help="e.g. reference.freqs_hz=10 reference.amplitude_nm=200 controller.rho2=0.8; "
                    "reference.file=PATH reads PATH here and uploads it as a trajectory (with reference.file_rate_hz)")
-    s.add_argument("--config")
-    s.add_argument("--socket")
-    s.add_argument("--json", action="store_true")
+    _daemon_options(s)
     s.set_defaults(fn=cmd_set)
 
     s = sub.add_parser("move", help="move to NM (nm) along a bounded profile and hold; --wait: until on target "
@@ -570,9 +573,7 @@ def add_commands(sub, epilog, config_help="YAML config"):
     s.add_argument("--wait", action="store_true", help="return once on target (motion.on_target_nm for settle_s)")
     s.add_argument("--timeout", type=float, default=10.0, metavar="S", help="bound on --wait (s, default 10)")
     s.add_argument("--stop", action="store_true", help="ignore NM: hold where the reference can stop")
-    s.add_argument("--config")
-    s.add_argument("--socket")
-    s.add_argument("--json", action="store_true")
+    _daemon_options(s)
     s.set_defaults(fn=cmd_move)
 
     s = sub.add_parser("scan", help="start a raster now (reference kind raster): lines of --amplitude-nm at "
@@ -583,9 +584,7 @@ def add_commands(sub, epilog, config_help="YAML config"):
     s.add_argument("--shape", choices=("triangle", "sawtooth"))
     s.add_argument("--offset-nm", type=float, metavar="NM", help="where a line starts (nm)")
     s.add_argument("--usable", type=float, metavar="F", help="fraction of a line at constant speed")
-    s.add_argument("--config")
-    s.add_argument("--socket")
-    s.add_argument("--json", action="store_true")
+    _daemon_options(s)
     s.set_defaults(fn=cmd_scan)
 
     s = sub.add_parser("record", help="print the telemetry file, copy the next --seconds into --out, or keep the "
@@ -604,8 +603,7 @@ def add_commands(sub, epilog, config_help="YAML config"):
                    "(at most daemon.ring_seconds come at once)")
     s.add_argument("--post", type=float, default=0.5, metavar="S", help="--trigger: seconds after the event")
     s.add_argument("--timeout", type=float, metavar="S", help="--trigger: give up after S s without the event (exit 2)")
-    s.add_argument("--config")
-    s.add_argument("--socket")
+    _daemon_options(s, json=False)
     s.set_defaults(fn=cmd_record)
 
     s = sub.add_parser("scope", help="live plot of y and y_r, e, u and latency from the telemetry stream "
@@ -616,6 +614,5 @@ def add_commands(sub, epilog, config_help="YAML config"):
     s.add_argument("--window", type=float, default=5.0, metavar="S", help="live: the rolling window (s)")
     s.add_argument("--decimate", type=int, metavar="N", help="every N-th sample (default: at most 20000 points a "
                    "trace)")
-    s.add_argument("--config")
-    s.add_argument("--socket")
+    _daemon_options(s, json=False)
     s.set_defaults(fn=cmd_scope)

@@ -26,6 +26,15 @@ DEFAULT_HELP = CONFIG_HELP + " (default: the packaged preset sim.yaml)"
 
 
 # ------------------------------------------------------------------ parser
+def _rig_command(sub, name, fn, needs, help, description):
+    """A command that runs on the stage through a config (``needs``: the sections it reads), with ``--json``."""
+    s = sub.add_parser(name, help=help, epilog=EPILOG, description=description)
+    s.add_argument("config", help=f"{CONFIG_HELP} ({needs})")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=fn)
+    return s
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="piezo-rt", description="Real-time control of a piezo nanopositioning stage: "
                                 "LTR observer + sliding-mode control (Yeh, Pan & Shen, Machines 2023) on an NI 6346, "
@@ -83,26 +92,21 @@ def build_parser():
     s.add_argument("--force", action="store_true", help="overwrite PATH if it exists")
     s.set_defaults(fn=cmd_configs)
 
-    s = sub.add_parser("identify", help="measure the stage in open loop and fit a stage: model (MODEL.yaml)",
-                       epilog=EPILOG, description="Open-loop identification through the hard loop on the configured "
-                       "backend, the safety chain active (docs/identify.md): creep hold, multi-sine, hysteresis "
-                       "triangles. Writes a config fragment with the fitted stage: and the measured identified: "
-                       "section.")
-    s.add_argument("config", help=CONFIG_HELP + " (backend, safety, identify:, sensor: calibration)")
+    s = _rig_command(sub, "identify", cmd_identify, "backend, safety, identify:, sensor: calibration",
+                     "measure the stage in open loop and fit a stage: model (MODEL.yaml)",
+                     "Open-loop identification through the hard loop on the configured backend, the safety chain "
+                     "active (docs/identify.md): creep hold, multi-sine, hysteresis triangles. Writes a config "
+                     "fragment with the fitted stage: and the measured identified: section.")
     s.add_argument("--out", required=True, metavar="MODEL.yaml", help="where the fitted model goes")
-    s.add_argument("--json", action="store_true")
     s.add_argument("--plot", metavar="DIR", help="write the Bode plot and the hysteresis loops as PNG (matplotlib)")
-    s.set_defaults(fn=cmd_identify)
 
-    s = sub.add_parser("verify", help="measure the loop's margins in closed loop (between tune and run)",
-                       epilog=EPILOG, description="Runs the controller as configured around verify.offset_nm on "
-                       "the configured backend, adds a small multi-sine to the reference through the hard loop, and "
-                       "computes the loop gain L and the sensitivity S from the telemetry (docs/verify.md): the "
-                       "measured gain and phase margins and peak sensitivity beside the model's prediction. Exit 0 "
-                       "when they meet the tuning's bars, 6 when not; the output ramps to 0 V either way.")
-    s.add_argument("config", help="YAML config (controller, safety, verify:, backend)")
-    s.add_argument("--json", action="store_true")
-    s.set_defaults(fn=cmd_verify)
+    _rig_command(sub, "verify", cmd_verify, "controller, safety, verify:, backend",
+                 "measure the loop's margins in closed loop (between tune and run)",
+                 "Runs the controller as configured around verify.offset_nm on the configured backend, adds a small "
+                 "multi-sine to the reference through the hard loop, and computes the loop gain L and the "
+                 "sensitivity S from the telemetry (docs/verify.md): the measured gain and phase margins and peak "
+                 "sensitivity beside the model's prediction. Exit 0 when they meet the tuning's bars, 6 when not; "
+                 "the output ramps to 0 V either way.")
 
     s = sub.add_parser("bench", help="benchmarks, each against its baseline", epilog=EPILOG)
     s.add_argument("--json", action="store_true")

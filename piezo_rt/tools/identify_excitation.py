@@ -22,36 +22,38 @@ MIN_LINES = 50                  #: the multi-sine needs at least this many disti
 CREST_ITERATIONS = 300          #: clipping iterations that lower the multi-sine's crest factor below Schroeder's
 
 
-def multisine_lines(cfg):
-    """The multi-sine's lines: ``lines`` log-spaced from ``f_min_hz`` to ``f_max_fraction`` x the sample rate,
-    rounded to multiples of ``f_min_hz`` (the spacing: one period is ``1 / f_min_hz``), unique.
+def line_grid(section, key, f_min_hz, f_max_fraction, lines, sample_rate_hz, min_lines):
+    """``lines`` log-spaced lines from ``f_min_hz`` to ``f_max_fraction`` x the sample rate, rounded to multiples
+    of ``f_min_hz`` (the spacing: one period is ``1 / f_min_hz``), unique: ``(harmonics, period_samples)``.
 
-    Returns
-    -------
-    harmonics : ndarray of int
-        Line numbers (multiples of ``f_min_hz``).
-    period_samples : int
+    ``section`` names the config section in the errors (``identify``, ``verify``), ``key`` what needs the lines.
 
     Raises
     ------
     ConfigError
-        If fewer than :data:`MIN_LINES` distinct lines remain, or the period is not a whole number of samples.
+        If fewer than ``min_lines`` distinct lines remain, or the period is not a whole number of samples.
     """
-    idf = cfg.identify
-    fs = cfg.daq.sample_rate_hz
-    n_per = fs / idf.f_min_hz
+    fs = sample_rate_hz
+    n_per = fs / f_min_hz
     if abs(n_per - round(n_per)) > 1e-9 * n_per:
-        raise ConfigError(f"identify.f_min_hz: {idf.f_min_hz} is not allowed: the sample rate ({fs:g} Hz) must be a "
+        raise ConfigError(f"{section}.f_min_hz: {f_min_hz} is not allowed: the sample rate ({fs:g} Hz) must be a "
                           "whole multiple of it (one period of the multi-sine is 1 / f_min_hz)")
     n_per = int(round(n_per))
-    top = idf.f_max_fraction * fs
-    h = np.unique(np.round(np.geomspace(idf.f_min_hz, top, idf.lines) / idf.f_min_hz).astype(np.int64))
+    top = f_max_fraction * fs
+    h = np.unique(np.round(np.geomspace(f_min_hz, top, lines) / f_min_hz).astype(np.int64))
     h = h[(h >= 1) & (h < n_per / 2)]
-    if len(h) < MIN_LINES:
-        raise ConfigError(f"identify.lines: {idf.lines} is not allowed: {len(h)} distinct lines remain from "
-                          f"{idf.f_min_hz:g} to {top:g} Hz in steps of {idf.f_min_hz:g} Hz; the fit needs at least "
-                          f"{MIN_LINES} (raise identify.lines or identify.f_max_fraction, or lower f_min_hz)")
+    if len(h) < min_lines:
+        raise ConfigError(f"{section}.lines: {lines} is not allowed: {len(h)} distinct lines remain from "
+                          f"{f_min_hz:g} to {top:g} Hz in steps of {f_min_hz:g} Hz; {key} needs at least "
+                          f"{min_lines} (raise {section}.lines or {section}.f_max_fraction, or lower f_min_hz)")
     return h, n_per
+
+
+def multisine_lines(cfg):
+    """The identification multi-sine's lines (:func:`line_grid` of ``identify:``, at least :data:`MIN_LINES`)."""
+    idf = cfg.identify
+    return line_grid("identify", "the fit", idf.f_min_hz, idf.f_max_fraction, idf.lines, cfg.daq.sample_rate_hz,
+                     MIN_LINES)
 
 
 def schroeder(harmonics, amplitudes, n_per):

@@ -30,19 +30,9 @@ GRID_POINTS = 4000
 
 def reference_lines(cfg):
     """The excitation's lines: ``(harmonics, period_samples)`` of ``verify:`` (multiples of ``f_min_hz``)."""
+    from .identify_excitation import line_grid
     v = cfg.verify
-    fs = cfg.daq.sample_rate_hz
-    n_per = fs / v.f_min_hz
-    if abs(n_per - round(n_per)) > 1e-9 * n_per:
-        raise ConfigError(f"verify.f_min_hz: {v.f_min_hz} is not allowed: the sample rate ({fs:g} Hz) must be a "
-                          "whole multiple of it (one period of the multi-sine is 1 / f_min_hz)")
-    n_per = int(round(n_per))
-    h = np.unique(np.round(np.geomspace(v.f_min_hz, v.f_max_fraction * fs, v.lines) / v.f_min_hz).astype(np.int64))
-    h = h[(h >= 1) & (h < n_per / 2)]
-    if len(h) < 8:
-        raise ConfigError(f"verify.lines: {v.lines} is not allowed: {len(h)} distinct lines remain; at least 8 are "
-                          "needed (raise verify.lines or verify.f_max_fraction, or lower verify.f_min_hz)")
-    return h, n_per
+    return line_grid("verify", "the measurement", v.f_min_hz, v.f_max_fraction, v.lines, cfg.daq.sample_rate_hz, 8)
 
 
 def reference_signal(cfg, schroeder):
