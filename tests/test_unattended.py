@@ -247,7 +247,8 @@ def test_leaving_a_trajectory_restores_the_sine_bumplessly(make_cfg, daemons):
     yr, k = tel["yr_nm"], tel["k"]
     slew = C.load(cfg).reference.slew_nm_s / C.load(cfg).daq.sample_rate_hz
     into = (k[1:] > r1["sample"]) & track[1:]                                  # into the trajectory and back
-    assert np.all(np.abs(np.diff(yr))[into] <= slew * (1 + 1e-9))             # bumpless (virtual clock: no gaps)
+    # bumpless (virtual clock: no gaps); 1e-3 nm: the telemetry's float32 y_r resolves ~3e-5 nm at 300 nm
+    assert np.all(np.abs(np.diff(yr.astype(np.float64)))[into] <= slew + 1e-3)
     after = yr[(k > k2 + 30000) & track]                                      # the transition is over
     assert after.max() == pytest.approx(800.0, abs=5.0) and after.min() == pytest.approx(200.0, abs=5.0)
 

@@ -78,7 +78,8 @@ class Status:
     missed edges leave less than half the window judged: ``limit_cycle_reason`` says which, ``judged_fraction``
     how much). ``chatter``: the command's rms above 1 kHz over ``chatter_level_v`` (half the oscillation
     trip's) for more than 0.5 s (``chatter_s`` now, ``run_chatter_max_s`` the run's longest);
-    ``e_hf_rms_nm``: the error's rms above 100 Hz that the reference does not explain. Over
+    ``e_hf_rms_nm``: the error's rms above 100 Hz that the reference does not explain. ``learning``: the
+    learned feedforward (periods learned, the last period's error, the table's size; None when off). Over
     the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
     ``run_slew_limited_fraction``, ``run_u_hf_rms_max_v``. Counters: ``samples``, ``late``, ``missed``
     (clock edges), ``resumes``, ``warnings`` (DAQmx); ``missed_warning``: above 1 % of the clock edges
@@ -126,6 +127,7 @@ class Status:
     run_chatter_max_s: Optional[float] = None
     chatter_level_v: Optional[float] = None
     e_hf_rms_nm: Optional[float] = None
+    learning: Optional[dict] = None
     window_s: Optional[float] = None
     run_e_rms_nm: Optional[float] = None
     run_slew_limited_fraction: Optional[float] = None
@@ -544,8 +546,8 @@ class Client:
         return Status.from_reply(self._call({"cmd": "status"}))
 
     def learning_table(self) -> dict:
-        """The learned feedforward's table (controller.learning): ``harmonics``, ``table_v`` ([re, im] per
-        harmonic, V), ``reference`` (the parameters it was learned for), ``period_s``, ``periods_learned``."""
+        """The learned feedforward's table (controller.learning): ``harmonics``, ``table_v`` (per harmonic
+        its amplitude [re, im], in (V)), ``reference`` (the parameters it was learned for), ``period_s``, ``periods_learned``."""
         return self._call({"cmd": "learning"})
 
     def save_learning_table(self, path) -> dict:
