@@ -357,8 +357,9 @@ def render(res):
         "[safety.md](safety.md#what-e_rms-hides).", "",
         f"**In-sample.** The tuner that made the config's controller scored its candidates on {TUNER_REFERENCES}. "
         "Table 2 is therefore in-sample, and Table 1's four sines are that multi-sine's components; the robustness "
-        "table replays the tuner's own family. The Table 1 amplitudes of 5 and 40 µm, the derivatives and the "
-        "benchmarks were not optimised against.", "",
+        "table replays the tuner's own family and two members it never scored. The Table 1 amplitudes of 5 and "
+        "40 µm, the derivatives and the benchmarks were not optimised against. (`piezo-rt tune` now scores on "
+        "4 + 16 + 64 + 124 Hz, disjoint from both tables; the presets were tuned before that change.)", "",
         "Each table's command prints the same figures (`--json` for the machine-readable result, `--plot DIR` for "
         "the paper's Figs. 7–10 as PNG, with `pip install -e '.[plot]'`).", ""]
     body = []
