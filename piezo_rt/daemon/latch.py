@@ -47,9 +47,9 @@ def _read_json(path):
     """The JSON object in ``path``, or None if there is none; a symlink or an unreadable file is a UsageError."""
     try:
         fd = paths.open_read(path)
-    except FileNotFoundError:
-        return None
-    except OSError as exc:
+    except OSError as exc:                  # none yet is no record; anything else is the caller's to hear
+        if isinstance(exc, FileNotFoundError):
+            return None
         raise UsageError(f"{path}: cannot read it: {exc.strerror}") from None
     try:
         raw = os.read(fd, MAX_RECORD_BYTES)
