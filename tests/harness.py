@@ -29,6 +29,9 @@ _EXE = Path(sys.executable).with_name("piezo-rt")
 PIEZO_RT = [str(_EXE)] if _EXE.exists() else [sys.executable, "-m", "piezo_rt.cli"]
 
 RT_RATE_HZ = 5000
+#: ``daemon.start_settle_s`` of the test configs: ``start`` returns after 0.1 s of running instead of the preset's
+#: 1 s. The test of the settle itself (tests/test_unattended.py) set the preset's value.
+TEST_SETTLE_S = 0.1
 CLI_TIMEOUT_S = 120          # generous: a subprocess never legitimately takes this long
 POLL_TIMEOUT_S = 60
 
@@ -169,7 +172,8 @@ def sockdir():
 
 @pytest.fixture
 def make_cfg(tmp_path, sockdir, base_cfg):
-    """``make_cfg(name, **{"dotted.key": value})`` → path of a config YAML in tmp_path."""
+    """``make_cfg(name, **{"dotted.key": value})`` → path of a config YAML in tmp_path (``daemon.start_settle_s``
+    :data:`TEST_SETTLE_S` unless given)."""
 
     def make(name="cfg", socket_name=None, lock_dir=None, **dotted):
         cfg = json.loads(json.dumps(base_cfg))            # deep copy
@@ -177,6 +181,7 @@ def make_cfg(tmp_path, sockdir, base_cfg):
         cfg["daemon"]["lock_dir"] = str(lock_dir or tmp_path / "lock")
         cfg["daemon"]["telemetry_dir"] = str(tmp_path / f"tel-{name}")
         cfg["daq"]["clock"] = "virtual"
+        cfg["daemon"]["start_settle_s"] = TEST_SETTLE_S
         for key, value in dotted.items():
             node = cfg
             *parents, leaf = key.split(".")

@@ -76,8 +76,10 @@ def test_a_trip_is_latched_until_an_operator_clears_it(make_cfg, daemons, system
     assert s["state"] == "running" and s["trip"] is None
 
 
-def test_start_waits_out_its_settle_time_and_reports_a_trip_in_it(make_cfg, system_dir):
-    cfg = make_cfg("settle")
+def test_start_waits_out_its_settle_time_and_reports_a_trip_in_it(make_cfg, system_dir, base_cfg):
+    settle_s = base_cfg["daemon"]["start_settle_s"]                  # the preset's 1 s, not the harness's 0.1 s
+    assert settle_s >= 1.0
+    cfg = make_cfg("settle", **{"daemon.start_settle_s": settle_s})
     p = cli("start", cfg, faults="range@2000")
     assert p.returncode == 4, p
     line = _one_error_line(p)
