@@ -1,33 +1,48 @@
-"""The benchmark runs (once, quick mode) and reports every figure with its baseline.
+"""The benchmark runs (quick mode) and reports every figure with its baseline.
 
 Only the structure is checked, never the figures: speed lives in `piezo-rt bench`, not in tests.
+
+The README's test command runs every entry but ``startup`` in this process (``bench.run(quick=True, only=...)``,
+the memory soak's warm-up shortened): ``startup`` compiles the daemon's kernels into an empty numba cache and
+starts the daemon five times, the longest part of the benchmark. The slow test runs the whole ``piezo-rt bench
+--quick --json``, ``startup`` included, as a user would (``pytest -m slow``, .ci/run).
 """
 
 import json
 import subprocess
 import sys
 
+import pytest
 
-def test_bench_quick_reports_every_entry():
-    r = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "bench", "--quick", "--json"], capture_output=True,
-                       text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-3000:]
-    res = json.loads(r.stdout)
+from piezo_rt.tools import bench
+
+#: the entries ``bench --quick`` reports, by the name of their result
+REPORTED = ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing_10khz",
+            "pacing_20khz", "loop_step_subscriber", "loop_step_notch_ff", "client_import")
+#: ... and those of them that have a baseline
+WITH_BASELINE = ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "loop_step_subscriber",
+                 "loop_step_notch_ff")
+
+
+def _check(res, skip=()):
     for key in ("cpu", "kernel", "python", "numba", "numpy", "nidaqmx"):
         assert key in res["machine"]
     by_name = {e["name"]: e for e in res["results"]}
-    for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "memory", "pacing_10khz",
-                 "pacing_20khz", "loop_step_subscriber", "loop_step_notch_ff", "client_import"):
+    for name in REPORTED:
+        if name in skip:
+            assert name not in by_name, name
+            continue
         assert name in by_name, name
         e = by_name[name]
         assert set(("name", "value", "unit", "baseline", "baseline_value", "ratio")) <= set(e)
         assert isinstance(e["value"], (int, float))
-    for name in ("step", "sim_closed_loop", "loop_step", "daqmx_loop", "startup", "loop_step_subscriber",
-                 "loop_step_notch_ff"):
-        e = by_name[name]
-        assert e["baseline"] and e["baseline_value"] > 0 and e["ratio"] > 0
+    for name in WITH_BASELINE:
+        if name not in skip:
+            e = by_name[name]
+            assert e["baseline"] and e["baseline_value"] > 0 and e["ratio"] > 0
     assert by_name["step"]["max_abs_diff_v"] <= 1e-12          # checked inside the benchmark too
-    assert by_name["startup"]["cold_s"] > 0 and by_name["startup"]["warm_s"] > 0
+    if "startup" not in skip:
+        assert by_name["startup"]["cold_s"] > 0 and by_name["startup"]["warm_s"] > 0
     mem = by_name["memory"]
     assert "rss_growth_kib" in mem
     # the soak's telemetry rotates and stays under its cap; every record is written or counted as lost
@@ -38,3 +53,18 @@ def test_bench_quick_reports_every_entry():
         assert k in by_name["pacing_20khz"]
     sub = by_name["loop_step_subscriber"]                       # reported, not judged: only that it measured
     assert sub["streamed_samples"] > 0 and sub["samples_with"] > 0 and sub["samples_without"] > 0
+
+
+def test_bench_quick_reports_every_entry_but_the_cold_startup(monkeypatch):
+    monkeypatch.setattr(bench, "WARMUP_S", 1.0)                 # the memory soak's warm-up (5 s): structure only
+    res = bench.run(quick=True, only=tuple(e for e in bench.ENTRIES if e != "startup"))
+    assert res["quick"] is True
+    _check(res, skip=("startup",))
+
+
+@pytest.mark.slow
+def test_bench_quick_reports_every_entry():
+    r = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "bench", "--quick", "--json"], capture_output=True,
+                       text=True, timeout=1800)
+    assert r.returncode == 0, r.stderr[-3000:]
+    _check(json.loads(r.stdout))
