@@ -322,12 +322,25 @@ JSON_KEYS = {"resonance_hz", "damping_ratio", "dc_gain_nm_per_v", "fit_error_db"
              "excitation", "stage", "identified", "out"}
 
 
-def test_cli_json_model_and_plots(tmp_path):
+def test_cli_json_model_and_plots(tmp_path, default_run, monkeypatch, capsys):
+    """``piezo-rt identify --json --out --plot`` (in this process): the identification of configs/sim.yaml is
+    ``default_run``'s (the same config, deterministic), so it is not run twice; the whole command runs through
+    the NI-DAQmx backend below (test_daqmx_backend_on_the_fake_driver)."""
+    import copy
+    from piezo_rt.cli.main import main
     pytest.importorskip("matplotlib")
+    asked = []
+
+    def identify(cfg, log=print):
+        asked.append(cfg)
+        return copy.deepcopy(default_run)
+
+    monkeypatch.setattr(I, "identify", identify)
+    monkeypatch.chdir(ROOT)
     out = tmp_path / "MODEL.yaml"
-    r = _cli("identify", "configs/sim.yaml", "--out", str(out), "--json", "--plot", str(tmp_path / "png"))
-    assert r.returncode == 0, r.stderr[-3000:]
-    d = json.loads(r.stdout)
+    assert main(["identify", "configs/sim.yaml", "--out", str(out), "--json", "--plot", str(tmp_path / "png")]) == 0
+    assert asked == [C.load(SIM_YAML)]
+    d = json.loads(capsys.readouterr().out)
     assert JSON_KEYS <= set(d)
     assert d["trip"] is None and all(run["trip"] is None for run in d["runs"])
     assert d["resonance_hz"] == pytest.approx(700.0, rel=0.05)
