@@ -103,8 +103,14 @@ def test_stalls_of_1_to_8_ms_resume_without_exciting_the_resonance(faults):
         assert metrics.e_rms(tail) < 3.0 * base + 5.0, (k, metrics.e_rms(tail), base)
 
 
-def test_derivatives_ltr_beats_lowpass_difference():
-    res = E.derivatives(SIM)
+@pytest.fixture(scope="module")
+def derivatives():
+    """The derivatives experiment of the preset (its sweep too), shared by the two tests below."""
+    return E.derivatives(SIM)
+
+
+def test_derivatives_ltr_beats_lowpass_difference(derivatives):
+    res = derivatives
     rows = {r["order"]: r for r in res["rows"]}
     assert rows[1]["ltr_rms"] < rows[1]["lpf_rms"]
     assert rows[2]["ltr_rms"] < rows[2]["lpf_rms"]
@@ -112,9 +118,9 @@ def test_derivatives_ltr_beats_lowpass_difference():
     assert res["observer_time_unit_s"] == 0.3
 
 
-def test_derivatives_sweep_says_where_ltr_wins_and_where_it_loses():
+def test_derivatives_sweep_says_where_ltr_wins_and_where_it_loses(derivatives):
     """The headline τ is one point of a sweep; the sweep shows that other τ lose on some order."""
-    res = E.derivatives(SIM)
+    res = derivatives
     taus = [s["time_unit_s"] for s in res["sweep"]]
     assert taus == sorted(set(E.DERIVATIVES_SWEEP_TAU_S) | {0.3})
     at = res["sweep"][taus.index(0.3)]
