@@ -30,7 +30,7 @@ PIEZO_RT = [str(_EXE)] if _EXE.exists() else [sys.executable, "-m", "piezo_rt.cl
 
 RT_RATE_HZ = 5000
 #: ``daemon.start_settle_s`` of the test configs: ``start`` returns after 0.1 s of running instead of the preset's
-#: 1 s. The test of the settle itself (tests/test_unattended.py) set the preset's value.
+#: 1 s. The test of the settle itself (tests/test_unattended.py) sets the preset's value.
 TEST_SETTLE_S = 0.1
 CLI_TIMEOUT_S = 120          # generous: a subprocess never legitimately takes this long
 POLL_TIMEOUT_S = 60
