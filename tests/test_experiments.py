@@ -57,6 +57,8 @@ def test_presets_hold_the_family_without_a_trip_or_a_limit_cycle(cfg):
     assert not res["tripped"] and not res["limit_cycle"], [(r["member"], r["trip"], r["limit_cycle"])
                                                           for r in res["rows"]]
     assert all(r["stable"] for r in res["rows"])
+    if cfg is SIM:                      # the tuner's verdict on the preset (tests/test_tuning.py: a bad one fails it)
+        assert res["passed"], res["failed"]
 
 
 def test_stage_is_not_made_easy(table2):

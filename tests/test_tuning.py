@@ -237,10 +237,9 @@ def test_cli_tune_writes_a_whole_config_with_its_margins(tmp_path):
 
 
 @pytest.mark.slow
-def test_robustness_fails_a_known_bad_controller_and_passes_the_preset():
-    # the preset's controller on a stage with 3x its gain: no 6 dB on that model, unstable members
+def test_robustness_fails_a_known_bad_controller():
+    # the preset's controller on a stage with 3x its gain: no 6 dB on that model, unstable members (that the
+    # preset itself passes is asserted by the README's test command: tests/test_experiments.py)
     bad = tuning.robustness(C.replace(SIM, **{"stage.piezo.nm_per_v": 3 * SIM.stage.piezo.nm_per_v}))
     assert not bad["passed"] and bad["failed"], bad["failed"]
     assert any(r["member"] == "gain x2 + delay +1" for r in bad["rows"])      # members the tuner never scored
-    good = tuning.robustness(SIM)
-    assert good["passed"], good["failed"]
