@@ -20,6 +20,7 @@ the sections' dataclasses (the schema) are :mod:`piezo_rt.config_sections`, re-e
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import typing
@@ -143,12 +144,18 @@ def _convert(path, v, typ, meta):
         return tuple(_check_number(f"{path}[{i}]", x, meta, float) for i, x in enumerate(v))
     raise TypeError(typ)  # pragma: no cover
 
+@functools.lru_cache(maxsize=None)
+def _hints(cls):
+    """The resolved field types of a section's dataclass (the schema is fixed: resolved once per class)."""
+    return typing.get_type_hints(cls)
+
+
 def _load_section(cls, data, path):
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path or 'config'}: {_short(data)} is not allowed: must be a mapping of keys")
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(map(str, data)) - set(fields))
     if unknown:
@@ -303,7 +310,7 @@ def _check_preallocation(cfg):
 def _check_required(cls, data, path):
     """Keys marked ``required`` must be stated: a missing one is an error, never a default."""
     data = data if isinstance(data, dict) else {}
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     for f in dataclasses.fields(cls):
         key = f"{path}.{f.name}" if path else f.name
         if f.metadata.get("required") and f.name not in data:
@@ -329,7 +336,7 @@ def from_dict(data):
 def section_from_dict(name, data):
     """Validate one section of a config alone (``section_from_dict("daq", {...})``): its keys and values,
     with defaults for the keys it does not give, and none of the rules across sections."""
-    hints = typing.get_type_hints(Config)
+    hints = _hints(Config)
     if name not in hints or not dataclasses.is_dataclass(hints[name]):
         raise ConfigError(f"{name}: unknown section; sections: {', '.join(hints)}")
     sec = _load_section(hints[name], data, name)

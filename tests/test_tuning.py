@@ -13,6 +13,7 @@ from piezo_rt.control import filters
 from piezo_rt.plant import model
 from piezo_rt.tools import margins as M
 from piezo_rt.tools import tuning
+from piezo_rt.tools import tuning_search
 
 SIM = C.load("configs/sim.yaml")
 #: the previous session's tuned eq. (27) (git 9123409): stable only thanks to the hysteresis's low small-signal gain
@@ -142,7 +143,7 @@ def test_a_failing_tune_falls_back_then_names_each_structures_failed_check(monke
     monkeypatch.setattr(tuning.LinearScreen, "__call__", never)
     lines = []
     with pytest.raises(TuneFailed) as ei:
-        tuning.tune(C.replace(SIM, **{"controller.law": "tracking_smc"}), log=lines.append, n_screen=8, workers=1)
+        tuning_search.tune(C.replace(SIM, **{"controller.law": "tracking_smc"}), log=lines.append, n_screen=8, workers=1)
     msg = str(ei.value)
     for name in ("tracking_smc + notch", "tracking_smc, no notch", "pi + feedforward, no notch"):
         assert f"{name}: the best candidate fails the gain margin on the model: 2.50 dB (bar >= 6 dB)" in msg
@@ -153,7 +154,7 @@ def test_a_failing_tune_falls_back_then_names_each_structures_failed_check(monke
 
 def test_progress_repeats_no_line_and_estimates_the_time_left():
     lines = []
-    p = tuning.Progress(lines.append, budget_s=100.0)
+    p = tuning_search.Progress(lines.append, budget_s=100.0)
     p.say("screen")
     p.say("screen")
     assert len(lines) == 1
@@ -187,7 +188,7 @@ UNSEEN = C.replace(SIM, **{"stage.mechanics.resonance_hz": 1300.0, "stage.mechan
                    "5 ms at the turnarounds) for every structure: the verification and the trip are to be "
                    "reconciled (issue 14 item 2); the rig procedure's Bouc-Wen stage tunes", strict=False)
 def test_tune_on_an_unseen_stage_meets_its_margins_and_holds_the_family():
-    best, rep = tuning.tune(C.replace(UNSEEN, **{"controller.law": "tracking_smc"}), log=lambda s: None,
+    best, rep = tuning_search.tune(C.replace(UNSEEN, **{"controller.law": "tracking_smc"}), log=lambda s: None,
                             n_screen=64, n_score=3, maxiter=12)
     assert rep["gain_margin_db"] >= tuning.GM_MIN_DB and rep["phase_margin_deg"] >= tuning.PM_MIN_DEG
     a = M.analyse(best)
@@ -203,7 +204,7 @@ def test_tune_on_an_unseen_stage_meets_its_margins_and_holds_the_family():
 @pytest.mark.slow
 def test_tune_falls_back_and_tunes_a_first_order_stage():
     # issue 14: "no candidate passes the linear margin checks on this stage"; a PI holds it to 3.8 nm
-    best, rep = tuning.tune(FIRST_ORDER, log=lambda s: None, n_screen=64, n_score=3, maxiter=12)
+    best, rep = tuning_search.tune(FIRST_ORDER, log=lambda s: None, n_screen=64, n_score=3, maxiter=12)
     assert not best.filters.notch_hz
     assert rep["gain_margin_db"] >= tuning.GM_MIN_DB and rep["phase_margin_deg"] >= tuning.PM_MIN_DEG
     assert all(r["trip"] is None and not r["limit_cycle"] for r in rep["verification"])
@@ -212,7 +213,7 @@ def test_tune_falls_back_and_tunes_a_first_order_stage():
 @pytest.mark.slow
 def test_tune_stops_at_its_budget_with_a_verified_candidate_and_says_so():
     lines = []
-    best, rep = tuning.tune(STIFF, log=lines.append, n_screen=32, n_score=3, maxiter=4, budget_s=1e-3)
+    best, rep = tuning_search.tune(STIFF, log=lines.append, n_screen=32, n_score=3, maxiter=4, budget_s=1e-3)
     assert rep["stopped_by_budget"] and not rep["converged"] and rep["nonlinear_evaluations"] == 1
     assert any("budget of 0.001 s reached" in ln for ln in lines)
     assert all(r["trip"] is None and not r["limit_cycle"] for r in rep["verification"])   # it passed
@@ -244,3 +245,119 @@ def test_robustness_fails_a_known_bad_controller_and_passes_the_preset():
     assert any(r["member"] == "gain x2 + delay +1" for r in bad["rows"])      # members the tuner never scored
     good = tuning.robustness(SIM)
     assert good["passed"], good["failed"]
+
+
+# ------------------------------------------------------------------ the search's cost (issue 14 item 2)
+def _family_max(x, members=5):
+    """A family of smooth members (their worst is the score): member i is the quadratic scaled by 1 + 0.1 i."""
+    base = 10.0 + float(np.sum((np.asarray(x) - np.array([1.0, -2.0, 0.5])) ** 2))
+    return [base * (1.0 + 0.1 * ((i * 3) % members)) for i in range(members)]
+
+
+def test_bounded_evaluations_leave_nelder_mead_on_the_exact_path_and_cost_less():
+    runs = {"exact": 0, "bounded": 0}
+
+    def exact(x, bound):
+        runs["exact"] += 5
+        return max(_family_max(x))
+
+    def bounded(x, bound):          # the members one at a time, the worst at the start first (as Scores orders
+        worst = -np.inf             # them), stopped once the worst so far exceeds the bound
+        vals = _family_max(x)
+        for v in [vals[i] for i in np.argsort(_family_max([3.0, 3.0, 3.0]))[::-1]]:
+            runs["bounded"] += 1
+            worst = max(worst, v)
+            if worst > bound:
+                break
+        return worst
+
+    a = tuning_search.nelder_mead(exact, [3.0, 3.0, 3.0], maxiter=200, maxfev=400, xatol=1e-3, fatol=1e-6)
+    b = tuning_search.nelder_mead(bounded, [3.0, 3.0, 3.0], maxiter=200, maxfev=400, xatol=1e-3, fatol=1e-6)
+    assert a["ended_by"] == b["ended_by"] and a["iterations"] == b["iterations"] and a["calls"] == b["calls"]
+    np.testing.assert_array_equal(a["x"], b["x"])
+    assert a["f"] == b["f"] and a["f"] == pytest.approx(14.0, rel=1e-3)   # the worst member's minimum, 10 x 1.4
+    assert runs["bounded"] < runs["exact"]          # the rejected reflections stopped after their worst member
+
+
+def test_nelder_mead_says_which_criterion_ended_it():
+    def quad(x, bound):
+        return 1.0 + float(np.sum(np.asarray(x) ** 2))
+    res = tuning_search.nelder_mead(quad, [1.0, 1.0], xatol=0.05, fatol=0.01, maxiter=500, maxfev=1000, stall_rel=0.0)
+    assert res["ended_by"] == "simplex" and res["f"] < 1.01
+    # a tolerance the simplex never meets: the best stops improving by 1 % over 2 n iterations
+    res = tuning_search.nelder_mead(quad, [1.0, 1.0], xatol=1e-12, fatol=0.0, maxiter=500, maxfev=1000)
+    assert res["ended_by"] == "stall" and res["iterations"] < 500 and res["f"] < 1.01
+    res = tuning_search.nelder_mead(quad, [1.0, 1.0], xatol=1e-12, fatol=0.0, maxiter=3, maxfev=1000,
+                                    stall_rel=0.0)
+    assert res["ended_by"] == "evaluation limit" and res["iterations"] == 3
+
+
+class _FakeRunner:
+    """Objective rows from the member's gain and the candidate's kp (no kernels): member gain x0.5 is the worst."""
+
+    workers = 2
+
+    def __init__(self):
+        self.jobs = []
+
+    def map(self, jobs):
+        self.jobs.extend(jobs)
+        g0 = SIM.stage.piezo.nm_per_v
+        out = []
+        for _, c, _ in jobs:
+            kp = c.controller.pi.kp_v_per_nm
+            e = 50.0 * (1.0 + np.log(kp / 1e-6) ** 2) * (1.0 + abs(np.log(c.stage.piezo.nm_per_v / g0)))
+            out.append({"e_rms_nm": e, "trip": None, "limit_cycle": False, "u_hf_rms_v": 0.0})
+        return out
+
+
+def test_scores_run_each_point_once_worst_member_first_and_stop_when_it_cannot_matter():
+    st = tuning.structures(C.replace(SIM, **{"controller.law": "pi"}), fixed_filters=True)[0]
+    members = M.family(st.base)
+    info = {"violation": 0.0, "failed": None, "gain_margin_db": 10.0, "phase_margin_deg": 60.0, "crossover_hz": 100.0}
+    runner = _FakeRunner()
+    scores = tuning_search.Scores(st.base, st.params, lambda c: (True, info), members, runner,
+                                  tuning_search.Progress(lambda s: None, 1e9))
+    x = tuning_search.snap(np.log([1e-6, 1.0, 100.0])[:len(st.params)])
+    v = scores(x)
+    assert len(runner.jobs) == len(members) and scores.stats["complete"] == 1
+    assert v == pytest.approx(50.0 * (1 + np.log(2.0)), rel=1e-3)           # the gain x0.5 member's
+    assert scores(x + 0.2 * tuning_search.GRID) == v and len(runner.jobs) == len(members)   # same grid point: cached
+    # a worse point: the incumbent's worst member runs first (with one more, a core's worth) and that is enough
+    y = x + np.array([1.0] + [0.0] * (len(x) - 1))
+    w = scores(y, bound=v)
+    assert w > v and len(runner.jobs) == len(members) + 2 and scores.stats["partial"] == 1
+    assert runner.jobs[len(members)][1].stage.piezo.nm_per_v == 0.5 * SIM.stage.piezo.nm_per_v
+    assert not any(p.complete for p in scores.points.values() if p.value == w)
+    # asked again with no bound, it runs only the members it has not run (its worst ran first: the same value)
+    assert scores(y) == w and len(runner.jobs) == 2 * len(members) and scores.stats["cached"] == 1
+    assert len(scores.complete()) == 2
+
+
+def test_tune_reports_how_its_search_ended_and_what_it_ran(monkeypatch):
+    info = {"violation": 0.0, "failed": None, "gain_margin_db": 10.0, "phase_margin_deg": 60.0, "crossover_hz": 100.0,
+            "sensitivity_50_100hz": 0.5, "member_sensitivity_peak": {"model": 1.5}, "member_gm_db": {"model": 10.0}}
+    monkeypatch.setattr(tuning.LinearScreen, "__call__", lambda self, c: (True, dict(info)))
+    fake, ran = _FakeRunner(), []
+    real_run = tuning._run
+
+    def run(job):
+        if job[0] != "objective":
+            return real_run(job)
+        c = job[1]
+        ran.append((c.controller.pi.kp_v_per_nm, c.controller.pi.ki_v_per_nm_s, c.stage))
+        return fake.map([job])[0]
+    monkeypatch.setattr(tuning, "_run", run)
+    monkeypatch.setattr(tuning, "verify", lambda cand, members, runner: (True, [{"test": "step", "trip": None,
+                                                                                 "limit_cycle": False}]))
+    lines = []
+    best, rep = tuning_search.tune(C.replace(SIM, **{"controller.law": "pi"}), log=lines.append, n_screen=16,
+                                   n_score=3, workers=1, fixed_filters=True)
+    assert rep["converged"] and rep["stopped_by"] is None and not rep["stopped_by_budget"]
+    assert set(rep["ended_by"]) <= {"simplex", "stall"} and rep["convergence"].startswith("Nelder-Mead 1 converged")
+    assert best.controller.pi.kp_v_per_nm == pytest.approx(1e-6, rel=0.05)      # the fake objective's optimum
+    ev = rep["evaluations"][0]
+    assert ev["member_runs"] == len(ran) == rep["work"]["objective"]["jobs"]
+    assert len(set(ran)) == len(ran)                          # no candidate ran twice on a member
+    assert ev["complete"] == rep["nonlinear_evaluations"] and ev["verifications"] >= 1
+    assert rep["cpu_s"] > 0 and any(rep["convergence"] in ln for ln in lines)

@@ -290,7 +290,7 @@ def cmd_tune(args):
     """``piezo-rt tune [LAW] CONFIG [--stage MODEL.yaml] [--out TUNED.yaml]``: the robust tuning."""
     import time as _time
     from .. import config as C
-    from ..tools import tuning
+    from ..tools import tuning_search
     if len(args.target) > 2:
         raise UsageError("tune takes [LAW] CONFIG")
     law, path = (args.target if len(args.target) == 2 else (None, args.target[0]))
@@ -312,7 +312,7 @@ def cmd_tune(args):
     log(stage_line(cfg, src, args.stage))
     budget = dict(n_screen=64, maxiter=15, n_score=3) if args.quick else {}
     try:
-        best, report = tuning.tune(cfg, log=log, workers=args.workers, fixed_filters=args.fixed_filters,
+        best, report = tuning_search.tune(cfg, log=log, workers=args.workers, fixed_filters=args.fixed_filters,
                                    budget_s=args.budget_s, **budget)
     except TuneFailed as exc:
         raise UsageError(f"tune: {exc}") from None
@@ -357,6 +357,11 @@ def cmd_tune(args):
               f"bandwidth {report['closed_loop_bandwidth_hz'] or 0:.0f} Hz; worst objective e_rms over the family "
               f"{report['family_worst_e_rms_nm']:.2f} nm; {report['wall_s']:g} s"
               + (" (stopped by --budget-s)" if report["stopped_by_budget"] else ""))
+        print(f"  search: {report['convergence']}; {report['cpu_s']:g} CPU s on {report['tuner_workers']} workers "
+              f"({report['cpu_per_worker_s']:g} s each); "
+              + ", ".join(f"{e['structure']}: {e['complete']} candidates on the whole family, {e['partial']} stopped "
+                          f"early, {e['member_runs']} objective runs, {e['verifications']} verifications"
+                          for e in report["evaluations"]))
         for row in report["family"]:
             print(f"  {row['member']:>20}: e_rms {row['e_rms_nm']:8.2f} nm, limit cycle "
                   f"{'yes' if row['limit_cycle'] else 'no'}, trip {row['trip'] or 'none'}")

@@ -573,18 +573,25 @@ def bench_subscriber(cfg, seconds, rounds, warmup_s=3.0):
 
 # ------------------------------------------------------------------ driver
 def bench_tune(cfg, quick=False):
-    """The wall time of a whole ``piezo-rt tune`` of the config's law for its ``stage:`` (reported, not judged;
-    opt-in: minutes), with the load average it ran under (the machine may be shared)."""
-    from . import tuning
+    """A whole ``piezo-rt tune`` of the config's law for its ``stage:`` (reported, not judged; opt-in: minutes):
+    its wall time, its CPU time (the workers' and the parent's; ``cpu_per_worker_s`` is what an idle machine
+    with that many cores would take), its evaluations, whether it converged and how, with the load average
+    it ran under (the machine may be shared)."""
+    from . import tuning_search
     load0 = os.getloadavg()[0]
     t = time.perf_counter()
     budget = dict(n_screen=32, maxiter=4, n_score=2, n_starts=1) if quick else {}
-    _, rep = tuning.tune(cfg, log=lambda s: None, **budget)
+    _, rep = tuning_search.tune(cfg, log=lambda s: None, **budget)
     wall = time.perf_counter() - t
+    ev = rep["evaluations"]
     return _entry("tune", round(wall, 1), "s", note="piezo-rt tune of the config's law, on every core",
-                  structure=rep["structure"], converged=rep["converged"], stopped_by_budget=rep["stopped_by_budget"],
+                  structure=rep["structure"], converged=rep["converged"], convergence=rep["convergence"],
+                  stopped_by=rep["stopped_by"], stopped_by_budget=rep["stopped_by_budget"],
                   nonlinear_evaluations=rep["nonlinear_evaluations"],
-                  load_average=[round(load0, 2), round(os.getloadavg()[0], 2)])
+                  evaluations={k: sum(e[k] for e in ev) for k in ("complete", "partial", "member_runs", "cached",
+                                                                  "verifications")},
+                  cpu_s=rep["cpu_s"], cpu_per_worker_s=rep["cpu_per_worker_s"], workers=rep["tuner_workers"],
+                  work=rep["work"], load_average=[round(load0, 2), round(os.getloadavg()[0], 2)])
 
 
 #: the benchmarks :func:`run` runs, in order (``only`` picks some of them)

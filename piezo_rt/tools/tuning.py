@@ -14,10 +14,13 @@
    of the hard loop; a run that trips, limit-cycles (:func:`piezo_rt.metrics.judge`)
    or, on the model, carries more than :data:`U_HF_QUIET_V` rms above 1 kHz
    scores infinity.
-4. Search: Sobol points screened by the linear checks, the best few scored,
-   Nelder-Mead from the best two, on every core.
+4. Search (:mod:`piezo_rt.tools.tuning_search`, ``tune``): Sobol points screened by the linear
+   checks, the best few scored, Nelder-Mead from the best two, on every core.
 5. The winner must also take steps of 1, 3 and 10 µm and a full-stroke triangle
    (:func:`stroke_nm`) on every member without a trip or a limit cycle; else the next best.
+
+This module holds the pieces (the model's fixed parts, the search space, the screen, the runs, the
+verification, the robustness check); the search that puts them together is ``tuning_search``.
 """
 
 from __future__ import annotations
@@ -30,12 +33,9 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import optimize
-from scipy.stats import qmc
 
 from .. import config as C
 from .. import metrics
-from ..errors import BudgetSpent, TuneFailed
 from ..control import linear
 from ..control import filters
 from ..plant import model
@@ -61,16 +61,6 @@ MODE_MAX_DAMPING = 0.3
 #: the stage the search box was drawn for (the preset's: 10 µm/V, 700 Hz): the box follows the model from it
 BOX_GAIN_NM_PER_V = 1.0e4
 BOX_BANDWIDTH_HZ = 700.0
-DEFAULT_BUDGET_S = 600.0   #: ``--budget-s``: the search stops here with the best verified candidate
-#: Nelder-Mead's convergence: the simplex within this in log space (10 %) and its scores within this
-#: fraction of the best scored before it
-NM_XATOL = 0.1
-NM_FATOL = 0.005
-NM_RESTART_WITHIN = 1.5     #: a further start only from a point within this factor of the best found
-MAX_VERIFY_PER_STRUCTURE = 4   #: candidates verified per structure before it falls back to the next
-VERIFY_BATCHES = 4         #: the verification's runs, in family-sized batches (for the estimate of the time left)
-
-
 @dataclass(frozen=True)
 class Param:
     """A tuned key searched in ``[lo, hi]``, in log space."""
@@ -346,6 +336,11 @@ def objective_config(cfg):
 _SCREEN = [None]      # the tune's LinearScreen, set before the Runner forks (its workers inherit it)
 
 
+def share_screen(screen):
+    """Make ``screen`` the one the ``"screen"`` jobs use: call before the :class:`Runner` forks its workers."""
+    _SCREEN[0] = screen
+
+
 def _run(job):
     """One nonlinear run of a family member: ``(kind, cfg, arg) -> judged figures`` (in a worker process)."""
     kind, cfg, arg = job
@@ -391,17 +386,34 @@ def stroke_nm(cfg, margin=0.05):
     return max(lo, sensor[0] + guard), min(hi, sensor[1] - guard)
 
 
+def _run_timed(job):
+    """:func:`_run` and the worker's CPU seconds for it (``time.process_time``)."""
+    t = time.process_time()
+    out = _run(job)
+    return out, time.process_time() - t
+
+
 class Runner:
-    """Runs the family's nonlinear jobs on every core (fork: the compiled kernels are inherited)."""
+    """Runs the family's nonlinear jobs on every core (fork: the compiled kernels are inherited).
+
+    ``work``: per kind of job (screen, objective, step, triangle, multisine) the jobs run and the
+    CPU seconds they took in the workers (``time.process_time``), for the tuner's report.
+    """
 
     def __init__(self, workers=None):
         self.workers = workers or os.cpu_count() or 1
         self.pool = None
+        self.work = {}
         if self.workers > 1:
             self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork"))
 
     def map(self, jobs):
-        return list(self.pool.map(_run, jobs)) if self.pool else [_run(j) for j in jobs]
+        out = list(self.pool.map(_run_timed, jobs)) if self.pool else [_run_timed(j) for j in jobs]
+        for job, (_, cpu_s) in zip(jobs, out):
+            w = self.work.setdefault(job[0], {"jobs": 0, "cpu_s": 0.0})
+            w["jobs"] += 1
+            w["cpu_s"] += cpu_s
+        return [r for r, _ in out]
 
     def close(self):
         if self.pool:
@@ -513,274 +525,3 @@ def robustness(cfg, workers=None):
             "tripped": [r["member"] for r in out if r["trip"]], "stage": stage_figures(cfg)}
 
 
-# ------------------------------------------------------------------ the search
-class Progress:
-    """The tuner's log: elapsed time, what it does, an estimate of the time left; never the same line twice."""
-
-    def __init__(self, log, budget_s):
-        self.log, self.budget_s = log, float(budget_s)
-        self.t0 = time.monotonic()
-        self.batch_s = []            # wall time of each family-sized batch of nonlinear runs
-        self._said = set()
-        self._last_t = -math.inf
-
-    def elapsed(self):
-        return time.monotonic() - self.t0
-
-    def batch(self, fn, *args):
-        t = time.monotonic()
-        out = fn(*args)
-        self.batch_s.append(time.monotonic() - t)
-        return out
-
-    def eta_s(self, batches):
-        """At most this long for ``batches`` more batches (the mean so far), capped by the budget left."""
-        if not self.batch_s or batches is None:
-            return None
-        return max(0.0, min(self.budget_s - self.elapsed(), batches * float(np.mean(self.batch_s))))
-
-    def left_for(self, batches):
-        """Whether ``batches`` more batches fit in the budget (at the mean so far)."""
-        eta = self.eta_s(batches)
-        return eta is None or self.elapsed() + batches * float(np.mean(self.batch_s)) <= self.budget_s
-
-    def say(self, text, batches_left=None, every_s=0.0):
-        """Log ``text`` (unless it was said before, or ``every_s`` has not passed since the last line)."""
-        now = self.elapsed()
-        if text in self._said or now - self._last_t < every_s:
-            return
-        self._said.add(text)
-        self._last_t = now
-        eta = self.eta_s(batches_left)
-        self.log(f"[{now:5.0f} s] {text}" + ("" if eta is None else f"; at most {eta:.0f} s left"))
-
-
-def _fmt_failed(failed):
-    check, value, bar = failed
-    return f"{check}: {value}" + (f" (bar {bar})" if bar else "")
-
-
-def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed=0, fixed_filters=False, n_starts=2,
-         budget_s=DEFAULT_BUDGET_S):
-    """Tune ``cfg``'s law for its ``stage:``. Returns ``(tuned config, report dict)``.
-
-    The structures of :func:`structures` are tried in turn, richest first; in each: Sobol points
-    screened by the linear checks, the best ``n_score`` scored, the best verified, Nelder-Mead from
-    the best ``n_starts`` (it is local), the improvement verified. ``fixed_filters`` keeps the
-    config's notch filters (to tune a second law on the first one's). At ``budget_s`` the search stops
-    with the best candidate that passed the verification.
-
-    Raises
-    ------
-    TuneFailed
-        When no structure gives a candidate that passes: the message names, for each, the check its
-        best candidate failed and by how much.
-    """
-    prog = Progress(log, budget_s)
-    structs = structures(cfg, fixed_filters)
-    screen = LinearScreen(structs[0].base)
-    members = screen.members
-    _SCREEN[0] = screen
-    runner = Runner(workers)
-    failures = []
-    try:
-        for i, st in enumerate(structs):
-            prog.say(f"structure {i + 1} of {len(structs)}: {st.name} ({len(st.params)} parameters)")
-            found, failed = _tune_structure(st, screen, members, runner, prog, n_screen=n_screen, n_score=n_score,
-                                            maxiter=maxiter, seed=seed, n_starts=n_starts, orig=cfg)
-            if found is not None:
-                cand, info, rows, vrows, extra = found
-                report = _report(cand, st.params, info, rows, vrows, members, prog.elapsed())
-                report.update(extra, structure=st.name, budget_s=budget_s,
-                              fallbacks=[{"structure": n, "failed": _fmt_failed(f)} for n, f in failures])
-                return cand, report
-            failures.append((st.name, failed))
-            prog.say(f"{st.name}: fails, {_fmt_failed(failed)}" + ("; falling back" if i + 1 < len(structs) else ""))
-            if prog.elapsed() >= budget_s:
-                break
-        spent = prog.elapsed() >= budget_s
-        raise TuneFailed("no candidate passes on this stage" + (f" within --budget-s {budget_s:g}" if spent else "")
-                           + ": " + "; ".join(f"{n}: the best candidate fails the {_fmt_failed(f)}"
-                                              for n, f in failures))
-    finally:
-        runner.close()
-
-
-def _distinct(admitted):
-    """``admitted`` without repeated points (a seed clipped to the box may repeat another)."""
-    out, keys = [], set()
-    for s, x in admitted:
-        k = tuple(np.round(x, 9))
-        if k not in keys:
-            keys.add(k)
-            out.append((s, x))
-    return out
-
-
-def _tune_structure(st, screen, members, runner, prog, n_screen, n_score, maxiter, seed, n_starts, orig=None):
-    """One structure's search: ``((cand, info, rows, vrows, extra), None)``, or ``(None, failed check)``."""
-    base, params = st.base, list(st.params)
-    lo = np.log([p.lo for p in params])
-    hi = np.log([p.hi for p in params])
-    m = max(0, int(np.ceil(np.log2(n_screen))))                # Sobol' points come in powers of two
-    pts = lo + qmc.Sobol(len(params), seed=seed).random_base2(m)[:n_screen] * (hi - lo)
-    admitted, best_bad = [], None
-    seeded = seeds(orig, base, params) if orig is not None else []
-    cands = [(x, candidate(base, params, x)) for x in [*seeded, *pts]]
-    cands = [(x, c) for x, c in cands if c is not None]
-    checked = runner.map([("screen", c, None) for _, c in cands])      # on every core
-    n_seed = len(seeded)
-    for i, ((x, _), (ok, info)) in enumerate(zip(cands, checked)):
-        if ok:       # the seeds first (scored before the Sobol points), then by the sensitivity at 50-100 Hz
-            admitted.append((-math.inf if i < n_seed else info["sensitivity_50_100hz"], x))
-        elif best_bad is None or info["violation"] < best_bad["violation"]:
-            best_bad = info
-    if not admitted:
-        failed = best_bad["failed"] if best_bad else ("config", "no valid point in the search box", None)
-        prog.say(f"{st.name}: none of {n_screen} points passes the linear checks")
-        return None, failed
-    prog.say(f"{st.name}: {len(admitted)} of {n_screen} points pass the linear checks (GM >= {GM_MIN_DB:g} dB, "
-             f"PM >= {PM_MIN_DEG:g} deg on the model; on every member stable, GM >= {MEMBER_GM_MIN_DB:g} dB, "
-             f"peak sensitivity <= {20 * np.log10(MEMBER_MAX_SENSITIVITY):.0f} dB)")
-    admitted.sort(key=lambda t: t[0])
-    admitted = _distinct(admitted)
-    maxfev = 2 * maxiter                     # Nelder-Mead's evaluations per start, at most
-    seen, scored = [], {}                    # the runs are seeded: a point is scored once
-    state = {"runs": 0, "planned": min(n_score, len(admitted)) + n_starts * maxfev, "inf_rows": None}
-
-    def objective(x):
-        key = tuple(np.round(x, 12))
-        if key not in scored:
-            scored[key] = _objective(x)
-        return scored[key]
-
-    def _objective(x):
-        cand = candidate(base, params, x)
-        if cand is None:
-            return 1e12
-        ok, info = screen(cand)
-        if not ok:
-            return 1e9 * (1.0 + info["violation"])
-        if not prog.left_for(1 + VERIFY_BATCHES):
-            raise BudgetSpent
-        v, rows = prog.batch(score, cand, members, runner)
-        state["runs"] += 1
-        best = min([s[0] for s in seen] + [math.inf])
-        seen.append((v, tuple(x), info, rows))
-        if not math.isfinite(v) and state["inf_rows"] is None:
-            state["inf_rows"] = rows
-        left = max(0, state["planned"] - state["runs"]) + VERIFY_BATCHES
-        if math.isfinite(v) and v < best:
-            prog.say(f"evaluation {state['runs']}: {v:.2f} nm worst objective e_rms over the family (new best); "
-                     f"GM {info['gain_margin_db']:.1f} dB, PM {info['phase_margin_deg']:.1f} deg, crossover "
-                     f"{info['crossover_hz'] or 0:.0f} Hz", left)
-        else:
-            prog.say(f"evaluation {state['runs']} of at most {state['planned']}: best {best:.2f} nm", left, every_s=15.0)
-        return v if math.isfinite(v) else 1e8
-
-    verified = {"v": math.inf, "found": None, "tried": set(), "failed": None}
-
-    def verify_better(max_tries=MAX_VERIFY_PER_STRUCTURE, reserve=True):
-        """Verify the scored candidates better than the verified one, best first, until one passes
-        (at most ``max_tries``; ``reserve``: only while a verification fits in the budget)."""
-        tries = 0
-        for v, x, info, rows in sorted(seen, key=lambda s: s[0]):
-            if not math.isfinite(v) or v >= verified["v"] or tries >= max_tries:
-                return
-            if x in verified["tried"]:
-                continue
-            if reserve and not prog.left_for(VERIFY_BATCHES):
-                raise BudgetSpent
-            verified["tried"].add(x)
-            tries += 1
-            cand = candidate(base, params, np.array(x))
-            t = time.monotonic()
-            passed, vrows = verify(cand, members, runner)
-            prog.batch_s.extend([(time.monotonic() - t) / VERIFY_BATCHES] * VERIFY_BATCHES)
-            bad = [r for r in vrows if r["trip"] is not None or r["limit_cycle"]]
-            if passed:
-                verified.update(v=v, found=(cand, info, rows, vrows))
-                prog.say(f"verify {v:.2f} nm: passed the steps and the full-stroke triangle on every member")
-                return
-            r = bad[0]
-            why = r["trip"] or (f"limit cycle, {r['oscillation_nm']:.1f} nm at {r['oscillation_hz']:.0f} Hz")
-            verified["failed"] = (f"verification on {r['test']}", why, "no trip, no limit cycle")
-            prog.say(f"verify {v:.2f} nm: failed {len(bad)} of {len(vrows)} runs, first {r['test']} ({why})")
-
-    stopped, converged = False, True
-    try:
-        for _, x in admitted[:n_score]:
-            objective(x)
-        if not any(math.isfinite(s[0]) for s in seen):
-            return None, score_failure(state["inf_rows"], members)
-        verify_better()
-        if verified["found"] is None:         # the best scored fail the verification: fall back
-            return None, verified["failed"]
-        starts = [s[1] for s in sorted(seen, key=lambda s: s[0])[:n_starts] if math.isfinite(s[0])]
-        # the config's controller moved to this model, when the screen refused it (by a little, as a rule:
-        # a stage like one tuned before): Nelder-Mead from it walks into the admitted region first
-        unscored = [x for x in seeded if tuple(np.round(x, 12)) not in scored]
-        if unscored and n_starts > 1:
-            starts = [unscored[-1]] + starts[:n_starts - 1]
-        fatol = NM_FATOL * min(s[0] for s in seen)
-        for i, start in enumerate(starts):       # Nelder-Mead is local: from the best few scored points
-            v0 = objective(np.array(start))
-            if i and v0 > NM_RESTART_WITHIN * min(s[0] for s in seen):
-                prog.say(f"{st.name}: no Nelder-Mead {i + 1}: its start ({v0:.2f} nm) is more than "
-                         f"{NM_RESTART_WITHIN:g}x the best")
-                break
-            prog.say(f"{st.name}: Nelder-Mead {i + 1} of {len(starts)}")
-            res = optimize.minimize(objective, np.array(start), method="Nelder-Mead",
-                                    options=dict(maxiter=maxiter, maxfev=maxfev, xatol=NM_XATOL, fatol=fatol))
-            converged = converged and bool(res.success)
-            state["planned"] = state["runs"] + (len(starts) - i - 1) * maxfev
-        verify_better()
-    except BudgetSpent:
-        stopped = True
-        prog.say(f"budget of {prog.budget_s:g} s reached: the search stops; verifying its best")
-        try:            # the search left room for one verification (left_for): of the best point found
-            verify_better(max_tries=1, reserve=False)
-        except BudgetSpent:
-            pass
-    if verified["found"] is None:
-        return None, verified["failed"] or ("budget", f"spent ({prog.elapsed():.0f} s) before a candidate "
-                                            "passed the verification", f"--budget-s {prog.budget_s:g}")
-    cand, info, rows, vrows = verified["found"]
-    return (cand, info, rows, vrows, {"stopped_by_budget": stopped, "converged": converged and not stopped,
-                                      "nonlinear_evaluations": state["runs"]}), None
-
-
-def _report(cand, params, info, rows, vrows, members, wall_s):
-    worst = max(rows, key=lambda r: r["e_rms_nm"])
-    values = {}
-    for p in params:
-        key = "controller.eps" if p.key == "gain" else p.key
-        v = cand
-        for part in key.split("."):
-            v = getattr(v, part)
-        values[key] = list(v) if isinstance(v, tuple) else v
-    ff = cand.controller.feedforward
-    values["controller.feedforward.enabled"] = ff.enabled
-    if ff.enabled:
-        values.update({f"controller.feedforward.{k}": (list(getattr(ff, k)) if isinstance(getattr(ff, k), tuple)
-                                                       else getattr(ff, k))
-                       for k in ("gain_nm_per_v", "preview_s", "linear_weight", "thresholds_v", "weights")})
-    if cand.controller.law in ("tracking_smc", "boundary_layer"):
-        values.update({"controller.rho1": cand.controller.rho1, "controller.rho2": cand.controller.rho2})
-    if cand.controller.law == "pi":
-        values.update({"controller.pi.kp_v_per_nm": cand.controller.pi.kp_v_per_nm,
-                       "controller.pi.ki_v_per_nm_s": cand.controller.pi.ki_v_per_nm_s})
-    for k in ("notch_hz", "notch_depth_db", "notch_width_hz"):
-        values[f"filters.{k}"] = list(getattr(cand.filters, k))
-    return {"law": cand.controller.law, "wall_s": round(wall_s, 1), "workers": os.cpu_count(),
-            "load_average": list(os.getloadavg()),
-            "gain_margin_db": info["gain_margin_db"], "phase_margin_deg": info["phase_margin_deg"],
-            "crossover_hz": info["crossover_hz"], "closed_loop_bandwidth_hz": closed_loop_bandwidth_hz(cand),
-            "peak_sensitivity_db": 20 * math.log10(info["member_sensitivity_peak"]["model"]),
-            "member_gain_margin_db": info["member_gm_db"],
-            "objective": {"freqs_hz": list(OBJECTIVE_HZ), "amplitude_nm": 312.5,
-                          "note": "the tuner's reference; Table 1's sines and Table 2's y_m are evaluation only"},
-            "measured_margins": M.measured_margins(cand),
-            "family_worst_e_rms_nm": worst["e_rms_nm"],
-            "family": [dict(member=n, **r) for (n, _), r in zip(members, rows)],
-            "verification": vrows, "values": values}
