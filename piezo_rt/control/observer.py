@@ -20,6 +20,7 @@ numba kernel :func:`observer_step`.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -235,6 +236,9 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
            time_unit_key="controller.time_unit_s"):
     """Design the LTR observer and discretise it at the sample period.
 
+    The same arguments give the same :class:`ObserverDesign` object (the last 32 are kept: the tuner
+    runs one controller on every member of its family); its arrays are read, never written.
+
     Parameters
     ----------
     r : int
@@ -263,6 +267,13 @@ def design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha=0.0, method=DEF
         When the discrete observer is not stable at this sample period, or its fastest
         continuous pole is at or above the Nyquist frequency (``τ <= |p|·T/π``).
     """
+    return _design(int(r), float(delta), float(mu), float(xi), float(time_unit_s), float(sample_period_s),
+                   float(alpha), method, time_unit_key)
+
+
+@functools.lru_cache(maxsize=32)
+def _design(r, delta, mu, xi, time_unit_s, sample_period_s, alpha, method, time_unit_key):
+    """:func:`design`, cached."""
     Q = riccati_q(r, delta, mu, xi)
     L = (Q[:, 0] / mu).copy()                      # L_r = Q C_r^T / μ
     residual = float(np.max(np.abs(riccati_residual(Q, r, delta, mu, xi))))
