@@ -361,3 +361,22 @@ def test_tune_reports_how_its_search_ended_and_what_it_ran(monkeypatch):
     assert len(set(ran)) == len(ran)                          # no candidate ran twice on a member
     assert ev["complete"] == rep["nonlinear_evaluations"] and ev["verifications"] >= 1
     assert rep["cpu_s"] > 0 and any(rep["convergence"] in ln for ln in lines)
+
+
+def test_scores_stop_a_candidate_at_its_first_trip():
+    class Tripping(_FakeRunner):
+        def map(self, jobs):
+            rows = super().map(jobs)
+            for (_, c, _), r in zip(jobs, rows):
+                if c.stage.piezo.nm_per_v < SIM.stage.piezo.nm_per_v:
+                    r["trip"] = "following error"
+            return rows
+    st = tuning.structures(C.replace(SIM, **{"controller.law": "pi"}), fixed_filters=True)[0]
+    members = M.family(st.base)
+    runner = Tripping()
+    scores = tuning_search.Scores(st.base, st.params, lambda c: (True, {"violation": 0.0}), members, runner,
+                                  tuning_search.Progress(lambda s: None, 1e9))
+    assert scores(np.log([1e-6, 1.0])) == tuning_search.DIVERGED
+    assert len(runner.jobs) == 2 and scores.stats["diverged"] == 1 and scores.complete() == []
+    rows, mem = scores.inf_rows
+    assert tuning.score_failure(rows, mem) == ("objective run on gain x0.5", "trip (following error)", "no trip")

@@ -588,7 +588,7 @@ def bench_tune(cfg, quick=False):
                   structure=rep["structure"], converged=rep["converged"], convergence=rep["convergence"],
                   stopped_by=rep["stopped_by"], stopped_by_budget=rep["stopped_by_budget"],
                   nonlinear_evaluations=rep["nonlinear_evaluations"],
-                  evaluations={k: sum(e[k] for e in ev) for k in ("complete", "partial", "member_runs", "cached",
+                  evaluations={k: sum(e[k] for e in ev) for k in ("complete", "partial", "diverged", "member_runs", "cached",
                                                                   "verifications")},
                   cpu_s=rep["cpu_s"], cpu_per_worker_s=rep["cpu_per_worker_s"], workers=rep["tuner_workers"],
                   work=rep["work"], load_average=[round(load0, 2), round(os.getloadavg()[0], 2)])

@@ -158,17 +158,19 @@ class Scores:
         self.base, self.params, self.screen, self.members = base, list(params), screen, members
         self.runner, self.prog = runner, prog
         self.points = {}
-        self.stats = {"calls": 0, "cached": 0, "refused": 0, "complete": 0, "partial": 0, "member_runs": 0}
+        self.stats = {"calls": 0, "cached": 0, "refused": 0, "complete": 0, "partial": 0, "diverged": 0,
+                      "member_runs": 0}
         self.inf_rows = None          # (members, rows) of the first point that scored infinity
         self.planned = None
 
     def complete(self):
-        """``[(value, x, info, rows)]`` of the complete points that ran (rows in the members' order)."""
-        return [(p.value, p.x, p.info, [p.rows[i] for i in range(len(self.members))])
-                for p in self.points.values() if p.complete and p.rows]
+        """``[(value, x, info, rows)]`` of the points run on every member (rows in the members' order)."""
+        n = len(self.members)
+        return [(p.value, p.x, p.info, [p.rows[i] for i in range(n)]) for p in self.points.values()
+                if len(p.rows) == n]
 
     def best(self):
-        done = [p for p in self.points.values() if p.complete and p.rows and math.isfinite(p.value)]
+        done = [p for p in self.points.values() if len(p.rows) == len(self.members) and math.isfinite(p.value)]
         return min(done, key=lambda p: p.value) if done else None
 
     def scored(self, x):
@@ -209,7 +211,7 @@ class Scores:
         prior = self.best()
         todo = [i for i in self._order() if i not in p.rows]
         t, ran = time.monotonic(), 0
-        while todo and not p.value > bound:
+        while todo and not p.value > bound and p.value != math.inf:     # a trip: infinite whatever the rest
             batch, todo = todo[:max(1, self.runner.workers)], todo[max(1, self.runner.workers):]
             rows = self.runner.map([("objective", T.with_stage(p.cand, self.members[i][1]), None) for i in batch])
             ran += len(batch)
@@ -223,11 +225,11 @@ class Scores:
         prog.batch_s.append((time.monotonic() - t) * len(self.members) / ran)
         self.stats["member_runs"] += ran
         p.complete = len(p.rows) == len(self.members) or math.isinf(p.value)
-        self.stats["complete" if p.complete else "partial"] += 1
+        self.stats["diverged" if math.isinf(p.value) else "complete" if p.complete else "partial"] += 1
         if math.isinf(p.value) and self.inf_rows is None:
             idx = sorted(p.rows)
             self.inf_rows = ([p.rows[i] for i in idx], [self.members[i] for i in idx])
-        n = self.stats["complete"] + self.stats["partial"]
+        n = self.stats["complete"] + self.stats["partial"] + self.stats["diverged"]
         left = VERIFY_BATCHES + (max(0, self.planned - n) if self.planned else 0)
         info = p.info
         if p.complete and math.isfinite(p.value) and (prior is None or p.value < prior.value):
@@ -472,7 +474,8 @@ def _tune_structure(st, screen, members, runner, prog, n_screen, n_score, maxite
             ev["nelder_mead"] = ended
             prog.say(f"{st.name}: Nelder-Mead {i + 1}: {text}, after {res['iterations']} iterations "
                      f"({res['calls']} points asked for)")
-            scores.planned = scores.stats["complete"] + scores.stats["partial"] + (len(starts) - i - 1) * maxfev
+            scores.planned = (sum(scores.stats[k] for k in ("complete", "partial", "diverged"))
+                              + (len(starts) - i - 1) * maxfev)
         verify_better()
     except BudgetSpent:
         stopped = "budget"
