@@ -23,9 +23,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import qmc
 
-from ..errors import BudgetSpent, TuneFailed
+from ..errors import BudgetSpent, PiezoRtError, TuneFailed
+from ..runtime.offline import simulate
 from . import margins as M
 from . import tuning as T
+from .experiments import open_loop_response
 
 DEFAULT_BUDGET_S = 600.0   #: ``--budget-s``: the search stops here with the best verified candidate
 #: Nelder-Mead's convergence: the simplex within this in log space (10 %) and its scores within this
@@ -320,6 +322,9 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed
     screen = T.LinearScreen(structs[0].base)
     members = screen.members
     T.share_screen(screen)
+    t = time.monotonic()
+    warm(structs[0].base)
+    prog.say(f"the kernels ready in {time.monotonic() - t:.0f} s (compiled or loaded once, before the workers fork)")
     runner = T.Runner(workers)
     failures, evaluations = [], []
     try:
@@ -348,6 +353,17 @@ def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed
                                             for n, f in failures))
     finally:
         runner.close()
+
+
+def warm(cfg):
+    """Compile (or load from numba's cache) the kernels the runs use, in this process before the workers
+    fork: they inherit them, instead of compiling each its own, and the first batch's time (the estimate
+    of the time left, the budget) is a run's, not a compilation's."""
+    try:
+        simulate(cfg, 10 * cfg.period_s)
+        open_loop_response(cfg, np.zeros(4))
+    except (PiezoRtError, ValueError):      # a config the runs refuse: its candidates will say why
+        pass
 
 
 def _cost(evaluations, runner, cpu0):
