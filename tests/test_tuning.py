@@ -85,6 +85,24 @@ def test_the_triangle_asks_each_member_for_a_stroke_it_can_follow_inside_its_sen
     assert tuning.stroke_nm(half)[1] < 0.95 * 10.0 * 650.0 * 10.0
 
 
+def test_the_triangle_starts_from_rest_and_turns_around_at_the_products_acceleration_bound():
+    # issue 14 item 2: the triangle used to start at the stroke's low end, a jump of up to 33 µm from rest (the
+    # hysteresis-doubled member's), beyond the 10 µm following-error limit for any loop slower than 5 ms
+    for name, c in M.family(STIFF):
+        lo, hi = tuning.stroke_nm(c)
+        y, t_top, period = tuning.triangle_nm(c, lo, hi)
+        T = c.period_s
+        v = np.diff(y) / T
+        a = np.diff(y, 2) / T ** 2
+        assert y[0] == 0.0 and abs(v[0]) < 0.1 * np.abs(v).max(), name              # from rest at 0 nm
+        assert np.abs(a).max() <= c.motion.max_accel_nm_s2 * (1 + 1e-9), name        # no corner
+        assert np.abs(v).max() <= c.motion.max_speed_nm_s * (1 + 1e-9), name
+        k = int(round(t_top / T))
+        after = y[k:k + int(2 * period / T)]                                       # the judged periods
+        assert after.min() == pytest.approx(lo, abs=1.0) and after.max() == pytest.approx(hi, abs=1.0), name
+        assert len(y) * T >= t_top + 2 * period
+
+
 def test_the_search_follows_the_model():
     assert tuning.mode_hz(SIM) == 700.0 and tuning.mode_hz(FIRST_ORDER) is None
     assert tuning.mode_hz(C.replace(SIM, **{"stage.mechanics.resonance_hz": 9500.0})) is None   # at the fit's limit
@@ -182,10 +200,6 @@ UNSEEN = C.replace(SIM, **{"stage.mechanics.resonance_hz": 1300.0, "stage.mechan
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="since the following-error trip judges |e|'s envelope (issue 15 item 2), the verification's "
-                   "full-stroke triangle trips it on this stage's gain x0.5 member (|e| > 10 um with gaps under "
-                   "5 ms at the turnarounds) for every structure: the verification and the trip are to be "
-                   "reconciled (issue 14 item 2); the rig procedure's Bouc-Wen stage tunes", strict=False)
 def test_tune_on_an_unseen_stage_meets_its_margins_and_holds_the_family():
     best, rep = tuning.tune(C.replace(UNSEEN, **{"controller.law": "tracking_smc"}), log=lambda s: None,
                             n_screen=64, n_score=3, maxiter=12)

@@ -71,17 +71,19 @@ class Record:
         """RMS of the measured error over ``[t0, t1)``; infinite after a trip."""
         return math.inf if self.tripped else metrics.e_rms(self.e_nm[self.window(t0_s, t1_s)])
 
-    def judge(self, t0_s, t1_s=np.inf):
+    def judge(self, t0_s, t1_s=np.inf, reference_period_s=None):
         """The figures of :func:`piezo_rt.metrics.judge` over ``[t0, t1)``, with the trip.
 
         After a trip, the figures are those of the samples before it (why it tripped), e_rms infinite.
+        ``reference_period_s``: the reference's period (default from ``reference:``; a trajectory given as
+        ``samples`` has none there).
         """
         m = self.window(t0_s, t1_s)
         if self.tripped:
             m = self.window(min(t0_s, 0.5 * self.trip_t_s), self.trip_t_s)
         late = metrics.after((self.flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) != 0, self.cfg.period_s)
         out = judge_records(self.e_nm[m], self.u_v[m], self.yr_nm[m], self.flags[m], self.t_s[m], self.cfg.period_s,
-                            ref.period_s(self.cfg.reference), disturbed=late[m])
+                            reference_period_s or ref.period_s(self.cfg.reference), disturbed=late[m])
         out["trip"] = cl.trip_message(self.trip, self.cfg) if self.tripped else None
         if self.tripped:
             out["e_rms_nm"] = math.inf

@@ -17,7 +17,8 @@
 4. Search: Sobol points screened by the linear checks, the best few scored,
    Nelder-Mead from the best two, on every core.
 5. The winner must also take steps of 1, 3 and 10 µm and a full-stroke triangle
-   (:func:`stroke_nm`) on every member without a trip or a limit cycle; else the next best.
+   (:func:`stroke_nm`, :func:`triangle_nm`: from rest, turnarounds at the product's acceleration bound)
+   on every member without a trip or a limit cycle; else the next best.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ MEMBER_GM_MIN_DB = 1.0     #: gain margin every family member keeps
 MEMBER_MAX_SENSITIVITY = M.MAX_SENSITIVITY   #: and its peak sensitivity |1/(1+L)|: no closed-loop pole near the unit circle
 U_HF_QUIET_V = 0.01        #: the command's rms above 1 kHz on the model (100 mV at the piezo)
 STEPS_NM = (1000.0, 3000.0, 10000.0)
+TRIANGLE_HZ = 1.0          #: the verification's full-stroke triangle: this rate's speed (at most motion.max_speed_nm_s)
 NOTCH_DEPTH_DB = 20.0
 #: the objective's multi-sine (Hz): disjoint from Table 1's sines and Table 2's y_m (1, 10, 50, 100 Hz),
 #: which are evaluation only; a 0.25 s period, so the 0.5 s window holds two (the limit-cycle rule's)
@@ -359,12 +361,39 @@ def _run(job):
         c = C.replace(cfg, **{"reference.kind": "step", "reference.offset_nm": 0.0, "reference.amplitude_nm": arg,
                               "reference.step_time_s": 0.05})
         return simulate(c, 2.25).judge(0.25, 2.25)
-    # full-stroke triangle over arg = (low, high) nm at 1 Hz; judged over two whole periods after the first
-    lo, hi = arg
-    c = C.replace(cfg, **{"reference.kind": "triangle", "reference.freqs_hz": [1.0],
-                          "reference.offset_nm": (lo + hi) / 2, "reference.amplitude_nm": (hi - lo) / 2,
-                          "reference.phase_rad": 1.5 * math.pi})
-    return simulate(c, 3.0).judge(1.0, 3.0)
+    # full-stroke triangle over arg = (low, high) nm from rest; judged over two whole periods after its run-in
+    y, t_top, period = triangle_nm(cfg, *arg)
+    c = C.replace(cfg, **{"reference.kind": "file", "reference.file": "verification triangle",
+                          "reference.file_rate_hz": cfg.daq.sample_rate_hz, "reference.offset_nm": 0.0,
+                          "reference.amplitude_nm": 1.0})
+    rec = simulate(c, t_top + 2 * period, samples=y)
+    return rec.judge(t_top, t_top + 2 * period, reference_period_s=period)
+
+
+def triangle_nm(cfg, lo_nm, hi_nm, freq_hz=TRIANGLE_HZ):
+    """The verification's full-stroke triangle between ``lo_nm`` and ``hi_nm``, from rest at 0 nm: ``(y_r
+    samples, time of its first top (s), period (s))``.
+
+    What the product itself would ask of the stage: the speed of a ``freq_hz`` triangle, at most
+    ``motion.max_speed_nm_s``; a run-in from rest at 0 nm (the stage before the loop starts), no jump to
+    the stroke's end; turnarounds at ``motion.max_accel_nm_s2``, like a raster's (a sharp corner asks an
+    infinite acceleration): the sharp path averaged over ``2 v / a``, its corners moved out by ``v R / 4``
+    so that the extremes stay ``lo_nm`` and ``hi_nm``.
+    """
+    T, mo = cfg.period_s, cfg.motion
+    span = hi_nm - lo_nm
+    v = min(2.0 * span * freq_hz, mo.max_speed_nm_s)
+    n_avg = max(1, int(np.ceil(2.0 * v / mo.max_accel_nm_s2 / T)))
+    d = 0.25 * v * n_avg * T                      # how far the average pulls a corner in
+    top, bottom = hi_nm + d, lo_nm - d
+    period = 2.0 * (top - bottom) / v
+    t_top = top / v                              # up from 0 nm at the triangle's speed
+    t = np.arange(int(np.ceil((t_top + 2.5 * period) / T)) + n_avg) * T
+    ph = (t - t_top) % period                    # after the first top: down, then up
+    y = np.where(t < t_top, v * t, np.where(ph < 0.5 * period, top - v * ph, bottom + v * (ph - 0.5 * period)))
+    y = np.concatenate([np.zeros(n_avg), y])     # at rest before
+    y = np.convolve(y, np.ones(n_avg) / n_avg, mode="valid")[:len(t)]
+    return y, t_top + 0.5 * n_avg * T, period
 
 
 def stroke_nm(cfg, margin=0.05):
@@ -437,7 +466,8 @@ def score_failure(rows, members):
 
 
 def verify(cand, members, runner):
-    """Steps of 1, 3, 10 µm and a full-stroke triangle (:func:`stroke_nm`) on every member: ``(passed, rows)``."""
+    """Steps of 1, 3, 10 µm and a full-stroke triangle (:func:`stroke_nm`, :func:`triangle_nm`) on every member:
+    ``(passed, rows)``."""
     jobs, names = [], []
     for name, c in members:
         mc = with_stage(cand, c)
