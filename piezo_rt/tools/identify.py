@@ -196,6 +196,12 @@ def identify(cfg, log=None):
     dc = pm.static_gain_nm_per_v(fitted_cfg)
     dc_sigma = dc * hyst["sigma"]["nm_per_v"] / hyst["nm_per_v"]
     meas = measured(stage, lin, hyst, creep, dc, dc_sigma)
+    ls = lin["sigma"]
+    identified.update({"static_gain_sigma_nm_per_v": float(dc_sigma),    # what the tuner's family spans
+                       **{f"{k}_sigma{u}": float(ls.get(n) or 0.0) for k, n, u in (
+                           ("resonance", "resonance_hz", "_hz"), ("damping", "damping_ratio", ""),
+                           ("amplifier_bandwidth", "amplifier_bandwidth_hz", "_hz"),
+                           ("sensor_bandwidth", "sensor_bandwidth_hz", "_hz"))}})
     res = {
         "started": started, "backend": cfg.daq.backend, "sample_rate_hz": cfg.daq.sample_rate_hz,
         "resonance_hz": lin["resonance_hz"], "damping_ratio": lin["damping_ratio"], "dc_gain_nm_per_v": dc,
