@@ -89,3 +89,53 @@ def test_set_refuses_a_controller_below_the_bars_and_keeps_the_running_one(make_
     ok = cli_json("set", "--socket", sock, f"controller.ki_v_per_nm_s={0.9 * KI!r}", "--json")
     assert ok["ok"] and ok["applied"] == {"controller.ki_v_per_nm_s": 0.9 * KI}
     assert cli_json("status", "--socket", sock, "--json")["state"] == "running"
+
+
+# ------------------------------------------------------------------ the family sized by what was measured (item 3)
+from piezo_rt.plant import model as pm  # noqa: E402
+
+
+def _identified(cfg, bump_hz=3000.0, bump=0.2, **sigma):
+    """``cfg`` with an ``identified:`` response: the model's own, missed by ``bump`` (relative) at one line."""
+    f = np.geomspace(5.0, 9000.0, 60)
+    f[np.argmin(np.abs(f - bump_hz))] = bump_hz
+    H = pm.linear_model(cfg).frequency_response(f) * np.where(f == bump_hz, 1.0 + bump, 1.0)
+    return C.replace(cfg, **{"identified.freqs_hz": list(f), "identified.magnitude_nm_per_v": list(np.abs(H)),
+                             "identified.phase_deg": list(np.degrees(np.unwrap(np.angle(H)))),
+                             "identified.coherence": [1.0] * len(f),
+                             "identified.small_signal_gain_nm_per_v": pm.static_gain_nm_per_v(cfg),
+                             **{f"identified.{k}": v for k, v in sigma.items()}})
+
+
+def test_a_measured_family_spans_three_sigma_and_the_largest_residual():
+    G = pm.static_gain_nm_per_v(SIM)
+    cfg = _identified(SIM, static_gain_sigma_nm_per_v=0.01 * G, resonance_sigma_hz=5.0, damping_sigma=0.004,
+                      amplifier_bandwidth_sigma_hz=100.0)
+    fam = dict(M.family(cfg))
+    assert "gain x0.5" not in fam and "resonance -20 %" not in fam          # no fixed guess where it was measured
+    g = SIM.stage.piezo.nm_per_v
+    assert fam["gain +3σ"].stage.piezo.nm_per_v == pytest.approx(1.03 * g)
+    assert fam["gain -3σ"].stage.piezo.nm_per_v == pytest.approx(0.97 * g)
+    assert fam["resonance -3σ"].stage.mechanics.resonance_hz == pytest.approx(SIM.stage.mechanics.resonance_hz - 15)
+    assert fam["damping -3σ"].stage.mechanics.damping_ratio == pytest.approx(SIM.stage.mechanics.damping_ratio - 0.012)
+    assert fam["amplifier lag -3σ"].stage.amplifier.bandwidth_hz == pytest.approx(SIM.stage.amplifier.bandwidth_hz - 300)
+    assert "sensor lag -3σ" not in fam                                        # its σ was not estimated
+    assert {"delay +1 sample", "hysteresis off", "hysteresis doubled"} <= set(fam)
+    # the residual the model class leaves: a lightly damped mode at that line, with that magnitude there
+    f_r, r = M.largest_residual(cfg)
+    assert f_r == 3000.0 and abs(r) == pytest.approx(0.2, rel=1e-6)
+    mode = fam["unmodelled mode 3000 Hz"]
+    assert mode.stage.mechanics.second_resonance_hz == 3000.0
+    assert mode.stage.mechanics.second_damping_ratio == M.UNMODELLED_DAMPING
+    P0, P1 = (pm.linear_model(c).frequency_response(3000.0) for c in (SIM, mode))
+    assert abs(P1 - P0) == pytest.approx(0.2 * abs(P0), rel=1e-6)
+    # the evaluation's corners combine them (the tuner never scores there)
+    names = [n for n, _ in M.evaluation_members(cfg)]
+    assert names == ["gain +3σ + delay +1 + lags, mode", "gain -3σ + hysteresis x2"]
+
+
+def test_where_a_sigma_was_not_estimated_the_fixed_member_is_the_floor():
+    fam = dict(M.family(_identified(SIM)))
+    assert {"gain x0.5", "gain x2", "resonance -20 %", "resonance +20 %", "damping x0.5"} <= set(fam)
+    assert [n for n, _ in M.family(SIM)] == ["model", "gain x0.5", "gain x2", "resonance -20 %", "resonance +20 %",
+                                             "damping x0.5", "delay +1 sample", "hysteresis off", "hysteresis doubled"]
