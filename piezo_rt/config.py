@@ -27,7 +27,7 @@ from importlib import resources
 from pathlib import Path
 
 from .config_sections import (  # noqa: F401 (re-exported: the sections are the config's public surface)
-    AmplifierConfig, Config, ControllerConfig, CreepConfig, DaemonConfig, DaqConfig, ExperimentConfig,
+    AmplifierConfig, bouc_wen_peak_slope, Config, ControllerConfig, CreepConfig, DaemonConfig, DaqConfig, ExperimentConfig,
     FeedforwardConfig, FiltersConfig, HYSTERESIS_MODELS, HysteresisConfig, IdentifiedConfig, IdentifyConfig,
     LAW_NAMES, LearningConfig, MAX_NOTCHES, MechanicsConfig, MotionConfig, OBSERVER_METHODS, ObserverConfig,
     PIGains, PiezoConfig, RASTER_SHAPES, REFERENCE_KINDS, ReferenceConfig, SafetyConfig, SensorCalibration, StageConfig,
@@ -209,6 +209,11 @@ def _cross_checks(cfg):
     if len(ff.thresholds_v) != len(ff.weights) or len(ff.thresholds_v) > 16:
         raise ConfigError(f"controller.feedforward.weights: {len(ff.weights)} entries is not allowed: must match "
                           f"thresholds_v ({len(ff.thresholds_v)} entries), at most 16")
+    if ff.model == "bouc_wen" and not bouc_wen_peak_slope(ff.bw_a, ff.bw_b, ff.bw_gamma) < 1.0:
+        raise ConfigError(f"controller.feedforward.bw_gamma: {ff.bw_gamma:g} is not allowed with bw_a {ff.bw_a:g} and "
+                          f"bw_b {ff.bw_b:g}: the model's hysteretic slope reaches "
+                          f"{bouc_wen_peak_slope(ff.bw_a, ff.bw_b, ff.bw_gamma):.4g}; must have bw_b + bw_gamma > 0 "
+                          "(or both 0) and bw_a max(1, 2 bw_b / (bw_b + bw_gamma)) < 1 for the inverse to exist")
     fl = cfg.filters
     if not (len(fl.notch_hz) == len(fl.notch_depth_db) == len(fl.notch_width_hz)) or len(fl.notch_hz) > MAX_NOTCHES:
         raise ConfigError(f"filters.notch_hz/notch_depth_db/notch_width_hz: {len(fl.notch_hz)}, {len(fl.notch_depth_db)}, "

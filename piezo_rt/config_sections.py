@@ -32,6 +32,19 @@ def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False,
     return field(default=default, metadata=meta)
 
 
+def bouc_wen_peak_slope(a, b, g):
+    """The largest slope ``dh/du`` a Bouc-Wen ``dh = a du - b |du| h - g du |h|`` reaches from rest (inf: unbounded).
+
+    ``|h|`` stays below ``a / (b + g)`` when ``b + g > 0``; the slope is ``a - b h sgn(du) - g |h|``, at most
+    ``a max(1, 2b / (b + g))`` (just after a reversal). ``y = u - h`` is monotone, so invertible, when it is < 1.
+    """
+    if b == 0.0 and g == 0.0:
+        return a
+    if b + g <= 0.0:
+        return math.inf
+    return a * max(1.0, 2.0 * b / (b + g))
+
+
 # ------------------------------------------------------------------ sections
 _HZ_OR_NULL = dict(lo=0.0, lo_open=True, hi=1e6, nullable=True)     #: a frequency, or null: the thing is absent
 @dataclass(frozen=True)
@@ -86,9 +99,11 @@ class FeedforwardConfig:
     """Equivalent control from the reference: the command that would put the model stage on y_r (an extension).
 
     The model is the controller's own (``piezo-rt tune`` copies it from an
-    identified ``stage:``): ``y = gain [w0 u + Σ w_i play_{r_i}(u)]`` with the
-    command ``u`` in AO volts; the feedforward inverts it. Without operators it
-    is ``u = y_r / gain``.
+    identified ``stage:``), with the command ``u`` in AO volts; the feedforward
+    inverts it (docs/tuning.md#the-feedforwards-inverse). ``model``:
+    ``prandtl_ishlinskii``: ``y = gain [w0 u + Σ w_i play_{r_i}(u)]`` (without
+    operators ``u = y_r / gain``); ``bouc_wen``: ``y = gain (u - h)``,
+    ``dh = a du - b |du| h - γ du |h|``, compensated online; ``none``: ``u = y_r / gain``.
     """
 
     enabled: bool = _f(False, doc="add the feedforward command (paper: none)")
@@ -100,6 +115,15 @@ class FeedforwardConfig:
                               hi=1.0)
     thresholds_v: tuple = _f((), "V", "its play thresholds at the amplifier input (AO volts)", lo=0.0, hi=100.0)
     weights: tuple = _f((), "", "its play weights", lo=0.0, hi=1.0)
+    model: str = _f("prandtl_ishlinskii", doc="the model's hysteresis the feedforward inverts: prandtl_ishlinskii "
+                                              "(thresholds_v, weights), bouc_wen (bw_a, bw_b, bw_gamma) or none",
+                    choices=HYSTERESIS_MODELS)
+    bw_a: float = _f(0.0, "", "Bouc-Wen a = A/d_p of the model (model bouc_wen): the hysteretic share of the slope",
+                     lo=0.0, hi=1.0, hi_open=True)
+    bw_b: float = _f(0.0, "1/V", "Bouc-Wen B at the amplifier input (the piezo's B x amplifier gain)", lo=0.0,
+                     hi=1e4)
+    bw_gamma: float = _f(0.0, "1/V", "Bouc-Wen Γ at the amplifier input (the piezo's Γ x amplifier gain)",
+                         lo=-1e4, hi=1e4)
 
 
 @dataclass(frozen=True)

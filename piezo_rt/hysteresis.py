@@ -1,15 +1,24 @@
-"""Prandtl-Ishlinskii hysteresis: the play operator, and the model's exact inverse.
+"""Hysteresis models and their inverses: Prandtl-Ishlinskii (the play operator, the exact inverse), Bouc-Wen (an
+online compensator, exact for the model's discretisation), and a Prandtl-Ishlinskii fit of any loop.
 
 The simulated stage (:mod:`piezo_rt.plant.stage`) and the feedforward
-(:mod:`piezo_rt.control.controller`) share the operator; the identification
-(:mod:`piezo_rt.tools.identify`) fits its weights.
+(:mod:`piezo_rt.control.controller`) share the operator and the Bouc-Wen
+form (``dh = a dv - b |dv| h - γ dv |h|`` per step, output ``v - h``); the
+identification (:mod:`piezo_rt.tools.identify`) fits their parameters.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy import optimize
 
+from .config_sections import bouc_wen_peak_slope  # noqa: F401 (re-exported: the compensator's condition)
 from .jit import kernel
+
+#: the least slope ``1 - dh/du`` the Bouc-Wen compensator divides by (a guard; an invertible model stays above it)
+BW_MIN_SLOPE = 1e-3
+#: play operators of a Prandtl-Ishlinskii fit (the feedforward holds up to 16)
+MAX_FIT_OPERATORS = 15
 
 
 @kernel
@@ -58,3 +67,72 @@ def inverse_prandtl_ishlinskii(linear_weight, thresholds, weights):
     r_inv = np.array([w0 * r[i] + np.sum(w[:i + 1] * (r[i] - r[:i + 1])) for i in range(len(r))])
     w_inv = -w / (cum * prev)
     return 1.0 / w0, r_inv, w_inv
+
+
+@kernel
+def bouc_wen_inverse(y, u_prev, h_prev, a, b, g):
+    """One sample of the Bouc-Wen compensator: the ``u`` for which the model's output ``u - h`` is ``y``.
+
+    The model is stepped as the plant steps it (:func:`piezo_rt.plant.stage.hysteresis`, explicit in ``h``):
+    ``h = h_prev + c du``, ``c = a - b sgn(du) h_prev - g |h_prev|``, ``du = u - u_prev``. Then
+    ``u - h = y`` gives ``du (1 - c) = q`` with ``q = y - (u_prev - h_prev)``: ``sgn(du) = sgn(q)`` as
+    ``1 - c > 0`` (an invertible model, :func:`bouc_wen_peak_slope` < 1), and ``du = q / (1 - c)``.
+    Exact for that discretisation; the plant's finer substeps differ by O(du) (first order).
+
+    Returns
+    -------
+    u, h : float
+        The command and the model's new state.
+    """
+    q = y - (u_prev - h_prev)
+    s = 1.0 if q >= 0.0 else -1.0
+    c = a - s * b * h_prev - g * abs(h_prev)
+    den = 1.0 - c
+    if den < BW_MIN_SLOPE:
+        den = BW_MIN_SLOPE
+    du = q / den
+    return u_prev + du, h_prev + c * du
+
+
+def bouc_wen(v, a, b, g):
+    """The Bouc-Wen model's output ``v - h`` from rest, one step per sample (NumPy; the form of
+    :func:`bouc_wen_inverse`)."""
+    out = np.empty(len(v))
+    h = prev = 0.0
+    for k, x in enumerate(np.asarray(v, dtype=float)):
+        dv = x - prev
+        prev = x
+        h += a * dv - b * abs(dv) * h - g * dv * abs(h)
+        out[k] = x - h
+    return out
+
+
+def plays(v, thresholds):
+    """Play operators of ``thresholds`` on ``v`` from rest, one column each (NumPy)."""
+    r = np.asarray(thresholds, dtype=float)
+    p = np.zeros(r.size)
+    out = np.empty((len(v), r.size))
+    for k, x in enumerate(np.asarray(v, dtype=float)):
+        p = np.maximum(x - r, np.minimum(x + r, p))
+        out[k] = p
+    return out
+
+
+def fit_prandtl_ishlinskii(v, y, thresholds):
+    """A Prandtl-Ishlinskii model of the loop ``y(v)`` by non-negative least squares on the play operators
+    (``r_0 = 0``: the linear operator, and ``thresholds``), normalised as the feedforward's (Σ weights = 1).
+
+    Returns
+    -------
+    dict
+        ``linear_weight``, ``thresholds_v``, ``weights`` (zero weights dropped), ``gain`` (``Σ θ``: the slope
+        with every operator moving), ``residual_rms`` (in the units of ``y``).
+    """
+    r = np.concatenate([[0.0], np.asarray(thresholds, dtype=float)])
+    P = plays(v, r)
+    theta, _ = optimize.nnls(P, np.asarray(y, dtype=float), maxiter=50 * len(r))
+    total = float(np.sum(theta))
+    keep = theta[1:] > 1e-9 * total
+    return {"linear_weight": float(theta[0] / total), "thresholds_v": [float(x) for x in r[1:][keep]],
+            "weights": [float(x) for x in theta[1:][keep] / total], "gain": total,
+            "residual_rms": float(np.sqrt(np.mean((P @ theta - y) ** 2)))}

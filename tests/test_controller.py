@@ -403,3 +403,121 @@ def test_loop_params_units():
     assert lp[L.LP_UHF_MAX_MS] == pytest.approx(cfg.safety.max_u_hf_rms_v ** 2)
     assert lp[L.LP_UHF_DECAY] == pytest.approx(math.exp(-T / cfg.safety.u_hf_window_s))
     assert lp[L.LP_LAW] == L.LAW_BOUNDARY_LAYER
+
+
+FF_BW = {"controller.feedforward.enabled": True, "controller.feedforward.gain_nm_per_v": 10000.0,
+         "controller.feedforward.model": "bouc_wen", "controller.feedforward.bw_a": 0.37731,
+         "controller.feedforward.bw_b": 0.0833, "controller.feedforward.bw_gamma": 0.0833,
+         # operators left in the config are not used by the Bouc-Wen model
+         "controller.feedforward.thresholds_v": [0.5], "controller.feedforward.weights": [0.3]}
+
+
+def _forward_bw(u, a, b, g):
+    """The model ``u - h``, ``h += a du - b |du| h - γ du |h|`` per sample from rest, written out with NumPy."""
+    h, prev, out = 0.0, 0.0, np.empty(len(u))
+    for k, x in enumerate(u):
+        du = x - prev
+        prev = x
+        h = h + a * du - b * abs(du) * h - g * du * abs(h)
+        out[k] = x - h
+    return out
+
+
+def test_feedforward_compensates_the_models_bouc_wen():
+    """The stage model (gain × Bouc-Wen) driven by the feedforward puts out the reference."""
+    cfg = _cfg("tracking_smc", **FF_BW)
+    lp, od, cs, _ = _setup(cfg)
+    assert od[L.OD_FF_BW] == 1.0 and od[L.OD_FF_NPLAY] == 0
+    assert (od[L.OD_FF_BW_A], od[L.OD_FF_BW_B], od[L.OD_FF_BW_G]) == (0.37731, 0.0833, 0.0833)
+    rng = np.random.default_rng(12)
+    yr = np.concatenate([312.5 + 312.5 * np.sin(np.linspace(0, 6 * np.pi, 800) + 1.5 * np.pi),
+                         5000 + 5000 * np.sin(np.linspace(0, 4 * np.pi, 800) + 1.5 * np.pi),
+                         np.cumsum(rng.normal(0, 150.0, 1500))])
+    u = np.array([ctl.feedforward(lp, od, cs, y) for y in yr])
+    ff = cfg.controller.feedforward
+    y = ff.gain_nm_per_v * _forward_bw(u, ff.bw_a, ff.bw_b, ff.bw_gamma)
+    np.testing.assert_allclose(y, yr, rtol=0, atol=1e-9 * np.max(np.abs(yr)))
+    assert cs[L.CS_U_FF] == u[-1] and cs[L.CS_FF_BW_U] == u[-1]
+    assert np.max(np.abs(u - yr / ff.gain_nm_per_v)) > 0.1 * np.ptp(yr) / ff.gain_nm_per_v
+    lp[L.LP_FF_ON] = 0.0
+    h = cs[L.CS_FF_BW_H]
+    assert ctl.feedforward(lp, od, cs, 800.0) == 0.0 and cs[L.CS_FF_BW_H] != h     # off: 0, its state advances
+
+
+def test_feedforward_model_none_is_linear_whatever_the_operators():
+    cfg = _cfg("tracking_smc", **{**FF_HYST, "controller.feedforward.model": "none"})
+    lp, od, cs, _ = _setup(cfg)
+    assert od[L.OD_FF_NPLAY] == 0 and od[L.OD_FF_BW] == 0.0
+    assert ctl.feedforward(lp, od, cs, 5000.0) == pytest.approx(0.5, rel=1e-15)
+
+
+@pytest.mark.parametrize("over, key", [
+    ({"controller.feedforward.bw_a": 1.0}, "controller.feedforward.bw_a"),
+    ({"controller.feedforward.bw_b": -0.1}, "controller.feedforward.bw_b"),
+    ({"controller.feedforward.model": "preisach"}, "controller.feedforward.model"),
+    # monotone only if a max(1, 2b/(b+γ)) < 1: 0.6 * 2 * 0.1 / 0.1 = 1.2
+    ({"controller.feedforward.bw_a": 0.6, "controller.feedforward.bw_b": 0.1, "controller.feedforward.bw_gamma": 0.0},
+     "controller.feedforward.bw_gamma"),
+    ({"controller.feedforward.bw_gamma": -0.0833}, "controller.feedforward.bw_gamma"),   # b + γ = 0: unbounded
+])
+def test_feedforward_bouc_wen_config_is_validated(over, key):
+    with pytest.raises(C.ConfigError, match=key.replace(".", r"\.")) as exc:
+        _cfg("tracking_smc", **{**FF_BW, **over})
+    assert "not allowed" in str(exc.value)
+
+
+def test_the_paper_preset_feedforward_is_unchanged():
+    ff = C.load(ROOT / "configs" / "paper.yaml").controller.feedforward
+    assert not ff.enabled and ff.model == "prandtl_ishlinskii" and not ff.thresholds_v
+
+
+def test_tuner_inverts_the_model_identify_chose():
+    """``tune``'s feedforward: Bouc-Wen compensated with a = A/d_p, b = B k, γ = Γ k; a Bouc-Wen with no inverse
+    falls back to a Prandtl-Ishlinskii fit with its residual; a Prandtl-Ishlinskii stage keeps its operators."""
+    from piezo_rt.tools import tuning
+    bw = C.replace(BASE, **{"stage.piezo.hysteresis.model": "bouc_wen"})
+    h, k = bw.stage.piezo.hysteresis, bw.stage.amplifier.gain
+    inv = tuning.feedforward_inverse(bw)
+    ff = inv["keys"]
+    assert inv["model"] == "bouc_wen" and inv["fallback"] is None
+    assert ff["controller.feedforward.bw_a"] == pytest.approx(h.bw_a / h.bw_dp)
+    assert ff["controller.feedforward.bw_b"] == pytest.approx(h.bw_b * k)
+    assert ff["controller.feedforward.bw_gamma"] == pytest.approx(h.bw_gamma * k)
+    C.replace(bw, **ff)                                 # a valid config
+    bad = C.replace(bw, **{"stage.piezo.hysteresis.bw_gamma": -0.006})
+    inv = tuning.feedforward_inverse(bad)
+    assert inv["model"] == "prandtl_ishlinskii" and inv["fallback"]["from"] == "bouc_wen"
+    assert 0 < inv["fallback"]["residual_rms_nm"] < np.inf and "no inverse" in inv["fallback"]["reason"]
+    assert inv["keys"]["controller.feedforward.weights"] and C.replace(bad, **inv["keys"])
+    pi = tuning.feedforward_inverse(BASE)
+    assert pi["model"] == "prandtl_ishlinskii" and len(pi["keys"]["controller.feedforward.weights"]) == \
+        len([w for w in BASE.stage.piezo.hysteresis.weights if w > 0])
+
+
+def test_bouc_wen_compensator_beats_the_prandtl_ishlinskii_inverse_in_the_loop():
+    """On the simulator with Bouc-Wen hysteresis, the preset's controller tracks Table 1's 5 µm sines at 10 and
+    50 Hz with less than 0.7x the error with the compensator than with the inverse of a Prandtl-Ishlinskii fit
+    of the same model (the feedforward before it), in the same run of this test. (At 312.5 nm the sensor noise
+    and the feedforward's linear dynamics dominate: both give 0.36-0.56 %.)"""
+    from piezo_rt import metrics
+    from piezo_rt.runtime.offline import simulate
+    from piezo_rt.tools import tuning
+    from piezo_rt.tools.experiments import sine_config
+    stage = C.replace(C.load(ROOT / "configs" / "sim.yaml"), **{"stage.piezo.hysteresis.model": "bouc_wen"})
+    assert stage.controller.law == "tracking_smc" and stage.controller.feedforward.enabled
+    comp = tuning.feedforward_inverse(stage)["keys"]
+    h, k = stage.stage.piezo.hysteresis, stage.stage.amplifier.gain
+    fit = tuning.pi_fit_of_bouc_wen(stage, h.bw_a / h.bw_dp, h.bw_b * k, h.bw_gamma * k)
+    pi_inv = {**comp, "controller.feedforward.model": "prandtl_ishlinskii",
+              "controller.feedforward.gain_nm_per_v": comp["controller.feedforward.gain_nm_per_v"] * fit["gain"],
+              "controller.feedforward.linear_weight": fit["linear_weight"],
+              "controller.feedforward.thresholds_v": fit["thresholds_v"], "controller.feedforward.weights": fit["weights"]}
+    amplitude_nm = 5000.0
+    for f_hz in (10.0, 50.0):
+        e = {}
+        for name, over in (("bouc_wen", comp), ("pi_inverse", pi_inv)):
+            r = simulate(sine_config(C.replace(stage, **over), [f_hz], amplitude_nm), 1.5)
+            assert r.trip in L.TRIPS_NORMAL
+            m = (r.t_s >= 0.5) & (r.t_s < 1.5)
+            e[name] = metrics.e_percent(float(np.sqrt(np.mean(r.e_nm[m] ** 2))), 2 * amplitude_nm)
+        assert e["bouc_wen"] < 0.7 * e["pi_inverse"], (f_hz, e)

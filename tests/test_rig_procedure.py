@@ -10,7 +10,7 @@ the space of unseen stages, and the soft Bouc-Wen stage on the simulator.
 
 import pytest
 
-from rig_procedure import PAPER_E_PERCENT, procedure
+from rig_procedure import PAPER_E_PERCENT, print_report, procedure
 
 #: a plain first-order 2 kHz stage: no resonance at all
 FIRST_ORDER = "resonance_hz=0,lag_hz=2000,hyst=0.12,creep_gain=0.01,creep_tau_s=0.3,seed=11"
@@ -59,6 +59,7 @@ def test_first_order_stage_identified_without_a_mode_tuned_and_tracked(tmp_path,
 @pytest.mark.parametrize("name", sorted(CORNERS))
 def test_corner_of_the_unseen_space(tmp_path, fake_daqmx_env, name):
     res = procedure(tmp_path, CORNERS[name], fake_daqmx_env(), references=TABLE1_SMALL, run_s=2.5)
+    print_report(CORNERS[name], res)       # the figures, with -s
     ver = res["verify"]
     assert ver["exit"] == 0 and ver["gain_margin_db"] >= 6.0 and ver["phase_margin_deg"] >= 40.0, ver
     _check_runs(res["runs"])
@@ -66,6 +67,7 @@ def test_corner_of_the_unseen_space(tmp_path, fake_daqmx_env, name):
 
 @pytest.mark.slow
 def test_soft_bouc_wen_stage_on_the_simulator(tmp_path, fake_daqmx_env):
-    res = procedure(tmp_path, BOUC_WEN, fake_daqmx_env(), references=[(312.5, f) for f in (1.0, 10.0, 50.0, 100.0)])
+    res = procedure(tmp_path, BOUC_WEN, fake_daqmx_env(), references=TABLE1_SMALL)
+    print_report(BOUC_WEN, res)            # the figures, with -s
     assert res["verify"]["exit"] == 0, res["verify"]
     _check_runs(res["runs"])

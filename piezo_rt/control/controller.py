@@ -31,6 +31,7 @@ from .layout import (CS_BUMP_V, CS_E_LAST, CS_EHAT, CS_FF_PLAY, CS_INT_V, CS_NOT
                      LP_RAMP_SAMPLES, LP_RESUME_DECAY, LP_RHO1, LP_RHO2, LP_SENSOR_MAX_V, LP_SENSOR_MIN_V, LP_SIZE,
                      LP_SLEW_V, LP_T_S, LP_U_MAX_V, LP_U_MIN_V, LP_UHF_DECAY, LP_UHF_MAX_MS, LP_MAX_ERROR_GAP,
                      LP_EHF_MAX_MS, LP_CHATTER_MS, LP_CHATTER_SAMPLES, OD_HP_E, OD_FF_GAIN, OD_FF_NPLAY,
+                     OD_FF_BW, OD_FF_BW_A, OD_FF_BW_B, OD_FF_BW_G, CS_FF_BW_H, CS_FF_BW_U,
                      OD_FF_PREVIEW_S, OD_FF_R, OD_FF_W, OD_FF_W0, OD_HP, OD_NNOTCH, OD_NOTCH, OD_R, OD_XDC, ST_X,
                      SS_SAT_DIR, BQ_SIZE)
 from .sensor import volts_to_nm
@@ -106,7 +107,10 @@ def design_vector(cfg, observer_design=None):
     ff = cfg.controller.feedforward
     od[OD_FF_GAIN] = 1.0 / ff.gain_nm_per_v
     od[OD_FF_PREVIEW_S] = ff.preview_s
-    if ff.thresholds_v:
+    if ff.model == "bouc_wen":
+        od[OD_FF_BW] = 1.0
+        od[OD_FF_BW_A], od[OD_FF_BW_B], od[OD_FF_BW_G] = ff.bw_a, ff.bw_b, ff.bw_gamma
+    elif ff.model == "prandtl_ishlinskii" and ff.thresholds_v:
         w0, r_inv, w_inv = hysteresis.inverse_prandtl_ishlinskii(ff.linear_weight, ff.thresholds_v, ff.weights)
         od[OD_FF_NPLAY] = len(r_inv)
         od[OD_FF_W0] = w0
@@ -125,10 +129,19 @@ def feedforward(lp, od, cs, yr_ahead_nm):
     """Equivalent control (V): the command that puts the model stage on ``yr_ahead_nm`` (0 when off).
 
     Linear: ``y_r / gain``; with the model's Prandtl-Ishlinskii hysteresis,
-    its inverse (again play operators, ``OD_FF_*``) on ``y_r / gain``. Its
+    its inverse (again play operators, ``OD_FF_*``) on ``y_r / gain``; with
+    Bouc-Wen, the online compensator :func:`~piezo_rt.hysteresis.bouc_wen_inverse`
+    (``u = y_r / gain + h``, ``h`` the model's state stepped on this ``u``). Its
     states advance every sample, also when off.
     """
     y = yr_ahead_nm * od[OD_FF_GAIN]        # the command a hysteresis-free stage would need, AO volts
+    if od[OD_FF_BW] != 0.0:
+        u, h = hysteresis.bouc_wen_inverse(y, cs[CS_FF_BW_U], cs[CS_FF_BW_H], od[OD_FF_BW_A], od[OD_FF_BW_B],
+                                           od[OD_FF_BW_G])
+        cs[CS_FF_BW_U] = u
+        cs[CS_FF_BW_H] = h
+        cs[CS_U_FF] = u
+        return u * lp[LP_FF_ON]
     n = int(od[OD_FF_NPLAY])
     u = y if n == 0 else od[OD_FF_W0] * y
     for i in range(n):

@@ -62,7 +62,10 @@ OD_L_HARM = OD_L_RP + 32             #: per harmonic: its number m (32 >= refere
 OD_L_W = OD_L_HARM + MAX_HARMONICS   #: ... its rotation per sample e^{j 2π m T / period} (re, im)
 OD_L_Q = OD_L_W + 2 * MAX_HARMONICS  #: ... the Q filter's (zero-phase: real) gain
 OD_L_H = OD_L_Q + MAX_HARMONICS      #: ... the learning filter's gain -α Q / G_model (re, im)
-OD_SIZE = OD_L_H + 2 * MAX_HARMONICS
+# ... the Bouc-Wen compensator of the feedforward (controller.feedforward.model bouc_wen; off when OD_FF_BW = 0)
+(OD_FF_BW, OD_FF_BW_A, OD_FF_BW_B, OD_FF_BW_G) = range(OD_L_H + 2 * MAX_HARMONICS, OD_L_H + 2 * MAX_HARMONICS + 4)
+OD_SIZE = OD_FF_BW_G + 1
+assert OD_FF_W + MAX_FF_PLAY <= OD_HP_E and OD_L_RP + 32 <= OD_L_HARM
 
 # ---- an observer state block, at an offset of a state vector (piezo_rt.control.observer.observer_step)
 ST_X, ST_SCRATCH, ST_EHAT = 0, MAX_R, 2 * MAX_R
@@ -81,7 +84,10 @@ CS_L_LP = CS_L_CORR_V + 1            #: the controller's parameters it learned w
 CS_L_TAB = CS_L_LP + 8               #: the table: per harmonic its complex amplitude (re, im), V
 CS_L_Z = CS_L_TAB + 2 * MAX_HARMONICS    #: ... e^{j 2π m x} at this sample's phase x
 CS_L_E = CS_L_Z + 2 * MAX_HARMONICS      #: ... the error's accumulated line (re, im), nm
-CS_SIZE = CS_L_E + 2 * MAX_HARMONICS
+#: the Bouc-Wen compensator's state: its h (AO V) and its last command u (AO V)
+(CS_FF_BW_H, CS_FF_BW_U) = range(CS_L_E + 2 * MAX_HARMONICS, CS_L_E + 2 * MAX_HARMONICS + 2)
+CS_SIZE = CS_FF_BW_U + 1
+assert CS_FF_PLAY + MAX_FF_PLAY <= CS_OBS and CS_OBS + ST_SIZE <= CS_L_X
 
 # ---- safety state
 (SS_LATE_ROW, SS_LATE_WINDOW, SS_WINDOW_LEFT, SS_FLAGS, SS_SAT_DIR, SS_ERR_RUN, SS_HP0, SS_HP1, SS_UHF_MS,

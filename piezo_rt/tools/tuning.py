@@ -34,6 +34,7 @@ from scipy import optimize
 from scipy.stats import qmc
 
 from .. import config as C
+from .. import hysteresis
 from .. import metrics
 from ..errors import BudgetSpent, TuneFailed
 from ..control import linear
@@ -131,20 +132,80 @@ def space(cfg, search_notch=True):
     return smc + notch
 
 
+#: the ``controller.feedforward`` keys the tuner sets and writes (the model's inverse: :func:`feedforward_model`)
+FF_KEYS = ("gain_nm_per_v", "preview_s", "model", "linear_weight", "thresholds_v", "weights", "bw_a", "bw_b",
+           "bw_gamma")
+
+
 def feedforward_model(cfg):
-    """The ``controller.feedforward`` keys of the model stage: gain, its hysteresis in AO volts, normalised."""
+    """The ``controller.feedforward`` keys of the model stage: gain, its hysteresis in AO volts, normalised.
+
+    The feedforward inverts the model :func:`feedforward_inverse` gives: the stage's own when it has an inverse
+    (Prandtl-Ishlinskii; Bouc-Wen, monotone), else a Prandtl-Ishlinskii fit of it.
+    """
+    return feedforward_inverse(cfg)["keys"]
+
+
+def feedforward_inverse(cfg):
+    """The feedforward's model of ``cfg``'s ``stage:`` hysteresis, at the amplifier input (AO volts).
+
+    Prandtl-Ishlinskii: its operators, thresholds / amplifier gain, weights normalised (Σ = 1). Bouc-Wen
+    (``dh = A dv - B |dv| h - Γ dv |h|``, output ``v - h / d_p``, piezo volts ``v = k u``): ``a = A / d_p``,
+    ``b = B k``, ``γ = Γ k``, compensated online when ``u - h`` is monotone
+    (:func:`~piezo_rt.hysteresis.bouc_wen_peak_slope` < 1); otherwise no inverse exists and the feedforward
+    inverts a Prandtl-Ishlinskii fit of the model's loops (:func:`pi_fit_of_bouc_wen`), its residual reported.
+
+    Returns
+    -------
+    dict
+        ``model`` (the one inverted), ``keys`` (dotted config keys), ``fallback`` (None, or ``from``,
+        ``residual_rms_nm``, ``reason``).
+    """
     st = cfg.stage
     h = st.piezo.hysteresis
-    out = {"controller.feedforward.gain_nm_per_v": model.static_gain_nm_per_v(cfg),
-           "controller.feedforward.linear_weight": 1.0, "controller.feedforward.thresholds_v": [],
-           "controller.feedforward.weights": []}
+    k = st.amplifier.gain
+    gain = model.static_gain_nm_per_v(cfg)
+    ff = "controller.feedforward."
+    keys = {ff + "gain_nm_per_v": gain, ff + "model": "none", ff + "linear_weight": 1.0, ff + "thresholds_v": [],
+            ff + "weights": [], ff + "bw_a": 0.0, ff + "bw_b": 0.0, ff + "bw_gamma": 0.0}
+    fallback = None
     if h.model == "prandtl_ishlinskii" and h.weights:
         total = h.linear_weight + sum(h.weights)
-        pairs = [(r / st.amplifier.gain, w / total) for r, w in zip(h.thresholds_v, h.weights) if w > 0]
-        out.update({"controller.feedforward.linear_weight": h.linear_weight / total,
-                    "controller.feedforward.thresholds_v": [r for r, _ in pairs],
-                    "controller.feedforward.weights": [w for _, w in pairs]})
-    return out
+        pairs = [(r / k, w / total) for r, w in zip(h.thresholds_v, h.weights) if w > 0]
+        keys.update({ff + "model": "prandtl_ishlinskii", ff + "linear_weight": h.linear_weight / total,
+                     ff + "thresholds_v": [r for r, _ in pairs], ff + "weights": [w for _, w in pairs]})
+    elif h.model == "bouc_wen":
+        a, b, g = h.bw_a / h.bw_dp, h.bw_b * k, h.bw_gamma * k
+        slope = C.bouc_wen_peak_slope(a, b, g)
+        if slope < 1.0:
+            keys.update({ff + "model": "bouc_wen", ff + "bw_a": a, ff + "bw_b": b, ff + "bw_gamma": g})
+        else:
+            fit = pi_fit_of_bouc_wen(cfg, a, b, g)
+            keys.update({ff + "model": "prandtl_ishlinskii", ff + "gain_nm_per_v": gain * fit["gain"],
+                         ff + "linear_weight": fit["linear_weight"], ff + "thresholds_v": fit["thresholds_v"],
+                         ff + "weights": fit["weights"]})
+            fallback = {"from": "bouc_wen", "residual_rms_nm": gain * fit["residual_rms"],
+                        "reason": f"the Bouc-Wen model's slope dh/du reaches {slope:.3g} >= 1: u - h is not monotone, "
+                                  "no inverse"}
+    return {"model": keys[ff + "model"], "keys": keys, "fallback": fallback}
+
+
+def pi_fit_of_bouc_wen(cfg, a, b, g, n=4000):
+    """A Prandtl-Ishlinskii fit (the feedforward's normalisation) of the Bouc-Wen ``u - h`` (AO volts) on the
+    identification's loops: a large one over ``identify.large_min_v .. large_max_v`` and minor loops shrinking
+    about its middle (:func:`~piezo_rt.hysteresis.fit_prandtl_ishlinskii`)."""
+    lo, hi = cfg.identify.large_min_v, cfg.identify.large_max_v
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    corners = [0.0, hi, lo, hi, mid] + [mid + s * half * f for f in (0.5, 0.25, 0.1) for s in (-1.0, 1.0)] + [mid]
+    seg = n // (len(corners) - 1)
+    u = np.concatenate([np.linspace(x0, x1, seg, endpoint=False) for x0, x1 in zip(corners[:-1], corners[1:])])
+    grid = np.geomspace(0.005 * (hi - lo), 0.6 * (hi - lo), hysteresis.MAX_FIT_OPERATORS)
+    fit = hysteresis.fit_prandtl_ishlinskii(u, hysteresis.bouc_wen(u, a, b, g), grid)
+    lw = max(fit["linear_weight"], 0.01)          # the inverse needs w0 > 0
+    rest = sum(fit["weights"])
+    fit["weights"] = [w * (1.0 - lw) / rest for w in fit["weights"]] if rest > 0 else []
+    fit["linear_weight"] = lw if rest > 0 else 1.0
+    return fit
 
 
 def preview_s(cfg, f_hz=20.0):
@@ -764,7 +825,7 @@ def _report(cand, params, info, rows, vrows, members, wall_s):
     if ff.enabled:
         values.update({f"controller.feedforward.{k}": (list(getattr(ff, k)) if isinstance(getattr(ff, k), tuple)
                                                        else getattr(ff, k))
-                       for k in ("gain_nm_per_v", "preview_s", "linear_weight", "thresholds_v", "weights")})
+                       for k in FF_KEYS})
     if cand.controller.law in ("tracking_smc", "boundary_layer"):
         values.update({"controller.rho1": cand.controller.rho1, "controller.rho2": cand.controller.rho2})
     if cand.controller.law == "pi":
@@ -783,4 +844,5 @@ def _report(cand, params, info, rows, vrows, members, wall_s):
             "measured_margins": M.measured_margins(cand),
             "family_worst_e_rms_nm": worst["e_rms_nm"],
             "family": [dict(member=n, **r) for (n, _), r in zip(members, rows)],
-            "verification": vrows, "values": values}
+            "verification": vrows, "values": values,
+            "feedforward_inverse": {k: v for k, v in feedforward_inverse(cand).items() if k != "keys"}}
