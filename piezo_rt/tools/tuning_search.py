@@ -535,7 +535,7 @@ def _report(cand, params, info, rows, vrows, members, wall_s):
     if ff.enabled:
         values.update({f"controller.feedforward.{k}": (list(getattr(ff, k)) if isinstance(getattr(ff, k), tuple)
                                                        else getattr(ff, k))
-                       for k in ("gain_nm_per_v", "preview_s", "linear_weight", "thresholds_v", "weights")})
+                       for k in T.FF_KEYS})
     if cand.controller.law in ("tracking_smc", "boundary_layer"):
         values.update({"controller.rho1": cand.controller.rho1, "controller.rho2": cand.controller.rho2})
     if cand.controller.law == "pi":
@@ -554,4 +554,5 @@ def _report(cand, params, info, rows, vrows, members, wall_s):
             "measured_margins": M.measured_margins(cand),
             "family_worst_e_rms_nm": worst["e_rms_nm"],
             "family": [dict(member=n, **r) for (n, _), r in zip(members, rows)],
-            "verification": vrows, "values": values}
+            "verification": vrows, "values": values,
+            "feedforward_inverse": {k: v for k, v in T.feedforward_inverse(cand).items() if k != "keys"}}
