@@ -59,10 +59,16 @@ MAX_HARMONICS = 48                   #: most harmonics of the period a learned t
 (OD_L_ON, OD_L_NH, OD_L_DX, OD_L_BOUND_V, OD_L_PERIODS) = range(OD_HP_E + BQ_SIZE, OD_HP_E + BQ_SIZE + 5)
 OD_L_RP = OD_L_PERIODS + 1           #: the reference it learns (an rp; another one resets and stops it)
 OD_L_HARM = OD_L_RP + 32             #: per harmonic: its number m (32 >= reference.RP_SIZE: learning_design asserts it)
-OD_L_W = OD_L_HARM + MAX_HARMONICS   #: ... its rotation per sample e^{j 2π m T / period} (re, im)
-OD_L_Q = OD_L_W + 2 * MAX_HARMONICS  #: ... the Q filter's (zero-phase: real) gain
+OD_L_Q = OD_L_HARM + MAX_HARMONICS   #: ... the Q filter's (zero-phase: real) gain
 OD_L_H = OD_L_Q + MAX_HARMONICS      #: ... the learning filter's gain -α Q / G_model (re, im)
-OD_SIZE = OD_L_H + 2 * MAX_HARMONICS
+MAX_TABLE = 4096                     #: most points of the played table over one period (a power of two)
+#: the table's points M, log2 M, the update's work items per sample, the periodic part of the reference: from
+#: ``OD_L_T0_S`` (a raster's run-in before it) to ``OD_L_T1_S`` (a raster's run-out after it; inf: never ends)
+(OD_L_M, OD_L_LOGM, OD_L_JOB_K, OD_L_T0_S, OD_L_T1_S) = range(OD_L_H + 2 * MAX_HARMONICS,
+                                                               OD_L_H + 2 * MAX_HARMONICS + 5)
+OD_L_TW = OD_L_T1_S + 1              #: the FFT's twiddles e^{-j 2π t / M}, t < M/2 (re, im)
+OD_L_REV = OD_L_TW + MAX_TABLE       #: the bit reversal of log2 M bits, per point
+OD_SIZE = OD_L_REV + MAX_TABLE
 
 # ---- an observer state block, at an offset of a state vector (piezo_rt.control.observer.observer_step)
 ST_X, ST_SCRATCH, ST_EHAT = 0, MAX_R, 2 * MAX_R
@@ -79,9 +85,15 @@ CS_EHAT = CS_OBS + ST_EHAT                   #: the estimates Ê = [ê, ê', ...
  CS_L_RESETS, CS_L_CLEARED, CS_L_CORR_V) = range(CS_OBS + ST_SIZE, CS_OBS + ST_SIZE + 13)
 CS_L_LP = CS_L_CORR_V + 1            #: the controller's parameters it learned with (LP_LAW .. LP_KI_SMC)
 CS_L_TAB = CS_L_LP + 8               #: the table: per harmonic its complex amplitude (re, im), V
-CS_L_Z = CS_L_TAB + 2 * MAX_HARMONICS    #: ... e^{j 2π m x} at this sample's phase x
-CS_L_E = CS_L_Z + 2 * MAX_HARMONICS      #: ... the error's accumulated line (re, im), nm
-CS_SIZE = CS_L_E + 2 * MAX_HARMONICS
+#: the update under way (piezo_rt.control.learning: its phase, 0 = none, its item, the samples it learned from,
+#: Σ|C_m|), the played table's bank, the time since the first sample (s), a request to re-synthesise the played
+#: table from CS_L_TAB (a loaded table)
+(CS_L_JOB, CS_L_JOB_I, CS_L_JOB_NS, CS_L_JOB_TOTAL, CS_L_BANK, CS_L_T_S, CS_L_SYNTH) = range(
+    CS_L_TAB + 2 * MAX_HARMONICS, CS_L_TAB + 2 * MAX_HARMONICS + 7)
+CS_L_PLAY = CS_L_SYNTH + 1               #: two banks of the played table c(i/M), M + 1 points each (V)
+CS_L_BIN = CS_L_PLAY + 2 * (MAX_TABLE + 1)   #: the error binned on the M points, M + 1 (nm)
+CS_L_WORK = CS_L_BIN + MAX_TABLE + 1     #: the update's FFT workspace, M complex (re, im)
+CS_SIZE = CS_L_WORK + 2 * MAX_TABLE
 
 # ---- safety state
 (SS_LATE_ROW, SS_LATE_WINDOW, SS_WINDOW_LEFT, SS_FLAGS, SS_SAT_DIR, SS_ERR_RUN, SS_HP0, SS_HP1, SS_UHF_MS,

@@ -194,6 +194,7 @@ class Report:
                 raise RequestError(f"learning: the table's Σ|C| {total:g} V is not allowed: must be finite and <= "
                                    f"{od[cl.OD_L_BOUND_V]:g} V (controller.learning.bound_fraction)", key="load")
             cs[cl.CS_L_TAB:cl.CS_L_TAB + 2 * nh] = tab.ravel()
+            cs[cl.CS_L_SYNTH] = 1.0     # the loop synthesises its played table from it
         return {"reference": sig, "harmonics": harm, "period_s": float(self.cfg.period_s / od[cl.OD_L_DX]),
                 "table_v": cs[cl.CS_L_TAB:cl.CS_L_TAB + 2 * nh].reshape(nh, 2).tolist(),
                 "periods_learned": int(cs[cl.CS_L_PERIODS]), "loaded": load is not None}

@@ -36,8 +36,10 @@ from ..control import controller as ctl
 from ..control import reference as ref
 from ..errors import ConfigError
 from ..plant import model
-from ..control.layout import (MAX_HARMONICS, OD_L_BOUND_V, OD_L_DX, OD_L_H, OD_L_HARM, OD_L_NH, OD_L_ON, OD_L_PERIODS,
-                     OD_L_Q, OD_L_RP, OD_L_W)
+from ..control import learning as lk
+from ..control.layout import (MAX_HARMONICS, MAX_TABLE, OD_L_BOUND_V, OD_L_DX, OD_L_H, OD_L_HARM, OD_L_JOB_K,
+                              OD_L_LOGM, OD_L_M, OD_L_NH, OD_L_ON, OD_L_PERIODS, OD_L_Q, OD_L_REV, OD_L_RP, OD_L_T0_S,
+                              OD_L_T1_S, OD_L_TW)
 
 assert OD_L_HARM - OD_L_RP >= ref.RP_SIZE
 #: the learning is refused when ρ = max |Q (1 - L G)| exceeds 1 - MIN_MARGIN on the model
@@ -46,6 +48,10 @@ MIN_MARGIN = 0.1
 Q_ORDER = 4
 #: harmonics where Q is below this are not learned
 Q_MIN = 0.02
+#: points of the played table per cycle of its highest harmonic, at least (linear interpolation between them)
+POINTS_PER_CYCLE = 3
+#: the update's job ends within this fraction of the period it runs in
+JOB_FRACTION = 0.75
 
 
 @dataclass(frozen=True)
@@ -100,10 +106,13 @@ def learning_harmonics(cfg, cutoff_hz):
         return "the reference has no period"
     f_edge = cutoff_hz * (Q_MIN ** -2 - 1.0) ** (1.0 / (2 * Q_ORDER))      # where Q = Q_MIN
     f_edge = min(f_edge, 0.5 / cfg.period_s)
-    lines = [1] if r.kind == "file" else sorted({max(1, int(round(f * period))) for f in r.freqs_hz if f > 0})
+    lines = ([1] if r.kind in ("file", "raster")
+             else sorted({max(1, int(round(f * period))) for f in r.freqs_hz if f > 0}))
     cand = sorted((k, k * m) for m in lines for k in range(1, int(f_edge * period / m) + 1))   # by order, then f
     harm = []
     for _, m in cand:
+        if POINTS_PER_CYCLE * m >= MAX_TABLE:       # the played table resolves it
+            continue
         if m not in harm and len(harm) < MAX_HARMONICS:
             harm.append(m)
     if not harm:
@@ -204,6 +213,27 @@ def check_running(cfg, new_cfg, key):
     return rho
 
 
+def table_points(harmonics):
+    """``(M, log2 M)``: the played table's points, a power of two, :data:`POINTS_PER_CYCLE` per cycle of the
+    highest harmonic at least (and at least 16)."""
+    m = 16
+    while m < POINTS_PER_CYCLE * int(max(harmonics)) + 1:
+        m *= 2
+    return m, int(round(math.log2(m)))
+
+
+def periodic_part_s(rcfg):
+    """``(t0, t1)``: when the reference is periodic (s from its start): a raster's lines, after its run-in and
+    before its run-out (``t1`` inf when continuous); every other periodic reference always (0, inf)."""
+    if rcfg.kind != "raster":
+        return 0.0, math.inf
+    p = 1.0 / rcfg.freqs_hz[0]
+    u = rcfg.raster_usable * p
+    h = 0.5 * (p - u)
+    lines = rcfg.raster_lines
+    return h, (math.inf if lines == 0 else h + (lines - 1) * p + u)
+
+
 def design_vector(cfg, observer_design=None):
     """:func:`piezo_rt.control.controller.design_vector` of ``cfg`` with its learning block (:func:`pack`): the
     design vector every run of the loop uses (the simulated runs, the daemon)."""
@@ -225,8 +255,13 @@ def pack(cfg, od):
     od[OD_L_BOUND_V] = d.bound_v
     od[OD_L_PERIODS] = lc.periods
     od[OD_L_HARM:OD_L_HARM + nh] = d.harmonics
-    w = np.exp(2j * np.pi * d.harmonics * dx)
-    od[OD_L_W:OD_L_W + 2 * nh:2], od[OD_L_W + 1:OD_L_W + 2 * nh:2] = w.real, w.imag
+    m, logm = table_points(d.harmonics)
+    od[OD_L_M], od[OD_L_LOGM] = m, logm
+    od[OD_L_JOB_K] = max(1, math.ceil(lk.job_items(m, nh) / (JOB_FRACTION * d.period_s / cfg.period_s)))
+    od[OD_L_T0_S], od[OD_L_T1_S] = periodic_part_s(cfg.reference)
+    tw = np.exp(-2j * np.pi * np.arange(m // 2) / m)
+    od[OD_L_TW:OD_L_TW + m:2], od[OD_L_TW + 1:OD_L_TW + m:2] = tw.real, tw.imag
+    od[OD_L_REV:OD_L_REV + m] = [int(format(i, f"0{logm}b")[::-1], 2) for i in range(m)]
     od[OD_L_Q:OD_L_Q + nh] = d.q_m
     od[OD_L_H:OD_L_H + 2 * nh:2], od[OD_L_H + 1:OD_L_H + 2 * nh:2] = d.h_m.real, d.h_m.imag
     rp = ref.params(cfg.reference, cfg.period_s)
