@@ -194,3 +194,77 @@ def test_a_reference_change_then_many_periods_does_not_upset_the_loop():
     for k in range(2000):               # 10 periods of the kernel alone, inactive
         assert learning.learning_step(run.lp, run.od, run.cs, 1.0, 0, False, 0) == 0.0
     assert run.cs[cl.CS_L_PERIODS] == 0
+
+
+def _raster(**over):
+    return C.replace(SIM, **{"reference.kind": "raster", "reference.freqs_hz": [50.0], "reference.amplitude_nm": 2000.0,
+                             "reference.offset_nm": 20000.0, **over})
+
+
+def test_a_raster_learns_its_line_pairs():
+    """A continuous triangle raster (50 lines/s): the period is a line pair; after learning, its synchronous error
+    is at most a fifth of the same raster's without."""
+    c = _raster()
+    period = LD.design(_on(c)).period_s
+    assert period == pytest.approx(2.0 / 50.0)
+    off, on = simulate(c, 4.0), simulate(_on(c), 4.0)
+    assert not on.tripped and not np.any(on.flags[on.window(1.0)] & cl.FLAG_SLEW)   # (the start slews to 20 µm)
+    assert _sync_rms(on, 1.0 / period, 3.0, 4.0) <= 0.2 * _sync_rms(off, 1.0 / period, 3.0, 4.0)
+
+
+def test_a_raster_of_n_lines_learns_over_its_lines_only():
+    """Nothing is played or learned in the run-in, nor after the last line (the run-out and the hold)."""
+    c = _on(_raster(**{"reference.raster_lines": 40}))
+    t0, t1 = LD.periodic_part_s(c.reference)
+    assert t0 > 0.0 and t1 == pytest.approx(t0 + 39 / 50.0 + 0.8 / 50.0)
+    run = SimulatedRun(c, int(1.2 / c.period_s))
+    first = learning.learning_step(run.lp, run.od, run.cs, 5.0, 0, False, 0)      # the run-in: nothing
+    assert first == 0.0 and run.cs[cl.CS_L_VALID] == 0.0
+    run = SimulatedRun(c, int(1.2 / c.period_s))
+    run()
+    assert run.cs[cl.CS_L_PERIODS] >= 5                  # it learned over the lines
+    assert run.cs[cl.CS_L_CORR_V] == 0.0                 # ... and plays nothing in the hold
+
+
+def test_a_sampled_periodic_trajectory_learns(tmp_path):
+    """A trajectory of samples (kind file: what ``trajectory`` uploads), one period of a waveform with harmonics,
+    repeated: its period is its length over its rate, and it learns."""
+    n = 400                                               # 20 ms at 20 kHz: 50 Hz
+    x = np.arange(n) / n
+    y = 0.5 * np.sin(2 * np.pi * x) + 0.2 * np.sin(6 * np.pi * x + 0.3)
+    path = tmp_path / "wave.txt"
+    np.savetxt(path, y)
+    c = C.replace(SIM, **{"reference.kind": "file", "reference.file": str(path), "reference.file_rate_hz": 20000.0,
+                          "reference.amplitude_nm": 4000.0, "reference.offset_nm": 20000.0})
+    assert LD.design(_on(c)).period_s == pytest.approx(0.02)
+    off, on = simulate(c, 3.0), simulate(_on(c), 3.0)
+    assert not on.tripped
+    assert _sync_rms(on, 50.0, 2.0, 3.0) <= 0.2 * _sync_rms(off, 50.0, 2.0, 3.0)
+
+
+def test_the_update_is_the_exact_iteration_on_a_period_of_whole_samples():
+    """The job's FFT update equals ``C ← Q C + H E`` with E the period's DFT lines (on the table's points)."""
+    c = _on(E.sine_config(SIM, [100.0]))
+    run = SimulatedRun(c, 10)
+    od, cs = run.od, run.cs
+    nh, m = int(od[cl.OD_L_NH]), int(od[cl.OD_L_M])
+    per = int(round(1.0 / od[cl.OD_L_DX]))
+    rng = np.random.default_rng(3)
+    e = rng.standard_normal(per)
+    for k in range(per):
+        learning.learning_step(run.lp, od, cs, e[k], 0, False, 0)
+    bins = cs[cl.CS_L_BIN:cl.CS_L_BIN + m + 1].copy()
+    bins[0] += bins[m]
+    harm = od[cl.OD_L_HARM:cl.OD_L_HARM + nh].astype(int)
+    E_m = 2.0 / per * np.fft.fft(bins[:m])[harm]
+    for k in range(per + 1):                              # the job runs over the next period, then swaps
+        learning.learning_step(run.lp, od, cs, 0.0, 0, False, 0)
+    H = od[cl.OD_L_H:cl.OD_L_H + 2 * nh:2] + 1j * od[cl.OD_L_H + 1:cl.OD_L_H + 2 * nh:2]
+    want = H * E_m
+    tab = cs[cl.CS_L_TAB:cl.CS_L_TAB + 2 * nh:2] + 1j * cs[cl.CS_L_TAB + 1:cl.CS_L_TAB + 2 * nh:2]
+    assert cs[cl.CS_L_PERIODS] == 1
+    assert np.allclose(tab, want, rtol=1e-9, atol=1e-12)
+    # the played table is its synthesis, c(i/M) = Re Σ C_m e^{j2π m i/M}
+    play = cs[cl.CS_L_PLAY + cl.MAX_TABLE + 1:cl.CS_L_PLAY + cl.MAX_TABLE + 1 + m]
+    i = np.arange(m)
+    assert np.allclose(play, np.real(np.exp(2j * np.pi * np.outer(i, harm) / m) @ tab), atol=1e-12)
