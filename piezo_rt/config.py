@@ -20,6 +20,7 @@ the sections' dataclasses (the schema) are :mod:`piezo_rt.config_sections`, re-e
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import typing
@@ -148,7 +149,7 @@ def _load_section(cls, data, path):
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path or 'config'}: {_short(data)} is not allowed: must be a mapping of keys")
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(map(str, data)) - set(fields))
     if unknown:
@@ -300,10 +301,15 @@ def _check_preallocation(cfg):
                           f"daq.sample_rate_hz {cfg.daq.sample_rate_hz:g}), more than the {limit / 2**20:.0f} MiB "
                           "allowed (2 GiB, at most half of this machine's memory)")
 
+@functools.lru_cache(maxsize=None)
+def _hints(cls):
+    """The resolved type hints of a section class (resolved once: the daemon validates a config twice at start)."""
+    return typing.get_type_hints(cls)
+
 def _check_required(cls, data, path):
     """Keys marked ``required`` must be stated: a missing one is an error, never a default."""
     data = data if isinstance(data, dict) else {}
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     for f in dataclasses.fields(cls):
         key = f"{path}.{f.name}" if path else f.name
         if f.metadata.get("required") and f.name not in data:
@@ -329,7 +335,7 @@ def from_dict(data):
 def section_from_dict(name, data):
     """Validate one section of a config alone (``section_from_dict("daq", {...})``): its keys and values,
     with defaults for the keys it does not give, and none of the rules across sections."""
-    hints = typing.get_type_hints(Config)
+    hints = _hints(Config)
     if name not in hints or not dataclasses.is_dataclass(hints[name]):
         raise ConfigError(f"{name}: unknown section; sections: {', '.join(hints)}")
     sec = _load_section(hints[name], data, name)

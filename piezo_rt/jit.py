@@ -17,6 +17,7 @@ this package's sources: ``$NUMBA_CACHE_DIR/piezo_rt-<hash>`` (default base
 ``$XDG_CACHE_HOME/piezo_rt/numba``, i.e. ``~/.cache/piezo_rt/numba``).
 """
 
+import functools
 import hashlib
 import os
 from pathlib import Path
@@ -25,6 +26,7 @@ import numba
 from numba import njit
 
 
+@functools.lru_cache(maxsize=None)
 def _source_hash():
     h = hashlib.sha256()
     here = Path(__file__).resolve().parent

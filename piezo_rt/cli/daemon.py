@@ -71,15 +71,25 @@ def _print_summary(s, as_json, title="summary"):
 
 def cmd_run(args):
     import errno
-    from ..daemon import process
-    cfg = load_config(args.config)
+    import gc
+    # the start builds about a million objects (numba's registries above all) and frees few: the collector's
+    # passes over them cost 5-10 % of its CPU time (measured under load). run_foreground enables it again once the loop runs (after
+    # the loop thread's gc.freeze); here it is enabled again if the start fails.
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
     try:
-        summary, code = process.run_foreground(cfg, args.config, args.duration)
-    except OSError as exc:
-        if exc.errno == errno.EADDRINUSE:
-            raise UsageError(f"the control socket {paths.socket_path(cfg.daemon)} is in use by another daemon "
-                             "(daemon.socket_path)") from None
-        raise
+        from ..daemon import process
+        cfg = load_config(args.config)
+        try:
+            summary, code = process.run_foreground(cfg, args.config, args.duration)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise UsageError(f"the control socket {paths.socket_path(cfg.daemon)} is in use by another daemon "
+                                 "(daemon.socket_path)") from None
+            raise
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     try:
         _print_summary(summary, args.json)
     except OSError:             # the terminal went away (SIGHUP): the run still ended at 0 V; the code says how
@@ -144,8 +154,11 @@ def _exited(proc, rc, log_fd, ident, ready):
     return rc or EXIT_DAQ
 
 
-#: how often ``start`` asks a starting daemon for its status (one request at a time)
+#: how often ``start`` asks a running daemon for its status while it settles (one request at a time)
 POLL_S = 0.2
+#: how often ``start`` looks for a daemon that is not ready yet: a missing socket costs a failed connect, so the
+#: wait for READY wastes at most this (a 0.2 s poll wasted 0.1 s of a 1.5 s start on average)
+STARTING_POLL_S = 0.02
 
 
 def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
@@ -165,7 +178,7 @@ def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
         try:
             s = client.status()
         except (DaemonNotRunning, NoReply, OSError):
-            time.sleep(POLL_S)
+            time.sleep(STARTING_POLL_S)
             continue
         except RequestError as exc:     # a busy daemon on a loaded machine: ask again, one request at a time
             if "too many clients" not in str(exc):
@@ -184,7 +197,10 @@ def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
                 print(f"piezo-rt started: pid {s.pid}, {s.backend} backend, socket "
                       f"{client.socket_path}, telemetry {s.telemetry}, log {log_path}")
             return EXIT_OK
-        time.sleep(POLL_S)
+        if s.state == "running":        # settling: until its settle time is up, at most POLL_S at a time
+            time.sleep(min(POLL_S, max(STARTING_POLL_S, settle_s - (s.uptime_s or 0.0))))
+        else:
+            time.sleep(STARTING_POLL_S)
     proc.terminate()
     print(f"piezo-rt: error: the daemon was not ready within {args.timeout:g} s (log {log_path})", file=sys.stderr)
     return EXIT_DAQ

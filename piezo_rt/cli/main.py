@@ -11,8 +11,20 @@ import sys
 
 from ..errors import EXIT_CODES, PiezoRtError
 from . import daemon as daemon_commands
-from .tools import (cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_identify, cmd_report, cmd_tune,
-                    cmd_verify)
+
+
+def _tool(name):
+    """The tool command ``name`` of :mod:`piezo_rt.cli.tools`, imported when it runs (the daemon never needs it)."""
+    def run(args):
+        from . import tools
+        return getattr(tools, name)(args)
+    run.__name__ = name
+    return run
+
+
+cmd_bench, cmd_check, cmd_configs, cmd_design, cmd_experiment, cmd_identify, cmd_report, cmd_tune, cmd_verify = (
+    _tool(n) for n in ("cmd_bench", "cmd_check", "cmd_configs", "cmd_design", "cmd_experiment", "cmd_identify",
+                       "cmd_report", "cmd_tune", "cmd_verify"))
 
 EPILOG = EXIT_CODES + """
 presets, installed with piezo_rt (`piezo-rt configs` lists them, `piezo-rt configs NAME --out PATH` copies one):

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import gc
 import logging
 import math
 import os
@@ -91,6 +92,43 @@ STOP_SIGNALS = tuple(getattr(signal, n) for n in (
 from .report import Report
 
 
+def _since_exec_s():
+    """Seconds since this process was started (Linux ``/proc/self/stat``, 10 ms ticks), or None."""
+    try:
+        with open("/proc/self/stat", "rb") as f:
+            start_ticks = int(f.read().rsplit(b")", 1)[1].split()[19])        # field 22, starttime
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+class StartupClock:
+    """Where a daemon's start went, phase by phase: wall time since the process started and process CPU time.
+
+    ``status`` reports it as ``startup`` (``piezo-rt bench``'s startup entry shows it): ``import`` (the
+    interpreter, this module and what it imports), ``config`` (load and validation), ``design`` (observer,
+    design vector, loop and reference parameters), ``buffers`` (ring, trajectory banks, device lock, latch,
+    the daemon's record), ``kernel_load`` (the hard loop from the numba cache, by the warm-up run),
+    ``backend`` (device, telemetry file, control socket) and ``ready`` (threads, real-time setup with
+    mlockall, the loop's first sample).
+    """
+
+    def __init__(self, marks=()):
+        self.marks = [("exec", 0.0, 0.0), *marks]
+
+    def mark(self, phase):
+        self.marks.append((phase, _since_exec_s(), time.process_time()))
+
+    def report(self):
+        out = {"wall_s": {}, "cpu_s": {}}
+        for (_, w0, c0), (name, w1, c1) in zip(self.marks, self.marks[1:]):
+            out["wall_s"][name] = round(w1 - w0, 4) if w0 is not None and w1 is not None else None
+            out["cpu_s"][name] = round(c1 - c0, 4)
+        _, w, c = self.marks[-1]
+        out["total_wall_s"], out["total_cpu_s"] = (round(w, 4) if w is not None else None), round(c, 4)
+        return out
+
+
 class Daemon(Report):
     """One stage under control: backend, hard loop, telemetry, control socket.
 
@@ -126,6 +164,7 @@ class Daemon(Report):
         self._ref_gen = 0               # the reference's generation (rp RP_GENERATION): a new one restarts it
         self._left_for_file = {}        # the amplitude and offset a trajectory replaced: leaving it restores them
         self._scan_k = 0                # the sample the raster playing started at (status: its lines' figures)
+        self.startup = StartupClock([("import", *_IMPORTED)])   # run_foreground marks "config" when it begins
 
     # ---------------------------------------------------------------- setup
     def prepare(self):
@@ -146,6 +185,7 @@ class Daemon(Report):
         else:
             ref.check_reach(cfg)                         # a ConfigError before any hardware is touched
         self.rp = ref.params(cfg.reference, cfg.period_s, samples_start=0, samples_n=n, generation=0, motion=cfg.motion)
+        self.startup.mark("design")
         self.rs = ref.make_state(self.rp)
         self.cs = ctl.new_state()
         self.ss = safety.new_state(self.lp)
@@ -164,7 +204,9 @@ class Daemon(Report):
         self.lock.acquire()
         lt.refuse_if_latched(self.lock.device, self.config_path)   # under the lock: a tripping daemon latched first
         self._record_start()
+        self.startup.mark("buffers")
         self._warm_up()
+        self.startup.mark("kernel_load")
         self.backend = L.make_backend(cfg)
         self.kind, self.bi, self.bf = self.backend.open()
         if cfg.daemon.telemetry:
@@ -185,6 +227,7 @@ class Daemon(Report):
                                     allowed_gids=self.allowed_gids, group=self.socket_group,
                                     max_clients=d.max_clients, max_streams=d.max_streams, idle_timeout_s=d.client_idle_timeout_s,
                                     request_timeout_s=d.request_timeout_s, max_requests_per_s=d.max_requests_per_s)
+        self.startup.mark("backend")
 
     def _load_start_file(self, cfg):
         """The config's ``reference.file`` into bank 0, checked as a trajectory set at run time; its length."""
@@ -242,11 +285,20 @@ class Daemon(Report):
         self.thread.start()
         while self.ctl[rl.C_STATE] == rl.STATE_INIT and self.thread.is_alive():
             time.sleep(0.001)
+        self.startup.mark("ready")
         self.watchdog = sdnotify.Watchdog(lambda: int(self.ctl[rl.C_HEARTBEAT]))
         sdnotify.ready(f"tracking on {self.cfg.daq.backend} backend")
         self.watchdog.start()
-        log.info("ready: %s backend, %g Hz, socket %s, telemetry %s", self.cfg.daq.backend,
-                 self.cfg.daq.sample_rate_hz, paths.socket_path(self.cfg.daemon), self.telemetry_path)
+        up = self.startup.report()
+        log.info("ready: %s backend, %g Hz, socket %s, telemetry %s (%s s after the process started, %.2f s CPU)",
+                 self.cfg.daq.backend, self.cfg.daq.sample_rate_hz, paths.socket_path(self.cfg.daemon),
+                 self.telemetry_path, up["total_wall_s"], up["total_cpu_s"])
+
+    def status(self):
+        """:meth:`Report.status` with where the start went (``startup``: :class:`StartupClock`)."""
+        st = super().status()
+        st["startup"] = self.startup.report()
+        return st
 
     def _loop_thread(self):
         d = self.cfg.daemon
@@ -768,6 +820,7 @@ def run_foreground(cfg, config_path=None, duration_s=None):
         change the code; the summary's ``stop_errors`` names it.
     """
     d = Daemon(cfg, config_path)
+    d.startup.mark("config")
 
     def on_signal(signum, frame):
         log.info("%s: ramping to 0 V", signal.Signals(signum).name)
@@ -786,6 +839,7 @@ def run_foreground(cfg, config_path=None, duration_s=None):
 
     try:
         d.start(duration_s)
+        gc.enable()                    # off while ``piezo-rt run`` started (cli.daemon.cmd_run); frozen since READY
         n = 0
         while not d.wait(0.2):
             n += 1
@@ -800,3 +854,7 @@ def run_foreground(cfg, config_path=None, duration_s=None):
         for s, h in old.items():
             signal.signal(s, h)
     return summary, d.exit_code()
+
+
+#: when this module finished importing (the daemon's ``import`` phase): since the process started, CPU time
+_IMPORTED = (_since_exec_s(), time.process_time())

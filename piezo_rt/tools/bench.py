@@ -375,24 +375,59 @@ def _cli(*args, env=None, timeout=120):
                           env=env, timeout=timeout)
 
 
+#: the warm start's bar, issue 15 item 8 (on an idle 2-core machine): reported beside the figure, not judged
+STARTUP_LIMIT_S = 1.5
+
+
 def bench_startup(cfg):
     """``piezo-rt start`` until ready (``daemon.start_settle_s`` 0), with an empty numba cache (cold) and again
-    (warm)."""
+    (warm: the numba cache and the bytecode cache warm, as after an install).
+
+    Beside the wall times: the CPU time of the ``start`` command (its own, from ``getrusage``) and of the
+    daemon until READY (its ``status``' ``startup``, :class:`piezo_rt.daemon.process.StartupClock`), and the
+    daemon's phases in the median warm start. On a loaded machine the wall time waits for the cores; the CPU
+    time (``cpu_s``: both processes) is what a start costs on an idle one.
+    """
+    import resource
+
+    def children_cpu_s():
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+
     with tempfile.TemporaryDirectory() as tmp:
         path = _daemon_cfg(cfg, tmp, **{"daq.clock": "virtual", "daemon.start_settle_s": 0.0})   # to READY
         env = dict(os.environ, NUMBA_CACHE_DIR=str(Path(tmp) / "numba"))
-        times = []
+        env.pop("PYTHONDONTWRITEBYTECODE", None)     # an install writes the bytecode cache: a warm start reads it
+        runs = []
         for _ in range(5):                      # one cold start, then four warm ones (median)
-            t = time.perf_counter()
-            r = _cli("start", str(path), "--duration", "600", "--timeout", "900", env=env)   # a cold compile
-            times.append(time.perf_counter() - t)                                             # on a busy PC
-            _cli("stop", "--socket", str(Path(tmp) / "control.sock"), env=env)
+            c0, t = children_cpu_s(), time.perf_counter()
+            r = _cli("start", str(path), "--duration", "600", "--timeout", "900", "--json", env=env)   # a cold
+            wall, cli_cpu = time.perf_counter() - t, children_cpu_s() - c0                          # compile
+            _cli("stop", "--socket", str(Path(tmp) / "control.sock"), env=env)                        # on a busy PC
             if r.returncode != 0:          # reported, not raised: the other entries still run
                 last = (r.stderr.strip().splitlines() or ["(no output)"])[-1]
                 return _entry("startup", None, "s", "cold numba cache", error=f"start exited {r.returncode}: {last}")
-    cold, warm = times[0], statistics.median(times[1:])
-    return _entry("startup", round(warm, 3), "s", "cold numba cache", round(cold, 3), round(cold / warm, 2),
-                  cold_s=round(cold, 3), warm_s=round(warm, 3), limit=3.0)
+            try:
+                startup = json.loads(r.stdout).get("startup") or {}
+            except ValueError:
+                startup = {}
+            runs.append({"wall_s": wall, "cli_cpu_s": cli_cpu, "startup": startup})
+    cold, warm_runs = runs[0], sorted(runs[1:], key=lambda x: x["wall_s"])
+    warm = statistics.median(x["wall_s"] for x in warm_runs)
+    mid = warm_runs[len(warm_runs) // 2]                  # the phases of a median warm start
+    daemon_cpu = [x["startup"].get("total_cpu_s") for x in warm_runs]
+    daemon_cpu_s = statistics.median(daemon_cpu) if None not in daemon_cpu else None
+    cli_cpu_s = statistics.median(x["cli_cpu_s"] for x in warm_runs)
+    st = mid["startup"]
+    outside = (round(mid["wall_s"] - st["total_wall_s"], 3) if st.get("total_wall_s") is not None else None)
+    return _entry("startup", round(warm, 3), "s", "cold numba cache", round(cold["wall_s"], 3),
+                  round(cold["wall_s"] / warm, 2), cold_s=round(cold["wall_s"], 3), warm_s=round(warm, 3),
+                  limit=STARTUP_LIMIT_S, cli_cpu_s=round(cli_cpu_s, 3),
+                  daemon_cpu_s=daemon_cpu_s, cpu_s=(round(cli_cpu_s + daemon_cpu_s, 3) if daemon_cpu_s else None),
+                  daemon_phases_wall_s=st.get("wall_s"), daemon_phases_cpu_s=st.get("cpu_s"),
+                  outside_daemon_s=outside, load_avg=round(os.getloadavg()[0], 2),
+                  note="warm: median of 4; cpu_s: the start command's CPU time plus the daemon's until READY; "
+                       "outside_daemon_s: the start command before it spawned the daemon and after READY")
 
 
 def bench_client_import(repeats):
@@ -671,7 +706,10 @@ def markdown(res):
     for r in res["results"]:
         extra = ""
         if r["name"] == "startup":
-            extra = f" (cold {r['cold_s']} s)"
+            extra = f" (cold {r['cold_s']} s"
+            if r.get("cpu_s") is not None:
+                extra += f"; CPU {r['cpu_s']} s: start {r['cli_cpu_s']} s, daemon {r['daemon_cpu_s']} s"
+            extra += f"; bar {r['limit']} s idle)" if r.get("limit") else ")"
         if r["name"] == "memory":
             extra = f" (growth {r['rss_growth_kib']} KiB over {r['soak_s']} s"
             if "telemetry_max_dir_bytes" in r:
