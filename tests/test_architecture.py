@@ -2,7 +2,7 @@
 
 Layers, lowest first (a module may import from its own sub-package or a lower layer):
 errors → jit/yamlio → config/metrics/paths/hysteresis → control, plant (siblings: neither imports the other) → runtime, fakedaq →
-daemon → tools → cli.
+daemon → tools, bluesky (the optional Bluesky devices) → cli.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from piezo_rt import errors
 
 ROOT = Path(piezo_rt.__file__).resolve().parent
 LAYER = {"errors": -2, "jit": -1, "yamlio": -1, "config_sections": -1, "config": 0, "metrics": 0, "paths": 0, "hysteresis": 0, "lti": 0, "control": 1, "plant": 1, "runtime": 2, "fakedaq": 2,
-         "daemon": 3, "tools": 4, "cli": 5}
+         "daemon": 3, "tools": 4, "bluesky": 4, "cli": 5}
 
 
 def _modules():

@@ -350,7 +350,7 @@ def test_help_documents_every_method_with_units():
     units = {"status": None, "set": "Hz", "record": "(s)", "recording": "(s)", "stream": "(s", "capture": "(s",
              "load_trajectory": "(Hz)", "stop": "0 V", "telemetry_info": "(Hz)", "close": None,
              "move": "(nm)", "move_by": "(nm)", "wait_on_target": "(s)", "stop_motion": "(nm)", "scan": "(Hz)",
-             "learning_table": "(V)", "save_learning_table": None, "load_learning_table": None}
+             "motion": "(nm)", "learning_table": "(V)", "save_learning_table": None, "load_learning_table": None}
     public = {n for n, m in inspect.getmembers(Client, inspect.isfunction) if not n.startswith("_")}
     assert public == set(units)
     for name, unit in units.items():

@@ -91,6 +91,7 @@ class Status:
     whether a transition runs; ``trajectory``: the sampled trajectory playing (or None). Motion
     (docs/motion.md): ``setpoint_nm`` (a move's target, else y_r), ``readback_nm``, ``moving``, ``on_target``
     (|e| <= motion.on_target_nm for motion.settle_s while the reference holds; ``on_target_s`` so far),
+    ``stroke_nm`` ([lo, hi]: the positions a target may take, the safety sensor range through the calibration),
     ``raster`` (a scan's error in its lines' usable part: max, rms, % of the span). ``streams``:
     telemetry subscribers now; ``stream_queues``: each one's ``queued_bytes``, ``budget_bytes`` and
     ``dropped``. Keys a newer daemon sends that this class does not know are in ``extra``.
@@ -154,6 +155,7 @@ class Status:
     on_target: Optional[bool] = None
     moving: Optional[bool] = None
     on_target_s: Optional[float] = None
+    stroke_nm: Optional[list] = None
     raster: Optional[dict] = None
     extra: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -666,11 +668,12 @@ class Client:
         return self.move(delta_nm, wait=wait, timeout_s=timeout_s, relative=True)
 
     def wait_on_target(self, target_nm: float, timeout_s: float, t0: Optional[float] = None,
-                       poll_s: float = 0.005, reply: Optional[dict] = None) -> dict:
-        """Wait until the daemon reports on target at ``target_nm`` (nm); GoalNotMet after ``timeout_s`` (s)."""
+                       poll_s: float = 0.005, reply: Optional[dict] = None, cancelled=None) -> dict:
+        """Wait until the daemon reports on target at ``target_nm`` (nm); GoalNotMet after ``timeout_s`` (s).
+        ``cancelled``: a callable; once it returns true the wait ends, the reply's ``cancelled`` True."""
         t0 = time.monotonic() if t0 is None else t0
-        while True:
-            s = self._call({"cmd": "status"})
+        while not (cancelled is not None and cancelled()):
+            s = self.motion()
             if s.get("on_target") and s.get("setpoint_nm") == target_nm:
                 return {**(reply or {}), "on_target": True, "readback_nm": s["readback_nm"],
                         "error_nm": s["readback_nm"] - target_nm, "waited_s": time.monotonic() - t0}
@@ -681,6 +684,13 @@ class Client:
                 raise GoalNotMet(f"move to {target_nm:g} nm: not on target after {timeout_s:g} s: readback {y:g} nm, "
                                  f"residual error {y - target_nm:+g} nm (motion.on_target_nm for motion.settle_s)")
             time.sleep(poll_s)
+        return {**(reply or {}), "on_target": False, "cancelled": True, "waited_s": time.monotonic() - t0}
+
+    def motion(self) -> dict:
+        """The motion fields of :meth:`status` (``setpoint_nm``, ``readback_nm`` (nm), ``on_target``, ``moving``,
+        ``on_target_s``, ``stroke_nm``) with ``state`` and ``trip``, none of the figures over the ring: cheap to
+        poll (a move's wait polls it)."""
+        return self._call({"cmd": "status", "only": "motion"})
 
     def stop_motion(self) -> dict:
         """Hold where the reference can stop (braking at ``motion.max_accel_nm_s2``); the reply's ``target_nm`` (nm)."""

@@ -384,7 +384,7 @@ class Daemon(Report):
     def handle(self, req):
         cmd = req["cmd"]
         if cmd == "status":
-            return self.status()
+            return self.motion_status() if req.get("only") == "motion" else self.status()
         if cmd == "set":
             return self.set_values(req.get("values"), trajectory=req.get("trajectory"))
         if cmd == "trajectory":
@@ -429,11 +429,19 @@ class Daemon(Report):
             return float(self.rp[ref.RP_OFFSET_NM])
         return float(self.st[rl.T_YR_NM])
 
-    def _motion_status(self):
-        return {"setpoint_nm": self._setpoint_nm(), "readback_nm": float(self.st[rl.T_Y_NM]),
-                "on_target": self._on_target(), "moving": not ref.holds(self.rp, self.rs),
-                "on_target_s": float(self.rs[ref.RS_ONT_S]),
-                "raster": self._raster_status() if self.cfg.reference.kind == "raster" else None}
+    def _motion_status(self, raster=True):
+        out = {"setpoint_nm": self._setpoint_nm(), "readback_nm": float(self.st[rl.T_Y_NM]),
+               "on_target": self._on_target(), "moving": not ref.holds(self.rp, self.rs),
+               "on_target_s": float(self.rs[ref.RS_ONT_S]), "stroke_nm": list(ref.stroke_nm(self.cfg))}
+        if raster:
+            out["raster"] = self._raster_status() if self.cfg.reference.kind == "raster" else None
+        return out
+
+    def motion_status(self):
+        """``status`` with ``only: motion``: the state, the trip and the motion fields, none of the figures over
+        the ring (cheap to poll: what a move's wait asks)."""
+        return {"state": rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]), "?"), "trip": self.trip_reason(),
+                **self._motion_status(raster=False)}
 
     def _raster_status(self):
         """The scan's error in its lines' usable part (FLAG_LINE) since it started, from the ring."""
