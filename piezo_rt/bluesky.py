@@ -207,6 +207,41 @@ class PiezoStage(Device, PositionerBase):
             self._finish(st, None if success else GoalNotMet(f"{self.name}: stopped"))
 
 
+class _Lines:
+    """Numbers a raster's lines in its telemetry, sample by sample (the state carries over between blocks).
+
+    A line is a run of samples with the flag ``line`` (its usable part, at constant speed: y_r monotone). A
+    flagged sample after an unflagged one starts a line; so does, inside a run, a step of y_r against the
+    line's direction: the loop missed the clock edges of a whole turnaround (a stall of the machine), and the
+    reference, which keeps the sample clock's time, went on into the next line.
+    """
+
+    def __init__(self):
+        self.count, self.in_line, self._prev, self._dir = 0, False, 0.0, 0.0
+
+    def number(self, flags, yr_nm) -> np.ndarray:
+        """The line index (from 0) of each sample, -1 outside the lines' usable parts."""
+        flag = ((flags.astype(np.int64) & FLAG_LINE) != 0).tolist()
+        out = np.full(len(flag), -1, np.int64)
+        count, in_line, prev, sgn = self.count, self.in_line, self._prev, self._dir
+        for i, (f, y) in enumerate(zip(flag, yr_nm.tolist())):
+            if not f:
+                in_line = False
+                continue
+            if not in_line:
+                count, in_line, sgn = count + 1, True, 0.0
+            else:
+                step = y - prev
+                if sgn == 0.0:
+                    sgn = 1.0 if step > 0 else -1.0 if step < 0 else 0.0
+                elif step * sgn < 0:                         # against the line: the next line, its turnaround missed
+                    count, sgn = count + 1, 0.0
+            prev = y
+            out[i] = count - 1
+        self.count, self.in_line, self._prev, self._dir = count, in_line, prev, sgn
+        return out
+
+
 class PiezoRaster(Device):
     """A raster scan (``Client.scan``) as a Bluesky flyer: its decimated telemetry as events of one stream.
 
@@ -218,9 +253,8 @@ class PiezoRaster(Device):
         The raster, as :meth:`piezo_rt.Client.scan` takes them (nm, Hz, lines >= 1, ``triangle``/``sawtooth``,
         nm, fraction of a line at constant speed); unnamed ones keep the daemon's values.
     decimate : int
-        Every ``decimate``-th loop sample becomes an event (default 10: 2 kHz at 20 kHz). Lines are told apart
-        by the telemetry flag ``line``: ``decimate`` must stay below both a line's usable part and its turnaround
-        in samples, or :meth:`complete` fails naming the lines it saw.
+        Every ``decimate``-th loop sample (``k % decimate == 0``) becomes an event (default 10: 2 kHz at
+        20 kHz). The lines are numbered from every sample (the telemetry flag ``line``), whatever ``decimate``.
     timeout : float
         Bound on the scan beyond its ``duration_s`` (s) before :meth:`complete` fails, default 30 s.
 
@@ -228,8 +262,8 @@ class PiezoRaster(Device):
     ``start_sample`` on are kept); :meth:`complete` finishes once the last line's usable part has ended;
     :meth:`collect` yields one event per kept sample: ``<name>_t_s`` (s, sample clock), ``<name>_readback``
     (y), ``<name>_setpoint`` (y_r), ``<name>_error`` (e = y - y_r) in nm, ``<name>_line`` (the line's index
-    from 0 in the usable part, -1 in the turnarounds) and ``<name>_k`` (the loop's sample). An event's time is the wall clock
-    of its sample, from the sample clock anchored at the subscription.
+    from 0 in the usable part, -1 in the turnarounds: :class:`_Lines`) and ``<name>_k`` (the loop's sample).
+    An event's time is the wall clock of its sample, from the sample clock anchored at the subscription.
     """
 
     def __init__(self, stage: PiezoStage, *, amplitude_nm=None, line_rate_hz=None, lines: int = 1, shape=None,
@@ -262,7 +296,7 @@ class PiezoRaster(Device):
 
     def kickoff(self) -> DeviceStatus:
         """Subscribe to the telemetry, then start the raster; the status is done once it runs."""
-        stream = self._client.stream(["t_s", "y_nm", "yr_nm", "e_nm", "flags"], decimate=self.decimate)
+        stream = self._client.stream(["t_s", "y_nm", "yr_nm", "e_nm", "flags"])     # every sample: the lines
         anchor = (time.time(), stream.now_k)
         try:
             reply = self._client.scan(**self.scan_args)
@@ -285,7 +319,7 @@ class PiezoRaster(Device):
         duration_s = float(reply.get("duration_s") or 0.0)
         k_end = k0 + duration_s * rate                      # the raster's samples (its transition lengthens it)
         deadline = time.monotonic() + duration_s + self.timeout
-        in_line, count = False, 0
+        lines, in_line, count, end_k = _Lines(), False, 0, None
         try:
             with stream:
                 while not done.done:
@@ -300,23 +334,25 @@ class PiezoRaster(Device):
                     block = block[block["k"] >= k0]
                     if not len(block):
                         continue
-                    flag = (block["flags"].astype(np.int64) & FLAG_LINE) != 0
-                    starts = flag & ~np.concatenate(([in_line], flag[:-1]))
-                    line = np.where(flag, count + np.cumsum(starts) - 1, -1)
-                    count += int(starts.sum())
-                    in_line = bool(flag[-1])
+                    line = lines.number(block["flags"], block["yr_nm"])
+                    count, in_line = lines.count, lines.in_line
+                    keep = block["k"] % self.decimate == 0
                     with self._lock:
-                        self._rows.append((block, line, t_wall0 + (block["k"] - k_ref) / rate))
+                        self._rows.append((block[keep], line[keep], t_wall0 + (block["k"][keep] - k_ref) / rate))
                         self.lines_seen = count
                     if count > self.lines:
                         raise ClientError(f"{self.name}: {count} lines seen, {self.lines} asked for: the raster "
                                           "was restarted or changed meanwhile")
                     if count == self.lines and not in_line:
                         _settle(done)
-                    elif block["k"][-1] > k_end and _daemon_state(self._client).get("moving") is False:
+                        continue
+                    if end_k is None and block["k"][-1] > k_end and \
+                            _daemon_state(self._client).get("moving") is False:
+                        end_k = int(self._client.telemetry_info()["sample"])     # the raster ended before it
+                    if end_k is not None and block["k"][-1] >= end_k:
                         raise ClientError(f"{self.name}: the raster ended with {count} of {self.lines} lines seen: "
-                                          f"decimate {self.decimate} is too coarse for its lines, it was stopped, "
-                                          f"or the stream lost samples ({stream.lost_samples} so far)")
+                                          f"it was stopped, or the stream lost samples ({stream.lost_samples} so "
+                                          "far: the subscriber fell behind)")
         except Exception as exc:
             _settle(done, exc)
 
