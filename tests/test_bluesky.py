@@ -31,7 +31,7 @@ def _run(plan):
 
 
 def test_a_step_scan_reads_each_point_on_target(make_cfg, daemons):
-    path = make_cfg("bs")
+    path = make_cfg("bs", **{"motion.max_speed_nm_s": 10000.0})     # the move stop() stops takes seconds
     daemons.start(path)
     tol = C.load(path).motion.on_target_nm
     stage = PiezoStage(name="stage", config=path)
