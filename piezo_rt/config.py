@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import typing
 from importlib import resources
 from pathlib import Path
@@ -31,7 +32,7 @@ from .config_sections import (  # noqa: F401 (re-exported: the sections are the 
     FeedforwardConfig, FiltersConfig, HYSTERESIS_MODELS, HysteresisConfig, IdentifiedConfig, IdentifyConfig,
     LAW_NAMES, LearningConfig, MAX_NOTCHES, MechanicsConfig, MotionConfig, OBSERVER_METHODS, ObserverConfig,
     PIGains, PiezoConfig, RASTER_SHAPES, REFERENCE_KINDS, ReferenceConfig, SafetyConfig, SensorCalibration, StageConfig,
-    StageSensorConfig, TunedOnConfig, VerifyConfig)
+    StageSensorConfig, TRIGGER_EVENTS, TriggerConfig, TunedOnConfig, VerifyConfig)
 from .errors import ConfigError  # noqa: F401 (re-exported: config errors are raised from here)
 from .yamlio import (MAX_CONFIG_BYTES, MAX_INT_DIGITS, flatten, overlay, parse, parse_value,  # noqa: F401
                      read_text)  # (re-exported: the config's file format)
@@ -256,7 +257,46 @@ def _cross_checks(cfg):
     for i, gid in enumerate(cfg.daemon.allowed_gids):
         if gid < 0 or not float(gid).is_integer():
             raise ConfigError(f"daemon.allowed_gids[{i}]: {gid} is not allowed: must be an integer >= 0")
+    _check_trigger(d)
     _check_preallocation(cfg)
+
+
+#: a digital output line: ``Dev1/port0/line3`` (a leading ``/`` allowed)
+TRIGGER_LINE_RE = re.compile(r"/?([^/\s]+)/port(\d+)/line(\d+)")
+
+
+def parse_trigger_line(line, key="daq.trigger.line"):
+    """``(device, port, line)`` of a DO line's name; a ConfigError naming ``key`` when it is not one."""
+    m = TRIGGER_LINE_RE.fullmatch(str(line).strip())
+    if not m:
+        raise ConfigError(f"{key}: {_short(line)} is not allowed: must be a digital output line "
+                          "<device>/port<N>/line<M> (e.g. Dev1/port0/line0; on X Series port0 is the hardware-timed "
+                          "port: a PFI terminal is not a DO line), or '' for none")
+    return m.group(1), int(m.group(2)), int(m.group(3))
+
+
+def _check_trigger(d):
+    """``daq.trigger``: known events, a line on ``daq.device``, pixels wider than a pulse (the device's DO lines
+    are checked when the backend opens)."""
+    t = d.trigger
+    for i, name in enumerate(t.events):
+        if name not in TRIGGER_EVENTS:
+            raise ConfigError(f"daq.trigger.events[{i}]: {_short(name)} is not allowed: must be one of "
+                              f"{', '.join(TRIGGER_EVENTS)}")
+    if not t.line:
+        return
+    device = parse_trigger_line(t.line)[0]
+    if not t.events:
+        raise ConfigError("daq.trigger.events: [] is not allowed: a trigger line needs at least one of "
+                          f"{', '.join(TRIGGER_EVENTS)}")
+    if d.backend == "daqmx" and device != d.device:
+        raise ConfigError(f"daq.trigger.line: {t.line!r} is not allowed: must be a line of daq.device ({d.device!r})")
+    if "pixel" in t.events and t.pixel_samples < 2:
+        raise ConfigError(f"daq.trigger.pixel_samples: {t.pixel_samples} is not allowed: must be >= 2 samples with "
+                          "daq.trigger.events: pixel")
+    if "pixel" in t.events and t.pulse_samples >= t.pixel_samples:
+        raise ConfigError(f"daq.trigger.pulse_samples: {t.pulse_samples} is not allowed: must be < "
+                          f"daq.trigger.pixel_samples ({t.pixel_samples}): each pixel's pulse needs its own edge")
 
 #: bytes of one telemetry record, at most (an upper bound: the ring's row is runtime.layout.N_FIELDS float64s)
 RECORD_BYTES_MAX = 128

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 LAW_NAMES = ("tracking_smc", "boundary_layer", "sgn", "pi", "open_loop")
 REFERENCE_KINDS = ("sine", "multisine", "step", "triangle", "file", "move", "raster")
 RASTER_SHAPES = ("triangle", "sawtooth")
+TRIGGER_EVENTS = ("line_start", "pixel", "on_target")     #: daq.trigger.events: when a trigger pulse starts
 HYSTERESIS_MODELS = ("none", "prandtl_ishlinskii", "bouc_wen")
 OBSERVER_METHODS = ("bilinear", "foh", "zoh", "euler")
 MAX_NOTCHES = 2
@@ -34,6 +35,21 @@ def _f(default, unit="", doc="", lo=None, hi=None, lo_open=False, hi_open=False,
 
 # ------------------------------------------------------------------ sections
 _HZ_OR_NULL = dict(lo=0.0, lo_open=True, hi=1e6, nullable=True)     #: a frequency, or null: the thing is absent
+@dataclass(frozen=True)
+class TriggerConfig:
+    """A digital output pulsed on the sample clock for a detector (docs/motion.md#trigger-lines)."""
+
+    line: str = _f("", doc="DO line pulsed in the hardware-timed loop, <device>/port<N>/line<M> (X Series: port0 is "
+                   "the hardware-timed port), e.g. Dev1/port0/line0; checked against the device's DO lines at start; "
+                   "'' for none")
+    events: tuple[str, ...] = _f(("line_start",), doc="events that start a pulse: line_start (a raster line's usable "
+                             "part begins), pixel (every pixel_samples inside it), on_target (the stage comes on "
+                             "target, motion.on_target_nm for motion.settle_s)")
+    pixel_samples: int = _f(0, "samples", "with events: pixel, a pulse every this many samples inside a line, the first "
+                            "at its start (0: none)", lo=0, hi=10**9)
+    pulse_samples: int = _f(1, "samples", "width of a pulse; with pixel, less than pixel_samples", lo=1, hi=10**6)
+
+
 @dataclass(frozen=True)
 class DaqConfig:
     """The NI 6346 (or the simulated backend)."""
@@ -62,6 +78,7 @@ class DaqConfig:
                         choices=("wait_for_interrupt", "poll"))
     warmup_iterations: int = _f(100, "samples", "DAQmx NumOfWarmupIters", lo=0, hi=100000)
     timeout_s: float = _f(1.0, "s", "wait-for-clock timeout", lo=0.0, lo_open=True, hi=60.0)
+    trigger: TriggerConfig = _f(TriggerConfig())
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ Numba reads these module-level integers as compile-time constants. Names
 (laws) are defined in :mod:`piezo_rt.config`; their codes here.
 """
 
-from ..config import LAW_NAMES, MAX_NOTCHES
+from ..config import LAW_NAMES, MAX_NOTCHES, TRIGGER_EVENTS
 
 #: law codes, in the order of the config's names
 LAWS = {name: code for code, name in enumerate(LAW_NAMES)}
@@ -130,5 +130,15 @@ TRIPS_NORMAL = (TRIP_NONE, TRIP_STOP, TRIP_SIGNAL)
 #: telemetry flag bits of a sample
 FLAG_LATE, FLAG_CLAMPED, FLAG_SLEW, FLAG_RAMP, FLAG_TRIP, FLAG_RESUME = 1, 2, 4, 8, 16, 32
 FLAG_LINE = 64      #: in the usable (constant-speed) part of a raster line (reference kind raster)
+FLAG_TRIGGER = 128  #: the trigger line (daq.trigger) is high: its pulse goes out with this sample's command
 FLAG_NAMES = {"late": FLAG_LATE, "clamped": FLAG_CLAMPED, "slew": FLAG_SLEW, "ramp": FLAG_RAMP, "trip": FLAG_TRIP,
-              "resume": FLAG_RESUME, "line": FLAG_LINE}
+              "resume": FLAG_RESUME, "line": FLAG_LINE, "trigger": FLAG_TRIGGER}
+
+# ---- trigger vector tg (int64, piezo_rt.control.trigger): the events of daq.trigger.events as bits, then the
+# parameters (samples between pixels, samples of a pulse) and the state (samples of the pulse left, samples
+# into the line, the last sample's in-line and on-target, the level, the rising edges so far)
+TRIGGER_BITS = {name: 1 << i for i, name in enumerate(TRIGGER_EVENTS)}     #: the config's event names (piezo_rt.config)
+TRIGGER_ON_LINE_START, TRIGGER_ON_PIXEL, TRIGGER_ON_TARGET = (TRIGGER_BITS[n]
+                                                             for n in ("line_start", "pixel", "on_target"))
+(TG_ON, TG_PIXEL_N, TG_PULSE_N, TG_LEFT, TG_PIXEL_K, TG_PREV_LINE, TG_PREV_ONT, TG_OUT, TG_EDGES) = range(9)
+TG_SIZE = 10

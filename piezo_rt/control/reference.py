@@ -51,6 +51,8 @@ RP_GENERATION = RP_SAMPLES_N + 1
 RP_MOVE_SPEED_NM_S, RP_MOVE_ACCEL_NM_S2, RP_ON_TARGET_NM = RP_GENERATION + 1, RP_GENERATION + 2, RP_GENERATION + 3
 #: kind raster: usable fraction of a line, number of lines (0: continuous), 1 for a sawtooth
 RP_RASTER_USABLE, RP_RASTER_LINES, RP_RASTER_SAW = RP_GENERATION + 4, RP_GENERATION + 5, RP_GENERATION + 6
+#: every kind: how long |e| must stay in the window to be on target (motion.settle_s)
+RP_SETTLE_S = RP_GENERATION + 7
 RP_SIZE = 32
 # rs layout
 RS_T_S, RS_AMPLITUDE_NM, RS_OFFSET_NM, RS_INDEX, RS_STEP_NM = range(5)
@@ -117,6 +119,7 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     rp[RP_MOVE_SPEED_NM_S] = min(motion.max_speed_nm_s, slew_nm_s)     # within the reference's slew limit
     rp[RP_MOVE_ACCEL_NM_S2] = motion.max_accel_nm_s2
     rp[RP_ON_TARGET_NM] = motion.on_target_nm
+    rp[RP_SETTLE_S] = motion.settle_s
     rp[RP_RASTER_USABLE] = raster_usable
     rp[RP_RASTER_LINES] = raster_lines
     rp[RP_RASTER_SAW] = 1.0 if raster_saw else 0.0
@@ -608,6 +611,19 @@ def reference_in_line(rp, rs):
     if rs[RS_TRANSITION] != 0.0 or int(rp[RP_KIND]) != RASTER:
         return False
     return _raster(rp, rs, 0.0)[1]
+
+
+@kernel
+def reference_on_target(rp, rs):
+    """On target: ``|e|`` has stayed within ``RP_ON_TARGET_NM`` for ``RP_SETTLE_S`` (half a sample of tolerance)
+    while the reference holds (:func:`reference_track` times it)."""
+    t = rs[RS_ONT_S]
+    return t > 0.0 and t >= rp[RP_SETTLE_S] - 0.5 * rp[RP_PERIOD_S]
+
+
+def on_target(rp, rs):
+    """:func:`reference_on_target` in plain Python (the daemon's status)."""
+    return bool(reference_on_target.py_func(rp, rs))
 
 
 @kernel

@@ -9,7 +9,9 @@ to ``daq.ao_channel`` (range ``daq.ao_min_v..ao_max_v``, timeout
 ``daq.timeout_s``) with an on-demand task. If the device's internal channel
 ``<device>/_ao<N>_vs_aognd`` can be read, the output is ramped from its present
 value to 0 V in :data:`RAMP_STEPS` equal steps over ``safety.ramp_down_s``
-(0 s: one write of 0 V); otherwise 0 V is written directly.
+(0 s: one write of 0 V); otherwise 0 V is written directly. A trigger line
+(``daq.trigger.line``) is then driven low with an on-demand task, if the driver can
+reach it (a failure is logged: the AO at 0 V is what counts).
 
 A config that fails validation must not leave a piezo at its last voltage (this
 runs after a crash, perhaps one the broken file caused): the AO is then zeroed
@@ -131,7 +133,30 @@ def zero_daqmx(daq, ramp_s: float, steps: int = RAMP_STEPS) -> list:
         _log.warning("ramped %s from %.4f V to 0 V in %d steps over %.3f s", ch, present, steps, ramp_s)
     else:
         _log.warning("wrote 0 V to %s (present value unknown)", ch)
+    _trigger_low(nidaqmx, daq, tmo)
     return values
+
+
+def _trigger_low(nidaqmx, daq, timeout: float) -> bool:
+    """Drive the trigger line ``daq.trigger.line`` low (on demand), when one is configured; False if it failed."""
+    line = daq.trigger.line.strip().lstrip("/")
+    if not line:
+        return True
+    from nidaqmx.constants import LineGrouping
+    from nidaqmx.errors import DaqError
+    from nidaqmx.stream_writers import DigitalSingleChannelWriter
+
+    try:
+        with nidaqmx.Task() as t:
+            t.do_channels.add_do_chan(line, line_grouping=LineGrouping.CHAN_PER_LINE)
+            DigitalSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample_one_line(False, timeout=timeout)
+            t.stop()
+    except DaqError as exc:
+        _log.error("the trigger line %s could not be driven low (DAQmx %d): %s", line, exc.error_code,
+                   " ".join(str(exc).split()))
+        return False
+    _log.warning("drove the trigger line %s low", line)
+    return True
 
 
 def _top_level_blocks(lines, key: str) -> list:

@@ -3,7 +3,7 @@
 The fake is a small C library (``fake_nidaqmx.c`` next to this file) exporting the
 subset of the NI-DAQmx C API that the unmodified ``nidaqmx`` package (1.7.0) and
 :mod:`piezo_rt.runtime.daqmx` call, plus a few ``FakeDAQmx_*`` functions to attach a
-simulated plant and inspect the AO history.
+simulated plant and inspect the AO history and the trigger line's edges (:func:`do_edges`).
 
 How ``nidaqmx`` finds it (verified against nidaqmx 1.7.0 ``nidaqmx/_lib.py`` and
 CPython 3.11 ``ctypes/util.py``): on Linux ``DaqLibImporter._import_lib`` calls
@@ -193,6 +193,12 @@ def _declare(h: ctypes.CDLL) -> None:
     h.FakeDAQmx_Cycle.restype = ctypes.c_longlong
     h.FakeDAQmx_Reset.argtypes = []
     h.FakeDAQmx_Reset.restype = ctypes.c_int32
+    h.FakeDAQmx_DOWrites.argtypes = []
+    h.FakeDAQmx_DOWrites.restype = ctypes.c_longlong
+    h.FakeDAQmx_DOEdges.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int32]
+    h.FakeDAQmx_DOEdges.restype = ctypes.c_longlong
+    h.FakeDAQmx_DOLevel.argtypes = [ctypes.c_int32, ctypes.c_int32]
+    h.FakeDAQmx_DOLevel.restype = ctypes.c_int32
 
 
 def ao_history(h: ctypes.CDLL, n: int | None = None):
@@ -223,3 +229,27 @@ def read_ao_log(path: str | os.PathLike):
     import numpy as np
 
     return np.fromfile(str(path), dtype=np.float64)
+
+
+def do_edges(h: ctypes.CDLL):
+    """The changes of the DO lines' written levels so far, oldest first: ``(cycles, levels)`` (int64 arrays).
+
+    ``cycles[i]`` is the clock cycle (the loop's sample ``k``) the level ``levels[i]`` was written in; in
+    hardware-timed single point it is on the line from the next clock edge, with that sample's AO value.
+    """
+    import numpy as np
+
+    n = int(h.FakeDAQmx_DOEdges(None, None, 0))
+    n = min(n, 1 << 20)
+    cycles = np.zeros(n, dtype=np.int64)
+    levels = np.zeros(n, dtype=np.int32)
+    h.FakeDAQmx_DOEdges(cycles.ctypes.data, levels.ctypes.data, n)
+    return cycles, levels.astype(np.int64)
+
+
+def read_do_log(path: str | os.PathLike):
+    """Read a ``FAKE_DAQMX_DO_LOG`` file: ``(cycles, levels, lines)`` (int64; ``lines`` is port * 32 + line)."""
+    import numpy as np
+
+    rec = np.fromfile(str(path), dtype=np.int64).reshape(-1, 3)
+    return rec[:, 0], rec[:, 1], rec[:, 2]

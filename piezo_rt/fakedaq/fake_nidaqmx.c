@@ -6,7 +6,14 @@
  * single point (HWTSP) AI/AO session, device checks and an on-demand 0 V write.
  *
  * One simulated device (default "Dev1", product "PCIe-6346", ai0..ai7,
- * ao0..ao1, internal channels _aoN_vs_aognd readable as AI).
+ * ao0..ao1, internal channels _aoN_vs_aognd readable as AI, DO lines
+ * port0/line0..7 (hardware-timed, as on X Series) and port1..2/line0..7 (the
+ * PFI lines: static only, a sample clock on them is refused)).
+ *
+ * A DO line (the trigger line of daq.trigger) written in HWTSP becomes active at
+ * the next clock edge, as the AO. Every DO write is counted; every change of a
+ * line's written level is recorded with the clock cycle it was written in (the
+ * loop's sample k: FakeDAQmx_DOEdges, and FAKE_DAQMX_DO_LOG).
  *
  * Clock edge semantics (DAQmxWaitForNextSampleClock on the AI task):
  *   1. the plant is advanced by one sample period with the AO value that was
@@ -21,6 +28,8 @@
  *   FAKE_DAQMX_FAULTS=kind@N[:code],... kinds: late_warning, late_error,
  *       missed3, read_error, write_error, remove, timeout
  *   FAKE_DAQMX_AO_LOG=path              every AO write appends a float64
+ *   FAKE_DAQMX_DO_LOG=path              every change of a DO line's level appends
+ *       three int64: the cycle it was written in, the level (0/1), port * 32 + line
  *   FAKE_DAQMX_DEVICE=Dev1  FAKE_DAQMX_PRODUCT_TYPE=PCIe-6346
  *   FAKE_DAQMX_AO_INITIAL=volts         DAC value at library load
  *   FAKE_DAQMX_NO_INTERNAL=1            internal channels do not exist
@@ -84,6 +93,7 @@ typedef void *TaskHandle;
 #define ATTR_DEV_PRODUCT_CATEGORY 0x29A9
 #define ATTR_DEV_AI_PHYS 0x231E
 #define ATTR_DEV_AO_PHYS 0x231F
+#define ATTR_DEV_DO_LINES 0x2322
 #define ATTR_DEV_AI_MAX_SINGLE_RATE 0x298C
 #define ATTR_DEV_AI_MAX_MULTI_RATE 0x298D
 #define ATTR_DEV_AO_MAX_RATE 0x2997
@@ -98,6 +108,9 @@ typedef void *TaskHandle;
 
 #define N_AI 8
 #define N_AO 2
+#define N_DO_PORTS 3
+#define N_DO_LINES 8
+#define DO_EDGE_CAP (1 << 20)
 #define MAX_TASKS 64
 #define MAX_FAULTS 32
 #define HIST_CAP (1 << 20)
@@ -149,7 +162,7 @@ static const char *lookup_message(int32 code) {
 /* ---- state --------------------------------------------------------------- */
 typedef double (*plant_cb)(double *p, double *s, double ao_v);
 
-enum { T_NONE = 0, T_AI, T_AO };
+enum { T_NONE = 0, T_AI, T_AO, T_DO };
 enum { F_LATE_WARNING = 1, F_LATE_ERROR, F_MISSED3, F_READ_ERROR, F_WRITE_ERROR, F_REMOVE,
        F_TIMEOUT };
 
@@ -175,6 +188,8 @@ struct task {
     uInt32 warmup;
     bool32 report_missed;
     int32 read_wait_mode;
+    int do_port, do_line;   /* DO: the line */
+    int do_last;            /* DO: the level last written (-1: none yet) */
 };
 
 static struct task g_tasks[MAX_TASKS];
@@ -206,6 +221,14 @@ static long long g_nhist = 0;
 static double g_last_ao = 0.0;
 static int g_log_fd = -1;
 static char g_log_path[1024] = "";
+
+static int g_do_level[N_DO_PORTS][N_DO_LINES];     /* the lines' active levels */
+static long long g_do_writes = 0;
+static long long *g_do_edge_cycle = NULL;
+static int32 *g_do_edge_level = NULL;
+static long long g_do_nedges = 0;
+static int g_do_log_fd = -1;
+static char g_do_log_path[1024] = "";
 
 /* fake_plant.c: the driver's own stage */
 int fake_plant_init(const char *spec, double period_s);
@@ -310,6 +333,33 @@ static void read_env(void) {
         g_log_fd = open(log, O_WRONLY | O_APPEND | O_CREAT | O_CLOEXEC, 0644);
         snprintf(g_log_path, sizeof g_log_path, "%s", log);
     }
+    const char *dlog = getenv("FAKE_DAQMX_DO_LOG");
+    if (dlog && *dlog && strcmp(dlog, g_do_log_path) != 0) {
+        if (g_do_log_fd >= 0) close(g_do_log_fd);
+        g_do_log_fd = open(dlog, O_WRONLY | O_APPEND | O_CREAT | O_CLOEXEC, 0644);
+        snprintf(g_do_log_path, sizeof g_do_log_path, "%s", dlog);
+    }
+}
+
+/* a DO write of `level` on task t in cycle g_cycle: counted; a change of level recorded */
+static void record_do(struct task *t, int level) {
+    ++g_do_writes;
+    if (level == t->do_last) return;
+    t->do_last = level;
+    if (!g_do_edge_cycle) {
+        g_do_edge_cycle = (long long *)malloc(sizeof(long long) * DO_EDGE_CAP);
+        g_do_edge_level = (int32 *)malloc(sizeof(int32) * DO_EDGE_CAP);
+    }
+    if (g_do_edge_cycle && g_do_edge_level && g_do_nedges < DO_EDGE_CAP) {
+        g_do_edge_cycle[g_do_nedges] = g_cycle;
+        g_do_edge_level[g_do_nedges] = level;
+    }
+    ++g_do_nedges;
+    if (g_do_log_fd >= 0) {
+        long long rec[3] = {g_cycle, level, (long long)t->do_port * 32 + t->do_line};
+        ssize_t r = write(g_do_log_fd, rec, sizeof rec); /* unbuffered: survives SIGKILL */
+        (void)r;
+    }
 }
 
 static void record_ao(double v) {
@@ -370,6 +420,13 @@ static void clock_edge(void) {
         g_dac[ao->ao_index] = ao->pending;
         ao->pending_valid = 0;
     }
+    for (int i = 0; i < MAX_TASKS; ++i) {
+        struct task *d = &g_tasks[i];
+        if (d->used && d->type == T_DO && d->hwtsp && d->started && d->pending_valid) {
+            g_do_level[d->do_port][d->do_line] = d->pending != 0.0;
+            d->pending_valid = 0;
+        }
+    }
     if (!g_plant && !fake_plant_active()) ai = ao ? g_dac[ao->ao_index] : g_dac[0];
     g_ai_sample = ai;
     g_sample_fresh = 1;
@@ -415,10 +472,30 @@ EXPORT int32 FakeDAQmx_SetDacValue(int32 i, double v) {
     return 0;
 }
 EXPORT long long FakeDAQmx_Cycle(void) { return g_cycle; }
+
+/* DO writes so far */
+EXPORT long long FakeDAQmx_DOWrites(void) { return g_do_writes; }
+/* the changes of the DO lines' written levels, oldest first: the cycle each was written in and the level;
+   returns how many there were (only the first n are copied, up to DO_EDGE_CAP) */
+EXPORT long long FakeDAQmx_DOEdges(long long *cycles, int32 *levels, int32 n) {
+    long long have = g_do_nedges < DO_EDGE_CAP ? g_do_nedges : DO_EDGE_CAP;
+    for (long long i = 0; i < have && i < n; ++i) {
+        if (cycles) cycles[i] = g_do_edge_cycle[i];
+        if (levels) levels[i] = g_do_edge_level[i];
+    }
+    return g_do_nedges;
+}
+/* the active level of a DO line (-1: no such line) */
+EXPORT int32 FakeDAQmx_DOLevel(int32 port, int32 line) {
+    if (port < 0 || port >= N_DO_PORTS || line < 0 || line >= N_DO_LINES) return -1;
+    return g_do_level[port][line];
+}
 EXPORT int32 FakeDAQmx_Reset(void) {
     for (int i = 0; i < MAX_TASKS; ++i) memset(&g_tasks[i], 0, sizeof g_tasks[i]);
     g_nhist = 0; g_last_ao = 0.0; g_cycle = -1; g_edges = 0; g_removed = 0;
     g_plant = NULL; g_plant_p = g_plant_s = NULL; g_dac_init = 0; g_sample_fresh = 0;
+    memset(g_do_level, 0, sizeof g_do_level);
+    g_do_writes = 0; g_do_nedges = 0;
     init_dac();
     return 0;
 }
@@ -473,6 +550,18 @@ EXPORT int32 DAQmxGetDeviceAttribute(const char *device, int32 attribute, void *
         chan_list("ao", N_AO, buf, sizeof buf);
         va_start(ap, value); size = va_arg(ap, uInt32); va_end(ap);
         return copy_string(buf, (char *)value, size);
+    case ATTR_DEV_DO_LINES: {
+        buf[0] = 0;
+        for (int p = 0; p < N_DO_PORTS; ++p) {
+            char kind[16], part[512];
+            snprintf(kind, sizeof kind, "port%d/line", p);
+            chan_list(kind, N_DO_LINES, part, sizeof part);
+            if (p) strncat(buf, ", ", sizeof buf - strlen(buf) - 1);
+            strncat(buf, part, sizeof buf - strlen(buf) - 1);
+        }
+        va_start(ap, value); size = va_arg(ap, uInt32); va_end(ap);
+        return copy_string(buf, (char *)value, size);
+    }
     case ATTR_DEV_AI_MAX_SINGLE_RATE: *(double *)value = 500e3; return 0;
     case ATTR_DEV_AI_MAX_MULTI_RATE: *(double *)value = 500e3; return 0;
     case ATTR_DEV_AO_MAX_RATE: *(double *)value = 3.33e6; return 0;
@@ -579,6 +668,64 @@ EXPORT int32 DAQmxCreateAOVoltageChan(TaskHandle h, const char *phys, const char
     return 0;
 }
 
+/* "Dev1/port0/line3" -> port 0, line 3; -1 if not ours */
+static int parse_do_line(const char *phys, int *port, int *line) {
+    const char *d = dev_name();
+    size_t dl = strlen(d);
+    if (phys[0] == '/') ++phys;
+    if (strncmp(phys, d, dl) != 0 || phys[dl] != '/') return -1;
+    int p = -1, l = -1, n = 0;
+    if (sscanf(phys + dl + 1, "port%d/line%d%n", &p, &l, &n) != 2 || phys[dl + 1 + n] != 0) return -1;
+    if (p < 0 || p >= N_DO_PORTS || l < 0 || l >= N_DO_LINES) return -1;
+    *port = p;
+    *line = l;
+    return 0;
+}
+
+EXPORT int32 DAQmxCreateDOChan(TaskHandle h, const char *lines, const char *name, int32 grouping) {
+    (void)grouping;
+    struct task *t = get_task(h);
+    if (!t) return fail(E_INVALID_TASK, NULL, NULL);
+    if (t->type) return fail(E_ATTR_NOT_SUPPORTED, "Fake NI-DAQmx: one channel per task.", t);
+    int port, line;
+    if (!lines || parse_do_line(lines, &port, &line) < 0) {
+        char d[256];
+        snprintf(d, sizeof d, "Physical Channel: %s (the fake has one-line DO channels only)", lines ? lines : "");
+        return fail(E_PHYS_CHAN_NOT_EXIST, d, t);
+    }
+    t->type = T_DO;
+    t->do_port = port;
+    t->do_line = line;
+    t->do_last = -1;
+    snprintf(t->chan, sizeof t->chan, "%s", (name && *name) ? name : lines);
+    snprintf(g_last_chan, sizeof g_last_chan, "%s", t->chan);
+    return 0;
+}
+
+EXPORT int32 DAQmxWriteDigitalLines(TaskHandle h, int32 nsamps, bool32 auto_start, float64 timeout,
+                                    bool32 layout, const uint8_t *data, int32 *written, bool32 *reserved) {
+    (void)timeout; (void)layout; (void)reserved;
+    struct task *t = get_task(h);
+    if (written) *written = 0;
+    if (!t) return fail(E_INVALID_TASK, NULL, NULL);
+    if (t->type != T_DO) return fail(E_INVALID_ATTR_VALUE, "Fake NI-DAQmx: not a DO task.", t);
+    if (nsamps != 1 || !data)
+        return fail(E_INVALID_ATTR_VALUE, "Fake NI-DAQmx: one sample of one line per DO write.", t);
+    int32 st = check_removed(t, t->hwtsp ? g_cycle : -1);
+    if (st) return st;
+    int level = data[0] != 0;
+    record_do(t, level);
+    if (t->hwtsp) {
+        t->pending = level;
+        t->pending_valid = 1;
+    } else {
+        g_do_level[t->do_port][t->do_line] = level; /* on demand: the line changes now */
+        if (auto_start) t->started = 1;
+    }
+    if (written) *written = 1;
+    return 0;
+}
+
 EXPORT int32 DAQmxInternalGetLastCreatedChan(char *buf, uInt32 size) {
     return copy_string(g_last_chan, buf, size);
 }
@@ -592,6 +739,9 @@ EXPORT int32 DAQmxCfgSampClkTiming(TaskHandle h, const char *source, float64 rat
     if (mode != VAL_HWTSP)
         return fail(E_INVALID_ATTR_VALUE,
                     "Fake NI-DAQmx: only hardware-timed single point is implemented.", t);
+    if (t->type == T_DO && t->do_port != 0)
+        return fail(E_ATTR_NOT_SUPPORTED,
+                    "Fake NI-DAQmx: only port0 is hardware-timed (X Series); port1 and port2 are the static PFI lines.", t);
     if (!(rate > 0.0) || (t->type == T_AI && rate > 500e3))
         return fail(E_INVALID_ATTR_VALUE, "Property: SampClk.Rate", t);
     t->hwtsp = 1;

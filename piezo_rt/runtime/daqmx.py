@@ -18,20 +18,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import NO_DRIVER_MESSAGE, DaqmxDriverNotFound, DaqmxError, daqmx_status_text
+from ..errors import NO_DRIVER_MESSAGE, ConfigError, DaqmxDriverNotFound, DaqmxError, daqmx_status_text
 from ..jit import kernel
 from . import clock
 from .backend import Backend
 from .ccall import c_function
-from .layout import BACKEND_DAQMX, IO_LATE, IO_RESERVED, IO_STATUS
+from ..control import trigger
+from ..control.layout import TG_ON, TG_OUT
+from .layout import BACKEND_DAQMX, BI_RESERVED, IO_LATE, IO_RESERVED, IO_STATUS, IO_TRIGGER, IO_TRIGGER_SIZE
 
 _log = logging.getLogger(__name__)
 
 # ---------------------------------------------------------------- layout / constants
-# bi after the I/O protocol's slots
+# bi after the I/O protocol's slots; the trigger line (daq.trigger): its task (0: none), DAQmxWriteDigitalLines,
+# the level last written, the one-byte sample written (uInt8 writeArray[1]) and sampsPerChanWritten
 (BI_AI_TASK, BI_AO_TASK, BI_FN_WAIT, BI_FN_READ, BI_FN_WRITE, BI_ISLATE, BI_FN_GETTIME, BI_PERIOD_NS, BI_LAST_NS,
- BI_TS_SEC, BI_TS_NSEC) = range(IO_RESERVED, IO_RESERVED + 11)
-BI_SIZE = 16
+ BI_TS_SEC, BI_TS_NSEC, BI_DO_TASK, BI_FN_DO_WRITE, BI_DO_LEVEL, BI_DO_SAMPLE, BI_DO_WRITTEN) = \
+    range(BI_RESERVED, BI_RESERVED + 16)
+BI_SIZE = BI_RESERVED + 16
 BF_TIMEOUT, BF_READ_VALUE = range(IO_RESERVED, IO_RESERVED + 2)
 BF_SIZE = 8
 
@@ -212,6 +216,12 @@ _c_read = c_function(("ptr", "f64", "ptr", "ptr"),
 _c_write = c_function(("ptr", "i32", "f64", "f64", "ptr"),
                       "int32 DAQmxWriteAnalogScalarF64(TaskHandle, bool32 autoStart, float64 timeout, float64 value, "
                       "bool32 *reserved)")
+_c_write_lines = c_function(("ptr", "i32", "i32", "f64", "i32", "ptr", "ptr", "ptr"),
+                            "int32 DAQmxWriteDigitalLines(TaskHandle, int32 numSampsPerChan, bool32 autoStart, "
+                            "float64 timeout, bool32 dataLayout, uInt8 writeArray[], int32 *sampsPerChanWritten, "
+                            "bool32 *reserved)")
+#: DAQmx_Val_GroupByChannel (nidaqmx.constants.FillMode.GROUP_BY_CHANNEL)
+GROUP_BY_CHANNEL = 0
 
 
 @kernel
@@ -273,9 +283,12 @@ def daqmx_read(bi, bf):
 
 @kernel
 def daqmx_write(bi, bf, v):
-    """Write the AO value (``DAQmxWriteAnalogScalarF64``, autoStart off).
+    """Write the AO value (``DAQmxWriteAnalogScalarF64``, autoStart off), and the trigger line's level.
 
-    The value appears at the next clock edge (one sample of delay).
+    The value appears at the next clock edge (one sample of delay). With a trigger line
+    (``daq.trigger.line``), its level of this sample (``bi[IO_TRIGGER + TG_OUT]``) is written to its
+    HWTSP DO task on the same clock (``DAQmxWriteDigitalLines``, one sample of one line), every sample:
+    both appear at the same edge.
 
     Parameters
     ----------
@@ -289,7 +302,16 @@ def daqmx_write(bi, bf, v):
     int64
         DAQmx status.
     """
-    return np.int64(_c_write(bi[BI_FN_WRITE], bi[BI_AO_TASK], 0, bf[BF_TIMEOUT], np.float64(v), 0))
+    st = np.int64(_c_write(bi[BI_FN_WRITE], bi[BI_AO_TASK], 0, bf[BF_TIMEOUT], np.float64(v), 0))
+    if bi[BI_DO_TASK] != 0:
+        bi[BI_DO_SAMPLE] = bi[IO_TRIGGER + TG_OUT]      # little-endian: the slot's first byte is the uInt8 sample
+        dst = np.int64(_c_write_lines(bi[BI_FN_DO_WRITE], bi[BI_DO_TASK], 1, 0, bf[BF_TIMEOUT], GROUP_BY_CHANNEL,
+                                      bi.ctypes.data + 8 * BI_DO_SAMPLE, bi.ctypes.data + 8 * BI_DO_WRITTEN, 0))
+        if dst >= 0:
+            bi[BI_DO_LEVEL] = bi[BI_DO_SAMPLE]
+        if (dst < 0 and st >= 0) or (st == 0 and dst > 0):     # the AO's error first, then the DO's
+            st = dst
+    return st
 
 
 # ---------------------------------------------------------------- backend
@@ -319,6 +341,7 @@ class DaqmxBackend(Backend):
         self.cfg = cfg
         self._ai = None
         self._ao = None
+        self._do = None
         self.bi = None
         self.bf = None
         self.realtime_properties: dict = {}
@@ -359,15 +382,19 @@ class DaqmxBackend(Backend):
         mode = WAIT_MODES[cfg.wait_mode]
         nidaqmx = _nidaqmx()
         _lib_functions()  # DaqmxDriverNotFound before anything else
-        from nidaqmx.constants import AcquisitionType, TerminalConfiguration
+        from nidaqmx.constants import AcquisitionType, LineGrouping, TerminalConfiguration
         from nidaqmx.errors import DaqError, DaqWarning
-        from nidaqmx.stream_writers import AnalogSingleChannelWriter
+        from nidaqmx.stream_writers import AnalogSingleChannelWriter, DigitalSingleChannelWriter
 
         try:
             term = TerminalConfiguration[str(cfg.ai_terminal).upper()]
         except KeyError:
             raise ValueError(f"ai_terminal must be DIFF, RSE, NRSE or PSEUDO_DIFF, not {cfg.ai_terminal!r}")
         rate = float(cfg.sample_rate_hz)
+        line = trigger_line(cfg)
+        if line:
+            check_trigger_line(cfg)         # before any task: a line the device lacks is a config error
+        do_h = 0
         try:
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", DaqWarning)
@@ -383,11 +410,18 @@ class DaqmxBackend(Backend):
                 self._ao.timing.cfg_samp_clk_timing(
                     rate, source=f"/{cfg.device}/ai/SampleClock",
                     sample_mode=AcquisitionType.HW_TIMED_SINGLE_POINT, samps_per_chan=1)
+                if line:                    # the trigger line: HWTSP DO on the same clock as the AO
+                    self._do = nidaqmx.Task()
+                    self._do.do_channels.add_do_chan(line, line_grouping=LineGrouping.CHAN_PER_LINE)
+                    self._do.timing.cfg_samp_clk_timing(
+                        rate, source=f"/{cfg.device}/ai/SampleClock",
+                        sample_mode=AcquisitionType.HW_TIMED_SINGLE_POINT, samps_per_chan=1)
+                    do_h = _task_handle(self._do)
                 ai_h = _task_handle(self._ai)
                 ao_h = _task_handle(self._ao)
                 conv = bool(cfg.convert_late_errors_to_warnings)
                 warm = int(cfg.warmup_iterations)
-                for h in (ai_h, ao_h):
+                for h in (ai_h, ao_h, do_h) if do_h else (ai_h, ao_h):
                     self._set_rt(h, "DAQmxSetRealTimeConvLateErrorsToWarnings", ctypes.c_uint32, int(conv))
                     self._set_rt(h, "DAQmxSetRealTimeNumOfWarmupIters", ctypes.c_uint32, warm)
                 self._set_rt(ai_h, "DAQmxSetRealTimeWaitForNextSampClkWaitMode", ctypes.c_int32, mode)
@@ -398,6 +432,10 @@ class DaqmxBackend(Backend):
                     wait_for_next_samp_clk_wait_mode=mode, report_missed_samp=rep is not None)
                 AnalogSingleChannelWriter(self._ao.out_stream, auto_start=False).write_one_sample(
                     0.0, timeout=float(cfg.timeout_s))
+                if do_h:
+                    DigitalSingleChannelWriter(self._do.out_stream, auto_start=False).write_one_sample_one_line(
+                        False, timeout=float(cfg.timeout_s))
+                    self._do.start()
                 self._ao.start()
                 self._ai.start()
             for w in caught:
@@ -421,15 +459,23 @@ class DaqmxBackend(Backend):
             self.close()
             raise DaqmxError(-200452, "the driver lacks WaitForNextSampleClock/ReadAnalogScalarF64/"
                                       "WriteAnalogScalarF64")
+        if do_h:
+            bi[BI_FN_DO_WRITE] = _address("DAQmxWriteDigitalLines")
+            if not bi[BI_FN_DO_WRITE]:
+                self.close()
+                raise DaqmxError(-200452, "the driver lacks WriteDigitalLines (daq.trigger.line)")
+            bi[BI_DO_TASK] = do_h
+            trigger.configure(bi[IO_TRIGGER:IO_TRIGGER + IO_TRIGGER_SIZE], cfg.trigger)
         bf[BF_TIMEOUT] = float(cfg.timeout_s)
         self.bi, self.bf = bi, bf
-        _log.info("DAQmx HWTSP started: %s -> %s at %g Hz (%s, wait mode %s, warm-up %d)",
-                  cfg.ai_channel, cfg.ao_channel, rate, cfg.ai_terminal, cfg.wait_mode, warm)
+        _log.info("DAQmx HWTSP started: %s -> %s%s at %g Hz (%s, wait mode %s, warm-up %d)",
+                  cfg.ai_channel, cfg.ao_channel, f" + trigger {line}" if line else "", rate, cfg.ai_terminal,
+                  cfg.wait_mode, warm)
         return self.checked(bi, bf)
 
     def close(self) -> None:
-        """Stop and clear both tasks. Idempotent; errors are logged, not raised."""
-        for attr in ("_ai", "_ao"):
+        """Stop and clear the tasks (AI, AO, the trigger's DO). Idempotent; errors are logged, not raised."""
+        for attr in ("_ai", "_ao", "_do"):
             task = getattr(self, attr)
             if task is None:
                 continue
@@ -445,17 +491,30 @@ class DaqmxBackend(Backend):
         if self.bi is not None:
             self.bi[BI_AI_TASK] = 0  # the loop must not call into cleared tasks
             self.bi[BI_AO_TASK] = 0
+            self.bi[BI_DO_TASK] = 0
             self.bi = None
             self.bf = None
 
     def write_zero_on_demand(self) -> None:
-        """Close the HWTSP tasks, then write 0 V through a fresh on-demand AO task.
+        """Close the HWTSP tasks, then write 0 V through a fresh on-demand AO task (and the trigger line low).
 
-        For use after the loop has died. Raises :class:`DaqmxError` on failure.
+        For use after the loop has died. Raises :class:`DaqmxError` when the AO write fails; a trigger
+        line that cannot be driven low is logged.
         """
         self.close()
-        write_ao_on_demand(self.cfg.ao_channel, 0.0, self.cfg.ao_min_v, self.cfg.ao_max_v,
-                           float(getattr(self.cfg, "timeout_s", 1.0)))
+        timeout = float(getattr(self.cfg, "timeout_s", 1.0))
+        write_ao_on_demand(self.cfg.ao_channel, 0.0, self.cfg.ao_min_v, self.cfg.ao_max_v, timeout)
+        line = trigger_line(self.cfg)
+        if line:
+            try:
+                write_do_on_demand(line, False, timeout)
+            except DaqmxError as exc:
+                _log.error("the trigger line %s could not be driven low: %s", line, exc)
+
+    @property
+    def do_task(self):
+        """The trigger line's DO ``nidaqmx.Task`` (None when closed or without ``daq.trigger.line``)."""
+        return self._do
 
     @property
     def ai_task(self):
@@ -536,6 +595,77 @@ def write_ao_on_demand(channel: str, volts: float, min_v: float, max_v: float,
         raise _from_daq_error(exc) from exc
 
 
+def write_do_on_demand(line: str, level: bool, timeout_s: float = 1.0) -> None:
+    """Write one level to a DO line with an on-demand (untimed) task (the trigger line low after the loop).
+
+    Raises
+    ------
+    DaqmxDriverNotFound, DaqmxError
+    """
+    nidaqmx = _nidaqmx()
+    _lib_functions()
+    from nidaqmx.constants import LineGrouping
+    from nidaqmx.errors import DaqError
+    from nidaqmx.stream_writers import DigitalSingleChannelWriter
+
+    try:
+        with nidaqmx.Task() as t:
+            t.do_channels.add_do_chan(line, line_grouping=LineGrouping.CHAN_PER_LINE)
+            DigitalSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample_one_line(
+                bool(level), timeout=timeout_s)
+            t.stop()
+    except DaqError as exc:
+        raise _from_daq_error(exc) from exc
+
+
+# ---------------------------------------------------------------- trigger line
+def trigger_line(cfg) -> str:
+    """The trigger's DO line of a ``daq`` section (``daq.trigger.line``), without a leading ``/``; '' for none."""
+    t = getattr(cfg, "trigger", None)
+    return str(t.line).strip().lstrip("/") if t is not None and t.line else ""
+
+
+def device_do_lines(device: str) -> list:
+    """The device's DO lines (``DAQmx_Dev_DO_Lines``), e.g. ``["Dev1/port0/line0", ...]``."""
+    _lib_functions()
+    import nidaqmx.system
+    from nidaqmx.errors import DaqError
+
+    try:
+        return list(nidaqmx.system.Device(device).do_lines.channel_names)
+    except DaqError as exc:
+        raise _from_daq_error(exc) from exc
+
+
+def check_trigger_line(cfg) -> str:
+    """Refuse a trigger line the device does not have; returns the line.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``daq.trigger.line``, the line and the device's DO lines.
+    DaqmxDriverNotFound, DaqmxError
+        When the device cannot be asked.
+    """
+    line = trigger_line(cfg)
+    have = device_do_lines(cfg.device)
+    if line.lower() not in {h.lower() for h in have}:
+        raise ConfigError(f"daq.trigger.line: {line!r} is not allowed: {cfg.device} has no such digital output line "
+                          f"(its DO lines: {_ranges(have) or 'none'})")
+    return line
+
+
+def _ranges(lines) -> str:
+    """``Dev1/port0/line0:7, Dev1/port1/line0:7`` for a list of lines (the device's, shortened)."""
+    groups, out = {}, []
+    for name in lines:
+        head, _, tail = name.rpartition("line")
+        groups.setdefault(head, []).append(tail)
+    for head, tails in groups.items():
+        out.append(f"{head}line{tails[0]}" + (f":{tails[-1]}" if len(tails) > 1 else ""))
+    return ", ".join(out)
+
+
 # ---------------------------------------------------------------- device check
 def device_check(cfg) -> list:
     """Check the machine against the config (``piezo-rt check CONFIG --hardware``).
@@ -610,4 +740,11 @@ def device_check(cfg) -> list:
     attempt("ai_channel", chan("ai_channel", lambda: dev.ai_physical_chans, cfg.ai_channel))
     attempt("ao_channel", chan("ao_channel", lambda: dev.ao_physical_chans, cfg.ao_channel))
     attempt("sample_rate", rate)
+    if trigger_line(cfg):
+        def trig():
+            try:
+                return CheckResult("trigger_line", True, f"{check_trigger_line(cfg)} present")
+            except (ConfigError, DaqmxError) as exc:
+                return CheckResult("trigger_line", False, str(exc))
+        attempt("trigger_line", trig)
     return out

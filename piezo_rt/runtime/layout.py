@@ -8,8 +8,8 @@
 ``st`` (float64, ``T_*``)
     the last sample's values for ``status``.
 ``bi``/``bf`` (int64/float64)
-    a backend's state; the first ``IO_RESERVED`` slots of ``bi`` are the I/O
-    protocol's (``IO_*``), the rest belong to the backend.
+    a backend's state; the first ``IO_RESERVED`` slots of each are the I/O
+    protocol's (``IO_*``), then in ``bi`` the trigger line's (``IO_TRIGGER``); the rest belong to the backend.
 ``tbuf`` (int64, ``TB_*``)
     clock scratch of the loop.
 telemetry ring ``data`` (float64, ``F_*``) and ``idx`` (int64, ``I_*``)
@@ -25,6 +25,11 @@ BACKEND_NAMES = {"sim": BACKEND_SIM, "daqmx": BACKEND_DAQMX}
 #: CLOCK_MONOTONIC time of the clock edge where the backend knows it (0: it does not)
 IO_LATE, IO_STATUS, IO_EDGE_NS = 0, 1, 2
 IO_RESERVED = 4
+#: after them in ``bi``, the trigger line's vector (daq.trigger, piezo_rt.control.trigger: ``bi[IO_TRIGGER + TG_*]``,
+#: 0 in ``TG_ON``: no trigger): the loop sets its level, the backend's write puts it out with the command;
+#: a backend's own ``bi`` slots start at ``BI_RESERVED``
+IO_TRIGGER, IO_TRIGGER_SIZE = IO_RESERVED, 12
+BI_RESERVED = IO_TRIGGER + IO_TRIGGER_SIZE
 
 # ---- ctl: int64 control and counters
 (C_STOP, C_STATE, C_SAMPLES, C_LATE, C_MISSED, C_TRIP, C_TRIP_STATUS, C_HEARTBEAT, C_PARAM_SEQ,

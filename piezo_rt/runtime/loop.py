@@ -34,6 +34,7 @@ from ..control import layout as cl
 from ..control import learning
 from ..control import reference as ref
 from ..control import safety
+from ..control import trigger
 from ..jit import kernel
 from . import atomic, clock, learning_design
 from .daqmx import DaqmxBackend, daqmx_read, daqmx_wait, daqmx_write
@@ -44,6 +45,7 @@ from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_BUSY_NS, C_DAQ_ERRORS, C_EDG
                      IO_STATUS, MAX_DAQ_ERRORS, N_FIELDS, STATE_RAMPING, STATE_RUNNING, STATE_STOPPED, T_CHATTER_MAX_S,
                      T_CHATTER_S, T_E2_SUM, T_E_NM, T_E_SUM, T_EHF_MS_NM2, T_LAT_MAX_US, T_SIGMA, T_SIZE, T_T_S,
                      T_U_V, T_UHF_MAX_V, T_UHF_RMS_V, T_Y_NM, T_YR_NM, TB_FN, TB_NSEC, TB_SEC, TB_SIZE)
+from .layout import IO_TRIGGER
 from .ring import Ring, ring_push
 from .simdaq import SimBackend, sim_read, sim_wait, sim_write
 
@@ -207,6 +209,10 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
             flags = (flags & (cl.FLAG_LATE | cl.FLAG_RESUME)) | cl.FLAG_RAMP
             if ctl[C_TRIP] != 0 and ctl[C_TRIP] != cl.TRIP_STOP:
                 flags |= cl.FLAG_TRIP
+        if bi[IO_TRIGGER + cl.TG_ON] != 0:     # daq.trigger: the backend's write puts its level out with u
+            on_target = ref.reference_on_target(rp, rs)
+            if trigger.trigger_step(bi[IO_TRIGGER:], (flags & cl.FLAG_LINE) != 0, on_target, ramping):
+                flags |= cl.FLAG_TRIGGER
         # ---- actuator
         wst = io_write(kind, bi, bf, u)
         ctl[C_LAST_WRITE_OK] = 1 if wst >= 0 else 0

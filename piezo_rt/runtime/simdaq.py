@@ -14,7 +14,9 @@ Two clocks:
 
 I/O protocol (:mod:`piezo_rt.runtime.backend`): ``sim_wait(bi, bf) -> status``
 (sets ``bi[IO_LATE]`` to the late/missed edges of this cycle),
-``sim_read(bi, bf) -> volts``, ``sim_write(bi, bf, v) -> status``.
+``sim_read(bi, bf) -> volts``, ``sim_write(bi, bf, v) -> status``. A trigger line (``daq.trigger``) has no
+output here: its level is in the telemetry's ``flags`` (``FLAG_TRIGGER``), and the line's name is checked
+for its syntax only (when the config is validated).
 
 Fault drills for tests and commissioning, from the environment variable
 ``PIEZO_RT_SIM_FAULTS`` (comma list, cycles counted from 0):
@@ -33,14 +35,15 @@ from ..jit import kernel
 from ..plant import stage as stg
 from . import clock
 from .backend import Backend
-from .layout import BACKEND_SIM, IO_EDGE_NS, IO_LATE, IO_RESERVED, IO_STATUS
+from ..control import trigger
+from .layout import BACKEND_SIM, BI_RESERVED, IO_EDGE_NS, IO_LATE, IO_RESERVED, IO_STATUS, IO_TRIGGER, IO_TRIGGER_SIZE
 
 CLOCK_VIRTUAL, CLOCK_REALTIME = 0, 1
 # bi layout, after the I/O protocol's slots
 (BI_CLOCK, BI_FN_GETTIME, BI_FN_SLEEP, BI_PERIOD_NS, BI_DEADLINE_NS, BI_TS_SEC, BI_TS_NSEC, BI_CYCLE,
  BI_MISSED, BI_FAULT_NAN_AT, BI_FAULT_RANGE_AT, BI_STALL_AT, BI_STALL_N, BI_POLL, BI_STALL_EVERY, BI_STALL_COUNT) = \
-    range(IO_RESERVED, IO_RESERVED + 16)
-BI_SIZE = 24
+    range(BI_RESERVED, BI_RESERVED + 16)
+BI_SIZE = BI_RESERVED + 16
 # bf layout
 BF_AI_V = IO_RESERVED
 BF_P = 8
@@ -180,6 +183,7 @@ class SimBackend(Backend):
         bi[BI_FAULT_RANGE_AT] = self.faults.get("range", NO_FAULT)
         bi[BI_STALL_AT], bi[BI_STALL_N], bi[BI_STALL_EVERY], bi[BI_STALL_COUNT] = \
             self.faults.get("stalls", (NO_FAULT, 0, 1, 0))
+        trigger.configure(bi[IO_TRIGGER:IO_TRIGGER + IO_TRIGGER_SIZE], self.cfg.daq.trigger)   # its level: telemetry
         bf[:] = 0.0
         bf[BF_P:BF_S] = self.model.params
         bf[BF_S:BF_SIZE] = self.model.new_state(self.cfg.stage.seed)
