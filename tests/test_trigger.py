@@ -72,7 +72,7 @@ def _pulses(events, in_line, on_target, off=None, pixel=0, pulse=1):
 
 
 def _rises(x):
-    x = np.asarray(x).astype(int)
+    x = (np.asarray(x) != 0).astype(int)
     return np.flatnonzero(np.diff(np.concatenate([[0], x])) == 1)
 
 
@@ -115,7 +115,7 @@ def _raster_cfg(backend="sim", events=("line_start",)):
     run_in_nm = 0.5 * r["line_speed_nm_s"] * 0.5 * (1 - cfg.reference.raster_usable) * P
     return C.replace(cfg, **{"reference.kind": "raster", "reference.amplitude_nm": SPAN_NM, "reference.freqs_hz": (50.0,),
                              "reference.raster_lines": 20, "reference.offset_nm": run_in_nm,
-                             "daq.sample_rate_hz": RATE_HZ, "daq.backend": backend,
+                             "daq.sample_rate_hz": RATE_HZ, "daq.backend": backend, "daq.clock": "virtual",
                              "daq.trigger.line": LINE, "daq.trigger.events": events, "daq.trigger.pulse_samples": 2})
 
 
@@ -131,6 +131,7 @@ def _run(cfg, backend, n_edges):
     ring = Ring(1 << 14)
     assert n_edges + 2000 < ring.data.shape[0]
     try:
+        backend.start_clock()
         k = L.run(kind, bi, bf, lp, learning_design.design_vector(cfg), rp, rs, smp, cs, ss, ctl, st, lp.copy(),
                   rp.copy(), ring.data, ring.idx, hist, tbuf)
     finally:
