@@ -179,7 +179,7 @@ def test_realtime_properties_are_set(fake_daqmx):
                                wait_mode="wait_for_interrupt"))
     _, _, _, bi, _ = open_io(be)
     try:
-        h = ctypes.c_void_p(int(bi[4]))
+        h = ctypes.c_void_p(int(bi[daqmx.BI_AI_TASK]))
         b, i, m = ctypes.c_uint32(), ctypes.c_uint32(), ctypes.c_int32()
         assert fake_daqmx.DAQmxGetRealTimeConvLateErrorsToWarnings(h, ctypes.byref(b)) == 0
         assert fake_daqmx.DAQmxGetRealTimeNumOfWarmupIters(h, ctypes.byref(i)) == 0

@@ -244,3 +244,30 @@ def test_zero_drives_the_trigger_line_low(tmp_path, fake_daqmx_env):
     cycles, levels, lines = read_do_log(log)
     assert list(levels) == [0] and list(lines) == [3]     # one write: line 3 of port0, low
     assert "trigger line Dev1/port0/line3 low" in z.stderr
+
+
+def test_a_daemon_rasters_with_the_trigger_on_the_fake_driver(tmp_path, fake_daqmx_env):
+    """``piezo-rt run`` of a raster config on the NI-DAQmx backend: the driver's DO record is the telemetry's."""
+    import json
+
+    cfg = _raster_cfg("daqmx")
+    data = yaml.safe_load(open(_cli_cfg(tmp_path, LINE)))
+    data["reference"].update(kind="raster", amplitude_nm=SPAN_NM, freqs_hz=[50.0], raster_lines=20,
+                             offset_nm=cfg.reference.offset_nm)
+    data["daq"]["trigger"].update(events=["line_start"], pulse_samples=2)
+    p = tmp_path / "raster.yaml"
+    p.write_text(yaml.safe_dump(data))
+    log = tmp_path / "do.bin"
+    r = subprocess.run([sys.executable, "-m", "piezo_rt.cli", "run", str(p), "--duration", "0.45", "--json"],
+                       capture_output=True, text=True, env=fake_daqmx_env(FAKE_DAQMX_DO_LOG=str(log)), timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(r.stdout)
+    assert s["backend"] == "daqmx" and s["trip"] is None and s["final_output_v"] == 0.0
+    d = np.load(s["telemetry"])
+    f = d["flags"].astype(np.int64)
+    starts = d["k"][_rises(f & cl.FLAG_LINE)].astype(np.int64)
+    assert len(starts) == 20 and not np.any(f & cl.FLAG_SLEW) and not np.any(f & cl.FLAG_TRIP)
+    cycles, levels, lines = read_do_log(log)
+    assert set(lines) == {0}
+    assert list(cycles[levels == 1]) == list(starts)     # one rising edge per line, on its first sample
+    assert list(cycles[levels == 0][-20:]) == list(starts + 2)
