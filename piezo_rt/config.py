@@ -145,6 +145,7 @@ def _convert(path, v, typ, meta):
         return tuple(_check_number(f"{path}[{i}]", x, meta, float) for i, x in enumerate(v))
     raise TypeError(typ)  # pragma: no cover
 
+
 @functools.lru_cache(maxsize=None)
 def _hints(cls):
     """The resolved field types of a section's dataclass (the schema is fixed: resolved once per class)."""
@@ -352,10 +353,6 @@ def _check_preallocation(cfg):
                           f"daq.sample_rate_hz {cfg.daq.sample_rate_hz:g}), more than the {limit / 2**20:.0f} MiB "
                           "allowed (2 GiB, at most half of this machine's memory)")
 
-@functools.lru_cache(maxsize=None)
-def _hints(cls):
-    """The resolved type hints of a section class (resolved once: the daemon validates a config twice at start)."""
-    return typing.get_type_hints(cls)
 
 def _check_required(cls, data, path):
     """Keys marked ``required`` must be stated: a missing one is an error, never a default."""
