@@ -361,6 +361,7 @@ def test_tune_reports_how_its_search_ended_and_what_it_ran(monkeypatch):
     assert len(set(ran)) == len(ran)                          # no candidate ran twice on a member
     assert ev["complete"] == rep["nonlinear_evaluations"] and ev["verifications"] >= 1
     assert rep["cpu_s"] > 0 and any(rep["convergence"] in ln for ln in lines)
+    assert rep["idle_estimate_s"] == pytest.approx(rep["cpu_s"], abs=0.1)         # one process: all of it serial
 
 
 def test_scores_stop_a_candidate_at_its_first_trip():

@@ -358,7 +358,7 @@ def cmd_tune(args):
               f"{report['family_worst_e_rms_nm']:.2f} nm; {report['wall_s']:g} s"
               + (" (stopped by --budget-s)" if report["stopped_by_budget"] else ""))
         print(f"  search: {report['convergence']}; {report['cpu_s']:g} CPU s on {report['tuner_workers']} workers "
-              f"({report['cpu_per_worker_s']:g} s each); "
+              f"(idle estimate {report['idle_estimate_s']:g} s); "
               + ", ".join(f"{e['structure']}: {e['complete']} candidates on the whole family, {e['partial']} stopped "
                           f"early, {e['diverged']} diverged, {e['member_runs']} objective runs, {e['verifications']} verifications"
                           for e in report["evaluations"]))

@@ -375,7 +375,9 @@ def _cost(evaluations, runner, cpu0):
     else:     # one process: the jobs' CPU is the parent's
         total = parent
     return {"evaluations": evaluations, "work": work, "parent_cpu_s": round(parent, 2), "cpu_s": round(total, 1),
-            "cpu_per_worker_s": round(total / runner.workers, 1), "tuner_workers": runner.workers}
+            "cpu_per_worker_s": round(total / runner.workers, 1), "tuner_workers": runner.workers,
+            # on an idle machine: the parent's own work, then the workers' shared among them
+            "idle_estimate_s": round(parent + (total - parent) / runner.workers, 1)}
 
 
 def _distinct(admitted):
