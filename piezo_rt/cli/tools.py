@@ -360,7 +360,8 @@ def cmd_tune(args):
         print(f"  search: {report['convergence']}; {report['cpu_s']:g} CPU s on {report['tuner_workers']} workers "
               f"(idle estimate {report['idle_estimate_s']:g} s); "
               + ", ".join(f"{e['structure']}: {e['complete']} candidates on the whole family, {e['partial']} stopped "
-                          f"early, {e['diverged']} diverged, {e['member_runs']} objective runs, {e['verifications']} verifications"
+                          f"early, {e['diverged']} diverged, {e['member_runs']} objective runs, "
+                          f"{e['verifications']} verifications"
                           for e in report["evaluations"]))
         for row in report["family"]:
             print(f"  {row['member']:>20}: e_rms {row['e_rms_nm']:8.2f} nm, limit cycle "

@@ -575,8 +575,8 @@ def bench_subscriber(cfg, seconds, rounds, warmup_s=3.0):
 def bench_tune(cfg, quick=False):
     """A whole ``piezo-rt tune`` of the config's law for its ``stage:`` (reported, not judged; opt-in: minutes):
     its wall time, its CPU time (the workers' and the parent's; ``idle_estimate_s``: the parent's, then the
-    workers' shared among them, what an idle machine with that many cores would take), its evaluations, whether it converged and how, with the load average
-    it ran under (the machine may be shared)."""
+    workers' shared among them, what an idle machine with that many cores would take), its evaluations,
+    whether it converged and how, with the load average it ran under (the machine may be shared)."""
     from . import tuning_search
     load0 = os.getloadavg()[0]
     t = time.perf_counter()
@@ -588,8 +588,8 @@ def bench_tune(cfg, quick=False):
                   structure=rep["structure"], converged=rep["converged"], convergence=rep["convergence"],
                   stopped_by=rep["stopped_by"], stopped_by_budget=rep["stopped_by_budget"],
                   nonlinear_evaluations=rep["nonlinear_evaluations"],
-                  evaluations={k: sum(e[k] for e in ev) for k in ("complete", "partial", "diverged", "member_runs", "cached",
-                                                                  "verifications")},
+                  evaluations={k: sum(e[k] for e in ev) for k in ("complete", "partial", "diverged", "member_runs",
+                                                                  "cached", "verifications")},
                   cpu_s=rep["cpu_s"], cpu_per_worker_s=rep["cpu_per_worker_s"], idle_estimate_s=rep["idle_estimate_s"],
                   workers=rep["tuner_workers"],
                   work=rep["work"], load_average=[round(load0, 2), round(os.getloadavg()[0], 2)])
