@@ -112,6 +112,11 @@ def test_default_stage(sim_cfg, default_run):
     # one mode, found on held-out lines, with its uncertainty
     assert res["structure"]["modes"] == 1 and res["second_resonance_hz"] is None
     assert abs(res["resonance_hz"] - 700.0) <= 3 * res["sigma"]["resonance_hz"] + 1e-9
+    # identified: carries the σ the tuner's family spans (docs/tuning.md §3)
+    idf = res["identified"]
+    assert idf["resonance_sigma_hz"] == res["sigma"]["resonance_hz"] > 0
+    assert idf["static_gain_sigma_nm_per_v"] == res["sigma"]["dc_gain_nm_per_v"] > 0
+    assert idf["amplifier_bandwidth_sigma_hz"] == res["sigma"]["amplifier_bandwidth_hz"] > 0
     # what was not measured is listed with its reason; everything else was measured, with a σ
     assert {"amplifier.gain", "substeps", "seed", "sensor.nm_per_v"} <= set(res["from_prior"])
     assert "piezo.creep.time_constants_s" in res["measured"] and "piezo.creep.time_constants_s" not in res["from_prior"]

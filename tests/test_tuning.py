@@ -255,9 +255,10 @@ def test_robustness_fails_a_known_bad_controller_and_passes_the_preset():
     # the preset's controller on a stage with 3x its gain: no 6 dB on that model, unstable members
     bad = tuning.robustness(C.replace(SIM, **{"stage.piezo.nm_per_v": 3 * SIM.stage.piezo.nm_per_v}))
     assert not bad["passed"] and bad["failed"], bad["failed"]
-    # for the right reason: the tuning's bars on that model (the preset's 9 dB of gain margin, less 9.5 dB)
+    # for the right reason: the linearised loop on that model (the preset's 9 dB of gain margin, less 9.5 dB) is
+    # unstable, 5 deg of phase margin; its nonlinear run does not trip (the hysteresis' small-signal gain is lower)
     model = bad["rows"][0]
-    assert model["member"] == "model" and model["gain_margin_db"] < tuning.GM_MIN_DB, model
+    assert model["member"] == "model" and not model["stable"] and model["phase_margin_deg"] < tuning.PM_MIN_DEG, model
     assert any(f.startswith("model: ") and "bars 6 dB, 40 deg" in f for f in bad["failed"]), bad["failed"]
     assert any(r["member"] == "gain x2 + delay +1" for r in bad["rows"])      # members the tuner never scored
     good = tuning.robustness(SIM)
