@@ -27,7 +27,8 @@ from importlib import resources
 from pathlib import Path
 
 from .config_sections import (  # noqa: F401 (re-exported: the sections are the config's public surface)
-    AmplifierConfig, bouc_wen_peak_slope, Config, ControllerConfig, CreepConfig, DaemonConfig, DaqConfig, ExperimentConfig,
+    AmplifierConfig, bouc_wen_peak_slope, Config, ControllerConfig, CreepConfig, DaemonConfig, DaqConfig,
+    ExperimentConfig,
     FeedforwardConfig, FiltersConfig, HYSTERESIS_MODELS, HysteresisConfig, IdentifiedConfig, IdentifyConfig,
     LAW_NAMES, LearningConfig, MAX_NOTCHES, MechanicsConfig, MotionConfig, OBSERVER_METHODS, ObserverConfig,
     PIGains, PiezoConfig, RASTER_SHAPES, REFERENCE_KINDS, ReferenceConfig, SafetyConfig, SensorCalibration, StageConfig,

@@ -136,3 +136,22 @@ def fit_prandtl_ishlinskii(v, y, thresholds):
     return {"linear_weight": float(theta[0] / total), "thresholds_v": [float(x) for x in r[1:][keep]],
             "weights": [float(x) for x in theta[1:][keep] / total], "gain": total,
             "residual_rms": float(np.sqrt(np.mean((P @ theta - y) ** 2)))}
+
+
+def prandtl_ishlinskii_of_bouc_wen(a, b, g, lo_v, hi_v, n=4000):
+    """A Prandtl-Ishlinskii fit (:func:`fit_prandtl_ishlinskii`, 15 log-spaced thresholds) of the Bouc-Wen
+    ``u - h`` on a large loop ``0 -> hi -> lo -> hi`` and three minor loops shrinking about its middle: the
+    feedforward's model when a Bouc-Wen has no inverse. Its linear weight is kept >= 0.01 (the inverse needs
+    ``w0 > 0``), the weights rescaled to sum 1 with it."""
+    mid, half = 0.5 * (lo_v + hi_v), 0.5 * (hi_v - lo_v)
+    corners = [0.0, hi_v, lo_v, hi_v, mid] + [mid + s * half * f for f in (0.5, 0.25, 0.1) for s in (-1.0, 1.0)]
+    corners.append(mid)
+    seg = n // (len(corners) - 1)
+    u = np.concatenate([np.linspace(x0, x1, seg, endpoint=False) for x0, x1 in zip(corners[:-1], corners[1:])])
+    grid = np.geomspace(0.005 * (hi_v - lo_v), 0.6 * (hi_v - lo_v), MAX_FIT_OPERATORS)
+    fit = fit_prandtl_ishlinskii(u, bouc_wen(u, a, b, g), grid)
+    lw = max(fit["linear_weight"], 0.01)
+    rest = sum(fit["weights"])
+    fit["weights"] = [w * (1.0 - lw) / rest for w in fit["weights"]] if rest > 0 else []
+    fit["linear_weight"] = lw if rest > 0 else 1.0
+    return fit

@@ -511,7 +511,8 @@ def test_bouc_wen_compensator_beats_the_prandtl_ishlinskii_inverse_in_the_loop()
     pi_inv = {**comp, "controller.feedforward.model": "prandtl_ishlinskii",
               "controller.feedforward.gain_nm_per_v": comp["controller.feedforward.gain_nm_per_v"] * fit["gain"],
               "controller.feedforward.linear_weight": fit["linear_weight"],
-              "controller.feedforward.thresholds_v": fit["thresholds_v"], "controller.feedforward.weights": fit["weights"]}
+              "controller.feedforward.thresholds_v": fit["thresholds_v"],
+              "controller.feedforward.weights": fit["weights"]}
     amplitude_nm = 5000.0
     for f_hz in (10.0, 50.0):
         e = {}

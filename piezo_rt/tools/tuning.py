@@ -190,22 +190,11 @@ def feedforward_inverse(cfg):
     return {"model": keys[ff + "model"], "keys": keys, "fallback": fallback}
 
 
-def pi_fit_of_bouc_wen(cfg, a, b, g, n=4000):
+def pi_fit_of_bouc_wen(cfg, a, b, g):
     """A Prandtl-Ishlinskii fit (the feedforward's normalisation) of the Bouc-Wen ``u - h`` (AO volts) on the
-    identification's loops: a large one over ``identify.large_min_v .. large_max_v`` and minor loops shrinking
-    about its middle (:func:`~piezo_rt.hysteresis.fit_prandtl_ishlinskii`)."""
-    lo, hi = cfg.identify.large_min_v, cfg.identify.large_max_v
-    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    corners = [0.0, hi, lo, hi, mid] + [mid + s * half * f for f in (0.5, 0.25, 0.1) for s in (-1.0, 1.0)] + [mid]
-    seg = n // (len(corners) - 1)
-    u = np.concatenate([np.linspace(x0, x1, seg, endpoint=False) for x0, x1 in zip(corners[:-1], corners[1:])])
-    grid = np.geomspace(0.005 * (hi - lo), 0.6 * (hi - lo), hysteresis.MAX_FIT_OPERATORS)
-    fit = hysteresis.fit_prandtl_ishlinskii(u, hysteresis.bouc_wen(u, a, b, g), grid)
-    lw = max(fit["linear_weight"], 0.01)          # the inverse needs w0 > 0
-    rest = sum(fit["weights"])
-    fit["weights"] = [w * (1.0 - lw) / rest for w in fit["weights"]] if rest > 0 else []
-    fit["linear_weight"] = lw if rest > 0 else 1.0
-    return fit
+    identification's loops, over ``identify.large_min_v .. large_max_v``
+    (:func:`~piezo_rt.hysteresis.prandtl_ishlinskii_of_bouc_wen`)."""
+    return hysteresis.prandtl_ishlinskii_of_bouc_wen(a, b, g, cfg.identify.large_min_v, cfg.identify.large_max_v)
 
 
 def preview_s(cfg, f_hz=20.0):
