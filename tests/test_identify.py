@@ -420,3 +420,13 @@ def test_daqmx_sigterm_ramps_to_0v(tmp_path, fake_daqmx_env):
     from piezo_rt import paths
     with DeviceLock(paths.system_dir() / "ni-0FA4E000.lock"):   # released (machine-wide: the fake's serial number)
         pass
+
+
+def test_bouc_wen_is_kept_only_where_it_explains_clearly_more_than_prandtl_ishlinskii():
+    pi, bw = {"model": "prandtl_ishlinskii", "residual_rms_nm": 3.54}, {"model": "bouc_wen", "residual_rms_nm": 3.38}
+    assert I.choose_hysteresis(pi, bw) is pi            # the hysteresis-free stage: both at the noise, BW degenerate
+    bw["residual_rms_nm"] = 2.3
+    pi["residual_rms_nm"] = 191.0                        # the soft Bouc-Wen stage of issue 14
+    assert I.choose_hysteresis(pi, bw) is bw
+    bw["residual_rms_nm"] = I.BOUC_WEN_MIN_GAIN * pi["residual_rms_nm"]
+    assert I.choose_hysteresis(pi, bw) is pi             # the bound itself keeps the simpler, exactly inverted model

@@ -35,6 +35,18 @@ from . import identify_run as ir
 from . import identify_yaml as iy
 
 
+#: Bouc-Wen is chosen only where its residual is below this fraction of Prandtl-Ishlinskii's. Where the loops
+#: hold no hysteresis the two fit the noise alike, and Bouc-Wen degenerates (B -> 0: its h grows as A v, a gain
+#: change, and its c and sigma lose their meaning); Prandtl-Ishlinskii then reduces to the linear stage.
+BOUC_WEN_MIN_GAIN = 0.8
+
+
+def choose_hysteresis(pi, bw):
+    """The hysteresis fit identify keeps: Bouc-Wen where its residual is below :data:`BOUC_WEN_MIN_GAIN` x
+    Prandtl-Ishlinskii's, else Prandtl-Ishlinskii."""
+    return bw if bw["residual_rms_nm"] < BOUC_WEN_MIN_GAIN * pi["residual_rms_nm"] else pi
+
+
 def fitted_stage(cfg, linear, hyst, creep):
     """The ``stage:`` section (a plain dict) of the fitted model, in the config's schema: what the structure
     has no place for (a second mode's damping, a mode's damping where there is no mode) keeps the config's
@@ -171,7 +183,7 @@ def identify(cfg, log=None):
     grid = hy.threshold_grid(G * minor_v, G * (top - idf.large_min_v))
     pi = hy.fit_prandtl_ishlinskii(cfg, v[:end], y2[:end], weights, creep, grid)
     bw = hy.fit_bouc_wen(cfg, v[:end], y2[:end], weights, creep)
-    hyst = pi if pi["residual_rms_nm"] <= bw["residual_rms_nm"] else bw
+    hyst = choose_hysteresis(pi, bw)
     # the loops without the creep: at the operating point it drifts by tens of nm/s, as wide as the minor loop
     y2_0 = cr.remove_creep(creep, T, y2)
     fit_0 = cr.remove_creep(creep, T, hyst["fit_nm"])
