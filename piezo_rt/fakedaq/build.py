@@ -39,6 +39,10 @@ _log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("fake_nidaqmx.c")
 #: The driver's own stage (``FAKE_DAQMX_PLANT``), a plant of another class than :mod:`piezo_rt.plant.stage`.
 PLANT_SOURCE = Path(__file__).with_name("fake_plant.c")
+#: The driver's digital output lines (the trigger line of ``daq.trigger``) and the record of their edges.
+DO_SOURCE = Path(__file__).with_name("fake_do.c")
+#: The driver's messages for its status codes (``fake_codes.h``).
+MESSAGES_SOURCE = Path(__file__).with_name("fake_messages.c")
 SONAME = "libnidaqmx.so.1"
 
 #: Signature of the plant callback ``double cb(double *p, double *s, double ao_v)``.
@@ -78,7 +82,8 @@ def build(outdir: str | os.PathLike, cc: str | None = None) -> Path:
     tmp = outdir / (SONAME + ".tmp")
     cmd = [
         cc, "-O2", "-g", "-fPIC", "-shared", "-Wall", "-Wextra", "-Wno-unused-parameter",
-        f"-Wl,-soname,{SONAME}", "-o", str(tmp), str(SOURCE), str(PLANT_SOURCE), "-lm",
+        f"-Wl,-soname,{SONAME}", "-o", str(tmp), str(SOURCE), str(PLANT_SOURCE), str(DO_SOURCE),
+        str(MESSAGES_SOURCE), "-lm",
     ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:

@@ -13,7 +13,7 @@
  * A DO line (the trigger line of daq.trigger) written in HWTSP becomes active at
  * the next clock edge, as the AO. Every DO write is counted; every change of a
  * line's written level is recorded with the clock cycle it was written in (the
- * loop's sample k: FakeDAQmx_DOEdges, and FAKE_DAQMX_DO_LOG).
+ * loop's sample k: FakeDAQmx_DOEdges, and FAKE_DAQMX_DO_LOG; fake_do.c).
  *
  * Clock edge semantics (DAQmxWaitForNextSampleClock on the AI task):
  *   1. the plant is advanced by one sample period with the AO value that was
@@ -57,23 +57,7 @@ typedef void *TaskHandle;
 
 #define EXPORT __attribute__((visibility("default")))
 
-/* ---- codes (names as in nidaqmx.error_codes / NIDAQmx.h) ---------------- */
-#define E_READ_NOT_COMPLETE   (-209800)
-#define E_WRITE_NOT_COMPLETE  (-209801)
-#define E_MISSED_SAMP_CLK     (-209802)
-#define E_MISSED_3_SAMP_CLKS  (-209803)
-#define W_MISSED_SAMP_CLK     (209802)
-#define E_SAMPLES_NO_LONGER   (-200279)
-#define E_DEVICE_REMOVED      (-200045)
-#define E_TIMED_OUT           (-200474)
-#define E_PHYS_CHAN_NOT_EXIST (-200170)
-#define E_INVALID_DEVICE_ID   (-200220)
-#define E_INVALID_ATTR_VALUE  (-200077)
-#define E_INVALID_TASK        (-200088)
-#define E_ATTR_NOT_SUPPORTED  (-200452)
-#define E_BUF_TOO_SMALL_STR   (-200228)
-#define E_TASK_RUNNING        (-200479)
-#define E_DUPLICATE_TASK      (-200089)
+#include "fake_codes.h"
 
 #define VAL_HWTSP 12522
 #define VAL_WAIT_FOR_INTERRUPT 12523
@@ -108,56 +92,12 @@ typedef void *TaskHandle;
 
 #define N_AI 8
 #define N_AO 2
-#define N_DO_PORTS 3
-#define N_DO_LINES 8
-#define DO_EDGE_CAP (1 << 20)
 #define MAX_TASKS 64
 #define MAX_FAULTS 32
 #define HIST_CAP (1 << 20)
 
-/* ---- messages ------------------------------------------------------------ */
-struct msg { int32 code; const char *text; };
-static const struct msg MESSAGES[] = {
-    {E_MISSED_SAMP_CLK, "WaitForNextSampleClock detected one or more missed sample clocks since "
-        "the last call to WaitForNextSampleClock, which indicates that your program is not keeping "
-        "up with the sample clock. Slow down the sample clock, make the loop faster, or set "
-        "ConvLateErrorsToWarnings and handle the warning."},
-    {W_MISSED_SAMP_CLK, "WaitForNextSampleClock detected one or more missed sample clocks since "
-        "the last call to WaitForNextSampleClock, which indicates that your program is not keeping "
-        "up with the sample clock."},
-    {E_MISSED_3_SAMP_CLKS, "WaitForNextSampleClock detected 3 or more missed sample clocks since "
-        "the last call to WaitForNextSampleClock, which indicates that your program is not keeping "
-        "up with the sample clock."},
-    {E_READ_NOT_COMPLETE, "Read did not complete before the arrival of the next sample clock, which "
-        "indicates that your program is not keeping up with the hardware clock."},
-    {-E_READ_NOT_COMPLETE, "Read did not complete before the arrival of the next sample clock, which "
-        "indicates that your program is not keeping up with the hardware clock."},
-    {E_WRITE_NOT_COMPLETE, "Write did not complete before the arrival of the next sample clock, "
-        "which indicates that your program is not keeping up with the hardware clock."},
-    {-E_WRITE_NOT_COMPLETE, "Write did not complete before the arrival of the next sample clock, "
-        "which indicates that your program is not keeping up with the hardware clock."},
-    {E_SAMPLES_NO_LONGER, "Attempted to read samples that are no longer available. The requested "
-        "sample was previously available, but has since been overwritten."},
-    {E_DEVICE_REMOVED, "The device has been removed from the system or is no longer accessible; "
-        "the operation could not be completed. Reconnect the device and reset it."},
-    {E_TIMED_OUT, "The specified operation did not complete, because the specified timeout "
-        "expired."},
-    {E_PHYS_CHAN_NOT_EXIST, "Physical channel specified does not exist on this device."},
-    {E_INVALID_DEVICE_ID, "Device identifier is invalid."},
-    {E_INVALID_ATTR_VALUE, "Requested value is not a supported value for this property."},
-    {E_INVALID_TASK, "Task specified is invalid or does not exist."},
-    {E_ATTR_NOT_SUPPORTED, "Specified property is not supported by the device or is not "
-        "applicable to the task."},
-    {E_BUF_TOO_SMALL_STR, "Buffer is too small to fit the string."},
-    {E_TASK_RUNNING, "The specified operation cannot be performed while the task is running."},
-    {E_DUPLICATE_TASK, "A task with this name already exists."},
-    {0, NULL}};
-
-static const char *lookup_message(int32 code) {
-    for (const struct msg *m = MESSAGES; m->text; ++m)
-        if (m->code == code) return m->text;
-    return NULL;
-}
+/* fake_messages.c: the driver's text for a status code (NULL: none) */
+const char *fake_lookup_message(int32 code);
 
 /* ---- state --------------------------------------------------------------- */
 typedef double (*plant_cb)(double *p, double *s, double ao_v);
@@ -222,13 +162,13 @@ static double g_last_ao = 0.0;
 static int g_log_fd = -1;
 static char g_log_path[1024] = "";
 
-static int g_do_level[N_DO_PORTS][N_DO_LINES];     /* the lines' active levels */
-static long long g_do_writes = 0;
-static long long *g_do_edge_cycle = NULL;
-static int32 *g_do_edge_level = NULL;
-static long long g_do_nedges = 0;
-static int g_do_log_fd = -1;
-static char g_do_log_path[1024] = "";
+/* fake_do.c: the DO lines, their levels and the record of their edges */
+int fake_do_parse(const char *dev, const char *phys, int *port, int *line);
+void fake_do_list(const char *dev, char *out, size_t cap);
+void fake_do_record(long long cycle, int port, int line, int level, int *last);
+void fake_do_set(int port, int line, int level);
+void fake_do_log(const char *path);
+void fake_do_reset(void);
 
 /* fake_plant.c: the driver's own stage */
 int fake_plant_init(const char *spec, double period_s);
@@ -251,7 +191,7 @@ static void init_dac(void) {
 }
 
 static int32 fail(int32 code, const char *detail, const struct task *t) {
-    const char *m = lookup_message(code);
+    const char *m = fake_lookup_message(code);
     g_last_code = code;
     snprintf(g_last_ext, sizeof g_last_ext, "%s%s%s\nDevice: %s%s%s\n\nStatus Code: %d",
              m ? m : "Unknown fake NI-DAQmx status code.", detail ? "\n" : "",
@@ -333,33 +273,7 @@ static void read_env(void) {
         g_log_fd = open(log, O_WRONLY | O_APPEND | O_CREAT | O_CLOEXEC, 0644);
         snprintf(g_log_path, sizeof g_log_path, "%s", log);
     }
-    const char *dlog = getenv("FAKE_DAQMX_DO_LOG");
-    if (dlog && *dlog && strcmp(dlog, g_do_log_path) != 0) {
-        if (g_do_log_fd >= 0) close(g_do_log_fd);
-        g_do_log_fd = open(dlog, O_WRONLY | O_APPEND | O_CREAT | O_CLOEXEC, 0644);
-        snprintf(g_do_log_path, sizeof g_do_log_path, "%s", dlog);
-    }
-}
-
-/* a DO write of `level` on task t in cycle g_cycle: counted; a change of level recorded */
-static void record_do(struct task *t, int level) {
-    ++g_do_writes;
-    if (level == t->do_last) return;
-    t->do_last = level;
-    if (!g_do_edge_cycle) {
-        g_do_edge_cycle = (long long *)malloc(sizeof(long long) * DO_EDGE_CAP);
-        g_do_edge_level = (int32 *)malloc(sizeof(int32) * DO_EDGE_CAP);
-    }
-    if (g_do_edge_cycle && g_do_edge_level && g_do_nedges < DO_EDGE_CAP) {
-        g_do_edge_cycle[g_do_nedges] = g_cycle;
-        g_do_edge_level[g_do_nedges] = level;
-    }
-    ++g_do_nedges;
-    if (g_do_log_fd >= 0) {
-        long long rec[3] = {g_cycle, level, (long long)t->do_port * 32 + t->do_line};
-        ssize_t r = write(g_do_log_fd, rec, sizeof rec); /* unbuffered: survives SIGKILL */
-        (void)r;
-    }
+    fake_do_log(getenv("FAKE_DAQMX_DO_LOG"));
 }
 
 static void record_ao(double v) {
@@ -423,7 +337,7 @@ static void clock_edge(void) {
     for (int i = 0; i < MAX_TASKS; ++i) {
         struct task *d = &g_tasks[i];
         if (d->used && d->type == T_DO && d->hwtsp && d->started && d->pending_valid) {
-            g_do_level[d->do_port][d->do_line] = d->pending != 0.0;
+            fake_do_set(d->do_port, d->do_line, d->pending != 0.0);
             d->pending_valid = 0;
         }
     }
@@ -473,29 +387,12 @@ EXPORT int32 FakeDAQmx_SetDacValue(int32 i, double v) {
 }
 EXPORT long long FakeDAQmx_Cycle(void) { return g_cycle; }
 
-/* DO writes so far */
-EXPORT long long FakeDAQmx_DOWrites(void) { return g_do_writes; }
-/* the changes of the DO lines' written levels, oldest first: the cycle each was written in and the level;
-   returns how many there were (only the first n are copied, up to DO_EDGE_CAP) */
-EXPORT long long FakeDAQmx_DOEdges(long long *cycles, int32 *levels, int32 n) {
-    long long have = g_do_nedges < DO_EDGE_CAP ? g_do_nedges : DO_EDGE_CAP;
-    for (long long i = 0; i < have && i < n; ++i) {
-        if (cycles) cycles[i] = g_do_edge_cycle[i];
-        if (levels) levels[i] = g_do_edge_level[i];
-    }
-    return g_do_nedges;
-}
-/* the active level of a DO line (-1: no such line) */
-EXPORT int32 FakeDAQmx_DOLevel(int32 port, int32 line) {
-    if (port < 0 || port >= N_DO_PORTS || line < 0 || line >= N_DO_LINES) return -1;
-    return g_do_level[port][line];
-}
+
 EXPORT int32 FakeDAQmx_Reset(void) {
     for (int i = 0; i < MAX_TASKS; ++i) memset(&g_tasks[i], 0, sizeof g_tasks[i]);
     g_nhist = 0; g_last_ao = 0.0; g_cycle = -1; g_edges = 0; g_removed = 0;
     g_plant = NULL; g_plant_p = g_plant_s = NULL; g_dac_init = 0; g_sample_fresh = 0;
-    memset(g_do_level, 0, sizeof g_do_level);
-    g_do_writes = 0; g_do_nedges = 0;
+    fake_do_reset();
     init_dac();
     return 0;
 }
@@ -550,18 +447,10 @@ EXPORT int32 DAQmxGetDeviceAttribute(const char *device, int32 attribute, void *
         chan_list("ao", N_AO, buf, sizeof buf);
         va_start(ap, value); size = va_arg(ap, uInt32); va_end(ap);
         return copy_string(buf, (char *)value, size);
-    case ATTR_DEV_DO_LINES: {
-        buf[0] = 0;
-        for (int p = 0; p < N_DO_PORTS; ++p) {
-            char kind[16], part[512];
-            snprintf(kind, sizeof kind, "port%d/line", p);
-            chan_list(kind, N_DO_LINES, part, sizeof part);
-            if (p) strncat(buf, ", ", sizeof buf - strlen(buf) - 1);
-            strncat(buf, part, sizeof buf - strlen(buf) - 1);
-        }
+    case ATTR_DEV_DO_LINES:
+        fake_do_list(dev_name(), buf, sizeof buf);
         va_start(ap, value); size = va_arg(ap, uInt32); va_end(ap);
         return copy_string(buf, (char *)value, size);
-    }
     case ATTR_DEV_AI_MAX_SINGLE_RATE: *(double *)value = 500e3; return 0;
     case ATTR_DEV_AI_MAX_MULTI_RATE: *(double *)value = 500e3; return 0;
     case ATTR_DEV_AO_MAX_RATE: *(double *)value = 3.33e6; return 0;
@@ -668,27 +557,13 @@ EXPORT int32 DAQmxCreateAOVoltageChan(TaskHandle h, const char *phys, const char
     return 0;
 }
 
-/* "Dev1/port0/line3" -> port 0, line 3; -1 if not ours */
-static int parse_do_line(const char *phys, int *port, int *line) {
-    const char *d = dev_name();
-    size_t dl = strlen(d);
-    if (phys[0] == '/') ++phys;
-    if (strncmp(phys, d, dl) != 0 || phys[dl] != '/') return -1;
-    int p = -1, l = -1, n = 0;
-    if (sscanf(phys + dl + 1, "port%d/line%d%n", &p, &l, &n) != 2 || phys[dl + 1 + n] != 0) return -1;
-    if (p < 0 || p >= N_DO_PORTS || l < 0 || l >= N_DO_LINES) return -1;
-    *port = p;
-    *line = l;
-    return 0;
-}
-
 EXPORT int32 DAQmxCreateDOChan(TaskHandle h, const char *lines, const char *name, int32 grouping) {
     (void)grouping;
     struct task *t = get_task(h);
     if (!t) return fail(E_INVALID_TASK, NULL, NULL);
     if (t->type) return fail(E_ATTR_NOT_SUPPORTED, "Fake NI-DAQmx: one channel per task.", t);
     int port, line;
-    if (!lines || parse_do_line(lines, &port, &line) < 0) {
+    if (!lines || fake_do_parse(dev_name(), lines, &port, &line) < 0) {
         char d[256];
         snprintf(d, sizeof d, "Physical Channel: %s (the fake has one-line DO channels only)", lines ? lines : "");
         return fail(E_PHYS_CHAN_NOT_EXIST, d, t);
@@ -714,12 +589,12 @@ EXPORT int32 DAQmxWriteDigitalLines(TaskHandle h, int32 nsamps, bool32 auto_star
     int32 st = check_removed(t, t->hwtsp ? g_cycle : -1);
     if (st) return st;
     int level = data[0] != 0;
-    record_do(t, level);
+    fake_do_record(g_cycle, t->do_port, t->do_line, level, &t->do_last);
     if (t->hwtsp) {
         t->pending = level;
         t->pending_valid = 1;
     } else {
-        g_do_level[t->do_port][t->do_line] = level; /* on demand: the line changes now */
+        fake_do_set(t->do_port, t->do_line, level); /* on demand: the line changes now */
         if (auto_start) t->started = 1;
     }
     if (written) *written = 1;
@@ -977,7 +852,7 @@ EXPORT int32 DAQmxGetRealTimeReportMissedSamp(TaskHandle h, bool32 *data) {
 
 /* ---- errors ------------------------------------------------------------------ */
 EXPORT int32 DAQmxGetErrorString(int32 code, char *buf, uInt32 size) {
-    const char *m = lookup_message(code);
+    const char *m = fake_lookup_message(code);
     char tmp[512];
     if (!m) {
         snprintf(tmp, sizeof tmp, "Error code %d is unknown to the fake NI-DAQmx driver.", (int)code);
