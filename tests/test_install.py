@@ -75,7 +75,8 @@ def test_wheel_holds_every_package_and_the_presets(wheel):
         assert f"{pkg}/__init__.py" in names, f"{pkg} is not in the wheel: add it to [tool.setuptools] packages"
     for name in PRESETS:
         assert f"piezo_rt/presets/{name}" in names
-    assert "piezo_rt/fakedaq/fake_nidaqmx.c" in names
+    for src in ("fake_nidaqmx.c", "fake_plant.c", "fake_do.c", "fake_messages.c", "fake_codes.h"):   # the fake builds
+        assert f"piezo_rt/fakedaq/{src}" in names, src
     assert not any(n.startswith(("configs/", "tests/")) for n in names)
 
 
