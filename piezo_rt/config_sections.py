@@ -45,8 +45,8 @@ class TriggerConfig:
     events: tuple[str, ...] = _f(("line_start",), doc="events that start a pulse: line_start (a raster line's usable "
                              "part begins), pixel (every pixel_samples inside it), on_target (the stage comes on "
                              "target, motion.on_target_nm for motion.settle_s)")
-    pixel_samples: int = _f(0, "samples", "with events: pixel, a pulse every this many samples inside a line, the first "
-                            "at its start (0: none)", lo=0, hi=10**9)
+    pixel_samples: int = _f(0, "samples", "with events: pixel, a pulse every this many samples inside a line, "
+                            "the first at its start (0: none)", lo=0, hi=10**9)
     pulse_samples: int = _f(1, "samples", "width of a pulse; with pixel, less than pixel_samples", lo=1, hi=10**6)
 
 

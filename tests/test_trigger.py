@@ -113,8 +113,8 @@ def _raster_cfg(backend="sim", events=("line_start",)):
                                              "reference.freqs_hz": (50.0,)}).reference)
     P = 1 / 50.0
     run_in_nm = 0.5 * r["line_speed_nm_s"] * 0.5 * (1 - cfg.reference.raster_usable) * P
-    return C.replace(cfg, **{"reference.kind": "raster", "reference.amplitude_nm": SPAN_NM, "reference.freqs_hz": (50.0,),
-                             "reference.raster_lines": 20, "reference.offset_nm": run_in_nm,
+    return C.replace(cfg, **{"reference.kind": "raster", "reference.amplitude_nm": SPAN_NM,
+                             "reference.freqs_hz": (50.0,), "reference.raster_lines": 20, "reference.offset_nm": run_in_nm,
                              "daq.sample_rate_hz": RATE_HZ, "daq.backend": backend, "daq.clock": "virtual",
                              "daq.trigger.line": LINE, "daq.trigger.events": events, "daq.trigger.pulse_samples": 2})
 

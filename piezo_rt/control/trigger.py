@@ -12,8 +12,8 @@ A pulse of ``pulse_samples`` samples starts at each event the config asks for (`
     ``motion.settle_s`` while the reference holds: :func:`piezo_rt.control.reference.reference_on_target`).
 
 The state is an int64 vector ``tg`` (``TG_*`` of :mod:`piezo_rt.control.layout`; the loop keeps it in its
-backend's ``bi``, so that the backend's write puts the level out with the command of the same sample). :func:`trigger_step` is
-allocation-free; when the loop ramps to 0 V the line is low.
+backend's ``bi``, so that the backend's write puts the level out with the command of the same sample).
+:func:`trigger_step` is allocation-free; when the loop ramps to 0 V the line is low.
 """
 
 from __future__ import annotations
