@@ -471,9 +471,9 @@ class Daemon(Report):
 
     # ---------------------------------------------------------------- motion (docs/motion.md)
     def _on_target(self):
-        """On target: the reference holds and |e| <= motion.on_target_nm for motion.settle_s (the loop's timer)."""
-        t = float(self.rs[ref.RS_ONT_S])
-        return t > 0.0 and t >= self.cfg.motion.settle_s - 0.5 * self.cfg.period_s
+        """On target: the reference holds and |e| <= motion.on_target_nm for motion.settle_s (the loop's timer;
+        the rule is the trigger's, :func:`piezo_rt.control.reference.on_target`)."""
+        return ref.on_target(self.rp, self.rs)
 
     def _setpoint_nm(self):
         """Where the reference is going: a move's target, a finished raster's rest, else y_r now."""
