@@ -270,9 +270,9 @@ class PiezoRaster(Device):
                  offset_nm=None, usable=None, decimate: int = 10, timeout: float = 30.0, name: Optional[str] = None,
                  **kwargs):
         if isinstance(lines, bool) or not isinstance(lines, int) or lines < 1:
-            raise ValueError(f"lines {lines!r} is not allowed: a fly scan needs a number of lines >= 1")
+            raise UsageError(f"lines {lines!r} is not allowed: a fly scan needs an integer number of lines >= 1")
         if isinstance(decimate, bool) or not isinstance(decimate, int) or decimate < 1:
-            raise ValueError(f"decimate {decimate!r} is not allowed: must be an integer >= 1")
+            raise UsageError(f"decimate {decimate!r} is not allowed: must be an integer >= 1")
         super().__init__("", name=name or f"{stage.name}_raster", **kwargs)
         self._client = stage.client
         self.scan_args = {"amplitude_nm": amplitude_nm, "line_rate_hz": line_rate_hz, "lines": lines,

@@ -20,7 +20,7 @@ from ophyd.utils import LimitError  # noqa: E402
 
 from piezo_rt import config as C  # noqa: E402
 from piezo_rt.bluesky import PiezoRaster, PiezoStage  # noqa: E402
-from piezo_rt.errors import GoalNotMet  # noqa: E402
+from piezo_rt.errors import GoalNotMet, UsageError  # noqa: E402
 
 
 def _run(plan):
@@ -74,6 +74,8 @@ def test_a_fly_scan_of_a_raster_gives_its_lines(make_cfg, daemons):
     daemons.start(path)
     stage = PiezoStage(name="stage", config=path)
     lines, span, dec = 6, 10000.0, 10
+    with pytest.raises(UsageError, match="lines"):
+        PiezoRaster(stage, lines=0)                            # continuous: it would never complete
     raster = PiezoRaster(stage, amplitude_nm=span, line_rate_hz=10.0, lines=lines, offset_nm=20000.0,
                          shape="triangle", decimate=dec)
     docs = _run(fly([raster]))
