@@ -401,7 +401,8 @@ def bench_startup(cfg):
         runs = []
         for _ in range(5):                      # one cold start, then four warm ones (median)
             c0, t = children_cpu_s(), time.perf_counter()
-            r = _cli("start", str(path), "--duration", "600", "--timeout", "900", "--json", env=env)   # a cold
+            r = _cli("start", str(path), "--duration", "600", "--timeout", "900", "--json", env=env,   # a cold
+                     timeout=960)
             wall, cli_cpu = time.perf_counter() - t, children_cpu_s() - c0                          # compile
             _cli("stop", "--socket", str(Path(tmp) / "control.sock"), env=env)                        # on a busy PC
             if r.returncode != 0:          # reported, not raised: the other entries still run
@@ -412,6 +413,11 @@ def bench_startup(cfg):
             except ValueError:
                 startup = {}
             runs.append({"wall_s": wall, "cli_cpu_s": cli_cpu, "startup": startup})
+        numpy_cpu = []                          # a reference for the CPU figures: this machine's numpy import
+        for _ in range(3):
+            c0 = children_cpu_s()
+            subprocess.run([sys.executable, "-c", "import numpy"], env=env, capture_output=True, timeout=120)
+            numpy_cpu.append(children_cpu_s() - c0)
     cold, warm_runs = runs[0], sorted(runs[1:], key=lambda x: x["wall_s"])
     warm = statistics.median(x["wall_s"] for x in warm_runs)
     mid = warm_runs[len(warm_runs) // 2]                  # the phases of a median warm start
@@ -426,6 +432,7 @@ def bench_startup(cfg):
                   daemon_cpu_s=daemon_cpu_s, cpu_s=(round(cli_cpu_s + daemon_cpu_s, 3) if daemon_cpu_s else None),
                   daemon_phases_wall_s=st.get("wall_s"), daemon_phases_cpu_s=st.get("cpu_s"),
                   outside_daemon_s=outside, load_avg=round(os.getloadavg()[0], 2),
+                  numpy_import_cpu_s=round(statistics.median(numpy_cpu), 3),
                   note="warm: median of 4; cpu_s: the start command's CPU time plus the daemon's until READY; "
                        "outside_daemon_s: the start command before it spawned the daemon and after READY")
 
