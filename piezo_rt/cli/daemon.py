@@ -73,8 +73,8 @@ def cmd_run(args):
     import errno
     import gc
     # the start builds about a million objects (numba's registries above all) and frees few: the collector's
-    # passes over them cost 5-10 % of its CPU time (measured under load). run_foreground enables it again once the loop runs (after
-    # the loop thread's gc.freeze); here it is enabled again if the start fails.
+    # passes over them cost 5-10 % of its CPU time (measured under load). run_foreground enables it again
+    # once the loop runs (after the loop thread's gc.freeze); here, if the start fails.
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
