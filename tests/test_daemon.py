@@ -30,6 +30,7 @@ import os
 import signal
 import socket
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +42,7 @@ from piezo_rt.control.layout import FLAG_LATE, FLAG_SLEW, FLAG_TRIP
 from piezo_rt.daemon.connection import request
 from piezo_rt.errors import DaemonNotRunning
 from piezo_rt.runtime import reader as trd
+from piezo_rt.runtime import recfile as trf
 from piezo_rt.runtime import writer as twr
 
 from harness import (RT_RATE_HZ, alive, assert_contiguous, assert_ends_in_ramp_to_zero, cli, cli_json, flags_of,
@@ -366,12 +368,19 @@ def test_unwritable_telemetry_dir_is_one_line_not_a_traceback(make_cfg, immutabl
 
 def test_record_follows_rotation_on_a_running_daemon(make_cfg, daemons, tmp_path):
     cfg = make_cfg("rec", **{**realtime_overrides(), "daemon.telemetry_file_mb": 1.0,
-                             "daemon.telemetry_max_total_mb": 4.0})      # at 5 kHz a new file every 2 s
+                             "daemon.telemetry_max_total_mb": 4.0})      # 1 MiB: 18 078 records of 58 B
     sock, s = daemons.start(cfg)
+    # the window must hold more records than a file, wherever it starts: sized by the rate the loop keeps here
+    # (a loaded VM misses edges), not asserted on
+    per_file = int(2**20 // trf.RECORD_DTYPE.itemsize)
     wait_samples(sock, 1000)
+    t0, n0 = time.monotonic(), status(sock)["samples"]
+    n1 = wait_samples(sock, n0 + RT_RATE_HZ)["samples"]
+    rate = (n1 - n0) / (time.monotonic() - t0)
+    seconds = int(min(30, math.ceil(1.25 * per_file / min(rate, RT_RATE_HZ))))
     out = tmp_path / "rec-out"
     out.mkdir()
-    p = cli("record", "--socket", sock, "--seconds", 3, "--out", out, check=0)
+    p = cli("record", "--socket", sock, "--seconds", seconds, "--out", out, check=0)
     (name,) = [f for f in os.listdir(out) if f.endswith(".npy")]
     assert sorted(os.listdir(out)) == [name, name + ".json"]                # with its sidecar
     k0 = int(name.rsplit("-k", 1)[1][:-len(".npy")])
@@ -380,14 +389,15 @@ def test_record_follows_rotation_on_a_running_daemon(make_cfg, daemons, tmp_path
     st = status(sock)
     assert len(d), (p.stdout, p.stderr, st)
     lost = st["telemetry_writer"]["dropped"] + st["telemetry_overruns"]
-    edge = np.rint(d["t_s"] * RT_RATE_HZ).astype(np.int64)               # 3 s of sample-clock time
+    edge = np.rint(d["t_s"] * RT_RATE_HZ).astype(np.int64)               # `seconds` of sample-clock time
     missed = int(np.sum(np.diff(edge)[np.diff(d["k"]) == 1] - 1))         # edges the loop took no sample at
-    assert d["k"][0] >= k0 and d["k"][-1] <= k0 + 3 * RT_RATE_HZ - 1 and edge[-1] - edge[0] < 3 * RT_RATE_HZ
-    assert len(d) >= 3 * RT_RATE_HZ - lost - missed - (3 * RT_RATE_HZ - 1 - (edge[-1] - edge[0]))
+    n = seconds * RT_RATE_HZ
+    assert d["k"][0] >= k0 and d["k"][-1] <= k0 + n - 1 and edge[-1] - edge[0] < n
+    assert len(d) >= n - lost - missed - (n - 1 - (edge[-1] - edge[0]))
     assert np.all(np.diff(d["k"]) > 0)
     if lost == 0 and np.all(np.diff(edge) == 1):
         np.testing.assert_array_equal(d["k"], np.arange(k0, k0 + len(d)))
-    # the 3 s spanned a rotation: the samples are in at least two telemetry files
+    # the window spanned a rotation: the samples are in at least two telemetry files
     firsts = [float(np.load(f["path"], mmap_mode="r")["k"][0]) for f in twr.telemetry_files(Path(st["telemetry"]).parent)
               if trd.read_header_count(f["path"]) > 0]
     assert any(d["k"][0] < k <= d["k"][-1] for k in firsts), (firsts, d["k"][[0, -1]])
