@@ -28,20 +28,9 @@ _SESSION_SYSTEM_DIR = tempfile.mkdtemp(prefix="pzt-system-", dir="/tmp")
 os.chmod(_SESSION_SYSTEM_DIR, 0o1777)          # as /run/lock/piezo-rt: another user's daemon may lock in it
 os.environ["PIEZO_RT_SYSTEM_DIR"] = _SESSION_SYSTEM_DIR
 
-# The suite runs a few hundred `piezo-rt` subprocesses. With PYTHONDONTWRITEBYTECODE set, each of them compiles
-# every module of the package from source again (about 0.6 s of CPU each); without it each would write
-# __pycache__ into the checkout. So: the subprocesses write their bytecode into a directory of this session's
-# own (PYTHONPYCACHEPREFIX, removed at the end), and nothing lands in the checkout.
-_SESSION_PYCACHE = None
-if os.environ.pop("PYTHONDONTWRITEBYTECODE", None) is not None and "PYTHONPYCACHEPREFIX" not in os.environ:
-    _SESSION_PYCACHE = tempfile.mkdtemp(prefix="pzt-pycache-", dir="/tmp")
-    os.environ["PYTHONPYCACHEPREFIX"] = _SESSION_PYCACHE
-
 
 def pytest_unconfigure(config):
     shutil.rmtree(_SESSION_SYSTEM_DIR, ignore_errors=True)
-    if _SESSION_PYCACHE:
-        shutil.rmtree(_SESSION_PYCACHE, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)
