@@ -254,9 +254,12 @@ def test_the_update_is_the_exact_iteration_on_a_period_of_whole_samples():
     for k in range(per):
         learning.learning_step(run.lp, od, cs, e[k], 0, False, 0)
     bins = cs[cl.CS_L_BIN:cl.CS_L_BIN + m + 1].copy()
+    w = cs[cl.CS_L_WBIN:cl.CS_L_WBIN + m + 1].copy()
     bins[0] += bins[m]
+    w[0] += w[m]
+    assert np.all(w[:m] > 0.0) and w[:m].sum() == pytest.approx(per)       # every point has samples
     harm = od[cl.OD_L_HARM:cl.OD_L_HARM + nh].astype(int)
-    E_m = 2.0 / per * np.fft.fft(bins[:m])[harm]
+    E_m = 2.0 / m * np.fft.fft(bins[:m] / w[:m])[harm]      # the error resampled on the points, its lines
     for k in range(per + 1):                              # the job runs over the next period, then swaps
         learning.learning_step(run.lp, od, cs, 0.0, 0, False, 0)
     H = od[cl.OD_L_H:cl.OD_L_H + 2 * nh:2] + 1j * od[cl.OD_L_H + 1:cl.OD_L_H + 2 * nh:2]

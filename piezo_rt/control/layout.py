@@ -92,7 +92,8 @@ CS_L_TAB = CS_L_LP + 8               #: the table: per harmonic its complex ampl
     CS_L_TAB + 2 * MAX_HARMONICS, CS_L_TAB + 2 * MAX_HARMONICS + 7)
 CS_L_PLAY = CS_L_SYNTH + 1               #: two banks of the played table c(i/M), M + 1 points each (V)
 CS_L_BIN = CS_L_PLAY + 2 * (MAX_TABLE + 1)   #: the error binned on the M points, M + 1 (nm)
-CS_L_WORK = CS_L_BIN + MAX_TABLE + 1     #: the update's FFT workspace, M complex (re, im)
+CS_L_WBIN = CS_L_BIN + MAX_TABLE + 1     #: ... the bins' weights, M + 1
+CS_L_WORK = CS_L_WBIN + MAX_TABLE + 1    #: the update's FFT workspace, M complex (re, im)
 CS_SIZE = CS_L_WORK + 2 * MAX_TABLE
 
 # ---- safety state

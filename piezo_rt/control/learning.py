@@ -8,7 +8,8 @@ slew limits hold it). Per sample the work is O(1), whatever the number of harmon
 * **play**: ``c`` is synthesised on ``M`` points of the period (``OD_L_M``, a power of two, at least three per
   cycle of the highest harmonic) and read by linear interpolation at ``x``;
 * **learn**: the error is binned on the same points (the interpolation's transpose: ``(1 - f) e`` and ``f e``
-  into the two points around ``x``).
+  into the two points around ``x``, their weights beside them); the update reads each point's weighted mean,
+  the error resampled on the points (M is at most the samples of a period, so every point has samples).
 
 At the end of a clean period (``OD_L_PERIODS`` of them) the **update** ``C_m ← Q_m C_m + H_m E_m`` (``H_m = -α
 Q_m / G_model(f_m)``, :mod:`piezo_rt.runtime.learning_design`; ``E_m`` the binned error's FFT line) and the new
@@ -30,7 +31,7 @@ from ..jit import kernel
 from . import reference as ref
 from .layout import (CS_L_ACTIVE, CS_L_BANK, CS_L_BIN, CS_L_CLEARED, CS_L_CORR_V, CS_L_E2, CS_L_GROUP, CS_L_INIT,
                      CS_L_JOB, CS_L_JOB_I, CS_L_JOB_NS, CS_L_JOB_TOTAL, CS_L_LAST_E_NM, CS_L_LP, CS_L_NE, CS_L_NS,
-                     CS_L_PERIODS, CS_L_PLAY, CS_L_RESETS, CS_L_SYNTH, CS_L_T_S, CS_L_TAB, CS_L_VALID, CS_L_WORK,
+                     CS_L_PERIODS, CS_L_PLAY, CS_L_RESETS, CS_L_SYNTH, CS_L_T_S, CS_L_TAB, CS_L_VALID, CS_L_WBIN, CS_L_WORK,
                      CS_L_X, LP_KI_SMC, LP_LAW, LP_T_S, MAX_TABLE, OD_L_BOUND_V, OD_L_H, OD_L_HARM, OD_L_JOB_K,
                      OD_L_LOGM, OD_L_M, OD_L_NH, OD_L_ON, OD_L_PERIODS, OD_L_Q, OD_L_REV, OD_L_RP, OD_L_T0_S,
                      OD_L_T1_S, OD_L_TW, OD_L_DX, TRIP_NONE, TRIP_SIGNAL, TRIP_STOP)
@@ -63,6 +64,7 @@ def learning_reset(od, cs):
         cs[CS_L_PLAY + i] = 0.0
     for i in range(MAX_TABLE + 1):
         cs[CS_L_BIN + i] = 0.0
+        cs[CS_L_WBIN + i] = 0.0
     cs[CS_L_JOB] = JOB_NONE
     cs[CS_L_SYNTH] = 0.0
     cs[CS_L_GROUP] = 0.0
@@ -109,19 +111,23 @@ def _job_item(od, cs):
     n = m
     if phase == JOB_COPY:                   # the binned error (its wrap point folded) into bit-reversed order
         v = cs[CS_L_BIN + j]
+        w = cs[CS_L_WBIN + j]
         cs[CS_L_BIN + j] = 0.0
+        cs[CS_L_WBIN + j] = 0.0
         if j == 0:
             v += cs[CS_L_BIN + m]
+            w += cs[CS_L_WBIN + m]
             cs[CS_L_BIN + m] = 0.0
+            cs[CS_L_WBIN + m] = 0.0
         r = int(od[OD_L_REV + j])
-        cs[CS_L_WORK + 2 * r] = v
+        cs[CS_L_WORK + 2 * r] = v / w if w > 0.0 else 0.0
         cs[CS_L_WORK + 2 * r + 1] = 0.0
     elif phase == JOB_FFT or phase == JOB_IFFT:
         _butterfly(od, cs, j, logm, 1.0 if phase == JOB_FFT else -1.0)
         n = logm * (m >> 1)
-    elif phase == JOB_UPDATE:               # C ← Q C + H E, E the line of the period's error (2/N Σ e e^{-jθ})
+    elif phase == JOB_UPDATE:               # C ← Q C + H E, E the line of the period's error (2/M Σ ê e^{-jθ})
         n = nh
-        scale = 2.0 / cs[CS_L_JOB_NS]
+        scale = 2.0 / m
         h = int(od[OD_L_HARM + j])
         er, ei = cs[CS_L_WORK + 2 * h] * scale, cs[CS_L_WORK + 2 * h + 1] * scale
         hr, hi = od[OD_L_H + 2 * j], od[OD_L_H + 2 * j + 1]
@@ -199,6 +205,7 @@ def _period_end(od, cs):
     if g == 0.0 and cs[CS_L_NS] > 0.0:      # the bins restart with the next period
         for i in range(int(od[OD_L_M]) + 1):
             cs[CS_L_BIN + i] = 0.0
+            cs[CS_L_WBIN + i] = 0.0
         cs[CS_L_NS] = 0.0
     cs[CS_L_GROUP] = g
     cs[CS_L_VALID] = 1.0
@@ -272,8 +279,11 @@ def learning_step(lp, od, cs, e, gap, ramping, trip):
     c0 = cs[base + i]
     u = c0 + f * (cs[base + i + 1] - c0)
     if cs[CS_L_VALID] != 0.0 and e == e:
-        cs[CS_L_BIN + i] += e - f * e
-        cs[CS_L_BIN + i + 1] += f * e
+        fe = f * e
+        cs[CS_L_BIN + i] += e - fe
+        cs[CS_L_BIN + i + 1] += fe
+        cs[CS_L_WBIN + i] += 1.0 - f
+        cs[CS_L_WBIN + i + 1] += f
         cs[CS_L_NS] += 1.0
         cs[CS_L_E2] += e * e
         cs[CS_L_NE] += 1.0

@@ -109,9 +109,10 @@ def learning_harmonics(cfg, cutoff_hz):
     lines = ([1] if r.kind in ("file", "raster")
              else sorted({max(1, int(round(f * period))) for f in r.freqs_hz if f > 0}))
     cand = sorted((k, k * m) for m in lines for k in range(1, int(f_edge * period / m) + 1))   # by order, then f
+    m_cap = max_points(period, cfg.period_s)
     harm = []
     for _, m in cand:
-        if POINTS_PER_CYCLE * m >= MAX_TABLE:       # the played table resolves it
+        if POINTS_PER_CYCLE * m >= m_cap:           # the played table resolves it
             continue
         if m not in harm and len(harm) < MAX_HARMONICS:
             harm.append(m)
@@ -211,6 +212,15 @@ def check_running(cfg, new_cfg, key):
                           f"reach {rho:.3f} at {f_at:g} Hz on the model (margin {1 - rho:+.3f}, at least "
                           f"{MIN_MARGIN:g} needed)")
     return rho
+
+
+def max_points(period_s, sample_period_s):
+    """The most points a period's table may have: a power of two, at most the period's samples (every point is
+    binned some error) and ``MAX_TABLE``."""
+    m = 16
+    while 2 * m <= min(MAX_TABLE, period_s / sample_period_s):
+        m *= 2
+    return m
 
 
 def table_points(harmonics):
