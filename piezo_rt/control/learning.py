@@ -80,9 +80,8 @@ def learning_reset(od, cs):
 def _butterfly(od, cs, j, logm, sign):
     """Butterfly ``j`` of a radix-2 FFT in place on the bit-reversed workspace (``sign`` +1: forward, the twiddles
     ``e^{-j2π t/M}``; -1: inverse, unscaled)."""
-    half_m = 1 << (logm - 1)
-    s = j // half_m
-    b = j - s * half_m
+    s = j >> (logm - 1)                    # the stage (M/2 butterflies each)
+    b = j & ((1 << (logm - 1)) - 1)
     half = 1 << s
     pos = b & (half - 1)
     i = ((b >> s) << (s + 1)) + pos
@@ -101,68 +100,69 @@ def _butterfly(od, cs, j, logm, sign):
 
 
 @kernel
-def _job_item(od, cs):
-    """One item of the update under way; advances its phase when the phase's items are done."""
+def _job_items(od, cs, count):
+    """``count`` items of the update under way (its phase and item read once); advances its phases."""
     phase = int(cs[CS_L_JOB])
     j = int(cs[CS_L_JOB_I])
     m = int(od[OD_L_M])
     logm = int(od[OD_L_LOGM])
     nh = int(od[OD_L_NH])
-    n = m
-    if phase == JOB_COPY:                   # the binned error (its wrap point folded) into bit-reversed order
-        v = cs[CS_L_BIN + j]
-        w = cs[CS_L_WBIN + j]
-        cs[CS_L_BIN + j] = 0.0
-        cs[CS_L_WBIN + j] = 0.0
-        if j == 0:
-            v += cs[CS_L_BIN + m]
-            w += cs[CS_L_WBIN + m]
-            cs[CS_L_BIN + m] = 0.0
-            cs[CS_L_WBIN + m] = 0.0
-        r = int(od[OD_L_REV + j])
-        cs[CS_L_WORK + 2 * r] = v / w if w > 0.0 else 0.0
-        cs[CS_L_WORK + 2 * r + 1] = 0.0
-    elif phase == JOB_FFT or phase == JOB_IFFT:
-        _butterfly(od, cs, j, logm, 1.0 if phase == JOB_FFT else -1.0)
-        n = logm * (m >> 1)
-    elif phase == JOB_UPDATE:               # C ← Q C + H E, E the line of the period's error (2/M Σ ê e^{-jθ})
-        n = nh
-        scale = 2.0 / m
-        h = int(od[OD_L_HARM + j])
-        er, ei = cs[CS_L_WORK + 2 * h] * scale, cs[CS_L_WORK + 2 * h + 1] * scale
-        hr, hi = od[OD_L_H + 2 * j], od[OD_L_H + 2 * j + 1]
-        q = od[OD_L_Q + j]
-        cr = q * cs[CS_L_TAB + 2 * j] + hr * er - hi * ei
-        ci = q * cs[CS_L_TAB + 2 * j + 1] + hr * ei + hi * er
-        cs[CS_L_TAB + 2 * j] = cr
-        cs[CS_L_TAB + 2 * j + 1] = ci
-        cs[CS_L_JOB_TOTAL] += np.sqrt(cr * cr + ci * ci)
-    elif phase == JOB_ZERO:
-        cs[CS_L_WORK + 2 * j] = 0.0
-        cs[CS_L_WORK + 2 * j + 1] = 0.0
-    elif phase == JOB_PLACE:                # the bound (|c(x)| <= Σ|C_m| <= bound), the harmonic into its bin
-        n = nh
-        total = cs[CS_L_JOB_TOTAL]
-        bound = od[OD_L_BOUND_V]
-        f = bound / total if total > bound else 1.0
-        cr = cs[CS_L_TAB + 2 * j] * f
-        ci = cs[CS_L_TAB + 2 * j + 1] * f
-        cs[CS_L_TAB + 2 * j] = cr
-        cs[CS_L_TAB + 2 * j + 1] = ci
-        r = int(od[OD_L_REV + int(od[OD_L_HARM + j])])
-        cs[CS_L_WORK + 2 * r] = cr
-        cs[CS_L_WORK + 2 * r + 1] = ci
-    elif phase == JOB_OUT:                  # c(i/M) = Re Σ C_m e^{j2π m i/M}, into the bank not playing
-        base = CS_L_PLAY + BANK * (1 - int(cs[CS_L_BANK]))
-        cs[base + j] = cs[CS_L_WORK + 2 * j]
-        if j == 0:
-            cs[base + m] = cs[CS_L_WORK]
-    else:
-        return
-    j += 1
-    if j >= n:
-        j = 0
-        phase += 1
+    for _ in range(count):
+        n = m
+        if phase == JOB_COPY:               # the binned error resampled on the points, into bit-reversed order
+            v = cs[CS_L_BIN + j]
+            w = cs[CS_L_WBIN + j]
+            cs[CS_L_BIN + j] = 0.0
+            cs[CS_L_WBIN + j] = 0.0
+            if j == 0:
+                v += cs[CS_L_BIN + m]
+                w += cs[CS_L_WBIN + m]
+                cs[CS_L_BIN + m] = 0.0
+                cs[CS_L_WBIN + m] = 0.0
+            r = int(od[OD_L_REV + j])
+            cs[CS_L_WORK + 2 * r] = v / w if w > 0.0 else 0.0
+            cs[CS_L_WORK + 2 * r + 1] = 0.0
+        elif phase == JOB_FFT or phase == JOB_IFFT:
+            _butterfly(od, cs, j, logm, 1.0 if phase == JOB_FFT else -1.0)
+            n = logm * (m >> 1)
+        elif phase == JOB_UPDATE:           # C ← Q C + H E, E the line of the period's error (2/M Σ ê e^{-jθ})
+            n = nh
+            scale = 2.0 / m
+            h = int(od[OD_L_HARM + j])
+            er, ei = cs[CS_L_WORK + 2 * h] * scale, cs[CS_L_WORK + 2 * h + 1] * scale
+            hr, hi = od[OD_L_H + 2 * j], od[OD_L_H + 2 * j + 1]
+            q = od[OD_L_Q + j]
+            cr = q * cs[CS_L_TAB + 2 * j] + hr * er - hi * ei
+            ci = q * cs[CS_L_TAB + 2 * j + 1] + hr * ei + hi * er
+            cs[CS_L_TAB + 2 * j] = cr
+            cs[CS_L_TAB + 2 * j + 1] = ci
+            cs[CS_L_JOB_TOTAL] += np.sqrt(cr * cr + ci * ci)
+        elif phase == JOB_ZERO:
+            cs[CS_L_WORK + 2 * j] = 0.0
+            cs[CS_L_WORK + 2 * j + 1] = 0.0
+        elif phase == JOB_PLACE:            # the bound (|c(x)| <= Σ|C_m| <= bound), the harmonic into its bin
+            n = nh
+            total = cs[CS_L_JOB_TOTAL]
+            bound = od[OD_L_BOUND_V]
+            f = bound / total if total > bound else 1.0
+            cr = cs[CS_L_TAB + 2 * j] * f
+            ci = cs[CS_L_TAB + 2 * j + 1] * f
+            cs[CS_L_TAB + 2 * j] = cr
+            cs[CS_L_TAB + 2 * j + 1] = ci
+            r = int(od[OD_L_REV + int(od[OD_L_HARM + j])])
+            cs[CS_L_WORK + 2 * r] = cr
+            cs[CS_L_WORK + 2 * r + 1] = ci
+        elif phase == JOB_OUT:              # c(i/M) = Re Σ C_m e^{j2π m i/M}, into the bank not playing
+            base = CS_L_PLAY + BANK * (1 - int(cs[CS_L_BANK]))
+            cs[base + j] = cs[CS_L_WORK + 2 * j]
+            if j == 0:
+                cs[base + m] = cs[CS_L_WORK]
+        else:
+            break
+        j += 1
+        if j >= n:
+            j = 0
+            phase += 1
     cs[CS_L_JOB] = phase
     cs[CS_L_JOB_I] = j
 
@@ -259,8 +259,7 @@ def learning_step(lp, od, cs, e, gap, ramping, trip):
     job = cs[CS_L_JOB]
     if job != JOB_NONE:                   # the update under way, a few items a sample
         if job != JOB_SWAP:
-            for _ in range(int(od[OD_L_JOB_K])):
-                _job_item(od, cs)
+            _job_items(od, cs, int(od[OD_L_JOB_K]))
     elif cs[CS_L_SYNTH] != 0.0:           # a loaded table: synthesise it (no update, no bound)
         cs[CS_L_SYNTH] = 0.0
         cs[CS_L_JOB_NS] = 0.0
