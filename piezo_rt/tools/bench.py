@@ -264,8 +264,8 @@ def bench_learning(cfg, n, repeats):
     off, on = statistics.median(offs), statistics.median(ons)
     return _entry("loop_step_learning", on, "ns/sample", "the same loop without learning", off,
                   round(on / off, 2), limit_ratio=1.3, rounds_on=ons, rounds_off=offs,
-                  note="controller.learning on a 100 Hz sine: the harmonics' phasors, the table's sum and the "
-                       "error's lines each sample, the update once a period")
+                  note="controller.learning on a 100 Hz sine: the table read and the error binned each sample, the "
+                       "update (FFT, harmonics, inverse FFT) a few items a sample every second period")
 
 
 @kernel
