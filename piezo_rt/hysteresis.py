@@ -10,7 +10,6 @@ identification (:mod:`piezo_rt.tools.identify`) fits their parameters.
 from __future__ import annotations
 
 import numpy as np
-from scipy import optimize
 
 from .config_sections import bouc_wen_peak_slope  # noqa: F401 (re-exported: the compensator's condition)
 from .jit import kernel
@@ -128,6 +127,8 @@ def fit_prandtl_ishlinskii(v, y, thresholds):
         ``linear_weight``, ``thresholds_v``, ``weights`` (zero weights dropped), ``gain`` (``Σ θ``: the slope
         with every operator moving), ``residual_rms`` (in the units of ``y``).
     """
+    from scipy import optimize          # design-time only: the daemon imports this module, never scipy.optimize
+
     r = np.concatenate([[0.0], np.asarray(thresholds, dtype=float)])
     P = plays(v, r)
     theta, _ = optimize.nnls(P, np.asarray(y, dtype=float), maxiter=50 * len(r))

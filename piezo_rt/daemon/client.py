@@ -94,7 +94,8 @@ class Status:
     ``stroke_nm`` ([lo, hi]: the positions a target may take, the safety sensor range through the calibration),
     ``raster`` (a scan's error in its lines' usable part: max, rms, % of the span). ``streams``:
     telemetry subscribers now; ``stream_queues``: each one's ``queued_bytes``, ``budget_bytes`` and
-    ``dropped``. Keys a newer daemon sends that this class does not know are in ``extra``.
+    ``dropped``. ``startup``: where the daemon's start went (wall and CPU seconds per phase). Keys a newer
+    daemon sends that this class does not know are in ``extra``.
     """
 
     state: Optional[str] = None
@@ -157,6 +158,7 @@ class Status:
     on_target_s: Optional[float] = None
     stroke_nm: Optional[list] = None
     raster: Optional[dict] = None
+    startup: Optional[dict] = None
     extra: dict = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
