@@ -451,15 +451,16 @@ class IdentifiedConfig:
     fit_error_db: float = _f(0.0, "dB", "rms of model against measurement where coherence >= 0.9", lo=0.0, hi=1e3)
     hysteresis_percent: float = _f(0.0, "%", "measured minor-loop width / span", lo=0.0, hi=100.0)
     #: the fit's 1-σ (from the data: identify's JSON ``sigma``); 0: not estimated. The tuner's family spans 3σ
+    #: (a σ as large as the value itself says the data do not determine it: the family's floor applies)
     static_gain_sigma_nm_per_v: float = _f(0.0, "nm/V", "1-σ of the static gain (0: not estimated)", lo=0.0,
-                                           hi=1e9)
+                                           hi=1e12)
     resonance_sigma_hz: float = _f(0.0, "Hz", "1-σ of stage.mechanics.resonance_hz (0: not estimated)", lo=0.0,
-                                   hi=1e7)
-    damping_sigma: float = _f(0.0, "", "1-σ of stage.mechanics.damping_ratio (0: not estimated)", lo=0.0, hi=10.0)
+                                   hi=1e12)
+    damping_sigma: float = _f(0.0, "", "1-σ of stage.mechanics.damping_ratio (0: not estimated)", lo=0.0, hi=1e6)
     amplifier_bandwidth_sigma_hz: float = _f(0.0, "Hz", "1-σ of stage.amplifier.bandwidth_hz (0: not estimated)",
-                                             lo=0.0, hi=1e7)
+                                             lo=0.0, hi=1e12)
     sensor_bandwidth_sigma_hz: float = _f(0.0, "Hz", "1-σ of stage.sensor.bandwidth_hz (0: not estimated)", lo=0.0,
-                                          hi=1e7)
+                                          hi=1e12)
 
 
 @dataclass(frozen=True)

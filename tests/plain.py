@@ -4,6 +4,8 @@ and accounting, not the preset; this keeps them from following every retuning of
 
 from pathlib import Path
 
+import numpy as np
+
 from piezo_rt import config as C
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,3 +20,15 @@ PLAIN = C.replace(C.load(ROOT / "configs" / "sim.yaml"), **{
     "controller.pi.kp_v_per_nm": 3.4669637427509447e-07, "controller.pi.ki_v_per_nm_s": 0.04522888907740024,
     "filters.notch_hz": [], "filters.notch_depth_db": [], "filters.notch_width_hz": [],
     "safety.slew_v_per_s": 2000.0})
+
+
+def bouc_wen_forward(v, a, b, g):
+    """Bouc-Wen ``v - h``, ``h += a dv - b |dv| h - g dv |h|`` per sample from rest, written out with NumPy (the
+    reference the compensator's kernel tests invert against)."""
+    h, prev, out = 0.0, 0.0, np.empty(len(v))
+    for k, x in enumerate(v):
+        dv = x - prev
+        prev = x
+        h = h + a * dv - b * abs(dv) * h - g * dv * abs(h)
+        out[k] = x - h
+    return out

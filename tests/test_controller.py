@@ -14,7 +14,7 @@ from piezo_rt import config as C
 from piezo_rt.control import controller as ctl
 from piezo_rt.control import safety
 from piezo_rt.control import layout as L
-from plain import PLAIN  # noqa: E402 (tests/ is on sys.path)
+from plain import PLAIN, bouc_wen_forward  # noqa: E402 (tests/ is on sys.path)
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = PLAIN
@@ -412,17 +412,6 @@ FF_BW = {"controller.feedforward.enabled": True, "controller.feedforward.gain_nm
          "controller.feedforward.thresholds_v": [0.5], "controller.feedforward.weights": [0.3]}
 
 
-def _forward_bw(u, a, b, g):
-    """The model ``u - h``, ``h += a du - b |du| h - γ du |h|`` per sample from rest, written out with NumPy."""
-    h, prev, out = 0.0, 0.0, np.empty(len(u))
-    for k, x in enumerate(u):
-        du = x - prev
-        prev = x
-        h = h + a * du - b * abs(du) * h - g * du * abs(h)
-        out[k] = x - h
-    return out
-
-
 def test_feedforward_compensates_the_models_bouc_wen():
     """The stage model (gain × Bouc-Wen) driven by the feedforward puts out the reference."""
     cfg = _cfg("tracking_smc", **FF_BW)
@@ -435,7 +424,7 @@ def test_feedforward_compensates_the_models_bouc_wen():
                          np.cumsum(rng.normal(0, 150.0, 1500))])
     u = np.array([ctl.feedforward(lp, od, cs, y) for y in yr])
     ff = cfg.controller.feedforward
-    y = ff.gain_nm_per_v * _forward_bw(u, ff.bw_a, ff.bw_b, ff.bw_gamma)
+    y = ff.gain_nm_per_v * bouc_wen_forward(u, ff.bw_a, ff.bw_b, ff.bw_gamma)
     np.testing.assert_allclose(y, yr, rtol=0, atol=1e-9 * np.max(np.abs(yr)))
     assert cs[L.CS_U_FF] == u[-1] and cs[L.CS_FF_BW_U] == u[-1]
     assert np.max(np.abs(u - yr / ff.gain_nm_per_v)) > 0.1 * np.ptp(yr) / ff.gain_nm_per_v

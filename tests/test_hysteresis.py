@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from piezo_rt import hysteresis as hy
+from plain import bouc_wen_forward  # tests/ is on sys.path
 
 
 def _pi(v, w0, r, w, kernel=False):
@@ -92,15 +93,6 @@ BW_PIEZO = dict(A=0.40648, B=0.00833, G=0.00833, dp=1.0773)
 AMP_GAIN = 10.0
 
 
-def _bw_forward(v, a, b, g):
-    """Bouc-Wen ``v - h``, ``h += a dv - b |dv| h - g dv |h|`` per sample from rest, written out with NumPy."""
-    h, prev, out = 0.0, 0.0, np.empty(len(v))
-    for k, x in enumerate(v):
-        dv = x - prev
-        prev = x
-        h = h + a * dv - b * abs(dv) * h - g * dv * abs(h)
-        out[k] = x - h
-    return out
 
 
 def _compensate(y, a, b, g):
@@ -125,7 +117,7 @@ def test_bouc_wen_compensator_then_the_model_gives_back_the_reference(shape):
     a, b, g = BW_PIEZO["A"] / BW_PIEZO["dp"], BW_PIEZO["B"] * AMP_GAIN, BW_PIEZO["G"] * AMP_GAIN
     y = _triangle_and_sine()[shape]
     u = _compensate(y, a, b, g)
-    np.testing.assert_allclose(_bw_forward(u, a, b, g), y, rtol=0, atol=1e-12 * np.ptp(y))
+    np.testing.assert_allclose(bouc_wen_forward(u, a, b, g), y, rtol=0, atol=1e-12 * np.ptp(y))
     assert np.max(np.abs(u - y)) > 0.2 * np.ptp(y)
 
 
@@ -161,7 +153,7 @@ def test_bouc_wen_compensator_error_is_first_order_in_the_step():
         y = _triangle_and_sine(n)["sine"]
         u = _compensate(y, a, b, g)
         fine = np.interp(np.arange(len(u) * 8 + 1) / 8.0, np.arange(len(u) + 1), np.concatenate([[0.0], u]))[1:]
-        back = _bw_forward(fine, a, b, g)[7::8]
+        back = bouc_wen_forward(fine, a, b, g)[7::8]
         err = float(np.max(np.abs(back - y)))
         assert err <= (b + abs(g)) * np.max(np.abs(np.diff(u))) * np.ptp(y)
         errs.append(err)
@@ -178,7 +170,7 @@ def test_bouc_wen_peak_slope_is_the_condition_for_an_inverse():
     rising = np.diff(v) > 0
     for (a, bb, gg), monotone in (((0.45, 0.1, 0.0), True), ((0.55, 0.1, 0.0), False)):
         assert (hy.bouc_wen_peak_slope(a, bb, gg) < 1.0) == monotone
-        d = np.diff(_bw_forward(v, a, bb, gg))
+        d = np.diff(bouc_wen_forward(v, a, bb, gg))
         assert bool(np.all(d[rising] >= -1e-12) and np.all(d[~rising] <= 1e-12)) == monotone
 
 

@@ -580,19 +580,13 @@ def write_ao_on_demand(channel: str, volts: float, min_v: float, max_v: float,
     ------
     DaqmxDriverNotFound, DaqmxError
     """
-    nidaqmx = _nidaqmx()
-    _lib_functions()
-    from nidaqmx.errors import DaqError
+    _nidaqmx()
     from nidaqmx.stream_writers import AnalogSingleChannelWriter
 
-    try:
-        with nidaqmx.Task() as t:
-            t.ao_channels.add_ao_voltage_chan(channel, min_val=float(min_v), max_val=float(max_v))
-            AnalogSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample(
-                float(volts), timeout=timeout_s)
-            t.stop()
-    except DaqError as exc:
-        raise _from_daq_error(exc) from exc
+    def write(t):
+        t.ao_channels.add_ao_voltage_chan(channel, min_val=float(min_v), max_val=float(max_v))
+        AnalogSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample(float(volts), timeout=timeout_s)
+    _on_demand(write)
 
 
 def write_do_on_demand(line: str, level: bool, timeout_s: float = 1.0) -> None:
@@ -602,17 +596,25 @@ def write_do_on_demand(line: str, level: bool, timeout_s: float = 1.0) -> None:
     ------
     DaqmxDriverNotFound, DaqmxError
     """
-    nidaqmx = _nidaqmx()
-    _lib_functions()
+    _nidaqmx()
     from nidaqmx.constants import LineGrouping
-    from nidaqmx.errors import DaqError
     from nidaqmx.stream_writers import DigitalSingleChannelWriter
 
+    def write(t):
+        t.do_channels.add_do_chan(line, line_grouping=LineGrouping.CHAN_PER_LINE)
+        DigitalSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample_one_line(bool(level),
+                                                                                            timeout=timeout_s)
+    _on_demand(write)
+
+
+def _on_demand(write):
+    """Run ``write(task)`` in a new on-demand task, stopped and cleared after; a DaqError as the project's."""
+    nidaqmx = _nidaqmx()
+    _lib_functions()
+    from nidaqmx.errors import DaqError
     try:
         with nidaqmx.Task() as t:
-            t.do_channels.add_do_chan(line, line_grouping=LineGrouping.CHAN_PER_LINE)
-            DigitalSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample_one_line(
-                bool(level), timeout=timeout_s)
+            write(t)
             t.stop()
     except DaqError as exc:
         raise _from_daq_error(exc) from exc

@@ -20,6 +20,8 @@ everything; :func:`model_yaml` writes the config fragment.
 
 from __future__ import annotations
 
+import math
+
 import time
 
 import numpy as np
@@ -39,6 +41,12 @@ from . import identify_yaml as iy
 #: hold no hysteresis the two fit the noise alike, and Bouc-Wen degenerates (B -> 0: its h grows as A v, a gain
 #: change, and its c and sigma lose their meaning); Prandtl-Ishlinskii then reduces to the linear stage.
 BOUC_WEN_MIN_GAIN = 0.8
+
+
+def _sigma(x):
+    """A 1-σ for ``identified:``: 0 (not estimated) where the fit gave none, or none finite."""
+    x = float(x or 0.0)
+    return x if math.isfinite(x) and x > 0.0 else 0.0
 
 
 def choose_hysteresis(pi, bw):
@@ -209,8 +217,8 @@ def identify(cfg, log=None):
     dc_sigma = dc * hyst["sigma"]["nm_per_v"] / hyst["nm_per_v"]
     meas = measured(stage, lin, hyst, creep, dc, dc_sigma)
     ls = lin["sigma"]
-    identified.update({"static_gain_sigma_nm_per_v": float(dc_sigma),    # what the tuner's family spans
-                       **{f"{k}_sigma{u}": float(ls.get(n) or 0.0) for k, n, u in (
+    identified.update({"static_gain_sigma_nm_per_v": _sigma(dc_sigma),    # what the tuner's family spans
+                       **{f"{k}_sigma{u}": _sigma(ls.get(n)) for k, n, u in (
                            ("resonance", "resonance_hz", "_hz"), ("damping", "damping_ratio", ""),
                            ("amplifier_bandwidth", "amplifier_bandwidth_hz", "_hz"),
                            ("sensor_bandwidth", "sensor_bandwidth_hz", "_hz"))}})

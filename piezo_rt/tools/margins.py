@@ -21,6 +21,7 @@ from .identify_linear import COHERENCE_MIN
 SIGMAS = 3.0                #: the measured family spans this many σ of each fitted parameter
 UNMODELLED_DAMPING = 0.02   #: damping of the unmodelled mode the fit's largest residual stands for
 MAX_UNMODELLED_SHARE = 0.5  #: at most this share of the gain (stage.mechanics.second_gain_fraction)
+MODE_ABOVE = 1.2            #: an unmodelled mode is looked for above this x the first resonance (or slowest lag)
 
 
 def measured_margins(cfg):
@@ -41,14 +42,29 @@ def _measured_response(cfg):
     return np.asarray(idf.freqs_hz)[keep], H[keep]
 
 
+def mode_floor_hz(cfg):
+    """The lowest frequency an unmodelled mode is looked for at (Hz): :data:`MODE_ABOVE` x the model's first
+    resonance, or, without one, x its slowest lag. Below it the model's misses are the hysteresis and the creep
+    seen through a linear fit (at 5 Hz on a Bouc-Wen stage), not a mode: a piezo stage's first mode is its
+    lowest."""
+    m, st = cfg.stage.mechanics, cfg.stage
+    if m.resonance_hz:
+        return MODE_ABOVE * m.resonance_hz
+    lags = [b for b in (st.amplifier.bandwidth_hz, st.sensor.bandwidth_hz) if b]
+    return MODE_ABOVE * min(lags) if lags else 0.0
+
+
 def largest_residual(cfg):
-    """``(f_hz, r)``: the line where the stage model misses the measured response most, and the miss relative to
+    """``(f_hz, r)``: the line above :func:`mode_floor_hz` where the stage model misses the measured response most,
+    and the miss relative to
     the model, ``r = H / P - 1`` (complex), the model scaled to the measured small-signal gain (the response
     was measured at small amplitude); None without a measured response."""
     idf = cfg.identified
     if not idf.freqs_hz:
         return None
     f, H = _measured_response(cfg)
+    keep = f >= mode_floor_hz(cfg)
+    f, H = f[keep], H[keep]
     if f.size == 0:
         return None
     scale = (idf.small_signal_gain_nm_per_v / model.static_gain_nm_per_v(cfg)) if idf.small_signal_gain_nm_per_v \
@@ -82,7 +98,9 @@ def measured_deviations(cfg):
 
     ±:data:`SIGMAS` σ on the static gain, the resonance; -3σ on the damping and on each lag's bandwidth
     (less is the harder stage); the fit's largest residual as an unmodelled mode (:func:`unmodelled_mode`);
-    one more sample of delay. A parameter whose σ was not estimated keeps the fixed member (the floor).
+    one more sample of delay. A parameter whose σ was not estimated keeps the fixed member (the floor), and no
+    measured member goes beyond the fixed one (gain x0.5 / x2, resonance ±20 %, damping x0.5, a lag x0.5):
+    a σ that large says the data do not determine the parameter, and the fixed member is the prior's bound.
     """
     idf, st = cfg.identified, cfg.stage
     if not idf.freqs_hz:
@@ -93,17 +111,18 @@ def measured_deviations(cfg):
     out = []
     if idf.static_gain_sigma_nm_per_v > 0:
         rel = k * idf.static_gain_sigma_nm_per_v / G
-        out += [(f"gain -{k:g}σ", {"stage.piezo.nm_per_v": max(1.0 - rel, 0.1) * g}),
-                (f"gain +{k:g}σ", {"stage.piezo.nm_per_v": (1.0 + rel) * g})]
+        out += [(f"gain -{k:g}σ", {"stage.piezo.nm_per_v": max(1.0 - rel, 0.5) * g}),
+                (f"gain +{k:g}σ", {"stage.piezo.nm_per_v": min(1.0 + rel, 2.0) * g})]
     else:
         out += [("gain x0.5", {"stage.piezo.nm_per_v": 0.5 * g}), ("gain x2", {"stage.piezo.nm_per_v": 2.0 * g})]
     if fn:
         s = idf.resonance_sigma_hz
-        out += [(f"resonance -{k:g}σ", {"stage.mechanics.resonance_hz": max(fn - k * s, 0.5 * fn)}),
-                (f"resonance +{k:g}σ", {"stage.mechanics.resonance_hz": min(fn + k * s, 0.49 / cfg.period_s)})] \
+        out += [(f"resonance -{k:g}σ", {"stage.mechanics.resonance_hz": max(fn - k * s, 0.8 * fn)}),
+                (f"resonance +{k:g}σ", {"stage.mechanics.resonance_hz": min(fn + k * s, 1.2 * fn,
+                                                                                  0.49 / cfg.period_s)})] \
             if s > 0 else [("resonance -20 %", {"stage.mechanics.resonance_hz": 0.8 * fn}),
                            ("resonance +20 %", {"stage.mechanics.resonance_hz": 1.2 * fn})]
-        out += [(f"damping -{k:g}σ", {"stage.mechanics.damping_ratio": max(z - k * idf.damping_sigma, 0.25 * z)})] \
+        out += [(f"damping -{k:g}σ", {"stage.mechanics.damping_ratio": max(z - k * idf.damping_sigma, 0.5 * z)})] \
             if idf.damping_sigma > 0 else [("damping x0.5", {"stage.mechanics.damping_ratio": 0.5 * z})]
     for name, key, bw, s in (("amplifier", "stage.amplifier.bandwidth_hz", st.amplifier.bandwidth_hz,
                               idf.amplifier_bandwidth_sigma_hz),
