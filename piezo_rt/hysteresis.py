@@ -93,27 +93,44 @@ def bouc_wen_inverse(y, u_prev, h_prev, a, b, g):
     return u_prev + du, h_prev + c * du
 
 
-def bouc_wen(v, a, b, g):
-    """The Bouc-Wen model's output ``v - h`` from rest, one step per sample (NumPy; the form of
-    :func:`bouc_wen_inverse`)."""
-    out = np.empty(len(v))
-    h = prev = 0.0
-    for k, x in enumerate(np.asarray(v, dtype=float)):
-        dv = x - prev
-        prev = x
+@kernel
+def bouc_wen_into(v, a, b, g, out):
+    """``out``: the Bouc-Wen model's output ``v - h`` from rest, one step per sample,
+    ``dh = a dv - b |dv| h - g dv |h|`` (the form of :func:`bouc_wen_inverse`)."""
+    h = 0.0
+    prev = 0.0
+    for k in range(v.shape[0]):
+        dv = v[k] - prev
+        prev = v[k]
         h += a * dv - b * abs(dv) * h - g * dv * abs(h)
-        out[k] = x - h
+        out[k] = v[k] - h
+
+
+def bouc_wen(v, a, b, g):
+    """:func:`bouc_wen_into` into a new array."""
+    v = np.ascontiguousarray(v, dtype=float)
+    out = np.empty(len(v))
+    bouc_wen_into(v, float(a), float(b), float(g), out)
     return out
 
 
+@kernel
+def plays_into(v, thresholds, out):
+    """``out[:, j]``: the play operator of ``thresholds[j]`` on ``v`` from rest (0)."""
+    for j in range(thresholds.shape[0]):
+        y = 0.0
+        r = thresholds[j]
+        for k in range(v.shape[0]):
+            y = play(v[k], y, r)
+            out[k, j] = y
+
+
 def plays(v, thresholds):
-    """Play operators of ``thresholds`` on ``v`` from rest, one column each (NumPy)."""
-    r = np.asarray(thresholds, dtype=float)
-    p = np.zeros(r.size)
-    out = np.empty((len(v), r.size))
-    for k, x in enumerate(np.asarray(v, dtype=float)):
-        p = np.maximum(x - r, np.minimum(x + r, p))
-        out[k] = p
+    """:func:`plays_into` into a new array, one column per threshold."""
+    v = np.ascontiguousarray(v, dtype=float)
+    r = np.ascontiguousarray(thresholds, dtype=float)
+    out = np.zeros((len(v), r.size))
+    plays_into(v, r, out)
     return out
 
 

@@ -6,8 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import optimize
 
-from ..hysteresis import play
-from ..jit import kernel
+from ..hysteresis import bouc_wen_into, plays_into
 from . import identify_creep as cr
 from . import identify_stats as st
 
@@ -19,31 +18,6 @@ def piezo_volts(cfg, u_v, delay_samples):
     """The piezo voltage the command ``u_v`` makes: ``amplifier.gain x u``, delayed by ``delay_samples``."""
     k = np.arange(len(u_v), dtype=float)
     return cfg.stage.amplifier.gain * np.interp(k - delay_samples, k, u_v, left=0.0)
-
-
-@kernel
-def _plays(v, thresholds, out):
-    """Play operators of ``thresholds`` on ``v`` from rest (0), one column each."""
-    m = thresholds.shape[0]
-    for j in range(m):
-        y = 0.0
-        r = thresholds[j]
-        for k in range(v.shape[0]):
-            y = play(v[k], y, r)
-            out[k, j] = y
-
-
-@kernel
-def _bouc_wen(v, alpha, b, g, out):
-    """``v - h'`` of Bouc-Wen, ``dh' = α dv - B |dv| h' - Γ dv |h'|`` (``h' = h / d_p``, ``α = A / d_p``), from
-    rest (the creep is applied after, :func:`~piezo_rt.tools.identify_creep.lag_sum`)."""
-    h = 0.0
-    prev = 0.0
-    for k in range(v.shape[0]):
-        dv = v[k] - prev
-        prev = v[k]
-        h += alpha * dv - b * abs(dv) * h - g * dv * abs(h)
-        out[k] = v[k] - h
 
 
 def threshold_grid(v_minor_span, v_large_span, n=PLAY_OPERATORS):
@@ -73,7 +47,7 @@ def fit_prandtl_ishlinskii(cfg, v, y_nm, weights, creep, thresholds, every=FIT_E
     """
     r = np.concatenate([[0.0], thresholds])
     P = np.zeros((len(v), len(r)))
-    _plays(np.ascontiguousarray(v), r, P)
+    plays_into(np.ascontiguousarray(v), r, P)
     Q = np.column_stack([cr.with_creep(creep, cfg.period_s, P[:, j]) for j in range(len(r))])
     sw = np.sqrt(weights[::every])
     scale = np.max(np.abs(Q), axis=0) + 1e-300
@@ -120,7 +94,7 @@ def fit_bouc_wen(cfg, v, y_nm, weights, creep, every=FIT_EVERY):
 
     def shape(p):
         """``(1 + γ S)[v - h']``: Bouc-Wen, then the creep lags ``S``."""
-        _bouc_wen(v, float(p[0]), float(p[1]), float(p[2]), x)
+        bouc_wen_into(v, float(p[0]), float(p[1]), float(p[2]), x)
         cr.lag_sum(x, decays, lags)
         return x + gamma * lags
 
