@@ -580,10 +580,8 @@ def write_ao_on_demand(channel: str, volts: float, min_v: float, max_v: float,
     ------
     DaqmxDriverNotFound, DaqmxError
     """
-    _nidaqmx()
-    from nidaqmx.stream_writers import AnalogSingleChannelWriter
-
     def write(t):
+        from nidaqmx.stream_writers import AnalogSingleChannelWriter
         t.ao_channels.add_ao_voltage_chan(channel, min_val=float(min_v), max_val=float(max_v))
         AnalogSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample(float(volts), timeout=timeout_s)
     _on_demand(write)
@@ -596,11 +594,9 @@ def write_do_on_demand(line: str, level: bool, timeout_s: float = 1.0) -> None:
     ------
     DaqmxDriverNotFound, DaqmxError
     """
-    _nidaqmx()
-    from nidaqmx.constants import LineGrouping
-    from nidaqmx.stream_writers import DigitalSingleChannelWriter
-
     def write(t):
+        from nidaqmx.constants import LineGrouping
+        from nidaqmx.stream_writers import DigitalSingleChannelWriter
         t.do_channels.add_do_chan(line, line_grouping=LineGrouping.CHAN_PER_LINE)
         DigitalSingleChannelWriter(t.out_stream, auto_start=True).write_one_sample_one_line(bool(level),
                                                                                             timeout=timeout_s)
@@ -608,7 +604,8 @@ def write_do_on_demand(line: str, level: bool, timeout_s: float = 1.0) -> None:
 
 
 def _on_demand(write):
-    """Run ``write(task)`` in a new on-demand task, stopped and cleared after; a DaqError as the project's."""
+    """Run ``write(task)`` in a new on-demand task, stopped and cleared after (nidaqmx and its C library checked
+    first: ``write`` may import from nidaqmx); a DaqError as the project's."""
     nidaqmx = _nidaqmx()
     _lib_functions()
     from nidaqmx.errors import DaqError
