@@ -170,3 +170,107 @@ def test_check_reach_names_the_key_and_the_stroke():
                                           r"allowed: it must lie within the stroke \[-10000, 99900\] nm"):
         ref.check_reach(far, key="reference.amplitude_nm")
     assert ref.check_reach(C.replace(far, **{"controller.law": "open_loop"})) is None
+
+
+# ----------------------------------------------------------------------------- the slew bound on y_r itself
+SLEW = 1e5                                   # nm/s: 5 nm per sample at 20 kHz
+STEP = SLEW * T
+RAMP = np.concatenate([np.linspace(0.0, 1.0, 41), np.linspace(1.0, 0.0, 41)[1:-1]])   # a slow trajectory: 0.025 x
+#                                                     amplitude per sample of it, repeated without a jump
+BASE = dict(kind="sine", offset_nm=312.5, amplitude_nm=312.5, freqs_hz=[1.0], phase_rad=0.5 * math.pi)
+
+
+def _rp(d):
+    d = dict(d)
+    return ref.make_params(d.pop("kind"), d.pop("offset_nm"), d.pop("amplitude_nm"), d.pop("freqs_hz"),
+                           d.pop("phase_rad"), T, slew_nm_s=SLEW, **d)
+
+
+# (the reference before, the change): every reference here moves by itself far less than the slew per sample
+CHANGES = {
+    # at phase π/2 the sine is at its top: an amplitude and an offset slewing up each at the slew rate moved y_r
+    # at twice it, a multi-sine's four lines in phase at five times it
+    "amplitude": ({}, dict(amplitude_nm=412.5)),
+    "offset": ({}, dict(offset_nm=212.5)),
+    "amplitude+offset": ({}, dict(amplitude_nm=412.5, offset_nm=412.5)),
+    "amplitude+offset+frequency": ({}, dict(amplitude_nm=412.5, offset_nm=412.5, freqs_hz=[3.0])),
+    "frequency": ({}, dict(freqs_hz=[3.0])),
+    "multisine amplitude": (dict(kind="multisine", freqs_hz=[1.0, 2.0, 3.0, 4.0]), dict(amplitude_nm=362.5)),
+    "kind+amplitude+offset": ({}, dict(kind="triangle", amplitude_nm=100.0, offset_nm=500.0, generation=1)),
+    "trajectory": ({}, dict(kind="file", amplitude_nm=100.0, offset_nm=800.0, freqs_hz=[], sample_rate_hz=400.0,
+                            generation=1)),
+    "step amplitude+offset": (dict(kind="step", freqs_hz=[], step_slewed=True),
+                              dict(kind="step", freqs_hz=[], step_slewed=True, amplitude_nm=112.5, offset_nm=512.5)),
+    "raster frequency": (dict(kind="raster", offset_nm=100.0, amplitude_nm=500.0, freqs_hz=[20.0]),
+                         dict(kind="raster", offset_nm=100.0, amplitude_nm=500.0, freqs_hz=[25.0])),
+    "raster usable+offset": (dict(kind="raster", offset_nm=100.0, amplitude_nm=500.0, freqs_hz=[20.0]),
+                             dict(kind="raster", offset_nm=150.0, amplitude_nm=500.0, freqs_hz=[20.0],
+                                  raster_usable=0.6)),
+    "file rate+amplitude": (dict(kind="file", freqs_hz=[], sample_rate_hz=400.0, amplitude_nm=100.0),
+                            dict(kind="file", freqs_hz=[], sample_rate_hz=300.0, amplitude_nm=150.0)),
+    "move offset": (dict(kind="move", freqs_hz=[], offset_nm=0.0), dict(kind="move", freqs_hz=[], offset_nm=-300.0)),
+}
+
+
+def _across(before, change, n_before=3000, n_after=6000, again=None):
+    """y_r before and after ``change`` is applied (and ``again`` after 3 samples of it), and the state."""
+    old = {**BASE, **before}
+    rp = _rp(old)
+    rs = ref.make_state(rp)
+    y = [ref.reference_step(rp, rs, RAMP) for _ in range(n_before)]
+    ref.reference_apply(rp, _rp({**old, **change}), rs, RAMP)
+    started = rs[ref.RS_TRANSITION]
+    for i in range(n_after):
+        if again is not None and i == 3:
+            ref.reference_apply(rp, _rp({**old, **change, **again}), rs, RAMP)
+        y.append(ref.reference_step(rp, rs, RAMP))
+    return np.array(y), rs, started
+
+
+@pytest.mark.parametrize("name", list(CHANGES))
+def test_a_change_moves_y_r_at_most_at_the_slew(name):
+    """Whatever changes at once, |Δy_r| per sample stays within reference.slew_nm_s · T, and y_r gets there."""
+    y, rs, started = _across(*CHANGES[name])
+    assert np.max(np.abs(np.diff(y))) <= STEP * (1 + 1e-9)
+    assert rs[ref.RS_TRANSITION] == 0.0                  # the transition ended
+    if name in ("frequency", "move offset"):             # continuous by themselves: no transition
+        assert started == 0.0
+    else:
+        assert started != 0.0
+
+
+@pytest.mark.parametrize("again", [dict(offset_nm=100.0), dict(kind="step", freqs_hz=[], generation=2)])
+def test_a_change_during_a_transition_keeps_the_bound(again):
+    y, rs, _ = _across({}, dict(amplitude_nm=412.5, offset_nm=412.5), again=again)
+    assert np.max(np.abs(np.diff(y))) <= STEP * (1 + 1e-9)
+    assert rs[ref.RS_TRANSITION] == 0.0
+
+
+def test_the_running_transition_ends_on_the_changed_sine():
+    """Amplitude, offset and frequency at once: y_r follows at the slew, then is the new sine with its phase
+    continuous (the reference's time ran on through the transition)."""
+    n0 = 3000
+    y, rs, started = _across({}, dict(amplitude_nm=412.5, offset_nm=412.5, freqs_hz=[3.0]), n_before=n0)
+    assert started == ref.TRANSITION_RUNNING
+    j = np.arange(len(y) - n0)
+    phase = 0.5 * math.pi + 2 * np.pi * 1.0 * n0 * T
+    new = 412.5 + 412.5 * np.sin(phase + 2 * np.pi * 3.0 * j * T)
+    # 200 nm up from the sine's value, where the new sine runs away at most 5 % of the slew: within 50 samples
+    np.testing.assert_allclose(y[n0 + 50:], new[50:], rtol=0, atol=1e-8)
+    assert np.all(np.diff(y[n0:n0 + 30]) == pytest.approx(STEP, rel=1e-9))     # straight up to it at the slew
+
+
+def test_the_preview_of_a_running_transition_stays_within_the_slew():
+    rp = _rp(BASE)
+    rs = ref.make_state(rp)
+    ref.reference_apply(rp, _rp({**BASE, "amplitude_nm": 412.5, "offset_nm": 412.5}), rs, RAMP)
+    for _ in range(3):
+        ref.reference_step(rp, rs, RAMP)
+    y0 = ref.reference_value(rp, rs, RAMP)
+    assert rs[ref.RS_TRANSITION] == ref.TRANSITION_RUNNING
+    for ahead in (T, 10 * T, 1.0):
+        assert abs(ref.reference_ahead(rp, rs, RAMP, ahead) - y0) <= SLEW * ahead * (1 + 1e-9)
+    assert ref.reference_ahead(rp, rs, RAMP, T) == pytest.approx(y0 + STEP, rel=1e-12)    # toward it, at the slew
+    preview = ref.reference_ahead(rp, rs, RAMP, T)
+    ref.reference_step(rp, rs, RAMP)
+    assert ref.reference_value(rp, rs, RAMP) == pytest.approx(preview, rel=1e-12)        # where it then is

@@ -4,7 +4,10 @@ triangle and sampled trajectories (a file, or uploaded at run time).
 A reference is a parameter vector ``rp`` (changeable between two samples, see
 :mod:`piezo_rt.runtime.loop`) and a state vector ``rs`` advanced by :func:`reference_step`.
 Phase is accumulated, so a change of frequency is continuous; a change of
-amplitude or offset is slewed at ``RP_SLEW_NM_S`` (bumpless).
+amplitude or offset is slewed at ``RP_SLEW_NM_S`` (bumpless), and so that ``y_r`` itself moves by at most
+``RP_SLEW_NM_S · T`` a sample while they slew (both at once, a multi-sine's sum of lines), a change that
+moves ``y_r`` other than continuously starts a running transition (below) in which ``y_r`` follows the
+changed reference at that rate until it is on it.
 
 Sampled trajectories live in one preallocated ``samples`` vector the loop receives
 once; ``rp`` names the active window of it (``RP_SAMPLES_START``, ``RP_SAMPLES_N``:
@@ -12,7 +15,8 @@ the daemon keeps two banks there and writes a new trajectory into the bank not
 playing). A new ``RP_GENERATION`` in the parameters :func:`reference_apply` takes
 restarts the reference: its state goes back to t = 0 and, first, a transition
 moves ``y_r`` from where the old reference was to the new one's start at
-``RP_SLEW_NM_S`` (the new reference's time stands still meanwhile).
+``RP_SLEW_NM_S`` (the new reference's time stands still meanwhile). Every transition, restart or running,
+bounds ``|Δy_r|`` to ``RP_SLEW_NM_S · T`` per sample, whatever changed at once (:func:`reference_apply`).
 
 Kind ``move`` (docs/motion.md) is generated here, sample by sample: from where ``y_r`` was and how fast it
 moved (no transition: bumpless in position and speed), toward ``offset_nm`` with the speed and the
@@ -59,12 +63,16 @@ RS_T_S, RS_AMPLITUDE_NM, RS_OFFSET_NM, RS_INDEX, RS_STEP_NM = range(5)
 RS_PHASE0 = 5
 RS_K = RS_PHASE0 + MAX_FREQS     # sample counter: t = k T, not a sum of T (no drift)
 RS_GENERATION = RS_K + 1         #: the rp generation this state belongs to
-RS_TRANSITION = RS_K + 2         #: 1 while y_r moves from the previous reference to this one's start
+RS_TRANSITION = RS_K + 2         #: 0, or a transition: TRANSITION_RESTART, TRANSITION_RUNNING
 RS_TRANSITION_NM = RS_K + 3      #: y_r of the transition, nm
 RS_MOVE_NM = RS_K + 4            #: kind move: y_r, nm
 RS_MOVE_V = RS_K + 5             #: kind move: its speed, nm/s
 RS_ONT_S = RS_K + 6              #: time |e| has stayed within RP_ON_TARGET_NM while the reference holds, s
 RS_SIZE = RS_K + 8
+#: RS_TRANSITION: y_r moves from the previous reference to this one's start (its time stands still)
+TRANSITION_RESTART = 1.0
+#: RS_TRANSITION: y_r follows the reference, whose time runs on, to where it is (a change at the same generation)
+TRANSITION_RUNNING = 2.0
 
 
 def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
@@ -85,7 +93,8 @@ def make_params(kind, offset_nm, amplitude_nm, freqs_hz, phase_rad, period_s,
     period_s : float
         Sample period.
     slew_nm_s : float
-        Rate at which amplitude and offset changes are applied.
+        Rate at which amplitude and offset changes are applied, and the bound on ``y_r``'s rate of change in a
+        transition (a restart, or a change that moves ``y_r`` other than continuously).
     step_time_s : float
         Time of the step (kind 'step').
     sample_rate_hz : float
@@ -353,12 +362,14 @@ def _shape_ahead(rp, rs, samples, ahead_s):
 def reference_ahead(rp, rs, samples, ahead_s):
     """``y_r`` at ``ahead_s`` after the current state, nm (does not advance; the feedforward's preview).
 
-    During a transition: where the transition will be by then.
+    During a transition: where the transition will be by then (toward the reference's start, or for a running
+    transition toward where the reference will be).
     """
-    if rs[RS_TRANSITION] != 0.0:
+    tr = rs[RS_TRANSITION]
+    if tr != 0.0:
         if ahead_s <= 0.0:
             return rs[RS_TRANSITION_NM]
-        target = _shape_ahead(rp, rs, samples, 0.0)
+        target = _shape_ahead(rp, rs, samples, ahead_s if tr == TRANSITION_RUNNING else 0.0)
         return _slew(rs[RS_TRANSITION_NM], target, rp[RP_SLEW_NM_S] * ahead_s)
     return _shape_ahead(rp, rs, samples, ahead_s)
 
@@ -373,19 +384,16 @@ def reference_value(rp, rs, samples):
 def reference_advance(rp, rs, samples):
     """Advance the reference state by one sample period (phase, slewed amplitude/offset, time).
 
-    During a transition only the transition moves (toward the reference's start, at ``RP_SLEW_NM_S``);
-    once it is there, the reference runs from t = 0.
+    During a restart's transition only the transition moves (toward the reference's start, at ``RP_SLEW_NM_S``);
+    once it is there, the reference runs from t = 0. During a running transition the reference advances and
+    ``y_r`` follows it at ``RP_SLEW_NM_S`` (:func:`_follow`).
     """
     T = rp[RP_PERIOD_S]
     step = rp[RP_SLEW_NM_S] * T
     rs[RS_AMPLITUDE_NM] = _slew(rs[RS_AMPLITUDE_NM], rp[RP_AMPLITUDE_NM], step)
     rs[RS_OFFSET_NM] = _slew(rs[RS_OFFSET_NM], rp[RP_OFFSET_NM], step)
-    if rs[RS_TRANSITION] != 0.0:
-        target = _shape_ahead(rp, rs, samples, 0.0)
-        v = _slew(rs[RS_TRANSITION_NM], target, step)
-        rs[RS_TRANSITION_NM] = v
-        if v == target:
-            rs[RS_TRANSITION] = 0.0
+    if rs[RS_TRANSITION] == TRANSITION_RESTART:
+        _follow(rp, rs, samples, step)
         return
     if int(rp[RP_KIND]) == MOVE:
         _move_advance(rp, rs)
@@ -403,6 +411,20 @@ def reference_advance(rp, rs, samples):
         rs[RS_STEP_NM] = _slew(rs[RS_STEP_NM], target, step)
     if rp[RP_SAMPLE_RATE_HZ] > 0.0:
         rs[RS_INDEX] = np.floor(k * T * rp[RP_SAMPLE_RATE_HZ] + 1e-9)
+    if rs[RS_TRANSITION] != 0.0:
+        _follow(rp, rs, samples, step)
+
+
+@kernel
+def _follow(rp, rs, samples, step):
+    """One sample of a transition: ``y_r`` (``RS_TRANSITION_NM``) moves at most ``step`` toward the reference;
+    the transition ends once it is on it with the amplitude and offset slewed to their targets (so the slew
+    that goes on never adds to the reference's own motion outside a transition)."""
+    target = _shape_ahead(rp, rs, samples, 0.0)
+    v = _slew(rs[RS_TRANSITION_NM], target, step)
+    rs[RS_TRANSITION_NM] = v
+    if v == target and rs[RS_AMPLITUDE_NM] == rp[RP_AMPLITUDE_NM] and rs[RS_OFFSET_NM] == rp[RP_OFFSET_NM]:
+        rs[RS_TRANSITION] = 0.0
 
 
 @kernel
@@ -415,8 +437,30 @@ def reference_restart(rp, rs, y_from_nm):
     for i in range(int(rp[RP_NFREQ])):
         rs[RS_PHASE0 + i] = rp[RP_PHASE_RAD]
     rs[RS_GENERATION] = rp[RP_GENERATION]
-    rs[RS_TRANSITION] = 1.0
+    rs[RS_TRANSITION] = TRANSITION_RESTART
     rs[RS_TRANSITION_NM] = y_from_nm
+
+
+@kernel
+def _jumps(rp, new_rp):
+    """True when ``new_rp`` taken at the same generation moves ``y_r`` other than continuously at the rate the
+    reference itself has: another amplitude or offset (they slew, each at ``RP_SLEW_NM_S``: together, or times a
+    multi-sine's sum, faster), kind, window or rate of the samples, step, raster figure, or frequency of a kind
+    whose shape is a function of time (not the phase-accumulated sine and triangle). Never for a move: its own
+    profile keeps its speed within ``RP_MOVE_SPEED_NM_S`` (at most the slew) and it takes a new target as it is.
+    """
+    kind = int(new_rp[RP_KIND])
+    if kind == MOVE and int(rp[RP_KIND]) == MOVE:
+        return False
+    for i in (RP_KIND, RP_OFFSET_NM, RP_AMPLITUDE_NM, RP_STEP_TIME_S, RP_SAMPLE_RATE_HZ, RP_NFREQ, RP_STEP_SLEWED,
+              RP_SAMPLES_START, RP_SAMPLES_N, RP_RASTER_USABLE, RP_RASTER_LINES, RP_RASTER_SAW):
+        if new_rp[i] != rp[i]:
+            return True
+    if kind != SINE and kind != TRIANGLE:
+        for i in range(RP_FREQ0, RP_FREQ0 + MAX_FREQS):
+            if new_rp[i] != rp[i]:
+                return True
+    return False
 
 
 @kernel
@@ -424,12 +468,17 @@ def reference_apply(rp, new_rp, rs, samples):
     """Take the parameters ``new_rp`` between two samples (the loop's double buffer), bumplessly.
 
     The same generation: the values are copied (frequency changes keep the phase, amplitude and offset
-    slew). A new generation (another kind, a new trajectory): the reference restarts from where the old
-    one is at this sample (:func:`reference_restart`). Never allocates.
+    slew); a change that moves ``y_r`` other than continuously (:func:`_jumps`) starts a running transition
+    from where ``y_r`` is (unless one is under way: it goes on), so ``y_r`` moves by at most ``RP_SLEW_NM_S · T``
+    a sample until it is on the changed reference. A new generation (another kind, a new trajectory): the
+    reference restarts from where the old one is at this sample (:func:`reference_restart`). Never allocates.
     """
     restart = new_rp[RP_GENERATION] != rp[RP_GENERATION]
     y_from = 0.0
     v_from = 0.0
+    follow = not restart and rs[RS_TRANSITION] == 0.0 and _jumps(rp, new_rp)
+    if follow:
+        y_from = reference_value(rp, rs, samples)
     if restart:
         y_from = reference_value(rp, rs, samples)
         T = rp[RP_PERIOD_S]
@@ -438,6 +487,9 @@ def reference_apply(rp, new_rp, rs, samples):
         rs[RS_ONT_S] = 0.0              # a new target: not on target before the loop has judged it
     for i in range(rp.shape[0]):
         rp[i] = new_rp[i]
+    if follow:
+        rs[RS_TRANSITION] = TRANSITION_RUNNING
+        rs[RS_TRANSITION_NM] = y_from
     if restart:
         reference_restart(rp, rs, y_from)
         if int(rp[RP_KIND]) == MOVE:   # a move starts where y_r is, at its speed: no transition
