@@ -3,6 +3,7 @@ command sequences, and the checks against the safety limits before anything runs
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -84,11 +85,15 @@ def hf_rms_peak(cfg, u_v):
     The trip's own filter (:func:`piezo_rt.control.filters.highpass` at
     :data:`~piezo_rt.metrics.U_HF_HZ`, exponential window ``safety.u_hf_window_s``).
     """
+    return _hf_rms_peak(cfg.period_s, cfg.safety.u_hf_window_s, u_v)
+
+
+def _hf_rms_peak(period_s, window_s, u_v):
     from scipy import signal
-    T = cfg.period_s
+    T = period_s
     b0, b1, b2, a1, a2 = filters.highpass(metrics.U_HF_HZ, T)
     hp = signal.lfilter([b0, b1, b2], [1.0, a1, a2], u_v)
-    a = math.exp(-T / cfg.safety.u_hf_window_s)
+    a = math.exp(-T / window_s)
     ms = signal.lfilter([1.0 - a], [1.0, -a], hp * hp)
     return float(np.sqrt(np.max(ms)))
 
@@ -127,35 +132,55 @@ def multisine(cfg):
     command's step per sample within :data:`SLEW_FRACTION` of the slew limit and its rms above 1 kHz within
     :data:`HF_FRACTION` of ``safety.max_u_hf_rms_v``.
 
+    The design depends on :func:`design_inputs` only and is cached on them (:func:`design_multisine`): one
+    process that identifies again (tests, ``piezo-rt tune``'s procedures) designs it once. Its arrays are
+    read-only (shared by every caller).
+
     Raises
     ------
     ConfigError
         When no corner down to ``f_min_hz`` meets both (``identify.amplitude_v`` too large).
     """
+    return design_multisine(*design_inputs(cfg))
+
+
+def design_inputs(cfg):
+    """What :func:`multisine` depends on, as a hashable tuple: ``identify.f_min_hz``, ``f_max_fraction``,
+    ``lines``, ``amplitude_v``, ``daq.sample_rate_hz``, ``safety.slew_v_per_s``, ``max_u_hf_rms_v``,
+    ``u_hf_window_s``."""
     idf, s = cfg.identify, cfg.safety
-    h, n_per = multisine_lines(cfg)
-    f = h * idf.f_min_hz
-    step_max = SLEW_FRACTION * s.slew_v_per_s * cfg.period_s
-    hf_max = HF_FRACTION * s.max_u_hf_rms_v
+    return (float(idf.f_min_hz), float(idf.f_max_fraction), int(idf.lines), float(idf.amplitude_v),
+            float(cfg.daq.sample_rate_hz), float(s.slew_v_per_s), float(s.max_u_hf_rms_v), float(s.u_hf_window_s))
+
+
+@functools.lru_cache(maxsize=16)
+def design_multisine(f_min_hz, f_max_fraction, lines, amplitude_v, sample_rate_hz, slew_v_per_s, max_u_hf_rms_v,
+                     u_hf_window_s):
+    """:func:`multisine` of its inputs (:func:`design_inputs`), cached (``design_multisine.__wrapped__``: not)."""
+    h, n_per = line_grid("identify", "the fit", f_min_hz, f_max_fraction, lines, sample_rate_hz, MIN_LINES)
+    f = h * f_min_hz
+    period_s = 1.0 / sample_rate_hz             # as cfg.period_s
+    step_max = SLEW_FRACTION * slew_v_per_s * period_s
+    hf_max = HF_FRACTION * max_u_hf_rms_v
 
     def design(fc):
         a = 1.0 / np.sqrt(1.0 + (f / fc) ** 2)
         u = schroeder(h, a, n_per)
-        scale = idf.amplitude_v / np.sqrt(np.mean(u ** 2))
+        scale = amplitude_v / np.sqrt(np.mean(u ** 2))
         u, a = u * scale, a * scale
         step = float(np.max(np.abs(np.diff(np.concatenate([u, u[:1]])))))
-        return fc, u, a, step, hf_rms_peak(cfg, np.tile(u, 3))
+        return fc, u, a, step, _hf_rms_peak(period_s, u_hf_window_s, np.tile(u, 3))
 
     def ok(d):
         return d[3] <= step_max and d[4] <= hf_max
 
     # the highest corner that meets both limits: bisection in log f_c (both grow with f_c)
-    lo, hi = math.log(idf.f_min_hz), math.log(4.0 * f[-1])
+    lo, hi = math.log(f_min_hz), math.log(4.0 * f[-1])
     best = design(math.exp(hi))
     if not ok(best):
         best = design(math.exp(lo))
         if not ok(best):
-            raise ConfigError(f"identify.amplitude_v: {idf.amplitude_v} is not allowed: no multi-sine of that rms "
+            raise ConfigError(f"identify.amplitude_v: {amplitude_v} is not allowed: no multi-sine of that rms "
                               f"keeps its steps within {SLEW_FRACTION:g} x safety.slew_v_per_s and its rms above "
                               f"1 kHz within {HF_FRACTION:g} x safety.max_u_hf_rms_v (V)")
         for _ in range(8):
@@ -163,8 +188,10 @@ def multisine(cfg):
             lo, hi, best = (0.5 * (lo + hi), hi, d) if ok(d) else (lo, 0.5 * (lo + hi), best)
     fc, u, a, step, hf = best
     u = np.roll(u, -int(np.argmin(np.abs(u))))      # start where the multi-sine is nearest 0 V: no step from the hold
+    for x in (u, h, f, a):
+        x.setflags(write=False)                     # cached: shared by every caller
     return Multisine(u_v=u, harmonics=h, freqs_hz=f, amplitudes_v=a, corner_hz=float(fc), max_step_v=step,
-                     hf_rms_v=hf, crest_factor=float(np.max(np.abs(u)) / idf.amplitude_v))
+                     hf_rms_v=hf, crest_factor=float(np.max(np.abs(u)) / amplitude_v))
 
 
 def ramp(u0_v, u1_v, period_s, rate_v_per_s=RAMP_V_PER_S, min_s=0.05):
