@@ -1,5 +1,7 @@
 """The control socket of a real daemon: control is never locked out, a stream's memory is its queue's and goes
-when it ends, a bad socket path is refused in one line, a request with a key twice is refused.
+when it ends, a bad socket path is refused in one line, a request with a key twice is refused, a bad ``set`` of a
+reference or controller key is refused naming the key and what is allowed and changes nothing, and a good one that
+changes the amplitude and the offset at once moves y_r at most at reference.slew_nm_s.
 
 The memory figures (VmRSS of the daemon before, with and after the silent subscribers) are printed (run with
 ``-s`` to see them); the assertions are on what cannot flake: every subscriber's queue holds at most its
@@ -13,7 +15,9 @@ import socket
 
 import pytest
 
-from harness import POLL_TIMEOUT_S, cli, poll as _poll, status, wait_samples
+import numpy as np
+
+from harness import POLL_TIMEOUT_S, cli, cli_json, load_telemetry, poll as _poll, status, wait_samples
 from piezo_rt.daemon.connection import request
 
 
@@ -145,3 +149,89 @@ def test_a_bad_socket_path_exits_2_in_one_line_before_the_hardware(kind, make_cf
     if before is not None:                                # what was there is left as it was
         after = os.lstat(path)
         assert (after.st_ino, after.st_mode) == (before.st_ino, before.st_mode)
+
+
+# (values, the key the refusal names, part of what it says is allowed); on configs/sim.yaml's stage and limits
+BAD_SETS = [
+    ({"reference.nope": 1}, "reference.nope", "reference.amplitude_nm"),            # no such key
+    ({"controller.nope.deeper": 1}, "controller.nope.deeper", "controller.rho2"),
+    ({"reference.phase_rad": 1.0}, "reference.phase_rad", "reference.offset_nm"),   # a key, not settable running
+    ({"controller.observer.xi": 1.0}, "controller.observer.xi", "controller.rho2"),
+    ({"reference.amplitude_nm": 2e6}, "reference.amplitude_nm", "[-1e+06, 1e+06] (nm)"),
+    ({"reference.offset_nm": "abc"}, "reference.offset_nm", "a float (nm)"),
+    ({"reference.slew_nm_s": 0}, "reference.slew_nm_s", "(0, 1e+12] (nm/s)"),
+    ({"reference.freqs_hz": 15000.0}, "reference.freqs_hz", "below Nyquist"),
+    ({"reference.freqs_hz": [1.0, 2.0]}, "reference.freqs_hz", "1 frequencies"),
+    ({"reference.kind": "bogus"}, "reference.kind", "one of sine, multisine"),
+    ({"reference.kind": "file"}, "reference.file", "an uploaded trajectory"),
+    ({"reference.raster_usable": 0.99}, "reference.raster_usable", "[0.05, 0.98]"),
+    ({"reference.raster_lines": 1.5}, "reference.raster_lines", "an integer"),
+    ({"reference.amplitude_nm": 6e4, "reference.offset_nm": 6e4}, "reference.amplitude_nm", "within the stroke"),
+    ({"reference.kind": "raster", "reference.freqs_hz": 1000.0}, "reference.kind", "reference.slew_nm_s"),
+    ({"motion.on_target_nm": 0}, "motion.on_target_nm", "(0, 1e+06] (nm)"),
+    ({"controller.rho2": -1}, "controller.rho2", "[0, 20] (V)"),
+    ({"controller.rho2": 20}, "controller.rho2", "margins >= 6 dB"),                  # unstable on the model
+    ({"controller.eps": 0}, "controller.eps", "(0, 1e+15]"),
+    ({"controller.law": "bogus"}, "controller.law", "one of tracking_smc"),
+    ({"controller.law": "open_loop"}, "controller.law", "a closed-loop law"),
+    ({"controller.law": "sgn"}, "controller.law", "margins"),                          # no linear model
+    ({"controller.feedforward.enabled": "maybe"}, "controller.feedforward.enabled", "true or false"),
+    ({"controller.pi.kp_v_per_nm": 2}, "controller.pi.kp_v_per_nm", "[0, 1] (V/nm)"),
+    ({"controller.ki_v_per_nm_s": 1000}, "controller.ki_v_per_nm_s", "margins"),
+    ({"safety.u_max_v": 12}, "safety.u_max_v", "daq.ao_min_v..ao_max_v"),
+    ({"reference.amplitude_nm": 100, "controller.rho2": -1}, "controller.rho2", "[0, 20] (V)"),   # all or nothing
+]
+SLEW_NM_S = 1e5                   # 5 nm per sample at 20 kHz; the 1 Hz sine moves 0.1 nm per sample by itself
+
+
+def test_a_bad_set_names_the_key_and_the_allowed_and_changes_nothing(make_cfg, daemons):
+    sock, _ = daemons.start(make_cfg("badset", **{"reference.slew_nm_s": SLEW_NM_S}))
+    before = status(sock)
+    for values, key, allowed in BAD_SETS:
+        reply = request(sock, {"cmd": "set", "values": values}, timeout_s=30.0)
+        assert reply["ok"] is False, (values, reply)
+        err = reply["error"]
+        assert reply.get("key") == key and "\n" not in err, (values, reply)
+        assert err.startswith(key) or key.rsplit(".", 1)[-1] in err.split(":", 1)[0], (values, reply)
+        assert allowed in (reply.get("allowed") or ""), (values, reply)
+    after = status(sock)
+    assert after["state"] == "running" and after["trip"] is None
+    assert (after["reference"], after["law"]) == (before["reference"], before["law"])     # nothing changed
+    for values, key, allowed in (BAD_SETS[0], BAD_SETS[4], BAD_SETS[16], BAD_SETS[-1]):  # the CLI: exit 2, a line
+        p = cli("set", "--socket", sock, *(f"{k}={v}" for k, v in values.items()))
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p
+        assert p.stderr.startswith(f"piezo-rt: error: {key}") and allowed in p.stderr, p.stderr
+
+    # to a step (held at offset + amplitude, 625 nm), through a restart's transition; then its amplitude and offset
+    # at once: each slewing at the slew rate, they moved y_r at twice it
+    rep = request(sock, {"cmd": "set", "values": {"reference.kind": "step"}}, timeout_s=30.0)
+    assert rep["ok"] and rep.get("restart"), rep
+    k_kind = rep["sample"]
+    wait_samples(sock, k_kind + 2000)                       # 625 nm at most at 5 nm per sample: 125 samples
+    rep = request(sock, {"cmd": "set", "values": {"reference.amplitude_nm": 412.5, "reference.offset_nm": 412.5}},
+                  timeout_s=30.0)
+    assert rep["ok"], rep
+    k_set = rep["sample"]                                   # applied at or before it
+    wait_samples(sock, k_set + 2000)
+    summary = cli_json("stop", "--socket", sock, "--json")
+    d = load_telemetry(summary["telemetry"])
+    k, yr = d["k"], d["yr_nm"].astype(float)                # recorded as float32
+    sel = k <= k_set + 2000                                 # from the start, before the ramp to 0 V at the stop
+    assert np.all(np.diff(k[sel]) == 1)
+    seg = yr[sel]
+    f32 = 2 * float(np.spacing(np.float32(1000.0)))         # the recording's rounding
+    assert np.max(np.abs(np.diff(seg))) <= SLEW_NM_S / 20000.0 * (1 + 1e-9) + f32
+    assert seg[-1] == 825.0                                 # and y_r got there
+    assert np.count_nonzero((seg > 625.0) & (seg < 825.0)) == 39    # 200 nm at 5 nm a sample: 40 samples, not 20
+
+
+def test_a_bad_set_of_a_multisine_s_frequencies_names_what_is_allowed(make_cfg, daemons):
+    sock, _ = daemons.start(make_cfg("msset", **{"reference.kind": "multisine", "reference.freqs_hz": [1.0, 10.0],
+                                                 "reference.amplitude_nm": 150.0}))
+    before = status(sock)["reference"]
+    for value, allowed in ((5.0, "a list of 2 frequencies (Hz)"), ([5.0], "2 frequencies"),
+                           ([5.0, -1.0], "[0, 250000) (Hz)")):
+        p = cli("set", "--socket", sock, f"reference.freqs_hz={value}")
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p
+        assert p.stderr.startswith("piezo-rt: error: reference.freqs_hz") and allowed in p.stderr, p.stderr
+    assert status(sock)["reference"] == before

@@ -709,19 +709,23 @@ class Daemon(Report):
         values = dict(values)
         for key in values:
             if key not in SETTABLE:
-                raise RequestError(f"{key}: cannot be set while running; allowed: {', '.join(sorted(SETTABLE))}",
+                what = "cannot be set while running" if _is_key(self.cfg, key) else "unknown key"
+                raise RequestError(f"{key}: {what}; allowed: {', '.join(sorted(SETTABLE))}",
                                    key=key, allowed=", ".join(sorted(SETTABLE)))
         if values.get("controller.law") == "open_loop":
-            raise RequestError("controller.law: 'open_loop' is not allowed while running: piezo-rt identify runs it",
-                               key="controller.law")
+            raise RequestError("controller.law: 'open_loop' is not allowed while running: piezo-rt identify runs it; "
+                               "allowed: a closed-loop law", key="controller.law", allowed="a closed-loop law")
         if "reference.freqs_hz" in values and isinstance(values["reference.freqs_hz"], (list, tuple)):
             if len(values["reference.freqs_hz"]) != len(self.cfg.reference.freqs_hz):
                 raise RequestError(f"reference.freqs_hz: {values['reference.freqs_hz']} is not allowed: must keep "
                                    f"{len(self.cfg.reference.freqs_hz)} frequencies", key="reference.freqs_hz",
                                    allowed=f"{len(self.cfg.reference.freqs_hz)} frequencies")
         if "reference.freqs_hz" in values and not isinstance(values["reference.freqs_hz"], (list, tuple)):
-            if len(self.cfg.reference.freqs_hz) != 1:
-                raise RequestError("reference.freqs_hz: give a list for a multi-sine", key="reference.freqs_hz")
+            n = len(self.cfg.reference.freqs_hz)
+            if n != 1:
+                raise RequestError(f"reference.freqs_hz: {values['reference.freqs_hz']!r} is not allowed: must be a "
+                                   f"list of {n} frequencies (Hz), one per line of the multi-sine",
+                                   key="reference.freqs_hz", allowed=f"a list of {n} frequencies (Hz)")
         up = self._take_upload(trajectory) if trajectory is not None else None
         if up is None and ("reference.file" in values or
                            (values.get("reference.kind") == "file" and self.cfg.reference.kind != "file")):
@@ -736,8 +740,10 @@ class Daemon(Report):
         try:
             new = C.replace(self.cfg, **values)
         except C.ConfigError as exc:
-            key = next((k for k in values if str(exc).startswith(k)), None)
             text = str(exc)
+            head = text.split(":", 1)[0]                 # e.g. "safety.u_min_v/u_max_v" names two keys
+            key = next((k for k in values if text.startswith(k)), None) or \
+                next((k for k in values if k.rsplit(".", 1)[-1] in head), None)
             raise RequestError(text, key=key, allowed=text.split("is not allowed: ", 1)[1]
                                if "is not allowed: " in text else None) from None
         ctl_key = next((k for k in values if k.startswith("controller.") or k.startswith("filters.")), None)
@@ -808,6 +814,16 @@ class Daemon(Report):
         if new.reference.kind == "file":
             out["trajectory"] = self._trajectory_status()
         return out
+
+
+def _is_key(cfg, key):
+    """True when dotted ``key`` names a value of ``cfg`` (not a section, not nothing)."""
+    node = C.to_dict(cfg)
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return not isinstance(node, dict)
 
 
 def _notify_status(st):
