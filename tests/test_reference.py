@@ -189,7 +189,7 @@ def _rp(d):
 # (the reference before, the change): every reference here moves by itself far less than the slew per sample
 CHANGES = {
     # at phase π/2 the sine is at its top: an amplitude and an offset slewing up each at the slew rate moved y_r
-    # at twice it, a multi-sine's four lines in phase at five times it
+    # at twice it, a multi-sine's four lines in phase at four times it; a raster's or a file's shape jumped
     "amplitude": ({}, dict(amplitude_nm=412.5)),
     "offset": ({}, dict(offset_nm=212.5)),
     "amplitude+offset": ({}, dict(amplitude_nm=412.5, offset_nm=412.5)),
@@ -200,7 +200,7 @@ CHANGES = {
     "trajectory": ({}, dict(kind="file", amplitude_nm=100.0, offset_nm=800.0, freqs_hz=[], sample_rate_hz=400.0,
                             generation=1)),
     "step amplitude+offset": (dict(kind="step", freqs_hz=[], step_slewed=True),
-                              dict(kind="step", freqs_hz=[], step_slewed=True, amplitude_nm=112.5, offset_nm=512.5)),
+                              dict(kind="step", freqs_hz=[], step_slewed=True, amplitude_nm=412.5, offset_nm=412.5)),
     "raster frequency": (dict(kind="raster", offset_nm=100.0, amplitude_nm=500.0, freqs_hz=[20.0]),
                          dict(kind="raster", offset_nm=100.0, amplitude_nm=500.0, freqs_hz=[25.0])),
     "raster usable+offset": (dict(kind="raster", offset_nm=100.0, amplitude_nm=500.0, freqs_hz=[20.0]),
@@ -212,8 +212,9 @@ CHANGES = {
 }
 
 
-def _across(before, change, n_before=3000, n_after=6000, again=None):
-    """y_r before and after ``change`` is applied (and ``again`` after 3 samples of it), and the state."""
+def _across(before, change, n_before=20000, n_after=6000, again=None):
+    """y_r before and after ``change`` is applied (and ``again`` after 3 samples of it), and the state; by default
+    after 1 s (the sine, and each line of the multi-sine, at its top again)."""
     old = {**BASE, **before}
     rp = _rp(old)
     rs = ref.make_state(rp)
