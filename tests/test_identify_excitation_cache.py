@@ -16,7 +16,7 @@ CHANGED = {                                     # each input of the design, chan
     "identify.f_max_fraction": 0.2,
     "identify.lines": 90,
     "identify.amplitude_v": 0.04,
-    "daq.sample_rate_hz": 16000.0,
+    "daq.sample_rate_hz": 5000.0,
     "safety.slew_v_per_s": 300.0,
     "safety.max_u_hf_rms_v": 0.02,
     "safety.u_hf_window_s": 0.5,
@@ -25,7 +25,8 @@ CHANGED = {                                     # each input of the design, chan
 
 @pytest.fixture(scope="module")
 def sim_cfg():
-    return C.load(SIM_YAML)
+    """configs/sim.yaml at 4 kHz: a period of 800 samples, the design 5 x cheaper than at 20 kHz."""
+    return C.replace(C.load(SIM_YAML), **{"daq.sample_rate_hz": 4000.0})
 
 
 def _same(a, b):
@@ -58,4 +59,4 @@ def test_a_changed_input_gives_a_new_design(sim_cfg, key):
     assert ms is not base
     assert (len(ms.u_v) != len(base.u_v) or not np.array_equal(ms.u_v, base.u_v)
             or ms.hf_rms_v != base.hf_rms_v), key
-    _same(ms, ex.design_multisine.__wrapped__(*ex.design_inputs(cfg)))
+    assert ex.multisine(cfg) is ms
