@@ -70,7 +70,14 @@ OD_L_TW = OD_L_T1_S + 1              #: the FFT's twiddles e^{-j 2π t / M}, t <
 OD_L_REV = OD_L_TW + MAX_TABLE       #: the bit reversal of log2 M bits, per point
 # ... the Bouc-Wen compensator of the feedforward (controller.feedforward.model bouc_wen; off when OD_FF_BW = 0)
 (OD_FF_BW, OD_FF_BW_A, OD_FF_BW_B, OD_FF_BW_G) = range(OD_L_REV + MAX_TABLE, OD_L_REV + MAX_TABLE + 4)
-OD_SIZE = OD_FF_BW_G + 1
+#: the learned feedforward's block is ``od[OD_L_ON : OD_L_END]``; a new one designed at run time for a new
+#: reference (piezo_rt.runtime.learning_design.hand_over) waits in ``od[OD_LP : OD_LP + OD_L_BLOCK]``, with
+#: ``OD_LP_PENDING`` 1, until the loop takes it with the reference (piezo_rt.control.learning.learning_apply)
+OD_L_END = OD_L_REV + MAX_TABLE
+OD_L_BLOCK = OD_L_END - OD_L_ON
+OD_LP_PENDING = OD_FF_BW_G + 1
+OD_LP = OD_LP_PENDING + 1
+OD_SIZE = OD_LP + OD_L_BLOCK
 assert OD_FF_W + MAX_FF_PLAY <= OD_HP_E and OD_L_RP + 32 <= OD_L_HARM
 
 # ---- an observer state block, at an offset of a state vector (piezo_rt.control.observer.observer_step)

@@ -19,7 +19,9 @@ following period boundary (double buffered). The table is bounded: ``Σ|C_m| ≤
 
 Safe learning: nothing is learned from a period with missed samples or while ramping; a trip clears the table; a
 new reference (kind, amplitude, offset, phase, frequencies, sample rate or generation) clears it and stops
-learning; a change of the controller's law or gains clears it. Outside the reference's periodic part
+learning, unless it comes with its own learning block (designed at run time, ``OD_LP``: then the table is cleared
+and learning restarts on the new reference, from its start after its transition); a change of the controller's law
+or gains clears it. Outside the reference's periodic part
 (``OD_L_T0_S`` .. ``OD_L_T1_S``: a raster's run-in and its run-out and hold) nothing is played or learned.
 """
 
@@ -32,9 +34,9 @@ from . import reference as ref
 from .layout import (CS_L_ACTIVE, CS_L_BANK, CS_L_BIN, CS_L_CLEARED, CS_L_CORR_V, CS_L_E2, CS_L_GROUP, CS_L_INIT,
                      CS_L_JOB, CS_L_JOB_I, CS_L_JOB_NS, CS_L_JOB_TOTAL, CS_L_LAST_E_NM, CS_L_LP, CS_L_NE, CS_L_NS,
                      CS_L_PERIODS, CS_L_PLAY, CS_L_RESETS, CS_L_SYNTH, CS_L_T_S, CS_L_TAB, CS_L_VALID, CS_L_WBIN, CS_L_WORK,
-                     CS_L_X, LP_KI_SMC, LP_LAW, LP_T_S, MAX_TABLE, OD_L_BOUND_V, OD_L_H, OD_L_HARM, OD_L_JOB_K,
+                     CS_L_X, LP_KI_SMC, LP_LAW, LP_T_S, MAX_HARMONICS, MAX_TABLE, OD_L_BOUND_V, OD_L_H, OD_L_HARM, OD_L_JOB_K,
                      OD_L_LOGM, OD_L_M, OD_L_NH, OD_L_ON, OD_L_PERIODS, OD_L_Q, OD_L_REV, OD_L_RP, OD_L_T0_S,
-                     OD_L_T1_S, OD_L_TW, OD_L_DX, TRIP_NONE, TRIP_SIGNAL, TRIP_STOP)
+                     OD_L_T1_S, OD_L_TW, OD_L_DX, OD_LP, OD_LP_PENDING, TRIP_NONE, TRIP_SIGNAL, TRIP_STOP)
 
 #: the rp entries that name the reference learned
 _RP_SIGNATURE = ((ref.RP_KIND, ref.RP_OFFSET_NM, ref.RP_AMPLITUDE_NM, ref.RP_PHASE_RAD, ref.RP_SAMPLE_RATE_HZ,
@@ -58,7 +60,7 @@ def job_items(m_points, n_harmonics):
 def learning_reset(od, cs):
     """Clear the table and the learning's progress (the phase keeps running with the reference). O(M): only on a
     trip or a change, never per sample."""
-    for i in range(2 * int(od[OD_L_NH])):
+    for i in range(2 * MAX_HARMONICS):
         cs[CS_L_TAB + i] = 0.0
     for i in range(2 * BANK):
         cs[CS_L_PLAY + i] = 0.0
@@ -212,13 +214,15 @@ def _period_end(od, cs):
 
 
 @kernel
-def learning_step(lp, od, cs, e, gap, ramping, trip):
+def learning_step(lp, od, cs, rs, e, gap, ramping, trip):
     """One sample of the learned feedforward: the correction to add to the command (V); learns from ``e``. O(1).
 
     Parameters
     ----------
     lp, od, cs : ndarray
         Loop parameters, design vector, controller state (``OD_L_*``, ``CS_L_*``).
+    rs : ndarray
+        The reference's state: the learning starts with the reference (after a new one's transition), at its phase.
     e : float
         This sample's error, nm.
     gap : int
@@ -230,12 +234,16 @@ def learning_step(lp, od, cs, e, gap, ramping, trip):
     """
     if od[OD_L_ON] == 0.0:
         return 0.0
-    if cs[CS_L_INIT] == 0.0:              # the loop's first sample: phase 0
+    if cs[CS_L_INIT] == 0.0:              # the first sample (of the loop, or of a block taken at run time)
+        if rs[ref.RS_TRANSITION] != 0.0:  # a new reference on its way to its start: it starts with it
+            cs[CS_L_CORR_V] = 0.0
+            return 0.0
         cs[CS_L_INIT] = 1.0
         cs[CS_L_ACTIVE] = 1.0
         cs[CS_L_VALID] = 1.0
-        cs[CS_L_X] = 0.0
-        cs[CS_L_T_S] = 0.0
+        x = rs[ref.RS_K] * od[OD_L_DX]    # the reference's phase in periods (0 at its start)
+        cs[CS_L_X] = x - np.floor(x)
+        cs[CS_L_T_S] = rs[ref.RS_T_S]
         for i in range(LP_LAW, LP_KI_SMC + 1):
             cs[CS_L_LP + i] = lp[i]
     else:                                 # ---- the phase of this sample, in periods
@@ -293,9 +301,34 @@ def learning_step(lp, od, cs, e, gap, ramping, trip):
 
 
 @kernel
-def learning_apply(lp, od, cs, rp):
+def _take_block(od):
+    """The pending learning block (``OD_LP``) becomes the running one: its header and filters, its twiddles and bit
+    reversal up to its points. O(M), between two samples."""
+    n_head = OD_L_TW - OD_L_ON
+    for i in range(n_head):
+        od[OD_L_ON + i] = od[OD_LP + i]
+    m = int(od[OD_L_M])
+    for i in range(m):
+        od[OD_L_TW + i] = od[OD_LP + OD_L_TW - OD_L_ON + i]
+        od[OD_L_REV + i] = od[OD_LP + OD_L_REV - OD_L_ON + i]
+    od[OD_LP_PENDING] = 0.0
+
+
+@kernel
+def learning_apply(lp, od, cs, rp, rs):
     """After new parameters were applied: a new reference or controller clears the table (another reference also
-    stops the learning: its harmonics and filters were designed for the one in ``OD_L_RP``)."""
+    stops the learning: its harmonics and filters were designed for the one in ``OD_L_RP``).
+
+    A new reference that comes with its learning block (``OD_LP_PENDING``: designed at run time by
+    :func:`piezo_rt.runtime.learning_design.hand_over`) clears the table and takes the block: learning restarts on
+    it (off when the block is off: a move, a step), from the reference's start (``rs``: after its transition).
+    """
+    if od[OD_LP_PENDING] != 0.0:
+        learning_reset(od, cs)
+        _take_block(od)
+        cs[CS_L_INIT] = 0.0               # learning_step starts it with the reference
+        cs[CS_L_ACTIVE] = 0.0
+        return
     if od[OD_L_ON] == 0.0 or cs[CS_L_INIT] == 0.0:
         return
     same_ref = True

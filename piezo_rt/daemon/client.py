@@ -79,7 +79,8 @@ class Status:
     how much). ``chatter``: the command's rms above 1 kHz over ``chatter_level_v`` (half the oscillation
     trip's) for more than 0.5 s (``chatter_s`` now, ``run_chatter_max_s`` the run's longest);
     ``e_hf_rms_nm``: the error's rms above 100 Hz that the reference does not explain. ``learning``: the
-    learned feedforward (periods learned, the last period's error, the table's size; None when off). Over
+    learned feedforward (periods learned, the last period's error, the table's size, the period; ``off``: why
+    it does not learn a reference set at run time, e.g. a move; None when not enabled). Over
     the run (the loop's sums, after ``experiment.settle_s``): ``run_e_rms_nm``,
     ``run_slew_limited_fraction``, ``run_u_hf_rms_max_v``. Counters: ``samples``, ``late``, ``missed``
     (clock edges), ``resumes``, ``warnings`` (DAQmx); ``missed_warning``: above 1 % of the clock edges

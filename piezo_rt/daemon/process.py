@@ -164,6 +164,9 @@ class Daemon(Report):
         self._ref_gen = 0               # the reference's generation (rp RP_GENERATION): a new one restarts it
         self._left_for_file = {}        # the amplitude and offset a trajectory replaced: leaving it restores them
         self._scan_k = 0                # the sample the raster playing started at (status: its lines' figures)
+        self._learning_off = None       # why the learning is off for the reference playing (set at run time)
+        self._learning_blocks = 0       # learning blocks designed for references set at run time, taken by the loop
+        self._learning_period_s = None  # the period the running learning was designed for (None: the config's)
         self.startup = StartupClock([("import", *_IMPORTED)])   # run_foreground marks "config" when it begins
 
     # ---------------------------------------------------------------- setup
@@ -674,6 +677,23 @@ class Daemon(Report):
                                key="reference.file")
         return up
 
+    def _learning_block(self, new, new_rp, n, ref_key):
+        """``(block, off, period_s)``: the learning block for the reference of ``new`` set at run time
+        (:func:`~piezo_rt.runtime.learning_design.run_time_block`), why it is off (None: it learns) and the period it
+        was designed for; ``(None, None, None)`` when the reference does not change (``ref_key`` None and no
+        restart: nothing to hand over) or learning is off. Refuses a learning that would not converge (RequestError
+        naming the key with the margin; nothing is changed)."""
+        if ref_key is None and new_rp[ref.RP_GENERATION] == self.rp[ref.RP_GENERATION]:
+            return None, None, None
+        period = n / new.reference.file_rate_hz if new.reference.kind == "file" else None
+        key = ref_key or "reference.kind"
+        try:
+            block, off = learning_design.run_time_block(new, new_rp, period, key)
+        except C.ConfigError as exc:
+            raise RequestError(str(exc), key=key, allowed="a learning with |Q(1 - L G)| <= "
+                               f"{1.0 - learning_design.MIN_MARGIN:g} on the model") from None
+        return block, off, period
+
     # ---------------------------------------------------------------- trip capture
     def _write_trip_capture(self):
         """After a trip: the last ``daemon.trip_capture_s`` before it, and the ramp, in a file of its own."""
@@ -741,9 +761,11 @@ class Daemon(Report):
             raise RequestError(text, key=key, allowed=text.split("is not allowed: ", 1)[1]
                                if "is not allowed: " in text else None) from None
         ctl_key = next((k for k in values if k.startswith("controller.") or k.startswith("filters.")), None)
-        if ctl_key is not None:                  # the running learning must still converge (controller.learning)
+        ref_key = next((k for k in values if k.startswith("reference.")), None)
+        restart = restart or up is not None or new.reference.kind != self.cfg.reference.kind
+        if ctl_key is not None and ref_key is None and not restart:   # the running learning must still converge
             try:
-                learning_design.check_running(self.cfg, new, ctl_key)
+                learning_design.check_running(self.cfg, new, ctl_key, self._learning_period_s)
             except C.ConfigError as exc:
                 raise RequestError(str(exc), key=ctl_key, allowed=str(exc).split("not allowed", 1)[1]) from None
         for key, direction in SAFETY_STRICTER.items():
@@ -775,15 +797,18 @@ class Daemon(Report):
                 except C.ConfigError as exc:
                     raise RequestError(str(exc), key=key, allowed=str(exc).split("is not allowed: ", 1)[-1]) from None
                 self._check_within_stroke(new, *ref.extent_nm(new.reference), key)
-        restart = restart or up is not None or new.reference.kind != self.cfg.reference.kind
         gen = self._ref_gen + 1 if restart else self._ref_gen
+        new_rp = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen,
+                            motion=new.motion)
+        block, off, period = self._learning_block(new, new_rp, n, ref_key)
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
             raise RequestError(f"not running ({rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]))})")
         with self._stop_lock:
             seq = int(self.ctl[rl.C_PARAM_SEQ])
             self.pend_lp[:] = ctl.loop_params(new)
-            self.pend_rp[:] = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen,
-                                         motion=new.motion)
+            self.pend_rp[:] = new_rp
+            if block is not None:                    # the loop takes it with the reference
+                learning_design.hand_over(self.od, block)
             self.ctl[rl.C_PARAM_SEQ] = seq + 1       # publish after the buffers are written
             deadline = time.monotonic() + 5.0
             while self.ctl[rl.C_PARAM_APPLIED] != seq + 1:
@@ -795,6 +820,9 @@ class Daemon(Report):
             r = self.cfg.reference
             self._left_for_file = {"reference.amplitude_nm": r.amplitude_nm, "reference.offset_nm": r.offset_nm}
         self.cfg, self._ref_gen = new, gen
+        if block is not None:
+            self._learning_off, self._learning_period_s = off, period
+            self._learning_blocks += 1
         if restart and new.reference.kind == "raster":     # its t = 0: k is read first, the reference's clock runs on
             self._scan_k = k - int(self.rs[ref.RS_K])
         if up is not None:

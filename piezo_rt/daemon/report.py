@@ -161,21 +161,29 @@ class Report:
                 "chatter_level_v": metrics.CHATTER_FRACTION * self.cfg.safety.max_u_hf_rms_v}
 
     def _learning_status(self):
-        """The learned feedforward (controller.learning): None when off."""
+        """The learned feedforward (controller.learning): None when not enabled. ``off``: why it does not learn the
+        reference set at run time (a move, a step; None when it learns); ``designs``: the learning blocks designed
+        for references set at run time; ``period_s``: the period it learns."""
         od = getattr(self, "od", None)
-        if od is None or od[cl.OD_L_ON] == 0.0 or getattr(self, "cs", None) is None:
+        off = getattr(self, "_learning_off", None)
+        if od is None or getattr(self, "cs", None) is None or (od[cl.OD_L_ON] == 0.0 and off is None):
             return None
-        cs = self.cs
-        return {"active": bool(cs[cl.CS_L_ACTIVE]), "periods_learned": int(cs[cl.CS_L_PERIODS]),
-                "last_period_e_rms_nm": float(cs[cl.CS_L_LAST_E_NM]), "table_harmonics": int(self.od[cl.OD_L_NH]),
-                "resets": int(cs[cl.CS_L_RESETS]), "correction_v": float(cs[cl.CS_L_CORR_V])}
+        cs, on = self.cs, od[cl.OD_L_ON] != 0.0
+        return {"active": bool(on and cs[cl.CS_L_ACTIVE]), "periods_learned": int(cs[cl.CS_L_PERIODS]),
+                "last_period_e_rms_nm": float(cs[cl.CS_L_LAST_E_NM]) if on else None,
+                "table_harmonics": int(od[cl.OD_L_NH]) if on else 0,
+                "period_s": float(self.cfg.period_s / od[cl.OD_L_DX]) if on else None,
+                "resets": int(cs[cl.CS_L_RESETS]), "correction_v": float(cs[cl.CS_L_CORR_V]),
+                "off": None if on else off, "designs": int(getattr(self, "_learning_blocks", 0))}
 
     def learning_table(self, load=None):
         """``learning``: the learned table (harmonics and their amplitudes, V) with the reference it belongs to;
         with ``load`` (such a reply), the table is written back for the same reference (refused otherwise)."""
         od, cs = self.od, self.cs
         if od[cl.OD_L_ON] == 0.0:
-            raise RequestError("learning: controller.learning is not enabled", key="controller.learning.enabled")
+            off = getattr(self, "_learning_off", None)
+            raise RequestError(f"learning: off for this reference ({off})" if off else
+                               "learning: controller.learning is not enabled", key="controller.learning.enabled")
         nh = int(od[cl.OD_L_NH])
         sig = [float(v) for v in od[cl.OD_L_RP:cl.OD_L_RP + ref.RP_SIZE]]
         harm = [int(v) for v in od[cl.OD_L_HARM:cl.OD_L_HARM + nh]]

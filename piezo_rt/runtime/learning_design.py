@@ -38,8 +38,8 @@ from ..errors import ConfigError
 from ..plant import model
 from ..control import learning as lk
 from ..control.layout import (MAX_HARMONICS, MAX_TABLE, OD_L_BOUND_V, OD_L_DX, OD_L_H, OD_L_HARM, OD_L_JOB_K,
-                              OD_L_LOGM, OD_L_M, OD_L_NH, OD_L_ON, OD_L_PERIODS, OD_L_Q, OD_L_REV, OD_L_RP, OD_L_T0_S,
-                              OD_L_T1_S, OD_L_TW)
+                              OD_L_BLOCK, OD_L_LOGM, OD_L_M, OD_L_NH, OD_L_ON, OD_L_PERIODS, OD_L_Q, OD_L_REV, OD_L_RP,
+                              OD_L_T0_S, OD_L_T1_S, OD_L_TW, OD_LP, OD_LP_PENDING, OD_SIZE)
 
 assert OD_L_HARM - OD_L_RP >= ref.RP_SIZE
 #: the learning is refused when ρ = max |Q (1 - L G)| exceeds 1 - MIN_MARGIN on the model
@@ -93,13 +93,17 @@ def q_filter(f_hz, cutoff_hz):
     return 1.0 / np.sqrt(1.0 + (np.asarray(f_hz) / cutoff_hz) ** (2 * Q_ORDER))
 
 
-def learning_harmonics(cfg, cutoff_hz):
-    """``(period_s, harmonics)`` of the reference of ``cfg``, or a reason (str) why it cannot learn."""
+def learning_harmonics(cfg, cutoff_hz, period_s=None):
+    """``(period_s, harmonics)`` of the reference of ``cfg``, or a reason (str) why it cannot learn.
+
+    ``period_s`` gives the period instead of :func:`piezo_rt.control.reference.period_s` (a trajectory uploaded at
+    run time has no file to read: its length over its rate).
+    """
     r = cfg.reference
-    if r.kind == "step":
-        return "a step is not periodic"
+    if r.kind in ("step", "move"):
+        return f"a {r.kind} is not periodic"
     try:
-        period = ref.period_s(r)
+        period = ref.period_s(r) if period_s is None else period_s
     except ConfigError as exc:
         return str(exc)
     if not period or not math.isfinite(period):
@@ -121,8 +125,9 @@ def learning_harmonics(cfg, cutoff_hz):
     return period, np.asarray(sorted(harm), dtype=int)
 
 
-def design(cfg, gain=None, cutoff_hz=None):
-    """The :class:`LearningDesign` of ``cfg`` (``controller.learning``; ``gain``/``cutoff_hz`` override it).
+def design(cfg, gain=None, cutoff_hz=None, period_s=None):
+    """The :class:`LearningDesign` of ``cfg`` (``controller.learning``; ``gain``/``cutoff_hz`` override it;
+    ``period_s`` the reference's period, as in :func:`learning_harmonics`).
 
     Raises
     ------
@@ -132,7 +137,7 @@ def design(cfg, gain=None, cutoff_hz=None):
     lc = cfg.controller.learning
     alpha = lc.gain if gain is None else gain
     fc = lc.cutoff_hz if cutoff_hz is None else cutoff_hz
-    per = learning_harmonics(cfg, fc)
+    per = learning_harmonics(cfg, fc, period_s)
     if isinstance(per, str):
         raise ConfigError(f"controller.learning.enabled: true is not allowed for this reference: {per}")
     period, harm = per
@@ -154,7 +159,7 @@ def convergence(cfg, d, stage_cfg=None):
     return float(rho[i]), float(d.f_hz[i])
 
 
-def check(cfg, family=(), gain=None, cutoff_hz=None, key="controller.learning.gain"):
+def check(cfg, family=(), gain=None, cutoff_hz=None, key="controller.learning.gain", period_s=None):
     """Refuse learning that does not converge on the model with :data:`MIN_MARGIN`; report the family.
 
     Parameters
@@ -176,9 +181,9 @@ def check(cfg, family=(), gain=None, cutoff_hz=None, key="controller.learning.ga
     lc = cfg.controller.learning
     if not lc.enabled:
         return None
-    d = design(cfg, gain, cutoff_hz)
+    d = design(cfg, gain, cutoff_hz, period_s)
     rho, f_at = convergence(cfg, d)
-    if rho > 1.0 - MIN_MARGIN:
+    if not rho <= 1.0 - MIN_MARGIN:         # (a NaN is refused too)
         raise ConfigError(f"{key}: gain {lc.gain if gain is None else gain:g} with cutoff_hz "
                           f"{lc.cutoff_hz if cutoff_hz is None else cutoff_hz:g} is not allowed: the learning's "
                           f"|Q(1 - L G)| reaches {rho:.3f} at {f_at:g} Hz on the model (margin {1 - rho:+.3f}, "
@@ -192,22 +197,22 @@ def check(cfg, family=(), gain=None, cutoff_hz=None, key="controller.learning.ga
             "harmonics": len(d.harmonics), "family": fam}
 
 
-def check_running(cfg, new_cfg, key):
+def check_running(cfg, new_cfg, key, period_s=None):
     """Refuse a controller change (``new_cfg``) under which the running learning (designed for ``cfg``) diverges.
 
-    The filters stay those of ``cfg`` (the design vector is fixed while running); ``ρ`` is theirs on the model
-    with the new controller. Returns ``ρ``.
+    The filters stay those of ``cfg`` (a controller change keeps the learning's block); ``ρ`` is theirs on the model
+    with the new controller. ``period_s``: the running reference's period (:func:`learning_harmonics`). Returns ``ρ``.
 
     Raises
     ------
     ConfigError
         Naming ``key`` with the margin it would leave.
     """
-    if not cfg.controller.learning.enabled or isinstance(learning_harmonics(cfg, cfg.controller.learning.cutoff_hz),
-                                                          str):
+    if not cfg.controller.learning.enabled or isinstance(
+            learning_harmonics(cfg, cfg.controller.learning.cutoff_hz, period_s), str):
         return None
-    rho, f_at = convergence(new_cfg, design(cfg))
-    if rho > 1.0 - MIN_MARGIN:
+    rho, f_at = convergence(new_cfg, design(cfg, period_s=period_s))
+    if not rho <= 1.0 - MIN_MARGIN:
         raise ConfigError(f"{key}: this change is not allowed while learning: the learning's |Q(1 - L G)| would "
                           f"reach {rho:.3f} at {f_at:g} Hz on the model (margin {1 - rho:+.3f}, at least "
                           f"{MIN_MARGIN:g} needed)")
@@ -250,14 +255,18 @@ def design_vector(cfg, observer_design=None):
     return pack(cfg, ctl.design_vector(cfg, observer_design))
 
 
-def pack(cfg, od):
-    """Write the learning block of ``od`` (``OD_L_*``) for ``cfg``: off unless enabled on a periodic reference."""
+def pack(cfg, od, rp=None, period_s=None):
+    """Write the learning block of ``od`` (``OD_L_*``) for ``cfg``: off unless enabled on a periodic reference.
+
+    ``rp``: the reference's parameters as the loop gets them (default those of ``cfg`` at start); ``period_s`` as
+    in :func:`learning_harmonics`.
+    """
     od[OD_L_ON] = 0.0
     lc = cfg.controller.learning
     if not lc.enabled or cfg.controller.law == "open_loop":
         return od
-    check(cfg)                          # a learning that does not converge on the model never runs
-    d = design(cfg)
+    check(cfg, period_s=period_s)       # a learning that does not converge on the model never runs
+    d = design(cfg, period_s=period_s)
     nh = len(d.harmonics)
     dx = cfg.period_s / d.period_s
     od[OD_L_NH] = nh
@@ -274,7 +283,47 @@ def pack(cfg, od):
     od[OD_L_REV:OD_L_REV + m] = [int(format(i, f"0{logm}b")[::-1], 2) for i in range(m)]
     od[OD_L_Q:OD_L_Q + nh] = d.q_m
     od[OD_L_H:OD_L_H + 2 * nh:2], od[OD_L_H + 1:OD_L_H + 2 * nh:2] = d.h_m.real, d.h_m.imag
-    rp = ref.params(cfg.reference, cfg.period_s)
+    if rp is None:
+        rp = ref.params(cfg.reference, cfg.period_s)
     od[OD_L_RP:OD_L_RP + ref.RP_SIZE] = rp
     od[OD_L_ON] = 1.0
     return od
+
+
+def run_time_block(cfg, rp, period_s=None, key="reference.kind"):
+    """The learning block for a reference set at run time (``cfg`` with it, ``rp`` as the loop gets it).
+
+    Returns
+    -------
+    (ndarray, str or None)
+        The block (``od[OD_L_ON : OD_L_END]``, for :func:`hand_over`) and, when it is off, why: a reference that is
+        not periodic (a step, a move) or cannot learn (:func:`learning_harmonics`) runs without learning. None
+        when ``controller.learning`` is off: nothing to hand over.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``key`` with the margin, when the learning would not converge on the model (:func:`check`): the
+        running reference and its learning are kept.
+    """
+    lc = cfg.controller.learning
+    if not lc.enabled or cfg.controller.law == "open_loop":
+        return None, None
+    scratch = np.zeros(OD_SIZE)
+    per = learning_harmonics(cfg, lc.cutoff_hz, period_s)
+    if isinstance(per, str):
+        return scratch[OD_L_ON:OD_L_ON + OD_L_BLOCK], per
+    try:
+        pack(cfg, scratch, rp=rp, period_s=period_s)
+    except ConfigError as exc:
+        raise ConfigError(f"{key}: this reference is not allowed while learning: "
+                          f"{str(exc).split(' is not allowed: ', 1)[-1]}; the running reference is kept") from None
+    return scratch[OD_L_ON:OD_L_ON + OD_L_BLOCK], None
+
+
+def hand_over(od, block):
+    """Write ``block`` (:func:`run_time_block`) as ``od``'s pending learning block; the loop takes it with the next
+    parameters (publish them after this: ``ctl[C_PARAM_SEQ]``), between two samples
+    (:func:`piezo_rt.control.learning.learning_apply`)."""
+    od[OD_LP:OD_LP + OD_L_BLOCK] = block
+    od[OD_LP_PENDING] = 1.0

@@ -15,7 +15,8 @@ the loop applies them between two samples and publishes ``C_PARAM_APPLIED``
 (:func:`~piezo_rt.control.controller.bumpless_apply`,
 :func:`~piezo_rt.control.reference.reference_apply`: a new reference generation, e.g. a
 trajectory in the other bank of ``samples``, starts through a transition at the
-reference's slew rate).
+reference's slew rate; a new reference's learning block, designed in Python, waits in ``od``'s pending block and
+is taken with it, :func:`~piezo_rt.control.learning.learning_apply`).
 The latency histogram ``hist`` has 1 µs bins, the last one for overflow; the
 telemetry ring (:mod:`piezo_rt.runtime.ring`) is drained by :mod:`piezo_rt.runtime.writer`.
 
@@ -153,7 +154,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
         if seq != ctl[C_PARAM_APPLIED] and not ramping:
             ctl_.bumpless_apply(lp, pend_lp, cs, nlp)
             ref.reference_apply(rp, pend_rp, rs, samples)
-            learning.learning_apply(lp, od, cs, rp)     # a new reference or controller clears the learned table
+            learning.learning_apply(lp, od, cs, rp, rs)     # clears the table; takes a new reference's block
             atomic.store_release(ctl, C_PARAM_APPLIED, seq)
         # ---- stop requests
         if not ramping:
@@ -181,7 +182,7 @@ def hard_loop(kind, bi, bf, lp, od, rp, rs, samples, cs, ss, ctl, st, pend_lp, p
                 ramping = True
         if ai_v == ai_v:
             y, e, u = ctl_.control_step(lp, od, cs, ss, ai_v, yr, yr_ahead, u_prev, skipped)
-            u += learning.learning_step(lp, od, cs, e, skipped, ramping, ctl[C_TRIP])   # learned feedforward
+            u += learning.learning_step(lp, od, cs, rs, e, skipped, ramping, ctl[C_TRIP])   # learned feedforward
         else:
             y, e, u = np.nan, np.nan, np.nan
         ref.reference_track(rp, rs, e)          # on target: |e| within motion.on_target_nm while it holds
