@@ -413,8 +413,6 @@ def test_a_move_turns_learning_off_and_a_periodic_reference_back_on():
 def test_a_learning_refused_at_run_time_leaves_the_old_state():
     """A learning that would not converge is refused with its margin before anything is handed over: the loop goes
     on learning the reference it has."""
-    from types import SimpleNamespace
-    from piezo_rt.daemon.process import Daemon
     from piezo_rt.errors import RequestError
     c = _on(E.sine_config(SIM, [100.0], 312.5))
     st = _Staged(c, 4000)
@@ -426,8 +424,7 @@ def test_a_learning_refused_at_run_time_leaves_the_old_state():
                                               r".*margin -?\+?0\.\d+"):
             LD.run_time_block(bad, ref.params(bad.reference, bad.period_s), key="reference.freqs_hz")
         with pytest.raises(RequestError, match="margin") as exc:      # the daemon's refusal: exit 2, nothing set
-            Daemon._learning_block(SimpleNamespace(rp=st.run.rp), bad, ref.params(bad.reference, bad.period_s), 0,
-                                   "reference.freqs_hz")
+            LD.for_set(bad, ref.params(bad.reference, bad.period_s), st.run.rp, 0, "reference.freqs_hz")
         assert exc.value.exit_code == 2
         assert st.run.od[cl.OD_LP_PENDING] == 0.0
         st.take()
@@ -440,8 +437,7 @@ def test_a_learning_refused_at_run_time_leaves_the_old_state():
 def test_the_daemon_learns_a_new_sine_frequency_and_a_scan_and_not_a_move(make_cfg, daemons):
     from harness import cli, status, wait_samples
     from piezo_rt.daemon.client import Client
-    cfg = _learning_cfg(make_cfg, "learnrt", {"enabled": True}, **{"reference.freqs_hz": [50.0],
-                                                                      "reference.offset_nm": 20000.0})
+    cfg = _learning_cfg(make_cfg, "learnrt", {"enabled": True}, **{"reference.freqs_hz": [50.0]})
     sock, _ = daemons.start(cfg)
     wait_samples(sock, 4000)
     assert cli("set", "--socket", sock, "reference.freqs_hz=[80]").returncode == 0
@@ -450,10 +446,10 @@ def test_the_daemon_learns_a_new_sine_frequency_and_a_scan_and_not_a_move(make_c
     assert s["resets"] == 1 and s["designs"] == 1 and s["off"] is None
     assert s["period_s"] == pytest.approx(1 / 80.0) and s["active"] and s["periods_learned"] >= 3
     client = Client(socket=sock)
-    client.move(20500.0, wait=False)
+    client.move(1000.0, wait=False)
     s = status(sock)["learning"]
     assert not s["active"] and s["off"] == "a move is not periodic" and s["correction_v"] == 0.0
-    client.scan(amplitude_nm=1000.0, line_rate_hz=50.0, offset_nm=20000.0)
+    client.scan(amplitude_nm=1000.0, line_rate_hz=50.0, offset_nm=2000.0)
     k = status(sock)["samples"]
     s = wait_samples(sock, k + 12000)["learning"]
     assert s["off"] is None and s["designs"] == 3 and s["period_s"] == pytest.approx(0.04)

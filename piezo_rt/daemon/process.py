@@ -677,23 +677,6 @@ class Daemon(Report):
                                key="reference.file")
         return up
 
-    def _learning_block(self, new, new_rp, n, ref_key):
-        """``(block, off, period_s)``: the learning block for the reference of ``new`` set at run time
-        (:func:`~piezo_rt.runtime.learning_design.run_time_block`), why it is off (None: it learns) and the period it
-        was designed for; ``(None, None, None)`` when the reference does not change (``ref_key`` None and no
-        restart: nothing to hand over) or learning is off. Refuses a learning that would not converge (RequestError
-        naming the key with the margin; nothing is changed)."""
-        if ref_key is None and new_rp[ref.RP_GENERATION] == self.rp[ref.RP_GENERATION]:
-            return None, None, None
-        period = n / new.reference.file_rate_hz if new.reference.kind == "file" else None
-        key = ref_key or "reference.kind"
-        try:
-            block, off = learning_design.run_time_block(new, new_rp, period, key)
-        except C.ConfigError as exc:
-            raise RequestError(str(exc), key=key, allowed="a learning with |Q(1 - L G)| <= "
-                               f"{1.0 - learning_design.MIN_MARGIN:g} on the model") from None
-        return block, off, period
-
     # ---------------------------------------------------------------- trip capture
     def _write_trip_capture(self):
         """After a trip: the last ``daemon.trip_capture_s`` before it, and the ramp, in a file of its own."""
@@ -800,7 +783,7 @@ class Daemon(Report):
         gen = self._ref_gen + 1 if restart else self._ref_gen
         new_rp = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen,
                             motion=new.motion)
-        block, off, period = self._learning_block(new, new_rp, n, ref_key)
+        block, off, period = learning_design.for_set(new, new_rp, self.rp, n, ref_key)   # may refuse
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
             raise RequestError(f"not running ({rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]))})")
         with self._stop_lock:

@@ -34,7 +34,7 @@ import numpy as np
 
 from ..control import controller as ctl
 from ..control import reference as ref
-from ..errors import ConfigError
+from ..errors import ConfigError, RequestError
 from ..plant import model
 from ..control import learning as lk
 from ..control.layout import (MAX_HARMONICS, MAX_TABLE, OD_L_BOUND_V, OD_L_DX, OD_L_H, OD_L_HARM, OD_L_JOB_K,
@@ -319,6 +319,29 @@ def run_time_block(cfg, rp, period_s=None, key="reference.kind"):
         raise ConfigError(f"{key}: this reference is not allowed while learning: "
                           f"{str(exc).split(' is not allowed: ', 1)[-1]}; the running reference is kept") from None
     return scratch[OD_L_ON:OD_L_ON + OD_L_BLOCK], None
+
+
+def for_set(new, new_rp, rp, n, ref_key):
+    """The daemon's ``set``: ``(block, off, period_s)`` for the reference of ``new`` (:func:`run_time_block`), the
+    period it was designed for (a trajectory's ``n`` samples over its rate; None: the config's), or ``(None, None,
+    None)`` when the reference does not change (no ``reference.*`` key ``ref_key`` and the generation of
+    ``new_rp`` that of the running ``rp``) or learning is off.
+
+    Raises
+    ------
+    RequestError
+        Naming the key with the margin, when the learning would not converge: nothing is changed.
+    """
+    if ref_key is None and new_rp[ref.RP_GENERATION] == rp[ref.RP_GENERATION]:
+        return None, None, None
+    period = n / new.reference.file_rate_hz if new.reference.kind == "file" else None
+    key = ref_key or "reference.kind"
+    try:
+        block, off = run_time_block(new, new_rp, period, key)
+    except ConfigError as exc:
+        raise RequestError(str(exc), key=key,
+                           allowed=f"a learning with |Q(1 - L G)| <= {1.0 - MIN_MARGIN:g} on the model") from None
+    return block, off, period
 
 
 def hand_over(od, block):
