@@ -434,7 +434,7 @@ def test_a_learning_refused_at_run_time_leaves_the_old_state():
         st.stop()
 
 
-def test_the_daemon_learns_a_new_sine_frequency_and_a_scan_and_not_a_move(make_cfg, daemons):
+def test_the_daemon_learns_a_new_sine_frequency_a_scan_and_an_upload_and_not_a_move(make_cfg, daemons):
     from harness import cli, status, wait_samples
     from piezo_rt.daemon.client import Client
     cfg = _learning_cfg(make_cfg, "learnrt", {"enabled": True}, **{"reference.freqs_hz": [50.0]})
@@ -454,3 +454,11 @@ def test_the_daemon_learns_a_new_sine_frequency_and_a_scan_and_not_a_move(make_c
     s = wait_samples(sock, k + 12000)["learning"]
     assert s["off"] is None and s["designs"] == 3 and s["period_s"] == pytest.approx(0.04)
     assert s["active"] and s["periods_learned"] >= 3
+    n = 400                                              # then a periodic trajectory uploaded: 50 Hz
+    x = np.arange(n) / n
+    client.load_trajectory(2000.0 + 1000.0 * (0.5 * np.sin(2 * np.pi * x) + 0.2 * np.sin(6 * np.pi * x)), 20000.0)
+    k = status(sock)["samples"]
+    s = wait_samples(sock, k + 12000)["learning"]
+    assert s["off"] is None and s["designs"] == 4 and s["period_s"] == pytest.approx(0.02)
+    assert s["active"] and s["periods_learned"] >= 3
+    assert client.learning_table()["period_s"] == pytest.approx(0.02)
