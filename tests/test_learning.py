@@ -277,7 +277,8 @@ def test_the_update_is_the_exact_iteration_on_a_period_of_whole_samples():
 class _Staged:
     """The hard loop in a thread on the virtual clock, held every ``chunk`` samples by the telemetry's back pressure
     (the ring holds one chunk; the test is its reader), so that new parameters are handed over, as the daemon's
-    ``set`` does, at a known sample: after :meth:`take` of chunk ``i``, at sample ``(i + 1) chunk + 1``."""
+    ``set`` does, at a known sample: after :meth:`take` of chunk ``i`` (the loop waits), at sample
+    ``(i + 1) chunk + 1``."""
 
     def __init__(self, cfg, chunk, bank=0):
         import threading
@@ -296,15 +297,15 @@ class _Staged:
         self.thread.start()
 
     def take(self):
-        """The next chunk's error (nm), once the loop has run it; the loop then goes on."""
+        """The next chunk's error (nm), once the loop has run it; the loop waits until the next :meth:`take`."""
         import time
         idx = self.run.ring.idx
+        if idx[0] - idx[1] >= self.chunk:    # the chunk taken last: the loop goes on
+            idx[1] += self.chunk
         while idx[0] - idx[1] < self.chunk:
             assert self.thread.is_alive() and self.run.ctl[self.rl.C_TRIP] == 0
             time.sleep(0.002)
-        e = self.run.ring.data[:, self.rl.F_E_NM].copy()
-        idx[1] += self.chunk
-        return e
+        return self.run.ring.data[:, self.rl.F_E_NM].copy()
 
     def hand_over(self, new, samples=None, learn=True):
         """``new``'s reference (and a trajectory's ``samples``, into the bank not playing), with its learning block
@@ -400,6 +401,7 @@ def test_a_move_turns_learning_off_and_a_periodic_reference_back_on():
         assert off == "a move is not periodic"
         st.take()
         assert st.run.od[cl.OD_L_ON] == 0.0 and st.run.cs[cl.CS_L_CORR_V] == 0.0 and st.run.cs[cl.CS_L_PERIODS] == 0
+        assert not np.any(st.run.cs[cl.CS_L_PLAY:cl.CS_L_WORK])        # the old table's banks and bins cleared
         assert st.hand_over(C.replace(st.cfg, **{"reference.kind": "sine", "reference.freqs_hz": [50.0]})) is None
         st.take()
         st.take()

@@ -59,12 +59,13 @@ def job_items(m_points, n_harmonics):
 @kernel
 def learning_reset(od, cs):
     """Clear the table and the learning's progress (the phase keeps running with the reference). O(M): only on a
-    trip or a change, never per sample."""
+    trip or a change, never per sample. Only the design's ``M + 1`` points of the banks and bins are ever written,
+    and they are cleared here before another design is taken, so the points beyond stay 0."""
     for i in range(2 * MAX_HARMONICS):
         cs[CS_L_TAB + i] = 0.0
-    for i in range(2 * BANK):
+    for i in range(int(od[OD_L_M]) + 1):
         cs[CS_L_PLAY + i] = 0.0
-    for i in range(MAX_TABLE + 1):
+        cs[CS_L_PLAY + BANK + i] = 0.0
         cs[CS_L_BIN + i] = 0.0
         cs[CS_L_WBIN + i] = 0.0
     cs[CS_L_JOB] = JOB_NONE
