@@ -451,6 +451,8 @@ def test_the_daemon_learns_a_new_sine_frequency_a_scan_and_an_upload_and_not_a_m
     client.move(1000.0, wait=False)
     s = status(sock)["learning"]
     assert not s["active"] and s["off"] == "a move is not periodic" and s["correction_v"] == 0.0
+    client.move(1200.0, wait=False)                      # another move: nothing to hand over, no reset
+    assert status(sock)["learning"]["resets"] == s["resets"] and status(sock)["learning"]["designs"] == 2
     client.scan(amplitude_nm=1000.0, line_rate_hz=50.0, offset_nm=2000.0)
     k = status(sock)["samples"]
     s = wait_samples(sock, k + 12000)["learning"]

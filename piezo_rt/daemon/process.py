@@ -784,6 +784,8 @@ class Daemon(Report):
         new_rp = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen,
                             motion=new.motion)
         block, off, period = learning_design.for_set(new, new_rp, self.rp, n, ref_key)   # may refuse
+        if off is not None and self._learning_off is not None:     # off already (a move after a move): kept as is
+            block, self._learning_off = None, off
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
             raise RequestError(f"not running ({rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]))})")
         with self._stop_lock:
