@@ -164,6 +164,9 @@ class Daemon(Report):
         self._ref_gen = 0               # the reference's generation (rp RP_GENERATION): a new one restarts it
         self._left_for_file = {}        # the amplitude and offset a trajectory replaced: leaving it restores them
         self._scan_k = 0                # the sample the raster playing started at (status: its lines' figures)
+        self._learning_off = None       # why the learning is off for the reference playing (set at run time)
+        self._learning_blocks = 0       # learning blocks designed for references set at run time, taken by the loop
+        self._learning_period_s = None  # the period the running learning was designed for (None: the config's)
         self.startup = StartupClock([("import", *_IMPORTED)])   # run_foreground marks "config" when it begins
 
     # ---------------------------------------------------------------- setup
@@ -747,9 +750,11 @@ class Daemon(Report):
             raise RequestError(text, key=key, allowed=text.split("is not allowed: ", 1)[1]
                                if "is not allowed: " in text else None) from None
         ctl_key = next((k for k in values if k.startswith("controller.") or k.startswith("filters.")), None)
-        if ctl_key is not None:                  # the running learning must still converge (controller.learning)
+        ref_key = next((k for k in values if k.startswith("reference.")), None)
+        restart = restart or up is not None or new.reference.kind != self.cfg.reference.kind
+        if ctl_key is not None and ref_key is None and not restart:   # the running learning must still converge
             try:
-                learning_design.check_running(self.cfg, new, ctl_key)
+                learning_design.check_running(self.cfg, new, ctl_key, self._learning_period_s)
             except C.ConfigError as exc:
                 raise RequestError(str(exc), key=ctl_key, allowed=str(exc).split("not allowed", 1)[1]) from None
         for key, direction in SAFETY_STRICTER.items():
@@ -781,15 +786,20 @@ class Daemon(Report):
                 except C.ConfigError as exc:
                     raise RequestError(str(exc), key=key, allowed=str(exc).split("is not allowed: ", 1)[-1]) from None
                 self._check_within_stroke(new, *ref.extent_nm(new.reference), key)
-        restart = restart or up is not None or new.reference.kind != self.cfg.reference.kind
         gen = self._ref_gen + 1 if restart else self._ref_gen
+        new_rp = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen,
+                            motion=new.motion)
+        block, off, period = learning_design.for_set(new, new_rp, self.rp, n, ref_key)   # may refuse
+        if off is not None and self._learning_off is not None:     # off already (a move after a move): kept as is
+            block, self._learning_off = None, off
         if self.ctl[rl.C_STATE] != rl.STATE_RUNNING:
             raise RequestError(f"not running ({rl.STATE_NAMES.get(int(self.ctl[rl.C_STATE]))})")
         with self._stop_lock:
             seq = int(self.ctl[rl.C_PARAM_SEQ])
             self.pend_lp[:] = ctl.loop_params(new)
-            self.pend_rp[:] = ref.params(new.reference, new.period_s, samples_start=start, samples_n=n, generation=gen,
-                                         motion=new.motion)
+            self.pend_rp[:] = new_rp
+            if block is not None:                    # the loop takes it with the reference
+                learning_design.hand_over(self.od, block)
             self.ctl[rl.C_PARAM_SEQ] = seq + 1       # publish after the buffers are written
             deadline = time.monotonic() + 5.0
             while self.ctl[rl.C_PARAM_APPLIED] != seq + 1:
@@ -801,6 +811,9 @@ class Daemon(Report):
             r = self.cfg.reference
             self._left_for_file = {"reference.amplitude_nm": r.amplitude_nm, "reference.offset_nm": r.offset_nm}
         self.cfg, self._ref_gen = new, gen
+        if block is not None:
+            self._learning_off, self._learning_period_s = off, period
+            self._learning_blocks += 1
         if restart and new.reference.kind == "raster":     # its t = 0: k is read first, the reference's clock runs on
             self._scan_k = k - int(self.rs[ref.RS_K])
         if up is not None:
