@@ -15,6 +15,12 @@ the controller, the stage) would keep stale machine code after one of those
 modules changed. The cache directory is therefore keyed on a hash of all of
 this package's sources: ``$NUMBA_CACHE_DIR/piezo_rt-<hash>`` (default base
 ``$XDG_CACHE_HOME/piezo_rt/numba``, i.e. ``~/.cache/piezo_rt/numba``).
+
+Loading from the cache: numba refreshes its whole target (imports some 70 more of its modules and
+installs every typing and lowering registry: about 0.4 s of CPU) before it looks a function up in the
+cache, although a cached kernel (machine code, no NRT) needs none of it. A kernel's cache therefore
+skips that refresh (:class:`_LoadingCache`); on a miss numba's compiler refreshes the target itself
+before it compiles (``numba.core.compiler.CompilerBase``), so a cold start compiles as before.
 """
 
 import functools
@@ -24,6 +30,7 @@ from pathlib import Path
 
 import numba
 from numba import njit
+from numba.core.caching import FunctionCache
 
 
 @functools.lru_cache(maxsize=None)
@@ -45,4 +52,20 @@ def cache_dir():
 
 numba.config.CACHE_DIR = cache_dir()
 
-kernel = njit(nogil=True, cache=True, _nrt=False)
+
+class _LoadingCache(FunctionCache):
+    """numba's per-function disk cache, without the refresh of the whole target before a load (see above)."""
+
+    def load_overload(self, sig, target_context):
+        return self._load_overload(sig, target_context)
+
+
+_njit = njit(nogil=True, cache=True, _nrt=False)
+
+
+def kernel(fn):
+    """Compile ``fn`` as a per-sample kernel (nopython, nogil, cached, no NRT): a numba dispatcher."""
+    disp = _njit(fn)
+    if type(disp._cache) is FunctionCache:         # another numba's cache class: left as it is
+        disp._cache.__class__ = _LoadingCache
+    return disp

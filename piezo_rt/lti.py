@@ -1,8 +1,44 @@
-"""The frequency response of a discrete-time state-space model: one home for the controller's and the stage's."""
+"""The frequency response of a discrete-time state-space model: one home for the controller's and the stage's;
+and the matrix exponential of the zero-order-hold discretisations (the stage's mode, the observer's ``zoh``).
+
+numpy only: the daemon builds its simulated stage and designs its observer at every start, and importing
+scipy.linalg would cost it about 0.3 s of CPU (docs/performance.md, where a start goes).
+"""
 
 from __future__ import annotations
 
 import numpy as np
+
+#: the Padé (13, 13) approximant's coefficients and the 1-norm up to which it needs no scaling
+#: (Higham, "The scaling and squaring method for the matrix exponential revisited", 2005; scipy's expm)
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0, 129060195264000.0,
+           10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0, 40840800.0, 960960.0, 16380.0, 182.0,
+           1.0)
+_THETA13 = 5.371920351148152
+
+
+def expm(A):
+    """``e^A`` of a small real square matrix: scaling and squaring with the Padé (13, 13) approximant.
+
+    ``tests/test_lti.py`` checks it against ``scipy.linalg.expm``. A matrix with a non-finite entry gives NaN.
+    """
+    A = np.asarray(A, dtype=float)
+    norm = float(np.linalg.norm(A, 1)) if A.size else 0.0
+    if not np.isfinite(norm):
+        return np.full(A.shape, np.nan)
+    s = max(0, int(np.ceil(np.log2(norm / _THETA13)))) if norm > 0.0 else 0
+    A = A / 2.0 ** s
+    b = _PADE13
+    eye = np.eye(A.shape[0])
+    A2 = A @ A
+    A4 = A2 @ A2
+    A6 = A4 @ A2
+    U = A @ (A6 @ (b[13] * A6 + b[11] * A4 + b[9] * A2) + b[7] * A6 + b[5] * A4 + b[3] * A2 + b[1] * eye)
+    V = A6 @ (b[12] * A6 + b[10] * A4 + b[8] * A2) + b[6] * A6 + b[4] * A4 + b[2] * A2 + b[0] * eye
+    R = np.linalg.solve(V - U, V + U)
+    for _ in range(s):
+        R = R @ R
+    return R
 
 
 def frequency_response(A, B, C, D, period_s, f_hz):

@@ -40,6 +40,15 @@ def test_riccati_residual_is_zero(r, delta, mu, xi):
     assert np.all(np.linalg.eigvals(shifted).real < 0)
 
 
+@pytest.mark.parametrize("r,delta,mu,xi", CASES)
+def test_riccati_q_is_scipys_riccati_solution(r, delta, mu, xi):
+    from scipy import linalg            # the reference: riccati_q itself solves it without scipy
+    A, B, C = obs.chain_matrices(r)
+    Ad = A + delta * np.eye(r)
+    Q = linalg.solve_continuous_are(Ad.T, C.T, xi * (B @ B.T), np.array([[mu]]))
+    np.testing.assert_allclose(obs.riccati_q(r, delta, mu, xi), Q, rtol=1e-9, atol=1e-12 * np.abs(Q).max())
+
+
 def test_riccati_residual_detects_a_wrong_q():
     Q = obs.riccati_q(4, 1.0, 1.0, 1e7)
     res = obs.riccati_residual(Q * (1 + 1e-3), 4, 1.0, 1.0, 1e7)

@@ -1,25 +1,45 @@
 """What the start path imports (issue 15 item 8: "import only what the daemon runs"), checked as imports, never
-as a timing (the time is `piezo-rt bench`'s startup entry): ``piezo-rt start`` before it spawns the daemon loads
-the client's level (the standard library, numpy, yaml for the config), and the daemon on the sim backend runs
-to its first samples without the tools, plotting, scipy's signal processing or the NI-DAQmx package."""
+as a timing (the time is `piezo-rt bench`'s startup entry): ``piezo-rt start`` spawns the daemon before it loads
+anything but the standard library (the daemon imports while start checks, on the other core), and before its go
+it has loaded the client's level only (the standard library, numpy, yaml for the config); the daemon on the sim
+backend runs to its first samples without the tools, plotting, scipy's linear algebra or signal processing, or
+the NI-DAQmx package; a daemon spawned by start that never gets its go does nothing."""
 
 import json
+import os
+import socket
 import subprocess
 import sys
 
-#: what neither process may import on the way to READY (the sim backend)
-NEVER = ("piezo_rt.tools", "piezo_rt.cli.tools", "matplotlib", "nidaqmx", "scipy.signal", "scipy.optimize",
-         "scipy.integrate", "scipy.interpolate", "scipy.sparse.linalg", "control")
-#: what ``start`` needs before the daemon runs: none of the design and kernel machinery
+#: what neither process may import on the way to READY (the sim backend, the default observer discretisation)
+NEVER = ("piezo_rt.tools", "piezo_rt.cli.tools", "matplotlib", "nidaqmx", "scipy.linalg", "scipy.signal",
+         "scipy.optimize", "scipy.integrate", "scipy.interpolate", "scipy.sparse", "control")
+#: what ``start`` needs before the daemon's go: none of the design and kernel machinery
 NOT_IN_START = NEVER + ("numba", "llvmlite", "scipy", "piezo_rt.jit", "piezo_rt.control.controller",
                         "piezo_rt.runtime.loop", "piezo_rt.daemon.process")
+#: what ``start`` has not loaded yet when it spawns the daemon (it loads them while the daemon imports)
+NOT_AT_SPAWN = NOT_IN_START + ("numpy", "yaml", "piezo_rt.config", "piezo_rt.daemon.client")
 
 START = """
 import json, subprocess, sys
-def spawn(*a, **k):                     # the moment start would spawn the daemon: what it has loaded
-    print(json.dumps(sorted(sys.modules)))
+seen = {}
+class FakeDaemon:                       # the moment start spawns the daemon: what it has loaded
+    pid = 0
+    def __init__(self, *a, **k):
+        seen["spawn"] = sorted(sys.modules)
+    def poll(self):
+        return None
+    def kill(self):
+        pass
+    def wait(self, timeout=None):
+        return 0
+subprocess.Popen = FakeDaemon
+from piezo_rt.cli import daemon
+def go(gate, log_fd):                   # the moment it would give the daemon its go
+    seen["go"] = sorted(sys.modules)
+    print(json.dumps(seen))
     raise SystemExit(0)
-subprocess.Popen = spawn
+daemon._send_go = go
 from piezo_rt.cli import main
 main(["start", sys.argv[1]])
 """
@@ -36,21 +56,40 @@ def _loaded(modules, names):
     return sorted(m for m in modules if any(m == n or m.startswith(n + ".") for n in names))
 
 
-def test_start_loads_only_the_client_level_before_it_spawns_the_daemon(make_cfg):
+def test_start_spawns_the_daemon_first_and_loads_only_the_client_level_before_its_go(make_cfg):
     p = subprocess.run([sys.executable, "-c", START, str(make_cfg())], capture_output=True, text=True,
                        timeout=120)
     assert p.returncode == 0, p.stderr
-    modules = json.loads(p.stdout.strip().splitlines()[-1])
-    assert "piezo_rt.config" in modules and "piezo_rt.daemon.client" in modules    # it did load the config
-    assert _loaded(modules, NOT_IN_START) == []
+    seen = json.loads(p.stdout.strip().splitlines()[-1])
+    assert "piezo_rt.cli.daemon" in seen["spawn"] and _loaded(seen["spawn"], NOT_AT_SPAWN) == []
+    assert "piezo_rt.config" in seen["go"] and "piezo_rt.daemon.client" in seen["go"]    # it did load the config
+    assert _loaded(seen["go"], NOT_IN_START) == []
+
+
+def test_a_daemon_spawned_by_start_does_nothing_without_its_go(make_cfg, tmp_path):
+    cfg = make_cfg()
+    ours, theirs = socket.socketpair()
+    with theirs:
+        p = subprocess.Popen([sys.executable, "-m", "piezo_rt.cli", "run", str(cfg), "--gate"], stdin=theirs,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ours.close()                         # start refused (or went away) before the go
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    assert out == "" and err == ""
+    assert not os.path.exists(tmp_path / "tel-cfg") and not os.path.exists(tmp_path / "lock")   # nothing made
 
 
 def test_the_daemon_runs_on_sim_without_tools_plotting_signal_processing_or_the_driver(make_cfg):
-    p = subprocess.run([sys.executable, "-c", RUN, str(make_cfg())], capture_output=True, text=True,
-                       timeout=900)          # a cold numba cache compiles the loop first
-    assert p.returncode == 0, p.stderr[-3000:]
-    out = json.loads(p.stdout.strip().splitlines()[-1])
-    assert out["code"] == 0, p.stderr[-3000:]
-    assert "piezo_rt.runtime.loop" in out["modules"]                   # it did run the loop
-    assert _loaded(out["modules"], NEVER) == []
-    assert out["gc"]                 # the collector, off while the daemon started, is on again after the run
+    cfg = str(make_cfg())
+    runs = []
+    for _ in range(2):      # the first may compile the loop (a cold numba cache); the second loads it from the cache
+        p = subprocess.run([sys.executable, "-c", RUN, cfg], capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0, p.stderr[-3000:]
+        out = json.loads(p.stdout.strip().splitlines()[-1])
+        assert out["code"] == 0, p.stderr[-3000:]
+        assert "piezo_rt.runtime.loop" in out["modules"]               # it did run the loop
+        assert out["gc"]             # the collector, off while the daemon started, is on again after the run
+        runs.append(out["modules"])
+    # numba's compiler (a cold start only) loads all of numba's registries, scipy.linalg among them
+    assert _loaded(runs[0], tuple(n for n in NEVER if n != "scipy.linalg")) == []
+    assert _loaded(runs[1], NEVER) == []          # a warm start loads the cached loop without them

@@ -1,13 +1,26 @@
-"""What every ``piezo-rt`` command shares: the default config, loading it, printing JSON."""
+"""What every ``piezo-rt`` command shares: the default config, loading it, printing JSON.
+
+numpy is not imported here: ``piezo-rt start`` spawns the daemon before it loads anything but the standard
+library (tests/test_startup_imports.py); an object can only be numpy's once numpy is loaded.
+"""
 
 from __future__ import annotations
 
 import json
 import math
-import numpy as np
+import sys
+
+
+class _NoNumpy:
+    ndarray = floating = integer = ()
+
+
+def _np():
+    return sys.modules.get("numpy") or _NoNumpy
 
 
 def json_default(o):
+    np = _np()
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, (np.floating, np.integer)):
@@ -17,6 +30,7 @@ def json_default(o):
 
 def clean(obj):
     """JSON-safe copy: inf/nan become None, private keys (leading _) are dropped."""
+    np = _np()
     if isinstance(obj, dict):
         return {k: clean(v) for k, v in obj.items() if not str(k).startswith("_")}
     if isinstance(obj, (list, tuple)):

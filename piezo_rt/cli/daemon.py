@@ -5,6 +5,7 @@ Everything but ``run`` talks to the daemon through :class:`piezo_rt.daemon.clien
 
 from __future__ import annotations
 
+import argparse
 import os
 import subprocess
 import sys
@@ -79,9 +80,14 @@ def cmd_run(args):
     gc.disable()
     try:
         from ..daemon import process
+        marks = ()
+        if getattr(args, "gate", False):
+            if not _await_go():
+                return EXIT_OK          # start refused (or ended) before the go: nothing was done
+            marks = (("go", *process.startup_point()),)
         cfg = load_config(args.config)
         try:
-            summary, code = process.run_foreground(cfg, args.config, args.duration)
+            summary, code = process.run_foreground(cfg, args.config, args.duration, startup_marks=marks)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
                 raise UsageError(f"the control socket {paths.socket_path(cfg.daemon)} is in use by another daemon "
@@ -97,9 +103,97 @@ def cmd_run(args):
     return code
 
 
+#: what ``start`` sends the daemon it spawned (``run CONFIG --gate``) once its own checks passed, with the log's fd
+GO = b"go"
+
+
 def cmd_start(args):
-    """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error."""
-    cfg = load_config(args.config)      # a bad config fails here, before anything starts
+    """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error.
+
+    The daemon is spawned first, as ``run CONFIG --gate``: it imports its modules (numpy, numba, scipy: most
+    of a start's CPU) while this process, on the other core, loads and checks the config, looks for a running
+    daemon and a latched trip and opens the log. Until the go (:data:`GO`, with the log file) it does nothing
+    else: no config, no lock, no hardware; then it checks everything again itself. A refusal here kills it
+    before it has done anything, so a bad config still starts nothing.
+    """
+    proc, gate = _spawn_gated(args)
+    try:
+        try:
+            cfg = load_config(args.config)      # a bad config fails here, before the daemon does anything
+            client, ident, log_fd, log_path = _start_checks(args, cfg)
+        except BaseException:
+            _abandon(proc)
+            raise
+        try:
+            log_start = os.fstat(log_fd).st_size          # this start's lines come after
+            try:
+                _send_go(gate, log_fd)
+            except OSError:                     # it died before the go: its error went to our stderr
+                pass
+            client.timeout_s = 1.0              # short polls while it starts
+            return _wait_ready(args, proc, client, log_fd, log_path, log_start, cfg.daemon.start_settle_s, ident)
+        finally:
+            os.close(log_fd)
+    finally:
+        gate.close()
+
+
+def _spawn_gated(args):
+    """``piezo-rt run CONFIG --gate`` in a session of its own, its stdin a socket to us; (process, our end)."""
+    import socket
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    cmd = [sys.executable, "-m", "piezo_rt.cli", "run", args.config, "--gate"]
+    if args.duration:
+        cmd += ["--duration", str(args.duration)]
+    try:        # stderr is ours until the go (an import that fails says so here), then the log's
+        proc = subprocess.Popen(cmd, stdin=theirs.fileno(), stdout=subprocess.DEVNULL, start_new_session=True)
+    except BaseException:
+        ours.close()
+        raise
+    finally:
+        theirs.close()
+    return proc, ours
+
+
+def _abandon(proc):
+    """End a daemon that has not had its go (it has done nothing but import)."""
+    try:
+        proc.kill()
+        proc.wait(5.0)
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+
+
+def _send_go(gate, log_fd):
+    """The go: the spawned daemon takes ``log_fd`` as its stdout and stderr and starts."""
+    import socket
+    socket.send_fds(gate, [GO], [log_fd])
+
+
+def _await_go():
+    """``run --gate``: wait for ``start``'s go on stdin; with it, the log becomes stdout and stderr. False: none."""
+    import socket
+    try:
+        with socket.socket(fileno=os.dup(0)) as s:
+            msg, fds, _, _ = socket.recv_fds(s, len(GO), 1)
+    except OSError:
+        return False
+    if msg != GO or len(fds) != 1:
+        for fd in fds:
+            os.close(fd)
+        return False
+    sys.stdout.flush()
+    sys.stderr.flush()
+    null = os.open(os.devnull, os.O_RDONLY)
+    for src, dst in ((null, 0), (fds[0], 1), (fds[0], 2)):
+        os.dup2(src, dst)
+    os.close(null)
+    os.close(fds[0])
+    return True
+
+
+def _start_checks(args, cfg):
+    """``start``'s checks before the go: no daemon on the socket, no latched trip; the log opened."""
     from ..daemon.client import Client
     from ..errors import DaemonNotRunning
     client = Client(cfg, timeout_s=2.0)
@@ -115,27 +209,22 @@ def cmd_start(args):
     from ..daemon import latch
     from ..daemon.lock import device_identity
     ident = device_identity(cfg.daq)
-    latch.refuse_if_latched(ident, args.config)       # exit 4, before anything starts
+    latch.refuse_if_latched(ident, args.config)       # exit 4, before the daemon does anything
     log_dir = paths.secure_dir(paths.telemetry_dir(cfg.daemon))
     log_path = log_dir / "daemon.log"
-    cmd = [sys.executable, "-m", "piezo_rt.cli", "run", args.config]
-    if args.duration:
-        cmd += ["--duration", str(args.duration)]
     log_fd = paths.open_file(log_path, os.O_RDWR | os.O_APPEND | os.O_CREAT)   # no symlink, ours, 0640
-    try:
-        client.timeout_s = 1.0          # short polls while it starts
-        return _wait_ready(args, cmd, client, log_fd, log_path, cfg.daemon.start_settle_s, ident)
-    finally:
-        os.close(log_fd)
+    return client, ident, log_fd, log_path
 
 
-def _log_tail(fd, lines=5):
+def _log_tail(fd, start, lines=5):
+    """The last ``lines`` of the log at ``fd`` written since ``start`` (this start's)."""
     size = os.fstat(fd).st_size
-    text = os.pread(fd, 8192, max(0, size - 8192)).decode("utf-8", "replace")
+    at = max(start, size - 8192)
+    text = os.pread(fd, size - at, at).decode("utf-8", "replace")
     return text.strip().splitlines()[-lines:]
 
 
-def _exited(proc, rc, log_fd, ident, ready):
+def _exited(proc, rc, log_fd, log_start, ident, ready):
     """``start``'s report of a daemon that exited while it started or settled: its trip (exit 4) or its log."""
     from ..daemon import latch
     rec = latch.last_exit(ident)
@@ -149,7 +238,7 @@ def _exited(proc, rc, log_fd, ident, ready):
         print(f"piezo-rt: the daemon (pid {proc.pid}) ran and stopped {when} (exit 0)")
         return EXIT_OK
     print(f"piezo-rt: error: the daemon exited with {rc} {when}:", file=sys.stderr)
-    for line in _log_tail(log_fd):
+    for line in _log_tail(log_fd, log_start) or ["(nothing in its log: it ended before the go; see above)"]:
         print(f"  {line}", file=sys.stderr)
     return rc or EXIT_DAQ
 
@@ -161,16 +250,15 @@ POLL_S = 0.2
 STARTING_POLL_S = 0.02
 
 
-def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
-    """Start the daemon; return once it has run ``settle_s`` (``daemon.start_settle_s``), or with its exit."""
+def _wait_ready(args, proc, client, log_fd, log_path, log_start, settle_s, ident):
+    """Return once the daemon has run ``settle_s`` (``daemon.start_settle_s``), or with its exit."""
     from ..errors import DaemonNotRunning, NoReply, RequestError
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log_fd, stderr=log_fd, start_new_session=True)
     deadline = time.monotonic() + args.timeout
-    said_compiling, ready, log_start = False, False, os.fstat(log_fd).st_size   # this start's lines come after
+    said_compiling, ready = False, False
     while time.monotonic() < deadline:
         rc = proc.poll()
         if rc is not None:
-            return _exited(proc, rc, log_fd, ident, ready)
+            return _exited(proc, rc, log_fd, log_start, ident, ready)
         if not said_compiling and b"compiling the control loop" in os.pread(log_fd, 1 << 16, log_start):
             print("piezo-rt: compiling the control loop (the first start of this build; later starts load it "
                   "from the cache)", file=sys.stderr)
@@ -189,7 +277,7 @@ def _wait_ready(args, cmd, client, log_fd, log_path, settle_s, ident):
         if s.state in ("ramping to 0 V", "stopped"):       # a trip, a stop or the end of --duration: its exit says
             rc = _wait_exit(proc, deadline)
             if rc is not None:
-                return _exited(proc, rc, log_fd, ident, ready)
+                return _exited(proc, rc, log_fd, log_start, ident, ready)
         elif s.state == "running" and (s.uptime_s or 0.0) >= settle_s:
             if args.json:
                 print_json(s.as_dict())
@@ -555,6 +643,7 @@ def add_commands(sub, epilog, config_help="YAML config"):
     s.add_argument("config", help=config_help)
     s.add_argument("--duration", type=float, metavar="S", help="stop (ramp to 0 V) after S seconds")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.add_argument("--gate", action="store_true", help=argparse.SUPPRESS)    # start's: wait for its go on stdin
     s.set_defaults(fn=cmd_run)
 
     s = sub.add_parser("start", help="start the daemon in the background; returns once it is ready", epilog=epilog)

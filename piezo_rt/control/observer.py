@@ -14,8 +14,9 @@ stabilising solution of the Riccati equation (eq. 17)::
 The paper does not state the time unit of δ, μ, ξ. Here the design is made in
 an explicit time unit ``time_unit_s`` (τ): the continuous matrices, ``L`` and
 the estimates are in units of τ (``e^(k)`` in nm/τ^k). All of this is design
-math, done once with scipy outside the hard loop; the per-sample update is the
-numba kernel :func:`observer_step`.
+math, done once with numpy outside the hard loop (the daemon designs at every
+start; scipy.linalg would cost it 0.3 s of CPU to import); the per-sample
+update is the numba kernel :func:`observer_step`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg
 
 from ..errors import ObserverDesignError
 from ..jit import kernel
@@ -84,12 +84,21 @@ def riccati_q(r, delta, mu, xi):
     -------
     Q : ndarray, shape (r, r)
         Symmetric positive definite solution.
+
+    Notes
+    -----
+    Solved with numpy alone: the stabilising solution's gain ``L = Q C^T / μ`` is the closed form's
+    (:func:`closed_form_gain`), so with ``F = A_r + δI - L C_r`` (stable) eq. (17) reads as the Lyapunov
+    equation ``F Q + Q F^T + μ L L^T + ξ B_r B_r^T = 0``, a linear system in the r² entries of ``Q``.
+    ``tests/test_observer.py`` checks it against scipy's Riccati solver and its residual.
     """
     A, B, C = chain_matrices(r)
-    Ad = A + delta * np.eye(r)
-    # Q Ad^T + Ad Q - Q C^T C Q / mu + xi B B^T = 0 is the filter ARE of (Ad, C):
-    # scipy solves a^T X + X a - X b r^-1 b^T X + q = 0 with a = Ad^T, b = C^T.
-    return linalg.solve_continuous_are(Ad.T, C.T, xi * (B @ B.T), np.array([[mu]]))
+    L = closed_form_gain(r, delta, mu, xi).reshape(r, 1)
+    F = A + delta * np.eye(r) - L @ C
+    eye = np.eye(r)
+    q = np.linalg.solve(np.kron(F, eye) + np.kron(eye, F), -(mu * (L @ L.T) + xi * (B @ B.T)).ravel())
+    Q = q.reshape(r, r)
+    return 0.5 * (Q + Q.T)
 
 
 def riccati_residual(Q, r, delta, mu, xi):
@@ -116,8 +125,8 @@ def closed_form_poles(r, delta, mu, xi):
 
     For the integrator chain the filter's spectral factorisation gives
     ``(δ² - s²)^r = -ξ/μ``; the r stable roots shifted by ``-δ`` are the
-    poles of ``A_r - L_r C_r``. Used to cross-check the Riccati solution, which
-    becomes ill-conditioned as ξ grows.
+    poles of ``A_r - L_r C_r``. :func:`riccati_q` builds on them (a Schur-based
+    Riccati solver becomes ill-conditioned as ξ grows).
 
     Returns
     -------

@@ -102,11 +102,17 @@ def _since_exec_s():
         return None
 
 
+def startup_point():
+    """``(wall_s, cpu_s)`` now: seconds since the process started (or None) and its CPU time (StartupClock)."""
+    return _since_exec_s(), time.process_time()
+
+
 class StartupClock:
     """Where a daemon's start went, phase by phase: wall time since the process started and process CPU time.
 
     ``status`` reports it as ``startup`` (``piezo-rt bench``'s startup entry shows it): ``import`` (the
-    interpreter, this module and what it imports), ``config`` (load and validation), ``design`` (observer,
+    interpreter, this module and what it imports), ``go`` (the daemon of ``piezo-rt start`` only: waiting for
+    its go, after the start's own checks), ``config`` (load and validation), ``design`` (observer,
     design vector, loop and reference parameters), ``buffers`` (ring, trajectory banks, device lock, latch,
     the daemon's record), ``kernel_load`` (the hard loop from the numba cache, by the warm-up run),
     ``backend`` (device, telemetry file, control socket) and ``ready`` (threads, real-time setup with
@@ -117,7 +123,7 @@ class StartupClock:
         self.marks = [("exec", 0.0, 0.0), *marks]
 
     def mark(self, phase):
-        self.marks.append((phase, _since_exec_s(), time.process_time()))
+        self.marks.append((phase, *startup_point()))
 
     def report(self):
         out = {"wall_s": {}, "cpu_s": {}}
@@ -137,9 +143,11 @@ class Daemon(Report):
     cfg : Config
     config_path : str, optional
         Reported in ``status``.
+    startup_marks : sequence of (phase, wall_s, cpu_s), optional
+        Phases of the start between the import and the config (:func:`startup_point`), e.g. ``go``.
     """
 
-    def __init__(self, cfg, config_path=None):
+    def __init__(self, cfg, config_path=None, startup_marks=()):
         self.cfg = cfg
         self.config_path = config_path
         self.lock = None
@@ -164,7 +172,8 @@ class Daemon(Report):
         self._ref_gen = 0               # the reference's generation (rp RP_GENERATION): a new one restarts it
         self._left_for_file = {}        # the amplitude and offset a trajectory replaced: leaving it restores them
         self._scan_k = 0                # the sample the raster playing started at (status: its lines' figures)
-        self.startup = StartupClock([("import", *_IMPORTED)])   # run_foreground marks "config" when it begins
+        # run_foreground marks "config" when it begins; ``piezo-rt start``'s daemon marks "go" before it
+        self.startup = StartupClock([("import", *_IMPORTED), *startup_marks])
 
     # ---------------------------------------------------------------- setup
     def prepare(self):
@@ -816,8 +825,10 @@ def _notify_status(st):
                     + (f", e_rms {e:.2f} nm" if e is not None else ""))
 
 
-def run_foreground(cfg, config_path=None, duration_s=None):
+def run_foreground(cfg, config_path=None, duration_s=None, startup_marks=()):
     """``piezo-rt run``: run until the duration ends, a stop request, a trip or SIGTERM/SIGINT.
+
+    ``startup_marks``: the start's phases before the config (:class:`Daemon`).
 
     Returns
     -------
@@ -827,7 +838,7 @@ def run_foreground(cfg, config_path=None, duration_s=None):
         written), 4 (a safety trip). A failure on the way out that still ended at 0 V (a full disk) does not
         change the code; the summary's ``stop_errors`` names it.
     """
-    d = Daemon(cfg, config_path)
+    d = Daemon(cfg, config_path, startup_marks)
     d.startup.mark("config")
 
     def on_signal(signum, frame):
@@ -865,4 +876,4 @@ def run_foreground(cfg, config_path=None, duration_s=None):
 
 
 #: when this module finished importing (the daemon's ``import`` phase): since the process started, CPU time
-_IMPORTED = (_since_exec_s(), time.process_time())
+_IMPORTED = startup_point()

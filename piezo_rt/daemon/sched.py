@@ -133,7 +133,8 @@ def setup_realtime(priority: Optional[int] = None,
     ``cpu``; lock all memory (``mlockall(MCL_CURRENT | MCL_FUTURE)``); collect
     and freeze the garbage collector (``gc.collect(); gc.freeze()``); switch
     the calling thread to ``SCHED_FIFO`` at ``priority``. The scheduler comes
-    last so that the slow steps run at normal priority.
+    last so that the slow steps run at normal priority. With both, the
+    ``mlockall`` runs on a short-lived thread beside the collection.
 
     Parameters
     ----------
@@ -183,19 +184,35 @@ def setup_realtime(priority: Optional[int] = None,
             warn(f"could not pin thread {tid} to CPU(s) {sorted(cpus)}: {_describe(exc)} "
                  f"(CPUs allowed here: {_allowed_cpus()})")
 
-    if lock_memory:
+    lock_failed: List[BaseException] = []
+
+    def lock() -> None:
         try:
             mlockall(MCL_CURRENT | MCL_FUTURE)
-            log.info("real-time setup: process memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
         except (OSError, AttributeError) as exc:
-            hint = ""
-            if isinstance(exc, OSError) and exc.errno in (_errno.EPERM, _errno.ENOMEM):
-                hint = (f"; RLIMIT_MEMLOCK is {_memlock_limit()}: needs CAP_IPC_LOCK or "
-                        f"LimitMEMLOCK=infinity")
-            warn(f"could not lock memory with mlockall: {_describe(exc)}{hint}")
+            lock_failed.append(exc)
 
+    # mlockall faults in every mapped page in the kernel, without the GIL (ctypes releases it): with the
+    # collector's pass to do as well, the two run side by side (about 0.2 s and 0.15 s of CPU each at a start)
+    locker = threading.Thread(target=lock, name="piezo-rt-mlockall") if lock_memory and freeze_gc else None
+    if locker is not None:
+        locker.start()
+    elif lock_memory:
+        lock()
     if freeze_gc:
         gc.collect()
+    if locker is not None:
+        locker.join()
+    if lock_memory and not lock_failed:
+        log.info("real-time setup: process memory locked (mlockall MCL_CURRENT|MCL_FUTURE)")
+    for exc in lock_failed:
+        hint = ""
+        if isinstance(exc, OSError) and exc.errno in (_errno.EPERM, _errno.ENOMEM):
+            hint = (f"; RLIMIT_MEMLOCK is {_memlock_limit()}: needs CAP_IPC_LOCK or "
+                    f"LimitMEMLOCK=infinity")
+        warn(f"could not lock memory with mlockall: {_describe(exc)}{hint}")
+
+    if freeze_gc:
         gc.freeze()
         log.info("real-time setup: gc frozen (%d objects in the permanent generation)", gc.get_freeze_count())
 

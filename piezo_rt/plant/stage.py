@@ -25,11 +25,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import carray
-from scipy import linalg
 
 from ..config import HYSTERESIS_MODELS
 from ..hysteresis import play
 from ..jit import kernel
+from ..lti import expm
 
 MAX_PLAY = 16
 MAX_CREEP = 4
@@ -87,7 +87,7 @@ def mode_step(resonance_hz, damping_ratio, h):
     wn = 2 * np.pi * resonance_hz
     A = np.array([[0.0, 1.0], [-wn**2, -2 * damping_ratio * wn]])
     B = np.array([[0.0], [wn**2]])
-    M = linalg.expm(np.block([[A, B], [np.zeros((1, 3))]]) * h)
+    M = expm(np.block([[A, B], [np.zeros((1, 3))]]) * h)
     return M[:2, :2], M[:2, 2]
 
 

@@ -11,7 +11,6 @@ ordering is specified in ``docs/telemetry.md``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from ..jit import kernel
 from .atomic import fence_acquire, load_acquire, store_release
@@ -71,7 +70,7 @@ def ring_push(data, idx, k, t_s, y_nm, yr_nm, e_nm, u_v, sigma_hat,
     return True
 
 
-@njit(nogil=True, cache=True)
+@kernel
 def _copy_rows(data, first, n, out):
     """``out[:n] = `` records ``first .. first + n - 1`` of the ring (wrap-around handled)."""
     cap = data.shape[0]
@@ -81,7 +80,7 @@ def _copy_rows(data, first, n, out):
             out[j, c] = data[row, c]
 
 
-@njit(nogil=True, cache=True)
+@kernel
 def copy_checked(data, idx, first, m, out):
     """Copy records ``first .. first + m - 1`` into ``out``, then drop the rows the producer may have
     overwritten meanwhile (seqlock re-check of ``idx[0]``). Returns ``(first, n)``: ``out[:n]`` holds
@@ -103,7 +102,7 @@ def copy_checked(data, idx, first, m, out):
     return first + skip, m - skip
 
 
-@njit(nogil=True, cache=True)
+@kernel
 def ring_copy(data, idx, out):
     """Copy pending records, oldest first, into ``out`` without releasing them.
 
@@ -129,7 +128,7 @@ def ring_copy(data, idx, out):
     return n
 
 
-@njit(nogil=True, cache=True)
+@kernel
 def ring_release(idx, n):
     """Hand ``n`` copied records back to the producer (consumer side).
 
@@ -142,7 +141,7 @@ def ring_release(idx, n):
     store_release(idx, 1, idx[1] + n)   # after all loads of those rows
 
 
-@njit(nogil=True, cache=True)
+@kernel
 def ring_tail(data, idx, out):
     """Copy the most recent records (monitoring; does not consume).
 
@@ -172,7 +171,7 @@ def ring_tail(data, idx, out):
     return n
 
 
-@njit(nogil=True, cache=True)
+@kernel
 def ring_read(data, idx, start, out):
     """Copy records from number ``start`` on (a reader's cursor: another monitor, it consumes nothing).
 

@@ -386,7 +386,10 @@ def bench_startup(cfg):
     Beside the wall times: the CPU time of the ``start`` command (its own, from ``getrusage``) and of the
     daemon until READY (its ``status``' ``startup``, :class:`piezo_rt.daemon.process.StartupClock`), and the
     daemon's phases in the median warm start. On a loaded machine the wall time waits for the cores; the CPU
-    time (``cpu_s``: both processes) is what a start costs on an idle one.
+    time (``cpu_s``: both processes) is what a start costs on an idle one. ``start`` spawns the daemon
+    before its own checks, which run on the other core while the daemon imports (the daemon's ``go`` phase:
+    its wait for them), so on an idle 2-core machine the daemon's CPU until READY (``daemon_cpu_s``) is the
+    critical path, plus the few tens of ms ``start`` spends before it spawns.
     """
     import resource
 
@@ -433,7 +436,8 @@ def bench_startup(cfg):
                   daemon_phases_wall_s=st.get("wall_s"), daemon_phases_cpu_s=st.get("cpu_s"),
                   outside_daemon_s=outside, load_avg=round(os.getloadavg()[0], 2),
                   numpy_import_cpu_s=round(statistics.median(numpy_cpu), 3),
-                  note="warm: median of 4; cpu_s: the start command's CPU time plus the daemon's until READY; "
+                  note="warm: median of 4; cpu_s: the start command's CPU time plus the daemon's until READY "
+                       "(they overlap: start checks while the daemon imports; daemon_cpu_s is the critical path); "
                        "outside_daemon_s: the start command before it spawned the daemon and after READY")
 
 
