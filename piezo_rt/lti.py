@@ -17,15 +17,55 @@ _PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353
 _THETA13 = 5.371920351148152
 
 
+def _balance(A):
+    """``(B, d)`` with ``B = D^-1 A D``, ``D = diag(d)`` of powers of 2 (exact), off-diagonal row and column sums
+    brought together (Parlett-Reinsch); a row or column of zeros off the diagonal lets its partner shrink to ~1.
+
+    A zero-order-hold block ``[[A h, B h], [0, 0]]`` of a stiff mode has a 1-norm of hundreds through its ``B``
+    column alone; balanced, it needs no squaring and keeps machine precision (``tests/test_stage.py``).
+    """
+    B = np.array(A, dtype=float)
+    n = B.shape[0]
+    d = np.ones(n)
+    for _ in range(32):
+        changed = False
+        for i in range(n):
+            c = float(np.abs(B[:, i]).sum() - abs(B[i, i]))
+            r = float(np.abs(B[i, :]).sum() - abs(B[i, i]))
+            if c == 0.0 and r == 0.0:
+                continue
+            if c == 0.0 or r == 0.0:              # free: only one side is scaled
+                f = 2.0 ** -np.round(np.log2(c)) if r == 0.0 else 2.0 ** np.round(np.log2(r))
+                if f == 1.0:
+                    continue
+            else:
+                f = 2.0 ** np.round(0.5 * np.log2(r / c))
+                if f == 1.0 or c * f + r / f >= 0.95 * (c + r):
+                    continue
+            B[:, i] *= f
+            B[i, :] /= f
+            d[i] *= f
+            changed = True
+        if not changed:
+            break
+    return B, d
+
+
 def expm(A):
-    """``e^A`` of a small real square matrix: scaling and squaring with the Padé (13, 13) approximant.
+    """``e^A`` of a small real square matrix: balancing, then scaling and squaring with the Padé (13, 13)
+    approximant.
 
     ``tests/test_lti.py`` checks it against ``scipy.linalg.expm``. A matrix with a non-finite entry gives NaN.
     """
     A = np.asarray(A, dtype=float)
-    norm = float(np.linalg.norm(A, 1)) if A.size else 0.0
-    if not np.isfinite(norm):
+    if A.size == 0 or not np.all(np.isfinite(A)):
         return np.full(A.shape, np.nan)
+    A, d = _balance(A)
+    return _expm_pade(A) * d[:, None] / d[None, :]
+
+
+def _expm_pade(A):
+    norm = float(np.linalg.norm(A, 1))
     s = max(0, int(np.ceil(np.log2(norm / _THETA13)))) if norm > 0.0 else 0
     A = A / 2.0 ** s
     b = _PADE13

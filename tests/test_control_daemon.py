@@ -47,6 +47,11 @@ def test_control_gets_in_past_idle_connections_and_silent_subscribers(make_cfg, 
     sock, st = daemons.start(cfg)
     pid = st["pid"]
     wait_samples(sock, 20000)
+    warm, reply = _silent_subscriber(sock)     # a first stream (a cold numba cache compiles its copy kernel,
+    assert reply["ok"] is True, reply          # with its memory locked) before the memory is measured
+    assert warm.recv(1)                         # its first block: the hub has copied from the ring
+    warm.close()
+    _poll(lambda: status(sock)["streams"] == 0, "the first subscriber to go")
     rss_before = _rss_mib(pid)
     idle = []
     subs = []
