@@ -90,43 +90,7 @@ STOP_SIGNALS = tuple(getattr(signal, n) for n in (
 
 
 from .report import Report
-
-
-def _since_exec_s():
-    """Seconds since this process was started (Linux ``/proc/self/stat``, 10 ms ticks), or None."""
-    try:
-        with open("/proc/self/stat", "rb") as f:
-            start_ticks = int(f.read().rsplit(b")", 1)[1].split()[19])        # field 22, starttime
-        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, AttributeError):
-        return None
-
-
-class StartupClock:
-    """Where a daemon's start went, phase by phase: wall time since the process started and process CPU time.
-
-    ``status`` reports it as ``startup`` (``piezo-rt bench``'s startup entry shows it): ``import`` (the
-    interpreter, this module and what it imports), ``config`` (load and validation), ``design`` (observer,
-    design vector, loop and reference parameters), ``buffers`` (ring, trajectory banks, device lock, latch,
-    the daemon's record), ``kernel_load`` (the hard loop from the numba cache, by the warm-up run),
-    ``backend`` (device, telemetry file, control socket) and ``ready`` (threads, real-time setup with
-    mlockall, the loop's first sample).
-    """
-
-    def __init__(self, marks=()):
-        self.marks = [("exec", 0.0, 0.0), *marks]
-
-    def mark(self, phase):
-        self.marks.append((phase, _since_exec_s(), time.process_time()))
-
-    def report(self):
-        out = {"wall_s": {}, "cpu_s": {}}
-        for (_, w0, c0), (name, w1, c1) in zip(self.marks, self.marks[1:]):
-            out["wall_s"][name] = round(w1 - w0, 4) if w0 is not None and w1 is not None else None
-            out["cpu_s"][name] = round(c1 - c0, 4)
-        _, w, c = self.marks[-1]
-        out["total_wall_s"], out["total_cpu_s"] = (round(w, 4) if w is not None else None), round(c, 4)
-        return out
+from .startup import StartupClock, startup_point
 
 
 class Daemon(Report):
@@ -137,9 +101,11 @@ class Daemon(Report):
     cfg : Config
     config_path : str, optional
         Reported in ``status``.
+    startup_marks : sequence of (phase, wall_s, cpu_s), optional
+        Phases of the start between the import and the config (:func:`startup_point`), e.g. ``go``.
     """
 
-    def __init__(self, cfg, config_path=None):
+    def __init__(self, cfg, config_path=None, startup_marks=()):
         self.cfg = cfg
         self.config_path = config_path
         self.lock = None
@@ -167,7 +133,8 @@ class Daemon(Report):
         self._learning_off = None       # why the learning is off for the reference playing (set at run time)
         self._learning_blocks = 0       # learning blocks designed for references set at run time, taken by the loop
         self._learning_period_s = None  # the period the running learning was designed for (None: the config's)
-        self.startup = StartupClock([("import", *_IMPORTED)])   # run_foreground marks "config" when it begins
+        # run_foreground marks "config" when it begins; ``piezo-rt start``'s daemon marks "go" before it
+        self.startup = StartupClock([("import", *_IMPORTED), *startup_marks])
 
     # ---------------------------------------------------------------- setup
     def prepare(self):
@@ -845,8 +812,10 @@ def _notify_status(st):
                     + (f", e_rms {e:.2f} nm" if e is not None else ""))
 
 
-def run_foreground(cfg, config_path=None, duration_s=None):
+def run_foreground(cfg, config_path=None, duration_s=None, startup_marks=()):
     """``piezo-rt run``: run until the duration ends, a stop request, a trip or SIGTERM/SIGINT.
+
+    ``startup_marks``: the start's phases before the config (:class:`Daemon`).
 
     Returns
     -------
@@ -856,7 +825,7 @@ def run_foreground(cfg, config_path=None, duration_s=None):
         written), 4 (a safety trip). A failure on the way out that still ended at 0 V (a full disk) does not
         change the code; the summary's ``stop_errors`` names it.
     """
-    d = Daemon(cfg, config_path)
+    d = Daemon(cfg, config_path, startup_marks)
     d.startup.mark("config")
 
     def on_signal(signum, frame):
@@ -894,4 +863,4 @@ def run_foreground(cfg, config_path=None, duration_s=None):
 
 
 #: when this module finished importing (the daemon's ``import`` phase): since the process started, CPU time
-_IMPORTED = (_since_exec_s(), time.process_time())
+_IMPORTED = startup_point()
