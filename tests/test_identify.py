@@ -21,6 +21,7 @@ from piezo_rt.daemon.lock import DeviceBusy, DeviceLock, device_lock
 from piezo_rt.errors import ConfigError, SafetyTrip
 from piezo_rt.plant import model as pm
 from piezo_rt.tools import identify as I
+from piezo_rt.tools import identify_bias as ib
 from piezo_rt.tools import identify_excitation as ex
 from piezo_rt.tools import identify_linear as lf
 from piezo_rt.tools import identify_run as ir
@@ -90,7 +91,8 @@ def test_resonance_and_static_gain_across_the_box(sim_cfg, stage):
     assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(truth), rel=0.10)
     # the model that fits the triangles better is the stage's own
     assert res["hysteresis_model"] == stage[5]
-    assert res["fit_error_db"] < 0.5 and res["phase_error_deg"] < 4.0
+    b = res["bias"]          # the linear fit's own figures (the written, corrected part: test_measured_response...)
+    assert b["fit_error_db_uncorrected"] < 0.5 and b["phase_error_deg_uncorrected"] < 4.0
     assert res["coherence_min"] >= lf.COHERENCE_MIN and res["lines_used"] >= 40
     assert 0 <= res["extra_delay_samples"] <= lf.MAX_DELAY
     assert res["structure"]["modes"] == 1
@@ -112,6 +114,12 @@ def test_default_stage(sim_cfg, default_run):
     # one mode, found on held-out lines, with its uncertainty
     assert res["structure"]["modes"] == 1 and res["second_resonance_hz"] is None
     assert abs(res["resonance_hz"] - 700.0) <= 3 * res["sigma"]["resonance_hz"] + 1e-9
+    # the linear part, corrected for the fit's bias (the hysteresis' lag), within 3 σ of the truth
+    _within(res, "mechanics.resonance_hz", st.mechanics.resonance_hz)
+    _within(res, "mechanics.damping_ratio", st.mechanics.damping_ratio)
+    _within(res, "amplifier.bandwidth_hz", st.amplifier.bandwidth_hz)
+    _within(res, "sensor.bandwidth_hz", st.sensor.bandwidth_hz)
+    assert res["measured"]["amplifier.bandwidth_hz"]["bias"] < 0          # the fit read it low
     # identified: carries the σ the tuner's family spans (docs/tuning.md §3)
     idf = res["identified"]
     assert idf["resonance_sigma_hz"] == res["sigma"]["resonance_hz"] > 0
@@ -151,13 +159,83 @@ def test_first_order_stage_has_no_mode(first_order_stage, tmp_path):
     assert res["measured"]["mechanics.resonance_hz"] == {"value": None, "sigma": None}
     assert "mechanics.damping_ratio" in res["from_prior"]             # unused: no mode
     assert res["structure"]["lags"] == 1 and res["sensor_bandwidth_hz"] is None
-    # the Prandtl-Ishlinskii stage's best linear approximation lags more than its linear part (docs/identify.md)
-    assert res["amplifier_bandwidth_hz"] == pytest.approx(2000.0, rel=0.15)
+    # the Prandtl-Ishlinskii stage's best linear approximation lags more than its linear part: the fit reads the
+    # lag low, the bootstrap's correction (tools/identify_bias.py, docs/identify.md) brings it within 3 σ
+    _within(res, "amplifier.bandwidth_hz", 2000.0)
+    b = res["bias"]["parameters"]["amplifier_bandwidth_hz"]
+    assert b["fit"] < 2000.0 - 3 * b["sigma_fit"] and b["bias"] < 0
+    assert res["amplifier_bandwidth_hz"] == res["measured"]["amplifier.bandwidth_hz"]["value"] == b["value"]
+    assert res["stage"]["amplifier"]["bandwidth_hz"] == b["value"]
+    # the written stage, simulated with its hysteresis, reproduces the measured response better than the fit's
+    rp = res["bias"]["replayed"]
+    assert rp["corrected"]["fit_error_db"] < 0.5 * rp["fitted"]["fit_error_db"]
+    assert rp["corrected"]["phase_error_deg"] < 0.5 * rp["fitted"]["phase_error_deg"]
+    # a known answer: the replica of the true stage, refitted from its true linear part, reads the lag as low as
+    # the measurement did (the bias the bootstrap estimates is the measurement's)
+    ms = ex.multisine(truth)
+    refit, _ = ib.bootstrap(truth, C.to_dict(truth)["stage"], _linear_of(truth, (0, 1, 0)), ms,
+                            ex.first_sequence(truth, ms), np.asarray(res["identified"]["coherence"]))
+    assert abs(refit["amplifier_bandwidth_hz"] - b["fit"]) <= 3 * np.hypot(b["sigma_fit"], refit["sigma"][
+        "amplifier_bandwidth_hz"])
+    assert refit["amplifier_bandwidth_hz"] < 2000.0 - 3 * refit["sigma"]["amplifier_bandwidth_hz"]
     assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(truth), rel=0.01)
     # MODEL.yaml says so in the schema a tuner reads: resonance_hz null
     frag = yaml.safe_load(iy.model_yaml(res))
     assert frag["stage"]["mechanics"]["resonance_hz"] is None
     assert C.from_dict({**frag, "daq": {"backend": "sim"}}).stage.mechanics.resonance_hz is None
+
+
+def _linear_of(cfg, structure):
+    """The linear part of ``cfg``'s stage as a fit of ``structure`` (modes, lags, delay) would give it (no σ)."""
+    st, m = cfg.stage, cfg.stage.mechanics
+    lags = [b for b in (st.amplifier.bandwidth_hz, st.sensor.bandwidth_hz) if b is not None]
+    assert len(lags) == structure[1] and (m.resonance_hz is not None) == (structure[0] >= 1)
+    two = structure[0] == 2
+    return {"gain_nm_per_v": pm.static_gain_nm_per_v(cfg), "resonance_hz": m.resonance_hz,
+            "damping_ratio": m.damping_ratio if structure[0] else None,
+            "second_resonance_hz": m.second_resonance_hz if two else None,
+            "second_damping_ratio": m.second_damping_ratio if two else None,
+            "second_gain_fraction": m.second_gain_fraction if two else 0.0,
+            "amplifier_bandwidth_hz": min(lags) if lags else None,
+            "sensor_bandwidth_hz": max(lags) if len(lags) > 1 else None,
+            "extra_delay_samples": st.extra_delay_samples, "hysteresis_phase_rad": 0.0,
+            "structure": {"modes": structure[0], "lags": structure[1], "extra_delay_samples": structure[2]}}
+
+
+def test_bias_of_a_hysteresis_free_model_is_nil(sim_cfg):
+    """The bootstrap on a model without hysteresis, started at its own linear part: its refit finds that part
+    again, the bias is within the refit's 3 σ, and the corrected value within its σ of the truth."""
+    cfg = C.replace(sim_cfg, **{"stage.piezo.hysteresis.model": "none"})
+    start = _linear_of(cfg, (1, 2, 0))
+    ms = ex.multisine(cfg)
+    coh = np.where(ms.freqs_hz <= 5000.0, 1.0, 0.0)            # the lines a measurement of this stage keeps
+    refit, _ = ib.bootstrap(cfg, C.to_dict(cfg)["stage"], start, ms, ex.first_sequence(cfg, ms), coh)
+    assert refit["structure"] == start["structure"] and refit["lines_used"] == np.count_nonzero(coh)
+    corr = ib.correct({**start, "sigma": refit["sigma"]}, refit)
+    for name in ("resonance_hz", "damping_ratio", "amplifier_bandwidth_hz", "sensor_bandwidth_hz"):
+        c = corr[name]
+        assert c["corrected"] and c["sigma_refit"] > 0, name
+        assert abs(c["bias"]) <= 3 * c["sigma_refit"], (name, c)
+        assert abs(c["value"] - start[name]) <= 3 * c["sigma"], (name, c)
+        assert c["sigma"] == pytest.approx(np.hypot(c["sigma_fit"], c["sigma_refit"]))
+    assert not corr["gain_nm_per_v"]["corrected"] and corr["gain_nm_per_v"]["value"] == start["gain_nm_per_v"]
+
+
+def test_bias_correction_arithmetic():
+    """``bias = refit - fit`` in logarithms for a positive parameter, linearly for the share; ``value = fit -
+    bias``; σ the fit's and the refit's in quadrature."""
+    fit = {"amplifier_bandwidth_hz": 1800.0, "second_gain_fraction": 0.04, "hysteresis_phase_rad": 0.01,
+           "sigma": {"amplifier_bandwidth_hz": 50.0, "second_gain_fraction": 0.001, "hysteresis_phase_rad": 0.01}}
+    refit = {"amplifier_bandwidth_hz": 1600.0, "second_gain_fraction": 0.05, "hysteresis_phase_rad": 0.02,
+             "sigma": {"amplifier_bandwidth_hz": 40.0, "second_gain_fraction": 0.002, "hysteresis_phase_rad": 0.01}}
+    c = ib.correct(fit, refit)
+    a = c["amplifier_bandwidth_hz"]
+    assert a["value"] == pytest.approx(1800.0 ** 2 / 1600.0) and a["bias"] == pytest.approx(1800.0 - a["value"])
+    assert a["sigma"] == pytest.approx(np.hypot(50.0, 40.0)) and a["corrected"]
+    g = c["second_gain_fraction"]
+    assert g["value"] == pytest.approx(0.03) and g["bias"] == pytest.approx(0.01)
+    h = c["hysteresis_phase_rad"]                       # the nuisance: reported with its bias, not corrected
+    assert not h["corrected"] and h["value"] == 0.01 and h["sigma"] == 0.01 and h["bias"] == pytest.approx(0.01)
 
 
 def test_two_mode_bouc_wen_stage_with_one_creep_lag(sim_cfg):
@@ -306,8 +384,16 @@ def test_measured_response_agrees_with_the_fitted_stage(sim_cfg, default_run):
     err = np.log(Hm[use] / H[use])
     db = 20 / np.log(10) * np.sqrt(np.mean(err.real ** 2))
     deg = np.degrees(np.sqrt(np.mean(np.angle(np.exp(1j * err.imag)) ** 2)))
-    assert db == pytest.approx(idf.fit_error_db, rel=1e-3, abs=1e-3) and db < 0.5
-    assert deg < 3.0
+    # the linear part alone, corrected for the fit's bias: the hysteresis' lag and droop at the multi-sine's
+    # amplitude stay in the difference (docs/identify.md); the fit itself matched the lines closer
+    assert db == pytest.approx(idf.fit_error_db, rel=1e-3, abs=1e-3) and db < 1.0
+    assert deg < 4.0
+    assert default_run["bias"]["fit_error_db_uncorrected"] < 0.5 and default_run["bias"]["phase_error_deg_uncorrected"] < 3.0
+    # the written stage with its hysteresis, simulated under run 1, reproduces the measurement, closer than the fit's
+    rp = default_run["bias"]["replayed"]
+    assert rp["corrected"]["fit_error_db"] < 0.5 and rp["corrected"]["phase_error_deg"] < 3.0
+    assert rp["corrected"]["fit_error_db"] < rp["fitted"]["fit_error_db"]
+    assert rp["corrected"]["phase_error_deg"] < rp["fitted"]["phase_error_deg"]
     # the stored phase is continuous along the model's (no 360° jumps between lines)
     assert np.max(np.abs(np.degrees(np.unwrap(np.angle(Hm[use]))) - np.asarray(idf.phase_deg)[use])) < 20.0
     # and the margins tool reads it

@@ -28,6 +28,7 @@ import numpy as np
 
 from .. import config as C
 from ..plant import model as pm
+from . import identify_bias as ib
 from . import identify_creep as cr
 from . import identify_excitation as ex
 from . import identify_hysteresis as hy
@@ -41,6 +42,14 @@ from . import identify_yaml as iy
 #: hold no hysteresis the two fit the noise alike, and Bouc-Wen degenerates (B -> 0: its h grows as A v, a gain
 #: change, and its c and sigma lose their meaning); Prandtl-Ishlinskii then reduces to the linear stage.
 BOUC_WEN_MIN_GAIN = 0.8
+
+
+#: the linear part's keys in ``stage:`` and their names in the fit (:func:`~piezo_rt.tools.identify_linear.unpack`)
+LINEAR_KEYS = (("mechanics.resonance_hz", "resonance_hz"), ("mechanics.damping_ratio", "damping_ratio"),
+               ("mechanics.second_resonance_hz", "second_resonance_hz"),
+               ("mechanics.second_damping_ratio", "second_damping_ratio"),
+               ("mechanics.second_gain_fraction", "second_gain_fraction"),
+               ("amplifier.bandwidth_hz", "amplifier_bandwidth_hz"), ("sensor.bandwidth_hz", "sensor_bandwidth_hz"))
 
 
 def _sigma(x):
@@ -87,9 +96,11 @@ def fitted_stage(cfg, linear, hyst, creep):
     }
 
 
-def measured(stage, linear, hyst, creep, dc_gain_nm_per_v, dc_sigma):
+def measured(stage, linear, hyst, creep, dc_gain_nm_per_v, dc_sigma, corr=None):
     """Every measured value of the fitted stage with its 1-σ from the data (dotted keys under ``stage``);
-    ``sigma`` None: chosen, not estimated (the structure)."""
+    ``sigma`` None: chosen, not estimated (the structure). The linear part's values are corrected for the fit's
+    bias where ``corr`` (:func:`~piezo_rt.tools.identify_bias.correct`) has it: their ``bias`` is what was taken
+    off the fitted value (``value = fit - bias``)."""
     ls, hs, cs = linear["sigma"], hyst["sigma"], creep["sigma"]
     out = {"extra_delay_samples": (stage["extra_delay_samples"], None),
            "piezo.nm_per_v": (hyst["nm_per_v"], hs["nm_per_v"]),
@@ -98,12 +109,7 @@ def measured(stage, linear, hyst, creep, dc_gain_nm_per_v, dc_sigma):
            "piezo.creep.time_constants_s": (creep["time_constants_s"], cs["time_constants_s"]),
            "sensor.noise_nm_rms": (creep["noise_nm_rms"], cs["noise_nm_rms"]),
            "piezo.hysteresis.model": (hyst["model"], None)}
-    for key, name in (("mechanics.resonance_hz", "resonance_hz"), ("mechanics.damping_ratio", "damping_ratio"),
-                      ("mechanics.second_resonance_hz", "second_resonance_hz"),
-                      ("mechanics.second_damping_ratio", "second_damping_ratio"),
-                      ("mechanics.second_gain_fraction", "second_gain_fraction"),
-                      ("amplifier.bandwidth_hz", "amplifier_bandwidth_hz"),
-                      ("sensor.bandwidth_hz", "sensor_bandwidth_hz")):
+    for key, name in LINEAR_KEYS:
         if name in ls:
             out[key] = (linear[name], ls[name])
         elif linear.get(name) is None and name.endswith(("resonance_hz", "bandwidth_hz")):
@@ -116,7 +122,11 @@ def measured(stage, linear, hyst, creep, dc_gain_nm_per_v, dc_sigma):
         for k in ("bw_a", "bw_b", "bw_gamma"):
             out[f"piezo.hysteresis.{k}"] = (hyst[k], hs[k])
         out["piezo.hysteresis.bw_dp"] = (1.0, None)
-    return {k: {"value": v, "sigma": s} for k, (v, s) in out.items()}
+    res = {k: {"value": v, "sigma": s} for k, (v, s) in out.items()}
+    for key, name in LINEAR_KEYS:
+        if corr and name in corr and corr[name]["corrected"] and key in res:
+            res[key]["bias"] = corr[name]["bias"]
+    return res
 
 
 def identify(cfg, log=None):
@@ -200,7 +210,16 @@ def identify(cfg, log=None):
     minor_model = hy.loop_figures(u_al[:end], fit_0, m0 + n_tri, n_tri)
     large_model = hy.loop_figures(u_al[:end], fit_0, l0 + n_tri, n_tri)
     clock.append(time.perf_counter())
+    # the linear fit's bias, measured on the fitted model (a simulated run 1, the structure kept), and corrected
+    fit = lin
+    refit, H_fit = ib.bootstrap(cfg, fitted_stage(cfg, fit, hyst, creep), fit, ms, seq1, coh)
+    corr = ib.correct(fit, refit)
+    lin = ib.corrected_linear(fit, corr, cfg, ms.freqs_hz, H, coh)
     stage = fitted_stage(cfg, lin, hyst, creep)
+    # the check on the data: the written stage, simulated with its hysteresis, against the measured response
+    replayed = {"fitted": lf.error_figures(H_fit, H, coh),
+                "corrected": lf.error_figures(ib.replay(cfg, stage, ms, seq1), H, coh)}
+    clock.append(time.perf_counter())
     phase = fr.phase_on_model_deg(H, lin["model_response"])
     identified = {
         "freqs_hz": [float(x) for x in ms.freqs_hz], "magnitude_nm_per_v": [float(x) for x in np.abs(H)],
@@ -215,7 +234,7 @@ def identify(cfg, log=None):
     fitted_cfg = C.from_dict(data)            # the fragment validates in the config it came from
     dc = pm.static_gain_nm_per_v(fitted_cfg)
     dc_sigma = dc * hyst["sigma"]["nm_per_v"] / hyst["nm_per_v"]
-    meas = measured(stage, lin, hyst, creep, dc, dc_sigma)
+    meas = measured(stage, lin, hyst, creep, dc, dc_sigma, corr)
     ls = lin["sigma"]
     identified.update({"static_gain_sigma_nm_per_v": _sigma(dc_sigma),    # what the tuner's family spans
                        **{f"{k}_sigma{u}": _sigma(ls.get(n)) for k, n, u in (
@@ -237,6 +256,10 @@ def identify(cfg, log=None):
         "amplifier_bandwidth_hz": lin["amplifier_bandwidth_hz"], "sensor_bandwidth_hz": lin["sensor_bandwidth_hz"],
         "extra_delay_samples": lin["extra_delay_samples"],
         "hysteresis_phase_deg": float(np.degrees(lin["hysteresis_phase_rad"])),
+        "bias": {"method": "parametric bootstrap: the fitted stage simulated under run 1's sequence, refitted with "
+                           "the structure kept; value = fit - bias, sigma = sqrt(sigma_fit^2 + sigma_refit^2)",
+                 "fit_error_db_uncorrected": fit["fit_error_db"], "phase_error_deg_uncorrected": fit["phase_error_deg"],
+                 "replayed": replayed, "parameters": corr},
         "second_resonance_hz": lin["second_resonance_hz"], "second_damping_ratio": lin["second_damping_ratio"],
         "second_gain_fraction": lin["second_gain_fraction"],
         "structure": {**lin["structure"], "creep_lags": creep["lags"], "rule": lin["holdout_rule"],
@@ -260,7 +283,7 @@ def identify(cfg, log=None):
             "minor_loop_v": minor_v, "large_loop_v": [idf.large_min_v, top], "triangle_hz": idf.triangle_hz,
             "duration_s": (len(seq1.u_v) + len(seq2.u_v)) * T},
         "runs": [rec1.figures, rec2.figures],
-        "wall_s": {**dict(zip(("run_1", "creep_fit", "linear_fit", "run_2", "hysteresis_fits"),
+        "wall_s": {**dict(zip(("run_1", "creep_fit", "linear_fit", "run_2", "hysteresis_fits", "bias"),
                               map(float, np.diff(clock)))),
                    "total": clock[-1] - clock[0], "cpu_total": time.process_time() - cpu0},
         "trip": None,

@@ -317,10 +317,45 @@ def fit_linear(cfg, f_hz, H, coherence):
     _searches(pb, float(fu[np.argmax(np.abs(Hu))]))
     scores = {s: _holdout_rms(pb, s) for s in pb.fits if offered(pb, s)}
     structure = choose_structure(scores)
-    r = pb.fits[structure]
+    p = _refined(cfg, pb, structure, pb.fits[structure].x, f, H, coherence, use)
+    p.update(holdout_rms={f"{k[0]},{k[1]},{k[2]}": v for k, v in sorted(scores.items())},
+             holdout_rule=f"a richer structure only below {HOLDOUT_GAIN:g} x the simpler one's held-out rms")
+    return p
+
+
+def refit(cfg, f_hz, H, coherence, start):
+    """The structure of the fit ``start`` (a :func:`fit_linear` result) fitted again to the response ``H``, from
+    ``start``'s parameters, on ``linear_model`` itself over the lines where ``coherence`` >= :data:`COHERENCE_MIN`
+    (pass the measurement's: the same lines as ``start``): :func:`fit_linear`'s last step alone, without the
+    structure search (the bias's refit, :mod:`piezo_rt.tools.identify_bias`).
+
+    Returns
+    -------
+    dict
+        As :func:`fit_linear`, without ``holdout_rms`` and ``holdout_rule``.
+    """
+    f = np.asarray(f_hz, dtype=float)
+    use = np.asarray(coherence) >= COHERENCE_MIN
+    s = start["structure"]
+    structure = (s["modes"], s["lags"], s["extra_delay_samples"])
+    pb = _Problem(cfg, f[use], np.asarray(H)[use], start["gain_nm_per_v"])
+    return _refined(cfg, pb, structure, pack(start, structure), f, H, coherence, use)
+
+
+def pack(p, structure):
+    """The fit's vector of the parameters ``p`` of ``structure`` (:func:`unpack`'s inverse; the lags ascending)."""
+    v = dict(p)
+    lags = [b for b in (p["amplifier_bandwidth_hz"], p["sensor_bandwidth_hz"]) if b is not None]
+    v.update({f"lag{i}_hz": b for i, b in enumerate(lags)})
+    return np.array([math.log(v[n]) if _is_log(n) else float(v[n]) for n in _names(structure)])
+
+
+def _refined(cfg, pb, structure, x0, f, H, coherence, use):
+    """The structure refined on ``linear_model`` from ``x0`` over the lines of ``pb``: the parameters, their σ
+    and the fit's figures (:func:`figures`), the lower mode first."""
     lo, hi = pb.bounds(structure)
-    r = optimize.least_squares(lambda x: _log_residual(_with_phase(cfg, unpack(x, structure), fu), Hu),
-                               pb.clip(r.x, structure), bounds=(lo, hi), method="trf", max_nfev=60, diff_step=1e-6)
+    r = optimize.least_squares(lambda x: _log_residual(_with_phase(cfg, unpack(x, structure), pb.f), pb.H),
+                               pb.clip(x0, structure), bounds=(lo, hi), method="trf", max_nfev=60, diff_step=1e-6)
     p = unpack(r.x, structure)
     sigma = _sigmas(r, structure)
     m = p["resonance_hz"]
@@ -331,16 +366,28 @@ def fit_linear(cfg, f_hz, H, coherence):
         p["second_gain_fraction"] = 1 - p["second_gain_fraction"]
         for a, b in (("resonance_hz", "second_resonance_hz"), ("damping_ratio", "second_damping_ratio")):
             sigma[a], sigma[b] = sigma[b], sigma[a]
-    Hm = model_response(cfg, p, f)
-    err = np.log(Hm[use] / Hu) - 1j * p["hysteresis_phase_rad"]     # the phase as fitted: with the hysteresis' lag
     p.update(structure={"modes": structure[0], "lags": structure[1], "extra_delay_samples": structure[2]},
-             sigma=sigma, holdout_rms={f"{k[0]},{k[1]},{k[2]}": v for k, v in sorted(scores.items())},
-             holdout_rule=f"a richer structure only below {HOLDOUT_GAIN:g} x the simpler one's held-out rms",
-             lines_used=int(np.count_nonzero(use)),
-             fit_error_db=float(20 / math.log(10) * np.sqrt(np.mean(err.real ** 2))),
-             phase_error_deg=float(np.degrees(np.sqrt(np.mean(np.angle(np.exp(1j * err.imag)) ** 2)))),
-             coherence_min=float(np.min(np.asarray(coherence)[use])), model_response=Hm)
+             sigma=sigma, lines_used=int(np.count_nonzero(use)), **figures(cfg, p, f, H, coherence))
     return p
+
+
+def figures(cfg, p, f_hz, H, coherence):
+    """How the linear part ``p`` (:func:`unpack`) matches the response ``H`` over the lines with ``coherence`` >=
+    :data:`COHERENCE_MIN`: ``fit_error_db`` (rms of ``20 log10 |H_model / H|``), ``phase_error_deg`` (rms, with
+    ``p``'s hysteresis phase lag, as fitted), ``coherence_min``, ``model_response`` (at every line)."""
+    use = np.asarray(coherence) >= COHERENCE_MIN
+    Hm = model_response(cfg, p, f_hz)
+    return {**error_figures(Hm * np.exp(-1j * p["hysteresis_phase_rad"]), H, coherence),
+            "coherence_min": float(np.min(np.asarray(coherence)[use])), "model_response": Hm}
+
+
+def error_figures(H_model, H, coherence):
+    """``fit_error_db`` (rms of ``20 log10 |H_model / H|``) and ``phase_error_deg`` (rms of the phase of
+    ``H_model / H``) over the lines with ``coherence`` >= :data:`COHERENCE_MIN`."""
+    use = np.asarray(coherence) >= COHERENCE_MIN
+    err = np.log(np.asarray(H_model)[use] / np.asarray(H)[use])
+    return {"fit_error_db": float(20 / math.log(10) * np.sqrt(np.mean(err.real ** 2))),
+            "phase_error_deg": float(np.degrees(np.sqrt(np.mean(np.angle(np.exp(1j * err.imag)) ** 2))))}
 
 
 def group_delay_samples(cfg, linear):
