@@ -221,6 +221,18 @@ def test_bias_of_a_hysteresis_free_model_is_nil(sim_cfg):
     assert not corr["gain_nm_per_v"]["corrected"] and corr["gain_nm_per_v"]["value"] == start["gain_nm_per_v"]
 
 
+def test_bias_not_corrected_where_the_replica_trips(sim_cfg):
+    """A fitted stage whose simulation trips the safety chain (here: a sensor trip level below the operating
+    point's output) leaves the fit as it is, and the report says why."""
+    cfg = C.replace(sim_cfg, **{"safety.sensor_max_v": 1.0})
+    fit = {**_linear_of(cfg, (1, 2, 0)), "fit_error_db": 0.2, "phase_error_deg": 1.0, "sigma": {}}
+    ms = ex.multisine(cfg)
+    lin, report = ib.corrected(cfg, fit, lambda p: C.to_dict(cfg)["stage"], ms, ex.first_sequence(cfg, ms),
+                               np.ones(len(ms.freqs_hz), dtype=complex), np.ones(len(ms.freqs_hz)))
+    assert lin is fit and report["parameters"] is None and report["replayed"] is None
+    assert "tripped" in report["skipped"] and "sensor out of range" in report["skipped"]
+
+
 def test_bias_correction_arithmetic():
     """``bias = refit - fit`` in logarithms for a positive parameter, linearly for the share; ``value = fit -
     bias``; σ the fit's and the refit's in quadrature."""
@@ -388,7 +400,8 @@ def test_measured_response_agrees_with_the_fitted_stage(sim_cfg, default_run):
     # amplitude stay in the difference (docs/identify.md); the fit itself matched the lines closer
     assert db == pytest.approx(idf.fit_error_db, rel=1e-3, abs=1e-3) and db < 1.0
     assert deg < 4.0
-    assert default_run["bias"]["fit_error_db_uncorrected"] < 0.5 and default_run["bias"]["phase_error_deg_uncorrected"] < 3.0
+    b = default_run["bias"]
+    assert b["fit_error_db_uncorrected"] < 0.5 and b["phase_error_deg_uncorrected"] < 3.0 and b["skipped"] is None
     # the written stage with its hysteresis, simulated under run 1, reproduces the measurement, closer than the fit's
     rp = default_run["bias"]["replayed"]
     assert rp["corrected"]["fit_error_db"] < 0.5 and rp["corrected"]["phase_error_deg"] < 3.0

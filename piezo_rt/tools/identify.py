@@ -211,14 +211,8 @@ def identify(cfg, log=None):
     large_model = hy.loop_figures(u_al[:end], fit_0, l0 + n_tri, n_tri)
     clock.append(time.perf_counter())
     # the linear fit's bias, measured on the fitted model (a simulated run 1, the structure kept), and corrected
-    fit = lin
-    refit, H_fit = ib.bootstrap(cfg, fitted_stage(cfg, fit, hyst, creep), fit, ms, seq1, coh)
-    corr = ib.correct(fit, refit)
-    lin = ib.corrected_linear(fit, corr, cfg, ms.freqs_hz, H, coh)
+    lin, bias = ib.corrected(cfg, lin, lambda p: fitted_stage(cfg, p, hyst, creep), ms, seq1, H, coh)
     stage = fitted_stage(cfg, lin, hyst, creep)
-    # the check on the data: the written stage, simulated with its hysteresis, against the measured response
-    replayed = {"fitted": lf.error_figures(H_fit, H, coh),
-                "corrected": lf.error_figures(ib.replay(cfg, stage, ms, seq1), H, coh)}
     clock.append(time.perf_counter())
     phase = fr.phase_on_model_deg(H, lin["model_response"])
     identified = {
@@ -234,7 +228,7 @@ def identify(cfg, log=None):
     fitted_cfg = C.from_dict(data)            # the fragment validates in the config it came from
     dc = pm.static_gain_nm_per_v(fitted_cfg)
     dc_sigma = dc * hyst["sigma"]["nm_per_v"] / hyst["nm_per_v"]
-    meas = measured(stage, lin, hyst, creep, dc, dc_sigma, corr)
+    meas = measured(stage, lin, hyst, creep, dc, dc_sigma, bias["parameters"])
     ls = lin["sigma"]
     identified.update({"static_gain_sigma_nm_per_v": _sigma(dc_sigma),    # what the tuner's family spans
                        **{f"{k}_sigma{u}": _sigma(ls.get(n)) for k, n, u in (
@@ -256,10 +250,7 @@ def identify(cfg, log=None):
         "amplifier_bandwidth_hz": lin["amplifier_bandwidth_hz"], "sensor_bandwidth_hz": lin["sensor_bandwidth_hz"],
         "extra_delay_samples": lin["extra_delay_samples"],
         "hysteresis_phase_deg": float(np.degrees(lin["hysteresis_phase_rad"])),
-        "bias": {"method": "parametric bootstrap: the fitted stage simulated under run 1's sequence, refitted with "
-                           "the structure kept; value = fit - bias, sigma = sqrt(sigma_fit^2 + sigma_refit^2)",
-                 "fit_error_db_uncorrected": fit["fit_error_db"], "phase_error_deg_uncorrected": fit["phase_error_deg"],
-                 "replayed": replayed, "parameters": corr},
+        "bias": bias,
         "second_resonance_hz": lin["second_resonance_hz"], "second_damping_ratio": lin["second_damping_ratio"],
         "second_gain_fraction": lin["second_gain_fraction"],
         "structure": {**lin["structure"], "creep_lags": creep["lags"], "rule": lin["holdout_rule"],

@@ -18,6 +18,7 @@ import copy
 import math
 
 from .. import config as C
+from ..errors import SafetyTrip
 from . import identify_linear as lf
 from . import identify_response as fr
 from . import identify_run as ir
@@ -30,6 +31,8 @@ CORRECTED = ("resonance_hz", "damping_ratio", "second_resonance_hz", "second_dam
 #: the parameters fitted linearly (the others in logarithms, :func:`~piezo_rt.tools.identify_linear.unpack`)
 LINEAR = ("second_gain_fraction", "hysteresis_phase_rad")
 SEED_OFFSET = 1                 #: the replica's noise seed: the config's ``stage.seed`` + this (other noise)
+METHOD = ("parametric bootstrap: the fitted stage simulated under run 1's sequence, its response refitted with the "
+          "structure kept; value = fit - bias, sigma = sqrt(sigma_fit^2 + sigma_refit^2)")
 
 
 def replica_config(cfg, stage):
@@ -133,3 +136,38 @@ def corrected_linear(fit, corr, cfg, f_hz, H, coherence):
         p["sigma"][name] = c["sigma"]
     p.update(lf.figures(cfg, p, f_hz, H, coherence))
     return p
+
+
+def corrected(cfg, fit, stage_of, ms, seq1, H, coherence):
+    """The fit corrected for its bias (:func:`bootstrap`, :func:`correct`), and the report of it.
+
+    ``stage_of(p)`` is the fitted ``stage:`` (a plain dict) with the linear part ``p``. The check on the data:
+    the written stage, simulated with its hysteresis under ``seq1`` (:func:`replay`), against the measured
+    response ``H``, beside the uncorrected stage's (the bootstrap's replica). When a simulation of the fitted
+    stage trips the safety chain (on the sequence the stage itself passed) the fit is kept uncorrected and the
+    report says why.
+
+    Returns
+    -------
+    linear : dict
+        :func:`corrected_linear` (or ``fit`` itself).
+    report : dict
+        ``method``, ``fit_error_db_uncorrected`` and ``phase_error_deg_uncorrected`` (the fit's figures),
+        ``replayed`` (``fitted`` and ``corrected``: :func:`~piezo_rt.tools.identify_linear.error_figures` of the
+        simulated stage against the measurement), ``parameters`` (:func:`correct`; None: not corrected),
+        ``skipped`` (None, or the reason).
+    """
+    report = {"method": METHOD, "fit_error_db_uncorrected": fit["fit_error_db"],
+              "phase_error_deg_uncorrected": fit["phase_error_deg"], "replayed": None, "parameters": None,
+              "skipped": None}
+    try:
+        refit, H_fit = bootstrap(cfg, stage_of(fit), fit, ms, seq1, coherence)
+        corr = correct(fit, refit)
+        lin = corrected_linear(fit, corr, cfg, ms.freqs_hz, H, coherence)
+        H_lin = replay(cfg, stage_of(lin), ms, seq1)
+    except SafetyTrip as exc:
+        report["skipped"] = f"not corrected: the fitted stage's simulation tripped the safety chain ({exc})"
+        return fit, report
+    report.update(replayed={"fitted": lf.error_figures(H_fit, H, coherence),
+                            "corrected": lf.error_figures(H_lin, H, coherence)}, parameters=corr)
+    return lin, report
