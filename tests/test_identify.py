@@ -98,6 +98,13 @@ def test_resonance_and_static_gain_across_the_box(sim_cfg, stage):
     assert res["structure"]["modes"] == 1
     lags = [b for b in (res["amplifier_bandwidth_hz"], res["sensor_bandwidth_hz"]) if b is not None]
     assert lags == sorted(lags)
+    # the linear part, corrected for the fit's bias, within 3 σ of the truth; the lags where the structure has
+    # both (one lag chosen stands for the two in series: no key-by-key truth)
+    _within(res, "mechanics.resonance_hz", stage[0])
+    _within(res, "mechanics.damping_ratio", stage[1])
+    if res["structure"]["lags"] == 2:
+        _within(res, "amplifier.bandwidth_hz", min(stage[3:5]))
+        _within(res, "sensor.bandwidth_hz", max(stage[3:5]))
 
 
 def test_default_stage(sim_cfg, default_run):
