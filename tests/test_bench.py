@@ -68,3 +68,22 @@ def test_bench_quick_reports_every_entry():
                        text=True, timeout=1800)
     assert r.returncode == 0, r.stderr[-3000:]
     _check(json.loads(r.stdout))
+
+
+def test_tune_entry_reports_wall_cpu_and_how_the_search_ended(monkeypatch):
+    """``bench --tune``: the entry carries the tune's wall and CPU time and its convergence, as the tuner
+    reported them (the tuner itself replaced by a report: a whole tune takes minutes)."""
+    from piezo_rt import config as C
+    from piezo_rt.tools import tuning_search
+    rep = {"structure": "tracking_smc + notch", "converged": False, "convergence": "stopped by --budget-s 5",
+           "ended_by": ["stall"], "stopped_by": "budget", "stopped_by_budget": True, "budget_s": 5.0, "wall_s": 5.2,
+           "family_worst_e_rms_nm": 120.0, "closed_loop_bandwidth_hz": 420.0, "nonlinear_evaluations": 3,
+           "evaluations": [{"complete": 3, "partial": 1, "diverged": 0, "member_runs": 30, "cached": 2,
+                            "verifications": 1}],
+           "cpu_s": 9.0, "cpu_per_worker_s": 4.5, "idle_estimate_s": 5.5, "tuner_workers": 2, "work": {}}
+    monkeypatch.setattr(tuning_search, "tune", lambda cfg, log, **kw: (cfg, rep))
+    e = bench.bench_tune(C.load(C.default_config()), quick=True)
+    assert e["name"] == "tune" and e["unit"] == "s" and e["value"] >= 0
+    assert (e["tune_wall_s"], e["cpu_s"], e["idle_estimate_s"]) == (5.2, 9.0, 5.5)
+    assert (e["converged"], e["stopped_by"], e["ended_by"], e["budget_s"]) == (False, "budget", ["stall"], 5.0)
+    assert e["evaluations"]["partial"] == 1 and e["evaluations"]["member_runs"] == 30

@@ -618,7 +618,8 @@ def bench_tune(cfg, quick=False):
     """A whole ``piezo-rt tune`` of the config's law for its ``stage:`` (reported, not judged; opt-in: minutes):
     its wall time, its CPU time (the workers' and the parent's; ``idle_estimate_s``: the parent's, then the
     workers' shared among them, what an idle machine with that many cores would take), its evaluations,
-    whether it converged and how, with the load average it ran under (the machine may be shared)."""
+    whether it converged and how (``converged``, each Nelder-Mead start's ``ended_by``, ``stopped_by``: the
+    budget or the evaluation limit, or None), with the load average it ran under (the machine may be shared)."""
     from . import tuning_search
     load0 = os.getloadavg()[0]
     t = time.perf_counter()
@@ -628,7 +629,9 @@ def bench_tune(cfg, quick=False):
     ev = rep["evaluations"]
     return _entry("tune", round(wall, 1), "s", note="piezo-rt tune of the config's law, on every core",
                   structure=rep["structure"], converged=rep["converged"], convergence=rep["convergence"],
-                  stopped_by=rep["stopped_by"], stopped_by_budget=rep["stopped_by_budget"],
+                  ended_by=rep["ended_by"], stopped_by=rep["stopped_by"], stopped_by_budget=rep["stopped_by_budget"],
+                  budget_s=rep["budget_s"], tune_wall_s=rep["wall_s"], family_worst_e_rms_nm=rep["family_worst_e_rms_nm"],
+                  closed_loop_bandwidth_hz=rep["closed_loop_bandwidth_hz"],
                   nonlinear_evaluations=rep["nonlinear_evaluations"],
                   evaluations={k: sum(e[k] for e in ev) for k in ("complete", "partial", "diverged", "member_runs",
                                                                   "cached", "verifications")},
