@@ -38,6 +38,10 @@ NM_FATOL = 0.005
 #: (n the parameters searched): the objective's differences below that are not worth the runs
 STALL_REL = 0.01
 STALL_ITERS_PER_PARAM = 2
+#: Nelder-Mead's iterations per start (evaluations: twice that): the limit is no end but a guard (not converged).
+#: 80 stopped the 1100 Hz x1.3 stage's second start at 25.4 nm (from 59) while it still improved by more than the
+#: stall criterion's 1 %; a start that stalls before 80 takes the same path either way
+MAX_ITERATIONS = 120
 NM_RESTART_WITHIN = 1.5     #: a further start only from a point within this factor of the best found
 MAX_VERIFY_PER_STRUCTURE = 4   #: candidates verified per structure before it falls back to the next
 VERIFY_BATCHES = 4         #: the verification's runs, in family-sized batches (for the estimate of the time left)
@@ -298,8 +302,8 @@ ENDED = {"simplex": "converged: the simplex within {xatol:g} in log space and it
                              "not converged"}
 
 
-def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=80, seed=0, fixed_filters=False, n_starts=2,
-         budget_s=DEFAULT_BUDGET_S):
+def tune(cfg, log=print, workers=None, n_screen=128, n_score=6, maxiter=MAX_ITERATIONS, seed=0, fixed_filters=False,
+         n_starts=2, budget_s=DEFAULT_BUDGET_S):
     """Tune ``cfg``'s law for its ``stage:``. Returns ``(tuned config, report dict)``.
 
     The structures of :func:`piezo_rt.tools.tuning.structures` are tried in turn, richest first; in
