@@ -5,37 +5,18 @@ in closed loop) -> ``run`` per reference.
 Through the NI-DAQmx backend the stage is the fake driver's own plant (``FAKE_DAQMX_PLANT``, a class the project
 does not model: asymmetric hysteresis, gain droop, a second mode, extra delay, a cubic sensor, one-lag creep);
 the config's ``stage:`` stays the preset's, a prior. Issue 14's acceptance: a first-order stage, four corners of
-the space of unseen stages, and the soft Bouc-Wen stage on the simulator.
+the space of unseen stages, and the soft Bouc-Wen stage on the simulator (the stages: ``rig_procedure.STAGES``).
+
+Each test writes its stage's figures to ``report.json`` in its tmp dir and, with ``PIEZO_RT_RIG_REPORT=DIR``, to
+``DIR/<stage>.json`` (under xdist nothing is printed): ``python tests/rig_procedure.py --table DIR`` tabulates them.
 """
+
+import json
 
 import pytest
 
-from rig_procedure import PAPER_E_PERCENT, print_report, procedure
-
-#: a plain first-order 2 kHz stage: no resonance at all
-FIRST_ORDER = "resonance_hz=0,lag_hz=2000,hyst=0.12,creep_gain=0.01,creep_tau_s=0.3,seed=11"
-
-#: corners of issue 14's space: asymmetry +-60 %, droop to 5 % at 10 V, a second mode at 1.5-4x with 3-5 %,
-#: 0-2 samples of extra delay, a cubic sensor to 0.3 % of full scale, creep of one 0.2-0.5 s lag,
-#: resonance 500-1500 Hz, damping 0.015-0.1, gain x0.8-x1.3
-CORNERS = {
-    "soft-light-slow": "resonance_hz=500,zeta=0.015,gain_nm_per_v=8000,asym=0.6,droop=0.05,mode2_ratio=4,"
-                       "mode2_gain=0.05,delay_samples=2,sensor_cubic=0.003,creep_gain=0.02,creep_tau_s=0.5,seed=21",
-    "stiff-damped-fast": "resonance_hz=1500,zeta=0.1,gain_nm_per_v=13000,asym=-0.6,droop=0.0,mode2_ratio=1.5,"
-                         "mode2_gain=0.03,delay_samples=0,sensor_cubic=0.0,creep_gain=0.01,creep_tau_s=0.2,seed=22",
-    "soft-damped-delayed": "resonance_hz=500,zeta=0.1,gain_nm_per_v=13000,asym=-0.6,droop=0.05,mode2_ratio=1.5,"
-                           "mode2_gain=0.05,delay_samples=2,sensor_cubic=0.003,creep_gain=0.02,creep_tau_s=0.2,"
-                           "seed=23",
-    "stiff-light": "resonance_hz=1500,zeta=0.015,gain_nm_per_v=8000,asym=0.6,droop=0.05,mode2_ratio=4,"
-                   "mode2_gain=0.03,delay_samples=1,sensor_cubic=0.003,creep_gain=0.02,creep_tau_s=0.5,seed=24",
-}
-
-#: the soft Bouc-Wen stage of issue 14, in the simulator's class (sim backend: stage: is the plant)
-BOUC_WEN = {"stage.mechanics.resonance_hz": 420.0, "stage.mechanics.damping_ratio": 0.03,
-            "stage.piezo.nm_per_v": 700.0, "stage.amplifier.bandwidth_hz": 2000.0,
-            "stage.sensor.bandwidth_hz": 3000.0, "stage.piezo.hysteresis.model": "bouc_wen"}
-
-TABLE1_SMALL = [(a, f) for a in (312.5, 5000.0) for f in (1.0, 10.0, 50.0, 100.0)]
+from rig_procedure import (BOUC_WEN, CORNERS, FIRST_ORDER, PAPER_E_PERCENT, TABLE1_SMALL, print_report, procedure,
+                           write_report)
 
 
 def _check_runs(runs, margin=1.0):
@@ -47,9 +28,20 @@ def _check_runs(runs, margin=1.0):
         assert s["e_percent"] <= margin * PAPER_E_PERCENT[f_hz], where
 
 
+def _report(tmp_path, name, plant, res):
+    """The stage's figures: printed (with -s) and written (tmp dir, $PIEZO_RT_RIG_REPORT); the file holds them."""
+    print_report(plant, res)
+    fig = write_report(name, plant, res, tmp_path)
+    back = json.loads((tmp_path / "report.json").read_text())
+    assert back["stage"] == name and len(back["table1"]) == len(res["runs"])
+    assert back["tune"]["converged"] == res["tune"]["converged"]
+    return fig
+
+
 @pytest.mark.slow
 def test_first_order_stage_identified_without_a_mode_tuned_and_tracked(tmp_path, fake_daqmx_env):
     res = procedure(tmp_path, FIRST_ORDER, fake_daqmx_env(), references=[(312.5, 1.0)])
+    _report(tmp_path, "first-order", FIRST_ORDER, res)
     assert res["identify"]["trip"] is None
     assert res["verify"]["exit"] == 0, res["verify"]
     _check_runs(res["runs"])
@@ -59,7 +51,7 @@ def test_first_order_stage_identified_without_a_mode_tuned_and_tracked(tmp_path,
 @pytest.mark.parametrize("name", sorted(CORNERS))
 def test_corner_of_the_unseen_space(tmp_path, fake_daqmx_env, name):
     res = procedure(tmp_path, CORNERS[name], fake_daqmx_env(), references=TABLE1_SMALL, run_s=2.5)
-    print_report(CORNERS[name], res)       # the figures, with -s
+    _report(tmp_path, name, CORNERS[name], res)
     ver = res["verify"]
     assert ver["exit"] == 0 and ver["gain_margin_db"] >= 6.0 and ver["phase_margin_deg"] >= 40.0, ver
     _check_runs(res["runs"])
@@ -68,6 +60,36 @@ def test_corner_of_the_unseen_space(tmp_path, fake_daqmx_env, name):
 @pytest.mark.slow
 def test_soft_bouc_wen_stage_on_the_simulator(tmp_path, fake_daqmx_env):
     res = procedure(tmp_path, BOUC_WEN, fake_daqmx_env(), references=TABLE1_SMALL)
-    print_report(BOUC_WEN, res)            # the figures, with -s
+    _report(tmp_path, "bouc-wen", BOUC_WEN, res)
     assert res["verify"]["exit"] == 0, res["verify"]
     _check_runs(res["runs"])
+
+
+def test_figures_are_written_per_stage_and_tabulated(tmp_path, monkeypatch):
+    """The report (no run: a procedure's result made up): report.json in the work dir and DIR/<stage>.json,
+    and ``--table``'s markdown rows from them, a converged tune and a Table 1 row each."""
+    res = {"identify": {"resonance_hz": 420.1, "damping_ratio": 0.03, "dc_gain_nm_per_v": 6983.0, "trip": None},
+           "tune": {"structure": "tracking_smc + notch", "gain_margin_db": 6.3, "phase_margin_deg": 41.6,
+                    "crossover_hz": 697.0, "closed_loop_bandwidth_hz": 1153.0, "wall_s": 290.8, "cpu_s": 126.7,
+                    "parent_cpu_s": 23.0, "idle_estimate_s": 74.9, "converged": True, "ended_by": ["stall"],
+                    "stopped_by": None, "load_average": [7.0, 5.9, 4.3],
+                    "evaluations": [{"complete": 106, "partial": 2, "diverged": 1, "member_runs": 1280,
+                                     "verifications": 2, "nelder_mead": [{"ended_by": "stall", "calls": 76}]}]},
+           "verify": {"exit": 0, "gain_margin_db": 8.1, "phase_margin_deg": 55.0, "peak_sensitivity_db": 4.2,
+                      "predicted_gain_margin_db": 6.3, "predicted_phase_margin_deg": 41.6},
+           "runs": [(312.5, 10.0, {"e_rms_nm": 0.8, "e_percent": 0.36, "slew_limited_fraction": 0.01,
+                                   "u_hf_rms_v": 0.002, "limit_cycle": False, "trip": None, "final_output_v": 0.0})]}
+    out = tmp_path / "all"
+    monkeypatch.setenv("PIEZO_RT_RIG_REPORT", str(out))
+    work = tmp_path / "w"
+    work.mkdir()
+    _report(work, "bouc-wen", BOUC_WEN, res)
+    fig = json.loads((out / "bouc-wen.json").read_text())
+    assert fig["tune"]["idle_estimate_s"] == 74.9 and fig["tune"]["evaluations"]["partial"] == 2
+    assert fig["table1"][0]["slew_limited_percent"] == pytest.approx(1.0)
+    from rig_procedure import table
+    text = table(out).splitlines()
+    row = next(r for r in text if r.startswith("| bouc-wen | 420 Hz"))
+    assert "| 1153 Hz |" in row and "| 106 / 2 / 1; 1280; 2 |" in row and "| True |" in row
+    assert "| 75 s |" in row and "8.1 dB / 55° / 4.2 dB (6.3 / 42°), 0" in row
+    assert any(r.startswith("| bouc-wen | 312.5 | 10 | 0.80 | 0.36 | 4.11 | 1.00 | 2.00 | no | none |") for r in text)
