@@ -46,3 +46,8 @@ def cache_dir():
 numba.config.CACHE_DIR = cache_dir()
 
 kernel = njit(nogil=True, cache=True, _nrt=False)
+
+hot_kernel = njit(nogil=True, cache=True, _nrt=False, inline="always")
+"""``kernel``, inlined into its callers by numba (IR level): for the large per-sample kernels the hard loop calls
+every sample, which LLVM leaves as calls. A call passes each array as seven words and checks a status on return
+(docs/performance.md: what a sample costs). The same operations in the same order: the same results."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import hysteresis, metrics
-from ..jit import kernel
+from ..jit import hot_kernel, kernel
 from . import filters
 from . import observer as obs
 from .layout import (CS_BUMP_V, CS_E_LAST, CS_EHAT, CS_FF_PLAY, CS_INT_V, CS_NOTCH, CS_OBS, CS_RESUME_V,
@@ -197,7 +197,7 @@ def notch_chain(od, cs, u):
     return u
 
 
-@kernel
+@hot_kernel
 def control_step(lp, od, cs, ss, ai_v, yr_nm, yr_ahead_nm, u_prev, gap):
     """One sample of the data path from sensor volts to the raw command (before the safety chain).
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..config import REFERENCE_KINDS, MotionConfig
 from ..errors import ConfigError
-from ..jit import kernel
+from ..jit import hot_kernel, kernel
 from . import sensor
 
 SINE, STEP, TRIANGLE, SAMPLES, MOVE, RASTER = 0, 1, 2, 3, 4, 5
@@ -317,7 +317,7 @@ def sample_at(rp, samples, i):
     return samples[start + i % n]
 
 
-@kernel
+@hot_kernel
 def _shape_ahead(rp, rs, samples, ahead_s):
     """``y_r`` of the reference itself at ``ahead_s`` after its state (no transition), nm."""
     kind = int(rp[RP_KIND])
@@ -349,7 +349,7 @@ def _shape_ahead(rp, rs, samples, ahead_s):
     return off + amp * sample_at(rp, samples, i)
 
 
-@kernel
+@hot_kernel
 def reference_ahead(rp, rs, samples, ahead_s):
     """``y_r`` at ``ahead_s`` after the current state, nm (does not advance; the feedforward's preview).
 
@@ -369,7 +369,7 @@ def reference_value(rp, rs, samples):
     return reference_ahead(rp, rs, samples, 0.0)
 
 
-@kernel
+@hot_kernel
 def reference_advance(rp, rs, samples):
     """Advance the reference state by one sample period (phase, slewed amplitude/offset, time).
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..jit import kernel
+from ..jit import hot_kernel, kernel
 from ..metrics import E_HF_REFERENCE_GAIN
 from . import filters
 from .layout import (FLAG_CLAMPED, FLAG_SLEW, LAW_OPEN_LOOP, LP_CHATTER_MS, LP_CHATTER_SAMPLES, LP_EHF_MAX_MS,
@@ -94,7 +94,7 @@ def limit_output(lp, ss, u, u_prev):
     return u
 
 
-@kernel
+@hot_kernel
 def check_motion(lp, od, ss, e, u, yr):
     """Following-error, oscillation and chatter trips on this sample. Returns a TRIP_* code.
 

@@ -35,7 +35,7 @@ from ..control import learning
 from ..control import reference as ref
 from ..control import safety
 from ..control import trigger
-from ..jit import kernel
+from ..jit import hot_kernel, kernel
 from . import atomic, clock, learning_design
 from .daqmx import DaqmxBackend, daqmx_read, daqmx_wait, daqmx_write
 from .layout import (BACKEND_SIM, C_BACKPRESSURE, C_BUSY_NS, C_DAQ_ERRORS, C_EDGES, C_HEARTBEAT, C_LAST_WARNING,
@@ -72,7 +72,7 @@ def _now_ns(tbuf):
     return tbuf[TB_SEC] * 1000000000 + tbuf[TB_NSEC]
 
 
-@kernel
+@hot_kernel
 def io_wait(kind, bi, bf):
     """The backend's wait (status)."""
     if kind == BACKEND_SIM:
