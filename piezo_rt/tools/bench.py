@@ -185,33 +185,55 @@ def bench_sim(cfg, seconds, repeats):
 
 
 # ------------------------------------------------------------------ loop_step
-def bench_loop_step(cfg, n, repeats):
-    """The hard loop's own cost per sample, telemetry on, on the virtual simulated backend minus the stage."""
-    from ..runtime.simdaq import SimBackend
+#: loop_step's reference figure (ns/sample, reported, not judged): this tree's product loop on the 2-core VM of
+#: docs/performance.md when quiet, telemetry and every safety check included
+LOOP_STEP_LIMIT_NS = 1000.0
+
+
+def _loop_setup(cfg, n):
+    """``(config, od, ring, n)`` of one loop_step round: the virtual simulated backend, telemetry on."""
     from ..runtime.learning_design import design_vector
     c = C.replace(cfg, **{"daq.backend": "sim", "daq.clock": "virtual"})
     od = design_vector(c)              # with controller.learning's block (off unless enabled)
-
     # a ring of the daemon's size (2 s at 20 kHz = 40000 rows), touched as mlockall leaves it, and runs
     # short enough that it never fills (no consumer here)
-    n = min(n, 60000)
     ring = Ring(65536)
     ring.data[:] = 1.0
+    return c, od, ring, min(n, 60000)
 
-    def one():
-        run = L.SimulatedRun(c, n, ring=ring, od=od)
-        ring.idx[:] = 0
-        t = time.perf_counter()
-        run()
-        return time.perf_counter() - t
 
-    one()
-    t_loop = statistics.median(one() for _ in range(max(repeats, 15)))
-    # the stage's own cost (the "hardware"), measured alone and subtracted
-    model = stg.build(c.stage, c.daq, c.period_s)
+def _loop_round(setup):
+    """One run of the hard loop on a fresh simulated stage (the setup of :func:`_loop_setup`); returns its seconds."""
+    c, od, ring, n = setup
+    run = L.SimulatedRun(c, n, ring=ring, od=od)
+    ring.idx[:] = 0
+    t = time.perf_counter()
+    run()
+    return time.perf_counter() - t
+
+
+def _stage_round(cfg, n):
+    """A function timing ``n`` ticks of the simulated stage alone (the "hardware" loop_step subtracts), s."""
+    model = stg.build(cfg.stage, cfg.daq, cfg.period_s)
     p, s = model.params, model.new_state()
     _ticks(p, s, 10)
-    t_stage = _median_time(lambda: _ticks(p, s, n), repeats)
+
+    def one():
+        t = time.perf_counter()
+        _ticks(p, s, n)
+        return time.perf_counter() - t
+    return one
+
+
+def bench_loop_step(cfg, n, repeats):
+    """The hard loop's own cost per sample, telemetry on, on the virtual simulated backend minus the stage."""
+    from ..runtime.simdaq import SimBackend
+    setup = _loop_setup(cfg, n)
+    c, od, ring, n = setup
+    _loop_round(setup)
+    t_loop = statistics.median(_loop_round(setup) for _ in range(max(repeats, 15)))
+    stage = _stage_round(c, n)
+    t_stage = statistics.median(stage() for _ in range(repeats))
     per = (t_loop - t_stage) / n * 1e9
     # baseline: the same sample written as a Python loop calling the same compiled kernels
     n_py = 5000
@@ -246,7 +268,40 @@ def bench_loop_step(cfg, n, repeats):
     return _entry("loop_step", round(per, 1), "ns/sample", "Python loop calling the same compiled kernels",
                   round(per_py, 1), round(per_py / per, 1),
                   note="hard loop incl. telemetry and two clock reads, without the wait and the simulated stage",
-                  limit=200.0, total_ns=round(t_loop / n * 1e9, 1), stage_ns=round(t_stage / n * 1e9, 1))
+                  limit=LOOP_STEP_LIMIT_NS, total_ns=round(t_loop / n * 1e9, 1), stage_ns=round(t_stage / n * 1e9, 1))
+
+
+def bench_notch_ff(cfg, n, rounds):
+    """The config's law against eq. (27) alone (:func:`_eq27_config`) on the same hard loop: interleaved rounds.
+
+    Each pair runs both loops back to back (in alternating order) and the stage alone; its ratio is
+    ``(product - stage) / (eq27 - stage)``. The entry is the median of the pairs' ratios, with their
+    quartiles and extremes: a machine shared with other work drifts between two runs far more than within
+    one pair. Issue 14's bar (``limit_ratio``) is reported, not judged.
+    """
+    a, b = _loop_setup(cfg, n), _loop_setup(_eq27_config(cfg), n)
+    n = a[3]
+    stage = _stage_round(a[0], n)
+    _loop_round(a), _loop_round(b)
+    ta, tb, ratios = [], [], []
+    for i in range(rounds):
+        ts = stage()
+        if i % 2:
+            y, x = _loop_round(b), _loop_round(a)
+        else:
+            x, y = _loop_round(a), _loop_round(b)
+        pa, pb = (x - ts) / n * 1e9, (y - ts) / n * 1e9
+        ta.append(pa)
+        tb.append(pb)
+        ratios.append(pa / pb)
+    q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
+    return _entry("loop_step_notch_ff", round(statistics.median(ta), 1), "ns/sample",
+                  "eq. (27) alone: no notch, no feedforward, no integral", round(statistics.median(tb), 1),
+                  round(statistics.median(ratios), 3), limit_ratio=1.15, rounds=rounds,
+                  ratio_q25=round(q[0], 3), ratio_q75=round(q[2], 3), ratio_min=round(min(ratios), 3),
+                  ratio_max=round(max(ratios), 3),
+                  note="the config's law against the paper's on the same hard loop, interleaved pairs; "
+                       "ratio = median of the pairs' cost ratios (> 1: the product costs more)")
 
 
 def bench_learning(cfg, n, repeats):
@@ -674,13 +729,8 @@ def _run(quick, soak_s, config, only, tune=False):
     if "sim_closed_loop" in todo:
         res.append(bench_sim(cfg, 0.5 if quick else 20.0, reps))
     if "loop_step" in todo:
-        product = bench_loop_step(cfg, 20000 if quick else 2_000_000, reps)
-        paper = bench_loop_step(_eq27_config(cfg), 20000 if quick else 2_000_000, reps)
-        res.append(product)
-        res.append(_entry("loop_step_notch_ff", product["value"], "ns/sample",
-                          "eq. (27) alone: no notch, no feedforward, no integral", paper["value"],
-                          round(product["value"] / paper["value"], 2),
-                          note="the config's law against the paper's on the same hard loop; ratio = cost ratio"))
+        res.append(bench_loop_step(cfg, 20000 if quick else 2_000_000, reps))
+        res.append(bench_notch_ff(cfg, 20000 if quick else 2_000_000, 6 if quick else 40))
     if "loop_step_learning" in todo:
         res.append(bench_learning(cfg, 20000 if quick else 2_000_000, reps))
     if "daqmx_loop" in todo:
