@@ -185,8 +185,9 @@ def bench_sim(cfg, seconds, repeats):
 
 
 # ------------------------------------------------------------------ loop_step
-#: loop_step's reference figure (ns/sample, reported, not judged): this tree's product loop on the 2-core VM of
-#: docs/performance.md when quiet, telemetry and every safety check included
+#: loop_step's ceiling (ns/sample; reported, not judged): what a quiet run of the product's loop on the 2-core VM
+#: of docs/performance.md stays under, telemetry and every safety check included (924 ns before the hot kernels
+#: were inlined, ~19 % fewer instructions since; the 200 ns of an older, smaller loop no longer applied)
 LOOP_STEP_LIMIT_NS = 1000.0
 
 
