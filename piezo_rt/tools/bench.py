@@ -275,32 +275,35 @@ def bench_loop_step(cfg, n, repeats):
 def bench_notch_ff(cfg, n, rounds):
     """The config's law against eq. (27) alone (:func:`_eq27_config`) on the same hard loop: interleaved rounds.
 
-    Each pair runs both loops back to back (in alternating order) and the stage alone; its ratio is
-    ``(product - stage) / (eq27 - stage)``. The entry is the median of the pairs' ratios, with their
-    quartiles and extremes: a machine shared with other work drifts between two runs far more than within
-    one pair. Issue 14's bar (``limit_ratio``) is reported, not judged.
+    Each pair runs both loops back to back (in alternating order), and the stage alone once; the stage's
+    median over all pairs is taken off both (one slow stage round would otherwise spoil its pair), and a
+    pair's ratio is ``(product - stage) / (eq27 - stage)``. The entry is the median of the pairs' ratios,
+    with their quartiles and extremes: a machine shared with other work drifts between two runs far more
+    than within one pair. Issue 14's bar (``limit_ratio``) is reported, not judged.
     """
     a, b = _loop_setup(cfg, n), _loop_setup(_eq27_config(cfg), n)
     n = a[3]
     stage = _stage_round(a[0], n)
     _loop_round(a), _loop_round(b)
-    ta, tb, ratios = [], [], []
+    xs, ys, st = [], [], []
     for i in range(rounds):
-        ts = stage()
+        st.append(stage())
         if i % 2:
             y, x = _loop_round(b), _loop_round(a)
         else:
             x, y = _loop_round(a), _loop_round(b)
-        pa, pb = (x - ts) / n * 1e9, (y - ts) / n * 1e9
-        ta.append(pa)
-        tb.append(pb)
-        ratios.append(pa / pb)
+        xs.append(x)
+        ys.append(y)
+    ts = statistics.median(st)
+    ta = [(x - ts) / n * 1e9 for x in xs]
+    tb = [(y - ts) / n * 1e9 for y in ys]
+    ratios = [pa / pb for pa, pb in zip(ta, tb)]
     q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
     return _entry("loop_step_notch_ff", round(statistics.median(ta), 1), "ns/sample",
                   "eq. (27) alone: no notch, no feedforward, no integral", round(statistics.median(tb), 1),
                   round(statistics.median(ratios), 3), limit_ratio=1.15, rounds=rounds,
                   ratio_q25=round(q[0], 3), ratio_q75=round(q[2], 3), ratio_min=round(min(ratios), 3),
-                  ratio_max=round(max(ratios), 3),
+                  ratio_max=round(max(ratios), 3), stage_ns=round(ts / n * 1e9, 1),
                   note="the config's law against the paper's on the same hard loop, interleaved pairs; "
                        "ratio = median of the pairs' cost ratios (> 1: the product costs more)")
 
