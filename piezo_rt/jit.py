@@ -61,11 +61,23 @@ class _LoadingCache(FunctionCache):
 
 
 _njit = njit(nogil=True, cache=True, _nrt=False)
+_njit_inline = njit(nogil=True, cache=True, _nrt=False, inline="always")
+
+
+def _loading(disp):
+    if type(disp._cache) is FunctionCache:         # another numba's cache class: left as it is
+        disp._cache.__class__ = _LoadingCache
+    return disp
 
 
 def kernel(fn):
     """Compile ``fn`` as a per-sample kernel (nopython, nogil, cached, no NRT): a numba dispatcher."""
-    disp = _njit(fn)
-    if type(disp._cache) is FunctionCache:         # another numba's cache class: left as it is
-        disp._cache.__class__ = _LoadingCache
-    return disp
+    return _loading(_njit(fn))
+
+
+def hot_kernel(fn):
+    """``kernel``, inlined into its callers by numba (IR level): for the large per-sample kernels the hard loop
+    calls every sample, which LLVM leaves as calls. A call passes each array as seven words and checks a status
+    on return (docs/performance.md: what a sample costs). The same operations in the same order: the same
+    results."""
+    return _loading(_njit_inline(fn))
