@@ -973,7 +973,13 @@ def test_an_interrupted_record_keeps_what_it_had(tmp_path, monkeypatch, capsys, 
     monkeypatch.setattr(ipc, "request", fake)
     monkeypatch.setattr(cd.time, "sleep", lambda s: None)
     before = signal.getsignal(signal.SIGTERM)
-    assert cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=60.0)) == 128 + signum
+    # SIGINT as a terminal delivers it: Python's own handler (a test runner's worker may have set another)
+    int_before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code = cd.cmd_record(_record_args(tmp_path / "x.npy", seconds=60.0))
+    finally:
+        signal.signal(signal.SIGINT, int_before)
+    assert code == 128 + signum
     assert signal.getsignal(signal.SIGTERM) == before                  # restored
     d = np.load(tmp_path / "x.npy")
     assert 0 < len(d) < 60_000
