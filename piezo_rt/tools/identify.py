@@ -202,6 +202,8 @@ def identify(cfg, log=None):
     pi = hy.fit_prandtl_ishlinskii(cfg, v[:end], y2[:end], weights, creep, grid)
     bw = hy.fit_bouc_wen(cfg, v[:end], y2[:end], weights, creep)
     hyst = choose_hysteresis(pi, bw)
+    if hyst is pi:                  # Σθ's σ with the threshold grid's and the creep's: refits on the same data
+        hyst = pi = hy.with_systematic(cfg, v[:end], y2[:end], weights, creep, grid, pi)
     # the loops without the creep: at the operating point it drifts by tens of nm/s, as wide as the minor loop
     y2_0 = cr.remove_creep(creep, T, y2)
     fit_0 = cr.remove_creep(creep, T, hyst["fit_nm"])
@@ -261,6 +263,7 @@ def identify(cfg, log=None):
                   "creep_gamma": creep["sigma"]["gamma"], "noise_nm_rms": creep["sigma"]["noise_nm_rms"]},
         "measured": meas, "from_prior": iy.from_prior(stage),
         "hysteresis_model": hyst["model"], "piezo_nm_per_v": hyst["nm_per_v"],
+        "static_gain_systematic": hyst.get("systematic"),       # Bouc-Wen: None
         "hysteresis_residual_rms_nm": {"prandtl_ishlinskii": pi["residual_rms_nm"], "bouc_wen": bw["residual_rms_nm"]},
         "creep_gamma": creep["gamma"], "creep_time_constants_s": creep["time_constants_s"],
         "noise_nm_rms": creep["noise_nm_rms"],

@@ -12,6 +12,7 @@ from . import identify_stats as st
 
 PLAY_OPERATORS = 16             #: thresholds of the Prandtl-Ishlinskii grid (plus the linear operator)
 FIT_EVERY = 4                   #: the hysteresis fits' residuals on every 4th sample (the triangles are slow)
+GRID_SHIFTS = (0.25, 0.5, 0.75)  #: the threshold grid's shifts (fractions of its log step) the gain is refitted on
 
 
 def piezo_volts(cfg, u_v, delay_samples):
@@ -68,6 +69,41 @@ def fit_prandtl_ishlinskii(cfg, v, y_nm, weights, creep, thresholds, every=FIT_E
             "thresholds_v": [float(x) for x in thresholds[keep]],
             "weights": [float(x) for x in theta[1:][keep] / total], "fit_nm": fit,
             "residual_rms_nm": _wrms(weights, y_nm - fit), "sigma": sigma}
+
+
+def with_systematic(cfg, v, y_nm, weights, creep, thresholds, pi, every=FIT_EVERY):
+    """``pi`` (:func:`fit_prandtl_ishlinskii`'s result) with the systematic part of ``Σ θ``'s 1-σ added, from
+    refits of the same data (docs/identify.md, "the static gain's σ").
+
+    Two terms, each from NNLS refits: the threshold grid's (the grid shifted by :data:`GRID_SHIFTS` of its log
+    step: ``Σ θ`` over the four grids, their sample standard deviation) and the creep model's (each of γ and the
+    ``τ_j`` moved by its 1-σ, the changes of ``Σ θ`` in quadrature). Both in quadrature with the statistical σ.
+
+    Returns
+    -------
+    dict
+        ``pi`` with ``sigma["nm_per_v"]`` the combined σ and ``systematic``: ``statistical_nm_per_v``,
+        ``grid_nm_per_v``, ``creep_nm_per_v``, ``grid_values_nm_per_v`` (the unshifted grid first).
+    """
+    def total(c, r):
+        return fit_prandtl_ishlinskii(cfg, v, y_nm, weights, c, r, every)["nm_per_v"]
+
+    step = np.log(thresholds[1] / thresholds[0])
+    grid = [pi["nm_per_v"]] + [total(creep, thresholds * np.exp(f * step)) for f in GRID_SHIFTS]
+    s_grid = float(np.std(grid, ddof=1))
+    sc, moved = creep["sigma"], []
+    if creep["gamma"] > 0:
+        moved.append({**creep, "gamma": creep["gamma"] + sc["gamma"]})
+        for j, s in enumerate(sc["time_constants_s"]):
+            taus = list(creep["time_constants_s"])
+            taus[j] += s
+            moved.append({**creep, "time_constants_s": taus})
+    s_creep = float(np.sqrt(sum((total(c, thresholds) - pi["nm_per_v"]) ** 2 for c in moved)))
+    s_stat = pi["sigma"]["nm_per_v"]
+    sigma = {**pi["sigma"], "nm_per_v": float(np.sqrt(s_stat ** 2 + s_grid ** 2 + s_creep ** 2))}
+    return {**pi, "sigma": sigma, "systematic": {
+        "statistical_nm_per_v": s_stat, "grid_nm_per_v": s_grid, "creep_nm_per_v": s_creep,
+        "grid_values_nm_per_v": [float(x) for x in grid]}}
 
 
 def fit_bouc_wen(cfg, v, y_nm, weights, creep, every=FIT_EVERY):
