@@ -127,6 +127,7 @@ def test_default_stage(sim_cfg, default_run):
     _within(res, "amplifier.bandwidth_hz", st.amplifier.bandwidth_hz)
     _within(res, "sensor.bandwidth_hz", st.sensor.bandwidth_hz)
     assert res["measured"]["amplifier.bandwidth_hz"]["bias"] < 0          # the fit read it low
+    _gain_within(res, sim_cfg)
     # identified: carries the σ the tuner's family spans (docs/tuning.md §3)
     idf = res["identified"]
     assert idf["resonance_sigma_hz"] == res["sigma"]["resonance_hz"] > 0
@@ -149,6 +150,21 @@ def test_default_stage(sim_cfg, default_run):
 def _within(res, key, truth, n=3.0):
     m = res["measured"][key]
     assert abs(m["value"] - truth) <= n * m["sigma"], f"{key}: {m['value']} ± {m['sigma']} against {truth}"
+
+
+def _gain_within(res, truth):
+    """The static gain of a Prandtl-Ishlinskii stage within 3 σ, its σ with the systematic part (the threshold
+    grid's and the creep's, from refits: docs/identify.md) and not blown up: at most 3 x the statistical."""
+    sy = res["static_gain_systematic"]
+    assert res["hysteresis_model"] == "prandtl_ishlinskii" and sy["grid_nm_per_v"] > 0
+    stat = sy["statistical_nm_per_v"]
+    total = float(np.sqrt(stat ** 2 + sy["grid_nm_per_v"] ** 2 + sy["creep_nm_per_v"] ** 2))
+    m = res["measured"]
+    assert m["piezo.nm_per_v"]["sigma"] == pytest.approx(total, rel=1e-12)
+    assert m["static_gain_nm_per_v"]["sigma"] == pytest.approx(total / res["piezo_nm_per_v"]
+                                                               * res["dc_gain_nm_per_v"], rel=1e-12)
+    assert stat < total <= 3.0 * stat
+    _within(res, "static_gain_nm_per_v", pm.static_gain_nm_per_v(truth))
 
 
 @pytest.fixture(scope="module")
@@ -186,6 +202,7 @@ def test_first_order_stage_has_no_mode(first_order_stage, tmp_path):
         "amplifier_bandwidth_hz"])
     assert refit["amplifier_bandwidth_hz"] < 2000.0 - 3 * refit["sigma"]["amplifier_bandwidth_hz"]
     assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(truth), rel=0.01)
+    _gain_within(res, truth)
     # MODEL.yaml says so in the schema a tuner reads: resonance_hz null
     frag = yaml.safe_load(iy.model_yaml(res))
     assert frag["stage"]["mechanics"]["resonance_hz"] is None
@@ -281,6 +298,7 @@ def test_two_mode_bouc_wen_stage_with_one_creep_lag(sim_cfg):
     m = res["measured"]["piezo.creep.time_constants_s"]
     assert abs(m["value"][0] - 0.3) <= 3 * m["sigma"][0]
     _within(res, "static_gain_nm_per_v", pm.static_gain_nm_per_v(truth))
+    assert res["static_gain_systematic"] is None            # Bouc-Wen: no threshold grid
 
 
 def test_extra_delay_is_found(sim_cfg):
