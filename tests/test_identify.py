@@ -154,7 +154,8 @@ def _within(res, key, truth, n=3.0):
 
 def _gain_within(res, truth):
     """The static gain of a Prandtl-Ishlinskii stage within 3 σ, its σ with the systematic part (the threshold
-    grid's and the creep's, from refits: docs/identify.md) and not blown up: at most 3 x the statistical."""
+    grid's and the creep's, from refits: docs/identify.md) and, on the preset and the first-order stage, not blown
+    up: at most 3 x the statistical."""
     sy = res["static_gain_systematic"]
     assert res["hysteresis_model"] == "prandtl_ishlinskii" and sy["grid_nm_per_v"] > 0
     stat = sy["statistical_nm_per_v"]

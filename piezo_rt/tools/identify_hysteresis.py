@@ -76,7 +76,8 @@ def with_systematic(cfg, v, y_nm, weights, creep, thresholds, pi, every=FIT_EVER
     refits of the same data (docs/identify.md, "the static gain's σ").
 
     Two terms, each from NNLS refits: the threshold grid's (the grid shifted by :data:`GRID_SHIFTS` of its log
-    step: ``Σ θ`` over the four grids, their sample standard deviation) and the creep model's (each of γ and the
+    step but its last, the operator beyond the large loop, kept where it is, and a threshold shifted past it
+    dropped; ``Σ θ`` over the four grids, their sample standard deviation) and the creep model's (each of γ and the
     ``τ_j`` moved by its 1-σ, the changes of ``Σ θ`` in quadrature). Both in quadrature with the statistical σ.
 
     Returns
@@ -89,7 +90,9 @@ def with_systematic(cfg, v, y_nm, weights, creep, thresholds, pi, every=FIT_EVER
         return fit_prandtl_ishlinskii(cfg, v, y_nm, weights, c, r, every)["nm_per_v"]
 
     step = np.log(thresholds[1] / thresholds[0])
-    grid = [pi["nm_per_v"]] + [total(creep, thresholds * np.exp(f * step)) for f in GRID_SHIFTS]
+    shifted = [thresholds[:-1] * np.exp(f * step) for f in GRID_SHIFTS]       # the last kept: the virgin rise's
+    grid = [pi["nm_per_v"]] + [total(creep, np.concatenate([r[r < thresholds[-1]], thresholds[-1:]]))
+                               for r in shifted]
     s_grid = float(np.std(grid, ddof=1))
     sc, moved = creep["sigma"], []
     if creep["gamma"] > 0:
