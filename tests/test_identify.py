@@ -91,6 +91,8 @@ def test_resonance_and_static_gain_across_the_box(sim_cfg, stage):
     assert res["dc_gain_nm_per_v"] == pytest.approx(pm.static_gain_nm_per_v(truth), rel=0.10)
     # the model that fits the triangles better is the stage's own
     assert res["hysteresis_model"] == stage[5]
+    if stage[5] == "prandtl_ishlinskii":           # its σ with the threshold grid's part (docs/identify.md)
+        _within(res, "static_gain_nm_per_v", pm.static_gain_nm_per_v(truth))
     b = res["bias"]          # the linear fit's own figures (the written, corrected part: test_measured_response...)
     assert b["fit_error_db_uncorrected"] < 0.5 and b["phase_error_deg_uncorrected"] < 4.0
     assert res["coherence_min"] >= lf.COHERENCE_MIN and res["lines_used"] >= 40
