@@ -6,9 +6,9 @@
    (static gain, the hysteresis normalised to AO volts), the reference preview
    (the model's and the notch's delay at low frequency).
 2. A candidate is admitted only if the linearised loop on the model has a gain
-   margin of at least :data:`GM_MIN_DB` and a phase margin of at least
-   :data:`PM_MIN_DEG`, and the loop is stable with :data:`MEMBER_GM_MIN_DB` of
-   gain margin and a peak sensitivity below :data:`MEMBER_MAX_SENSITIVITY` on
+   margin of at least :data:`DESIGN_GM_DB` and a phase margin of at least
+   :data:`DESIGN_PM_DEG` (the bars plus a headroom for the model's error), and
+   the loop is stable with :data:`MEMBER_GM_MIN_DB` of gain margin and a peak sensitivity below :data:`MEMBER_MAX_SENSITIVITY` on
    every member of the family (:func:`piezo_rt.tools.margins.family`).
 3. Its score is the worst multi-sine e_rms over the family, from nonlinear runs
    of the hard loop; a run that trips, limit-cycles (:func:`piezo_rt.metrics.judge`)
@@ -45,7 +45,12 @@ from ..runtime.offline import simulate
 from . import margins as M
 from .experiments import MULTISINE_HZ, run_duration, sine_config, stage_figures, steady_window
 
-GM_MIN_DB, PM_MIN_DEG = M.GM_MIN_DB, M.PM_MIN_DEG     #: the bars on the model (``set`` checks the same)
+GM_MIN_DB, PM_MIN_DEG = M.GM_MIN_DB, M.PM_MIN_DEG     #: the bars on the model (``set`` and ``verify`` check the same)
+#: the tuner's own bars are higher by this headroom, so that the loop on the stage, which the model never matches
+#: exactly, still meets the bars when ``verify`` measures it (the soft Bouc-Wen stage tuned to 41.0 deg on its model
+#: measured 39.2 deg; docs/tuning.md)
+GM_HEADROOM_DB, PM_HEADROOM_DEG = 0.5, 3.0
+DESIGN_GM_DB, DESIGN_PM_DEG = GM_MIN_DB + GM_HEADROOM_DB, PM_MIN_DEG + PM_HEADROOM_DEG
 MEMBER_GM_MIN_DB = 1.0     #: gain margin every family member keeps
 MEMBER_MAX_SENSITIVITY = M.MAX_SENSITIVITY   #: and its peak sensitivity |1/(1+L)|: no closed-loop pole near the unit circle
 U_HF_QUIET_V = 0.01        #: the command's rms above 1 kHz on the model (100 mV at the piezo)
@@ -354,10 +359,10 @@ class LinearScreen:
             if i == 0:
                 info.update(gain_margin_db=m["gain_margin_db"], phase_margin_deg=m["phase_margin_deg"],
                             crossover_hz=m["crossover_hz"], spectral_radius=rad)
-                fails.append((max(0.0, GM_MIN_DB - m["gain_margin_db"]), "gain margin on the model",
-                              f"{m['gain_margin_db']:.2f} dB", f">= {GM_MIN_DB:g} dB"))
-                fails.append((max(0.0, PM_MIN_DEG - m["phase_margin_deg"]), "phase margin on the model",
-                              f"{m['phase_margin_deg']:.1f} deg", f">= {PM_MIN_DEG:g} deg"))
+                fails.append((max(0.0, DESIGN_GM_DB - m["gain_margin_db"]), "gain margin on the model",
+                              f"{m['gain_margin_db']:.2f} dB", f">= {DESIGN_GM_DB:g} dB"))
+                fails.append((max(0.0, DESIGN_PM_DEG - m["phase_margin_deg"]), "phase margin on the model",
+                              f"{m['phase_margin_deg']:.1f} deg", f">= {DESIGN_PM_DEG:g} deg"))
             s_peak = float(np.max(np.abs(1.0 / (1.0 - K * P))))
             fails.append((100.0 * max(0.0, rad - 0.9999), f"closed-loop poles on {name}",
                           f"spectral radius {rad:.4f}", "< 1"))

@@ -40,8 +40,9 @@ STALL_REL = 0.01
 STALL_ITERS_PER_PARAM = 2
 #: Nelder-Mead's iterations per start (evaluations: twice that): the limit is no end but a guard (not converged).
 #: 80 stopped the 1100 Hz x1.3 stage's second start at 25.4 nm (from 59) while it still improved by more than the
-#: stall criterion's 1 %; a start that stalls before 80 takes the same path either way
-MAX_ITERATIONS = 120
+#: stall criterion's 1 %, and 120 stopped the unseen corner soft-light-slow still improving (18.7 -> 16.9 nm over its
+#: last 20 evaluations); a start that stalls earlier takes the same path either way
+MAX_ITERATIONS = 200
 NM_RESTART_WITHIN = 1.5     #: a further start only from a point within this factor of the best found
 MAX_VERIFY_PER_STRUCTURE = 4   #: candidates verified per structure before it falls back to the next
 VERIFY_BATCHES = 4         #: the verification's runs, in family-sized batches (for the estimate of the time left)
@@ -425,8 +426,8 @@ def _tune_structure(st, screen, members, runner, prog, n_screen, n_score, maxite
         failed = best_bad["failed"] if best_bad else ("config", "no valid point in the search box", None)
         prog.say(f"{st.name}: none of {n_screen} points passes the linear checks")
         return None, failed, evaluations()
-    prog.say(f"{st.name}: {len(admitted)} of {n_screen} points pass the linear checks (GM >= {T.GM_MIN_DB:g} dB, "
-             f"PM >= {T.PM_MIN_DEG:g} deg on the model; on every member stable, GM >= {T.MEMBER_GM_MIN_DB:g} dB, "
+    prog.say(f"{st.name}: {len(admitted)} of {n_screen} points pass the linear checks (GM >= {T.DESIGN_GM_DB:g} dB, "
+             f"PM >= {T.DESIGN_PM_DEG:g} deg on the model; on every member stable, GM >= {T.MEMBER_GM_MIN_DB:g} dB, "
              f"peak sensitivity <= {20 * np.log10(T.MEMBER_MAX_SENSITIVITY):.0f} dB)")
     admitted.sort(key=lambda t: t[0])
     admitted = _distinct(admitted)
