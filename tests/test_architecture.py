@@ -19,7 +19,7 @@ import piezo_rt
 from piezo_rt import errors
 
 ROOT = Path(piezo_rt.__file__).resolve().parent
-LAYER = {"errors": -2, "jit": -1, "yamlio": -1, "config_sections": -1, "config": 0, "metrics": 0, "paths": 0, "hysteresis": 0, "lti": 0, "control": 1, "plant": 1, "runtime": 2, "fakedaq": 2,
+LAYER = {"errors": -2, "jit": -1, "yamlio": -1, "config_sections": -1, "config": 0, "metrics": 0, "paths": 0, "libc": 0, "hysteresis": 0, "lti": 0, "control": 1, "plant": 1, "runtime": 2, "fakedaq": 2,
          "daemon": 3, "tools": 4, "bluesky": 4, "cli": 5}
 
 

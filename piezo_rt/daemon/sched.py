@@ -18,7 +18,6 @@ capabilities) make every step permitted.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import errno as _errno
 import gc
 import logging
@@ -28,6 +27,8 @@ import resource
 import threading
 from pathlib import Path
 from typing import Iterable, List, Optional, Union
+
+from ..libc import libc
 
 __all__ = [
     "MIN_PRIORITY",
@@ -52,13 +53,13 @@ MAX_PRIORITY = 49
 # mlockall(2) flags (asm-generic/mman.h: x86-64, arm64)
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
-_libc = None
+_libc = None       # the C library once loaded (a test puts a fake here)
 
 
 def _get_libc() -> ctypes.CDLL:
     global _libc
     if _libc is None:
-        _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        _libc = libc()
     return _libc
 
 

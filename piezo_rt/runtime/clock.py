@@ -8,14 +8,14 @@ throughout: CLOCK_MONOTONIC.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 
+from ..libc import libc
 from .ccall import c_function
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 
-_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+_libc = libc()
 
 
 def addresses():
