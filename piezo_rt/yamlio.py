@@ -68,7 +68,12 @@ def read_text(path, errors="strict"):
                           f"(offset {exc.start}): save the file as UTF-8") from None
 
 
-class _Loader(yaml.SafeLoader):
+#: the safe loader on libyaml's parser where PyYAML has it: a config in 6 ms instead of 60 ms (the daemon reads
+#: its config on the way to READY); the constructor and the resolver below are Python's either way
+_SafeLoader = yaml.CSafeLoader if getattr(yaml, "__with_libyaml__", False) else yaml.SafeLoader
+
+
+class _Loader(_SafeLoader):
     """SafeLoader that reads ``1e7`` and ``1.0e-4`` as floats (YAML 1.2), not strings, and refuses a key
     given twice in one mapping (plain YAML keeps the last), naming its key path and lines.
 
@@ -174,6 +179,8 @@ def parse(text, name="config"):
                               "a config is one document") from None
         raise ConfigError(f"{name}: invalid YAML: {_problem(exc, text)}") from None
     except yaml.YAMLError as exc:
+        if "maximum nesting depth" in str(exc):         # libyaml's own bound (Python's parser: RecursionError)
+            raise ConfigError(f"{name}: invalid config: nested too deeply to read ({_problem(exc, text)})") from None
         raise ConfigError(f"{name}: invalid YAML: {_problem(exc, text)}") from None
     except ConfigError as exc:
         raise ConfigError(f"{name}: {exc}") from None
