@@ -62,6 +62,13 @@ def test_cli_lifecycle_start_status_set_stop(make_cfg, daemons, base_cfg):
     assert s["trip"] is None
     assert s["telemetry"] and os.path.exists(s["telemetry"])
     tpath = s["telemetry"]
+    # what start polls: the state and the counters, none of the figures over the ring
+    brief = request(sock, {"cmd": "status", "only": "state"})
+    assert brief["ok"] and brief["state"] == "running" and brief["pid"] == pid and brief["telemetry"] == tpath
+    assert brief["uptime_s"] > 0 and brief["startup"]["total_wall_s"] > 0 and brief["trip"] is None
+    assert "e_rms_nm" not in brief and "latency_us" not in brief and set(brief) < set(s) | {"ok"}
+    bad_only = request(sock, {"cmd": "status", "only": "figures"})
+    assert not bad_only["ok"] and bad_only.get("key") == "only" and "'motion' or 'state'" in bad_only["error"]
     wait_samples(sock, 1)
     assert status(sock)["samples"] > 0
 

@@ -459,7 +459,7 @@ def test_cli_json_model_and_plots(tmp_path, default_run, monkeypatch, capsys):
     ``default_run``'s (the same config, deterministic), so it is not run twice; the whole command runs through
     the NI-DAQmx backend below (test_daqmx_backend_on_the_fake_driver)."""
     import copy
-    from piezo_rt.cli.main import main
+    from piezo_rt.cli.parser import main
     pytest.importorskip("matplotlib")
     asked = []
 
@@ -485,7 +485,7 @@ def test_cli_json_model_and_plots(tmp_path, default_run, monkeypatch, capsys):
 
 
 def test_cli_trip_exits_4(tmp_path):
-    from piezo_rt.cli.main import main
+    from piezo_rt.cli.parser import main
     data = yaml.safe_load(SIM_YAML.read_text().replace("sensor_max_v: 9.99", "sensor_max_v: 1.0"))
     cfg = tmp_path / "trip.yaml"
     cfg.write_text(yaml.safe_dump(data))

@@ -347,7 +347,7 @@ def test_import_piezo_rt_stays_cheap_and_exposes_client():
 
 def test_help_documents_every_method_with_units():
     text = pydoc.render_doc(piezo_rt.Client, renderer=pydoc.plaintext)
-    units = {"status": None, "set": "Hz", "record": "(s)", "recording": "(s)", "stream": "(s", "capture": "(s",
+    units = {"status": None, "state": "(s)", "set": "Hz", "record": "(s)", "recording": "(s)", "stream": "(s", "capture": "(s",
              "load_trajectory": "(Hz)", "stop": "0 V", "telemetry_info": "(Hz)", "close": None,
              "move": "(nm)", "move_by": "(nm)", "wait_on_target": "(s)", "stop_motion": "(nm)", "scan": "(Hz)",
              "motion": "(nm)", "learning_table": "(V)", "save_learning_table": None, "load_learning_table": None}

@@ -115,6 +115,6 @@ def test_nothing_points_at_notes_outside_the_project():
 
 
 def test_report_refuses_an_out_it_cannot_write_before_running_anything(tmp_path):
-    from piezo_rt.cli.main import main
+    from piezo_rt.cli.parser import main
     assert main(["report", "--quick", "--out", str(tmp_path)]) == 2                      # a directory
     assert main(["report", "--quick", "--out", str(tmp_path / "no" / "page.md")]) == 2   # no such directory

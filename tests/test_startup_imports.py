@@ -11,6 +11,8 @@ import socket
 import subprocess
 import sys
 
+import pytest
+
 #: what neither process may import on the way to READY (the sim backend, the default observer discretisation)
 NEVER = ("piezo_rt.tools", "piezo_rt.cli.tools", "matplotlib", "nidaqmx", "scipy.linalg", "scipy.signal",
          "scipy.optimize", "scipy.integrate", "scipy.interpolate", "scipy.sparse", "control")
@@ -27,6 +29,7 @@ class FakeDaemon:                       # the moment start spawns the daemon: wh
     pid = 0
     def __init__(self, *a, **k):
         seen["spawn"] = sorted(sys.modules)
+        seen["argv"] = a[0]
     def poll(self):
         return None
     def kill(self):
@@ -34,13 +37,13 @@ class FakeDaemon:                       # the moment start spawns the daemon: wh
     def wait(self, timeout=None):
         return 0
 subprocess.Popen = FakeDaemon
-from piezo_rt.cli import daemon
-def go(gate, log_fd):                   # the moment it would give the daemon its go
+from piezo_rt.cli import gate, main
+def go(self, log_fd, config, duration_s, verbose=False):    # the moment it would give the daemon its go
     seen["go"] = sorted(sys.modules)
+    seen["config"] = config
     print(json.dumps(seen))
     raise SystemExit(0)
-daemon._send_go = go
-from piezo_rt.cli import main
+gate.Spawned.go = go
 main(["start", sys.argv[1]])
 """
 
@@ -61,22 +64,32 @@ def test_start_spawns_the_daemon_first_and_loads_only_the_client_level_before_it
                        timeout=120)
     assert p.returncode == 0, p.stderr
     seen = json.loads(p.stdout.strip().splitlines()[-1])
-    assert "piezo_rt.cli.daemon" in seen["spawn"] and _loaded(seen["spawn"], NOT_AT_SPAWN) == []
+    assert seen["argv"][1:] == ["-m", "piezo_rt.cli", "--gated"]
+    # before the spawn: not even the command line's parser or its daemon commands
+    assert "piezo_rt.cli.gate" in seen["spawn"]
+    assert _loaded(seen["spawn"], NOT_AT_SPAWN + ("piezo_rt.cli.parser", "piezo_rt.cli.daemon", "argparse")) == []
+    assert seen["config"] == str(make_cfg())        # the go carries what start parsed
     assert "piezo_rt.config" in seen["go"] and "piezo_rt.daemon.client" in seen["go"]    # it did load the config
     assert _loaded(seen["go"], NOT_IN_START) == []
 
 
-def test_a_daemon_spawned_by_start_does_nothing_without_its_go(make_cfg, tmp_path):
-    cfg = make_cfg()
+@pytest.mark.parametrize("go", [None, b"go", b'{"duration_s": 1}', b"{not json"])
+def test_a_daemon_spawned_by_start_does_nothing_without_a_valid_go(make_cfg, tmp_path, go):
+    make_cfg()
     ours, theirs = socket.socketpair()
     with theirs:
-        p = subprocess.Popen([sys.executable, "-m", "piezo_rt.cli", "run", str(cfg), "--gate"], stdin=theirs,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen([sys.executable, "-m", "piezo_rt.cli", "--gated"], stdin=theirs,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    if go is not None:                   # a go without the config, or not JSON, with a log fd: refused
+        with open(tmp_path / "log", "w") as log:
+            socket.send_fds(ours, [go], [log.fileno()])
     ours.close()                         # start refused (or went away) before the go
     out, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
     assert out == "" and err == ""
     assert not os.path.exists(tmp_path / "tel-cfg") and not os.path.exists(tmp_path / "lock")   # nothing made
+    if go is not None:
+        assert (tmp_path / "log").read_text() == ""          # it took nothing as its log
 
 
 def test_the_daemon_runs_on_sim_without_tools_plotting_signal_processing_or_the_driver(make_cfg):

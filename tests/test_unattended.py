@@ -88,6 +88,33 @@ def test_start_waits_out_its_settle_time_and_reports_a_trip_in_it(make_cfg, syst
     assert (Path(system_dir) / "sim-Dev1.trip").exists()
 
 
+def test_a_start_interrupted_while_the_daemon_settles_leaves_no_daemon(make_cfg, system_dir):
+    import signal
+    from harness import PIEZO_RT, poll, request
+    cfg = make_cfg("interrupted", **{"daemon.start_settle_s": 60.0})
+    sock = yaml.safe_load(Path(cfg).read_text())["daemon"]["socket_path"]
+
+    def state():
+        try:
+            return request(sock, {"cmd": "status", "only": "state"}, timeout_s=10.0)
+        except Exception:           # not listening yet
+            return {}
+    p = subprocess.Popen(PIEZO_RT + ["start", str(cfg)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=_env(), cwd=str(REPO))
+    try:
+        poll(lambda: state().get("state") == "running", "the daemon running")
+        pid = state()["pid"]
+        p.send_signal(signal.SIGINT)               # Ctrl-C while start waits out the settle time
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, (out, err)
+    assert wait_dead(pid), "start was interrupted but its daemon runs on"
+    assert "Traceback" not in err
+    assert latch.last_exit("sim-Dev1")["pid"] == pid        # it ended through its ramp, not killed
+
+
 def test_stopping_is_not_latched(make_cfg, system_dir):
     cfg = make_cfg("clean")
     cli("run", cfg, "--duration", 0.2, check=0)
@@ -186,7 +213,7 @@ def test_a_second_daemon_with_another_lock_dir_as_another_user_is_refused(make_c
     os.chmod(cfg3, 0o644)
     code = textwrap.dedent(f"""
         import os, sys
-        from piezo_rt.cli.main import main                    # imported before we lose /root (the stdlib's home)
+        from piezo_rt.cli.parser import main                    # imported before we lose /root (the stdlib's home)
         import fractions, piezo_rt.daemon.process, piezo_rt.daemon.latch  # noqa: F401 (lazily imported stdlib)
         os.setgroups([]); os.setgid({NOBODY}); os.setuid({NOBODY})
         os.chdir({str(home)!r})

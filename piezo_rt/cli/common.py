@@ -46,6 +46,25 @@ def print_json(obj):
     print(json.dumps(clean(obj), indent=2, default=json_default))
 
 
+def setup_logging(verbose=False):
+    """The command's (and the daemon's) log: INFO (DEBUG with ``-v``) to stderr."""
+    import logging
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def guarded(fn, *args, **kwargs):
+    """``fn(...)``'s exit code; a piezo_rt error is one line on stderr and its code, Ctrl-C 130."""
+    from ..errors import PiezoRtError
+    try:
+        return fn(*args, **kwargs)
+    except PiezoRtError as exc:
+        print(f"piezo-rt: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        return 130
+
+
 def load_config(path):
     """The validated config at ``path`` (default: the packaged preset, :func:`piezo_rt.config.default_config`)."""
     from .. import config as C

@@ -5,9 +5,7 @@ Everything but ``run`` talks to the daemon through :class:`piezo_rt.daemon.clien
 
 from __future__ import annotations
 
-import argparse
 import os
-import subprocess
 import sys
 import time
 
@@ -71,6 +69,15 @@ def _print_summary(s, as_json, title="summary"):
 
 
 def cmd_run(args):
+    return run_daemon(args.config, args.duration, args.json)
+
+
+def run_daemon(config, duration_s=None, as_json=False, marks=(), gate=None):
+    """``piezo-rt run CONFIG``: the daemon in this process until it ends; its exit code.
+
+    ``marks``: the start's phases before the config (:class:`piezo_rt.daemon.startup.StartupClock`); ``gate``:
+    the socket of the ``start`` that spawned it (:mod:`piezo_rt.cli.gate`), told at READY.
+    """
     import errno
     import gc
     # the start builds about a million objects (numba's registries above all) and frees few: the collector's
@@ -79,15 +86,17 @@ def cmd_run(args):
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
-        from ..daemon import process, startup
-        marks = ()
-        if getattr(args, "gate", False):
-            if not _await_go():
-                return EXIT_OK          # start refused (or ended) before the go: nothing was done
-            marks = (("go", *startup.startup_point()),)
-        cfg = load_config(args.config)
+        from ..daemon import process
+        # what the imports built (most of a start's objects) is never collected: the loop's gc.collect before
+        # READY scans only what the start builds after this
+        gc.freeze()
+        cfg = load_config(config)
+        ready = None
+        if gate is not None:
+            from . import gate as gating
+            ready = lambda d: gating.say_ready(gate, d.state_status())      # noqa: E731
         try:
-            summary, code = process.run_foreground(cfg, args.config, args.duration, startup_marks=marks)
+            summary, code = process.run_foreground(cfg, config, duration_s, startup_marks=marks, on_ready=ready)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
                 raise UsageError(f"the control socket {paths.socket_path(cfg.daemon)} is in use by another daemon "
@@ -97,99 +106,63 @@ def cmd_run(args):
         if gc_was_enabled:
             gc.enable()
     try:
-        _print_summary(summary, args.json)
+        _print_summary(summary, as_json)
     except OSError:             # the terminal went away (SIGHUP): the run still ended at 0 V; the code says how
         pass
     return code
 
 
-#: what ``start`` sends the daemon it spawned (``run CONFIG --gate``) once its own checks passed, with the log's fd
-GO = b"go"
+def run_gated():
+    """``python -m piezo_rt.cli --gated`` (:mod:`piezo_rt.cli.gate`): the daemon a ``start`` spawned. It imports
+    what the daemon runs while ``start`` checks, waits for the go, then runs as ``piezo-rt run`` of its config."""
+    import gc
+    gc.disable()                                # run_foreground enables it again once the loop runs
+    from ..daemon import process, startup      # noqa: F401 - numpy, numba, the loop: the start's import phase
+    from . import gate
+    from .common import guarded, setup_logging
+    got = gate.await_go()
+    if got is None:
+        return EXIT_OK          # start refused (or ended) before the go: nothing was done
+    go, sock = got
+    marks = (("go", *startup.startup_point()),)
+    setup_logging(go.get("verbose"))
+    return guarded(run_daemon, go["config"], go.get("duration_s"), marks=marks, gate=sock)
 
 
 def cmd_start(args):
     """Start ``piezo-rt run CONFIG`` in the background; return once it is ready, or with its error.
 
-    The daemon is spawned first, as ``run CONFIG --gate``: it imports its modules (numpy, numba, scipy: most
-    of a start's CPU) while this process, on the other core, loads and checks the config, looks for a running
-    daemon and a latched trip and opens the log. Until the go (:data:`GO`, with the log file) it does nothing
-    else: no config, no lock, no hardware; then it checks everything again itself. A refusal here kills it
-    before it has done anything, so a bad config still starts nothing.
+    The daemon was spawned first (:mod:`piezo_rt.cli.gate`), before this process parsed its arguments: it
+    imports its modules (numpy, numba: most of a start's CPU) while this process, on the other core, loads and
+    checks the config, looks for a running daemon and a latched trip and opens the log. Until the go (with the
+    config, the duration and the log file) it does nothing else: no config, no lock, no hardware; then it
+    checks everything again itself. A refusal here ends it before it has done anything, so a bad config
+    still starts nothing.
     """
-    proc, gate = _spawn_gated(args)
+    from .gate import Spawned
+    spawned = getattr(args, "spawned", None) or Spawned()
     try:
-        try:
-            cfg = load_config(args.config)      # a bad config fails here, before the daemon does anything
-            client, ident, log_fd, log_path = _start_checks(args, cfg)
-        except BaseException:
-            _abandon(proc)
-            raise
-        try:
-            log_start = os.fstat(log_fd).st_size          # this start's lines come after
-            try:
-                _send_go(gate, log_fd)
-            except OSError:                     # it died before the go: its error went to our stderr
-                pass
-            client.timeout_s = 1.0              # short polls while it starts
-            return _wait_ready(args, proc, client, log_fd, log_path, log_start, cfg.daemon.start_settle_s, ident)
-        finally:
-            os.close(log_fd)
-    finally:
-        gate.close()
-
-
-def _spawn_gated(args):
-    """``piezo-rt run CONFIG --gate`` in a session of its own, its stdin a socket to us; (process, our end)."""
-    import socket
-    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-    cmd = [sys.executable, "-m", "piezo_rt.cli", "run", args.config, "--gate"]
-    if args.duration:
-        cmd += ["--duration", str(args.duration)]
-    try:        # stderr is ours until the go (an import that fails says so here), then the log's
-        proc = subprocess.Popen(cmd, stdin=theirs.fileno(), stdout=subprocess.DEVNULL, start_new_session=True)
+        cfg = load_config(args.config)      # a bad config fails here, before the daemon does anything
+        client, ident, log_fd, log_path = _start_checks(args, cfg)
     except BaseException:
-        ours.close()
+        spawned.close()
         raise
+    try:
+        log_start = os.fstat(log_fd).st_size          # this start's lines come after
+        try:
+            spawned.go(log_fd, args.config, args.duration, getattr(args, "verbose", False))
+        except OSError:                     # it died before the go: its error went to our stderr
+            pass
+        client.timeout_s = 1.0              # short requests while it settles
+        try:
+            return _wait_ready(args, spawned, client, log_fd, log_path, log_start, cfg.daemon.start_settle_s,
+                               ident)
+        except BaseException:               # start fails (Ctrl-C, no reply): no daemon left behind it
+            spawned.proc.terminate()        # SIGTERM: it ramps to 0 V and exits
+            raise
     finally:
-        theirs.close()
-    return proc, ours
-
-
-def _abandon(proc):
-    """End a daemon that has not had its go (it has done nothing but import)."""
-    try:
-        proc.kill()
-        proc.wait(5.0)
-    except (OSError, subprocess.TimeoutExpired):
-        pass
-
-
-def _send_go(gate, log_fd):
-    """The go: the spawned daemon takes ``log_fd`` as its stdout and stderr and starts."""
-    import socket
-    socket.send_fds(gate, [GO], [log_fd])
-
-
-def _await_go():
-    """``run --gate``: wait for ``start``'s go on stdin; with it, the log becomes stdout and stderr. False: none."""
-    import socket
-    try:
-        with socket.socket(fileno=os.dup(0)) as s:
-            msg, fds, _, _ = socket.recv_fds(s, len(GO), 1)
-    except OSError:
-        return False
-    if msg != GO or len(fds) != 1:
-        for fd in fds:
-            os.close(fd)
-        return False
-    sys.stdout.flush()
-    sys.stderr.flush()
-    null = os.open(os.devnull, os.O_RDONLY)
-    for src, dst in ((null, 0), (fds[0], 1), (fds[0], 2)):
-        os.dup2(src, dst)
-    os.close(null)
-    os.close(fds[0])
-    return True
+        os.close(log_fd)
+        spawned.close()
 
 
 def _start_checks(args, cfg):
@@ -202,7 +175,7 @@ def _start_checks(args, cfg):
     if os.path.lexists(parent):         # a directory someone else prepared is refused before we talk to it
         paths.secure_dir(parent)        # (a missing one is the daemon's to create, of the socket's group)
     try:
-        client.status()
+        client.state()
         raise UsageError(f"a piezo-rt daemon is already listening on {sock}")
     except DaemonNotRunning:
         pass
@@ -243,52 +216,56 @@ def _exited(proc, rc, log_fd, log_start, ident, ready):
     return rc or EXIT_DAQ
 
 
-#: how often ``start`` asks a running daemon for its status while it settles (one request at a time)
+#: how often ``start`` asks a running daemon for its state while it settles (one request at a time)
 POLL_S = 0.2
-#: how often ``start`` looks for a daemon that is not ready yet: a missing socket costs a failed connect, so the
-#: wait for READY wastes at most this (a 0.2 s poll wasted 0.1 s of a 1.5 s start on average)
-STARTING_POLL_S = 0.02
+#: how often ``start`` looks at the log (for "compiling") and the process while the daemon is not ready yet
+STARTING_POLL_S = 0.1
 
 
-def _wait_ready(args, proc, client, log_fd, log_path, log_start, settle_s, ident):
+def _wait_ready(args, spawned, client, log_fd, log_path, log_start, settle_s, ident):
     """Return once the daemon has run ``settle_s`` (``daemon.start_settle_s``), or with its exit."""
     from ..errors import DaemonNotRunning, NoReply, RequestError
+    proc = spawned.proc
     deadline = time.monotonic() + args.timeout
-    said_compiling, ready = False, False
-    while time.monotonic() < deadline:
-        rc = proc.poll()
-        if rc is not None:
-            return _exited(proc, rc, log_fd, log_start, ident, ready)
+    said_compiling, ready = False, None
+    while ready is None and time.monotonic() < deadline:      # READY comes on the gate: no request until then
+        ready = spawned.ready(STARTING_POLL_S)
+        if ready == {} or (ready is None and proc.poll() is not None):     # it exited, or closed the gate
+            rc = _wait_exit(proc, deadline)
+            if rc is not None:
+                return _exited(proc, rc, log_fd, log_start, ident, False)
+            ready = {}
         if not said_compiling and b"compiling the control loop" in os.pread(log_fd, 1 << 16, log_start):
             print("piezo-rt: compiling the control loop (the first start of this build; later starts load it "
                   "from the cache)", file=sys.stderr)
             said_compiling = True
+    s = ready
+    while time.monotonic() < deadline:
+        state, uptime_s = (s or {}).get("state"), (s or {}).get("uptime_s") or 0.0
+        if state in ("ramping to 0 V", "stopped"):       # a trip, a stop or the end of --duration: its exit says
+            rc = _wait_exit(proc, deadline)
+            if rc is not None:
+                return _exited(proc, rc, log_fd, log_start, ident, True)
+        elif state == "running" and uptime_s >= settle_s:
+            if args.json:           # the whole status: its figures over the ring take a while on a busy machine
+                client.timeout_s = max(1.0, deadline - time.monotonic())
+                print_json(client.status().as_dict())
+            else:
+                print(f"piezo-rt started: pid {s['pid']}, {s['backend']} backend, socket "
+                      f"{client.socket_path}, telemetry {s['telemetry']}, log {log_path}")
+            return EXIT_OK
+        rc = proc.poll()
+        if rc is not None:
+            return _exited(proc, rc, log_fd, log_start, ident, True)
+        time.sleep(min(POLL_S, max(0.0, settle_s - uptime_s)) if state == "running" else POLL_S)
         try:
-            s = client.status()
+            s = client.state().as_dict()        # no figures over the ring: a full status costs tens of ms
         except (DaemonNotRunning, NoReply, OSError):
-            time.sleep(STARTING_POLL_S)
-            continue
+            s = None
         except RequestError as exc:     # a busy daemon on a loaded machine: ask again, one request at a time
             if "too many clients" not in str(exc):
                 raise
-            time.sleep(POLL_S)
-            continue
-        ready = ready or s.state in ("running", "ramping to 0 V", "stopped")
-        if s.state in ("ramping to 0 V", "stopped"):       # a trip, a stop or the end of --duration: its exit says
-            rc = _wait_exit(proc, deadline)
-            if rc is not None:
-                return _exited(proc, rc, log_fd, log_start, ident, ready)
-        elif s.state == "running" and (s.uptime_s or 0.0) >= settle_s:
-            if args.json:
-                print_json(s.as_dict())
-            else:
-                print(f"piezo-rt started: pid {s.pid}, {s.backend} backend, socket "
-                      f"{client.socket_path}, telemetry {s.telemetry}, log {log_path}")
-            return EXIT_OK
-        if s.state == "running":        # settling: until its settle time is up, at most POLL_S at a time
-            time.sleep(min(POLL_S, max(STARTING_POLL_S, settle_s - (s.uptime_s or 0.0))))
-        else:
-            time.sleep(STARTING_POLL_S)
+            s = None
     proc.terminate()
     print(f"piezo-rt: error: the daemon was not ready within {args.timeout:g} s (log {log_path})", file=sys.stderr)
     return EXIT_DAQ
@@ -643,7 +620,6 @@ def add_commands(sub, epilog, config_help="YAML config"):
     s.add_argument("config", help=config_help)
     s.add_argument("--duration", type=float, metavar="S", help="stop (ramp to 0 V) after S seconds")
     s.add_argument("--json", action="store_true", help="print the summary as JSON")
-    s.add_argument("--gate", action="store_true", help=argparse.SUPPRESS)    # start's: wait for its go on stdin
     s.set_defaults(fn=cmd_run)
 
     s = sub.add_parser("start", help="start the daemon in the background; returns once it is ready", epilog=epilog)

@@ -550,6 +550,11 @@ class Client:
         """
         return Status.from_reply(self._call({"cmd": "status"}))
 
+    def state(self) -> Status:
+        """:meth:`status` with only the state, the counters, ``uptime_s`` (s), the trip, the telemetry file and
+        ``startup``; the figures over the ring are None. Cheap to poll (``piezo-rt start`` polls it)."""
+        return Status.from_reply(self._call({"cmd": "status", "only": "state"}))
+
     def learning_table(self) -> dict:
         """The learned feedforward's table (controller.learning): ``harmonics``, ``table_v`` (per harmonic
         its amplitude [re, im], in (V)), ``reference`` (the parameters it was learned for), ``period_s``, ``periods_learned``."""

@@ -266,9 +266,11 @@ class Daemon(Report):
 
     def status(self):
         """:meth:`Report.status` with where the start went (``startup``: :class:`StartupClock`)."""
-        st = super().status()
-        st["startup"] = self.startup.report()
-        return st
+        return {**super().status(), "startup": self.startup.report()}
+
+    def state_status(self):
+        """:meth:`Report.state_status` with ``startup``."""
+        return {**super().state_status(), "startup": self.startup.report()}
 
     def _loop_thread(self):
         d = self.cfg.daemon
@@ -406,7 +408,7 @@ class Daemon(Report):
     def handle(self, req):
         cmd = req["cmd"]
         if cmd == "status":
-            return self.motion_status() if req.get("only") == "motion" else self.status()
+            return self._status_of(req.get("only"))
         if cmd == "set":
             return self.set_values(req.get("values"), trajectory=req.get("trajectory"))
         if cmd == "trajectory":
@@ -458,6 +460,17 @@ class Daemon(Report):
         if raster:
             out["raster"] = self._raster_status() if self.cfg.reference.kind == "raster" else None
         return out
+
+    def _status_of(self, only):
+        """``status``: everything, or ``only`` its ``motion`` or ``state`` fields (cheap to poll)."""
+        if only is None:
+            return self.status()
+        if only == "motion":
+            return self.motion_status()
+        if only == "state":
+            return self.state_status()
+        raise RequestError(f"status: only {only!r} is not allowed: must be 'motion' or 'state' (or absent: "
+                           "every field)", key="only", allowed="motion, state")
 
     def motion_status(self):
         """``status`` with ``only: motion``: the state, the trip and the motion fields, none of the figures over
@@ -812,10 +825,11 @@ def _notify_status(st):
                     + (f", e_rms {e:.2f} nm" if e is not None else ""))
 
 
-def run_foreground(cfg, config_path=None, duration_s=None, startup_marks=()):
+def run_foreground(cfg, config_path=None, duration_s=None, startup_marks=(), on_ready=None):
     """``piezo-rt run``: run until the duration ends, a stop request, a trip or SIGTERM/SIGINT.
 
-    ``startup_marks``: the start's phases before the config (:class:`Daemon`).
+    ``startup_marks``: the start's phases before the config (:class:`Daemon`); ``on_ready(daemon)``: called
+    once at READY (``piezo-rt start`` is told so: :mod:`piezo_rt.cli.gate`).
 
     Returns
     -------
@@ -845,7 +859,9 @@ def run_foreground(cfg, config_path=None, duration_s=None, startup_marks=()):
 
     try:
         d.start(duration_s)
-        gc.enable()                    # off while ``piezo-rt run`` started (cli.daemon.cmd_run); frozen since READY
+        if on_ready is not None:
+            on_ready(d)
+        gc.enable()                    # off while ``piezo-rt run`` started (cli.daemon.run_daemon); frozen since READY
         n = 0
         while not d.wait(0.2):
             n += 1

@@ -116,13 +116,11 @@ class Report:
         m = self.metrics()
         return m["e_rms_nm"] if m else None
 
-    def status(self):
+    def state_status(self):
+        """``status`` with ``only: state``: the state, the counters, the uptime, the trip and the telemetry file,
+        none of the figures over the ring (a full ``status`` judges the ring: tens of ms). What ``start`` polls
+        while the daemon starts and settles."""
         c = self.ctl
-        m = self.metrics()
-        n = int(c[rl.C_TRACK_N])
-        figures = ("e_rms_nm", "e_percent", "reference_span_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz",
-                   "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_reason",
-                   "judged_fraction", "limit_cycle_window_s")
         return {
             "state": rl.STATE_NAMES.get(int(c[rl.C_STATE]), "?"), "pid": os.getpid(),
             "backend": self.cfg.daq.backend, "clock": self.cfg.daq.clock, "config": self.config_path,
@@ -131,6 +129,20 @@ class Report:
             "resumes": int(c[rl.C_RESUMES]), "warnings": int(c[rl.C_WARNINGS]),
             "missed_warning": sched.missed_edges_warning(int(c[rl.C_MISSED]), int(c[rl.C_EDGES]), self.cfg.daemon,
                                                          self.cfg.daq.clock),
+            "trip": self.trip_reason(), "trip_capture": self.trip_capture,
+            "telemetry": self.writer.path if self.writer else None,
+            "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
+        }
+
+    def status(self):
+        c = self.ctl
+        m = self.metrics()
+        n = int(c[rl.C_TRACK_N])
+        figures = ("e_rms_nm", "e_percent", "reference_span_nm", "slew_limited_fraction", "u_hf_rms_v", "error_peak_hz",
+                   "error_peak_nm", "oscillation_hz", "oscillation_nm", "limit_cycle", "limit_cycle_reason",
+                   "judged_fraction", "limit_cycle_window_s")
+        return {
+            **self.state_status(),
             **{k: (m[k] if m else None) for k in figures},
             "window_s": self.cfg.daemon.metrics_window_s,
             "run_e_rms_nm": self._run_e_rms(),
@@ -139,12 +151,9 @@ class Report:
             **self._chatter(), "e_hf_rms_nm": float(np.sqrt(self.st[rl.T_EHF_MS_NM2])),
             "output_v": float(self.st[rl.T_U_V]), "y_nm": float(self.st[rl.T_Y_NM]),
             "yr_nm": float(self.st[rl.T_YR_NM]),
-            "trip": self.trip_reason(), "trip_capture": self.trip_capture,
-            "telemetry": self.writer.path if self.writer else None,
             "telemetry_overruns": int(self.ring.idx[rl.I_OVERRUNS]),
             "telemetry_writer": self.writer.status() if self.writer else None,
             "latency_us": latency_percentiles(self.hist), "rt_warnings": self.rt_warnings,
-            "uptime_s": time.time() - self.started_at if self.started_at else 0.0,
             "reference": self._reference_status(), "trajectory": self._trajectory_status(), **self._motion_status(),
             "streams": self.hub.subscribers if self.hub else 0,
             "stream_queues": self.hub.queues() if self.hub else [],

@@ -439,8 +439,9 @@ STARTUP_LIMIT_S = 1.5
 
 
 def bench_startup(cfg):
-    """``piezo-rt start`` until ready (``daemon.start_settle_s`` 0), with an empty numba cache (cold) and again
-    (warm: the numba cache and the bytecode cache warm, as after an install).
+    """``piezo-rt start`` until ready (``daemon.start_settle_s`` 0), as a user runs it (no ``--json``), with an
+    empty numba cache (cold) and again (warm: the numba cache and the bytecode cache warm, as after an
+    install); ``piezo-rt status --json`` after each start gives the daemon's phases.
 
     Beside the wall times: the CPU time of the ``start`` command (its own, from ``getrusage``) and of the
     daemon until READY (its ``status``' ``startup``, :class:`piezo_rt.daemon.startup.StartupClock`), and the
@@ -462,16 +463,18 @@ def bench_startup(cfg):
         env.pop("PYTHONDONTWRITEBYTECODE", None)     # an install writes the bytecode cache: a warm start reads it
         runs = []
         for _ in range(5):                      # one cold start, then four warm ones (median)
+            sock = str(Path(tmp) / "control.sock")
             c0, t = children_cpu_s(), time.perf_counter()
-            r = _cli("start", str(path), "--duration", "600", "--timeout", "900", "--json", env=env,   # a cold
-                     timeout=960)
-            wall, cli_cpu = time.perf_counter() - t, children_cpu_s() - c0                          # compile
-            _cli("stop", "--socket", str(Path(tmp) / "control.sock"), env=env)                        # on a busy PC
+            r = _cli("start", str(path), "--duration", "600", "--timeout", "900", env=env,   # a cold start
+                     timeout=960)                                                     # compiles on a busy PC
+            wall, cli_cpu = time.perf_counter() - t, children_cpu_s() - c0
+            st = _cli("status", "--socket", sock, "--json", env=env)     # the daemon's phases, after the start
+            _cli("stop", "--socket", sock, env=env)
             if r.returncode != 0:          # reported, not raised: the other entries still run
                 last = (r.stderr.strip().splitlines() or ["(no output)"])[-1]
                 return _entry("startup", None, "s", "cold numba cache", error=f"start exited {r.returncode}: {last}")
             try:
-                startup = json.loads(r.stdout).get("startup") or {}
+                startup = json.loads(st.stdout).get("startup") or {}
             except ValueError:
                 startup = {}
             runs.append({"wall_s": wall, "cli_cpu_s": cli_cpu, "startup": startup})

@@ -6,11 +6,10 @@ Exit codes: see :data:`piezo_rt.errors.EXIT_CODES`.
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from ..errors import EXIT_CODES, PiezoRtError
+from ..errors import EXIT_CODES
 from . import daemon as daemon_commands
+from .common import guarded, setup_logging
 
 
 def _tool(name):
@@ -140,20 +139,10 @@ def build_parser():
     return p
 
 
-def main(argv=None):
-    """Run ``piezo-rt`` with ``argv``; returns the exit code."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
-    try:
-        return args.fn(args)
-    except PiezoRtError as exc:
-        print(f"piezo-rt: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+def main(argv=None, spawned=None):
+    """Run ``piezo-rt`` with ``argv``; returns the exit code. ``spawned``: the daemon ``start`` spawned before
+    it parsed (:class:`piezo_rt.cli.gate.Spawned`; the ``start`` command takes it)."""
+    args = build_parser().parse_args(argv)
+    args.spawned = spawned
+    setup_logging(args.verbose)
+    return guarded(args.fn, args)
