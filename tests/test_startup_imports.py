@@ -106,3 +106,22 @@ def test_the_daemon_runs_on_sim_without_tools_plotting_signal_processing_or_the_
     # numba's compiler (a cold start only) loads all of numba's registries, scipy.linalg among them
     assert _loaded(runs[0], tuple(n for n in NEVER if n != "scipy.linalg")) == []
     assert _loaded(runs[1], NEVER) == []          # a warm start loads the cached loop without them
+
+
+def test_start_reads_ready_as_one_line_however_it_arrives():
+    from piezo_rt.cli.gate import Spawned
+    ours, theirs = socket.socketpair()
+    sp = Spawned.__new__(Spawned)               # the gate alone, no daemon behind it
+    sp.sock, sp.went, sp._got = ours, True, b""
+    with theirs, ours:
+        assert sp.ready(0.01) is None                                  # nothing yet
+        theirs.sendall(b'{"state": "run')
+        assert sp.ready(5.0) is None                                   # half a line
+        theirs.sendall(b'ning", "pid": 7}\n')
+        assert sp.ready(5.0) == {"state": "running", "pid": 7}
+    ours, theirs = socket.socketpair()
+    sp.sock, sp._got = ours, b""
+    with ours:
+        theirs.sendall(b'{"state": "runn')
+        theirs.close()                                                  # it went away mid-line
+        assert sp.ready(5.0) is None and sp.ready(5.0) == {}

@@ -35,7 +35,7 @@ class Spawned:
             raise
         finally:
             theirs.close()
-        self.sock, self.went = ours, False
+        self.sock, self.went, self._got = ours, False, b""
 
     def go(self, log_fd, config, duration_s, verbose=False):
         """The go: the daemon takes ``log_fd`` as its stdout and stderr and runs ``config`` (a path or preset)."""
@@ -48,15 +48,19 @@ class Spawned:
         ``{}`` once the daemon closed its end without them (it exited, or it is not ready and never will be)."""
         self.sock.settimeout(timeout_s)
         try:
-            line = self.sock.recv(MESSAGE_MAX_BYTES)
+            chunk = self.sock.recv(MESSAGE_MAX_BYTES)
         except socket.timeout:
             return None
         except OSError:
             return {}
+        self._got += chunk
+        if chunk and b"\n" not in self._got and len(self._got) < MESSAGE_MAX_BYTES:
+            return None                 # the rest of the line is on its way
         try:
-            return json.loads(line) if line else {}
+            fields = json.loads(self._got.split(b"\n", 1)[0])
         except ValueError:
             return {}
+        return fields if isinstance(fields, dict) and fields else {}
 
     def abandon(self):
         """End a daemon that has had no go (it has done nothing but import)."""
