@@ -72,11 +72,11 @@ def cmd_run(args):
     return run_daemon(args.config, args.duration, args.json)
 
 
-def run_daemon(config, duration_s=None, as_json=False, marks=(), gate=None):
+def run_daemon(config, duration_s=None, as_json=False, marks=(), on_ready=None):
     """``piezo-rt run CONFIG``: the daemon in this process until it ends; its exit code.
 
-    ``marks``: the start's phases before the config (:class:`piezo_rt.daemon.startup.StartupClock`); ``gate``:
-    the socket of the ``start`` that spawned it (:mod:`piezo_rt.cli.gate`), told at READY.
+    ``marks``: the start's phases before the config (:class:`piezo_rt.daemon.startup.StartupClock`);
+    ``on_ready(daemon)``: called at READY (:func:`piezo_rt.daemon.process.run_foreground`).
     """
     import errno
     import gc
@@ -91,12 +91,8 @@ def run_daemon(config, duration_s=None, as_json=False, marks=(), gate=None):
         # READY scans only what the start builds after this
         gc.freeze()
         cfg = load_config(config)
-        ready = None
-        if gate is not None:
-            from . import gate as gating
-            ready = lambda d: gating.say_ready(gate, d.state_status())      # noqa: E731
         try:
-            summary, code = process.run_foreground(cfg, config, duration_s, startup_marks=marks, on_ready=ready)
+            summary, code = process.run_foreground(cfg, config, duration_s, startup_marks=marks, on_ready=on_ready)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
                 raise UsageError(f"the control socket {paths.socket_path(cfg.daemon)} is in use by another daemon "
@@ -126,7 +122,8 @@ def run_gated():
     go, sock = got
     marks = (("go", *startup.startup_point()),)
     setup_logging(go.get("verbose"))
-    return guarded(run_daemon, go["config"], go.get("duration_s"), marks=marks, gate=sock)
+    return guarded(run_daemon, go["config"], go.get("duration_s"), marks=marks,
+                   on_ready=lambda d: gate.say_ready(sock, d.state_status()))
 
 
 def cmd_start(args):
@@ -141,27 +138,25 @@ def cmd_start(args):
     """
     from .gate import Spawned
     spawned = getattr(args, "spawned", None) or Spawned()
-    try:
+    try:                                    # closing it ends a daemon that had no go (a refusal here)
         cfg = load_config(args.config)      # a bad config fails here, before the daemon does anything
         client, ident, log_fd, log_path = _start_checks(args, cfg)
-    except BaseException:
-        spawned.close()
-        raise
-    try:
-        log_start = os.fstat(log_fd).st_size          # this start's lines come after
         try:
-            spawned.go(log_fd, args.config, args.duration, getattr(args, "verbose", False))
-        except OSError:                     # it died before the go: its error went to our stderr
-            pass
-        client.timeout_s = 1.0              # short requests while it settles
-        try:
-            return _wait_ready(args, spawned, client, log_fd, log_path, log_start, cfg.daemon.start_settle_s,
-                               ident)
-        except BaseException:               # start fails (Ctrl-C, no reply): no daemon left behind it
-            spawned.proc.terminate()        # SIGTERM: it ramps to 0 V and exits
-            raise
+            log_start = os.fstat(log_fd).st_size          # this start's lines come after
+            try:
+                spawned.go(log_fd, args.config, args.duration, getattr(args, "verbose", False))
+            except OSError:                 # it died before the go: its error went to our stderr
+                pass
+            client.timeout_s = 1.0          # short requests while it settles
+            try:
+                return _wait_ready(args, spawned, client, log_fd, log_path, log_start, cfg.daemon.start_settle_s,
+                                   ident)
+            except BaseException:           # start fails (Ctrl-C, no reply): no daemon left behind it
+                spawned.proc.terminate()    # SIGTERM: it ramps to 0 V and exits
+                raise
+        finally:
+            os.close(log_fd)
     finally:
-        os.close(log_fd)
         spawned.close()
 
 

@@ -87,12 +87,13 @@ def await_go():
         gate = socket.socket(fileno=os.dup(0))
     except OSError:
         return None
+    fds = []
     try:
         msg, fds, _, _ = socket.recv_fds(gate, MESSAGE_MAX_BYTES, 1)
         go = json.loads(msg)
         ok = len(fds) == 1 and isinstance(go, dict) and isinstance(go.get("config"), str)
     except (OSError, ValueError):
-        ok, fds = False, locals().get("fds", [])
+        ok = False
     if not ok:
         for fd in fds:
             os.close(fd)
